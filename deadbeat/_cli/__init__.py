@@ -1,0 +1,1 @@
+"""Private: the command modules behind ``deadbeat.cli``, one per layer."""

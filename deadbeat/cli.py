@@ -1,0 +1,47 @@
+"""The ``deadbeat`` command.
+
+Each layer's commands live in a private module of ``deadbeat._cli`` and are
+registered on one Typer application here.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import typer
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(
+    name="deadbeat",
+    help=(
+        "Terminal vibration control of fast, light robots: derive or identify the model near "
+        "the endpoint, synthesize deadbeat and saturation-aware controllers, analyze "
+        "saturation and limit cycles, export C, and drive the rig."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+# Command modules, in the order of the pipeline. A module that is not there yet is skipped,
+# so that a layer under construction does not break the others.
+_COMMAND_MODULES = ("models", "synthesis", "analysis", "hardware", "report")
+
+for _name in _COMMAND_MODULES:
+    try:
+        _module = importlib.import_module(f"deadbeat._cli.{_name}")
+    except ModuleNotFoundError as _exc:
+        if _exc.name != f"deadbeat._cli.{_name}":
+            raise
+        continue
+    _module.register(app)
+
+
+def main() -> None:
+    """Entry point of the console script."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

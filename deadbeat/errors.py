@@ -1,0 +1,68 @@
+"""The exceptions of deadbeat, each on the built-in it specializes.
+
+Bad input raises a ``ValueError`` subclass (the command line exits 2), a
+computation or device that fails raises a ``RuntimeError`` or ``OSError``
+subclass (exit 1). Messages say what was expected and what came.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "DeadbeatError",
+    "ModelError",
+    "ModelFileError",
+    "NotControllableError",
+    "IdentificationError",
+    "InfeasibleError",
+    "SolverError",
+    "ExportError",
+    "RigError",
+]
+
+
+class DeadbeatError(Exception):
+    """Base of every error deadbeat raises on purpose."""
+
+
+class ModelError(DeadbeatError, ValueError):
+    """A model is malformed: wrong shapes, non-finite entries, not an equilibrium."""
+
+
+class ModelFileError(ModelError):
+    """A model file is wrong; the message names the file, the field and what was expected.
+
+    Attributes
+    ----------
+    path, field : str or None
+        Where the problem is, when known.
+    """
+
+    def __init__(self, message: str, *, path: str | None = None, field: str | None = None):
+        where = ", ".join(p for p in (str(path) if path else None, f"field '{field}'" if field else None) if p)
+        super().__init__(f"{where}: {message}" if where else message)
+        self.path = path
+        self.field = field
+
+
+class NotControllableError(DeadbeatError, ValueError):
+    """The pair (A, B) is not controllable, so no deadbeat law exists."""
+
+
+class IdentificationError(DeadbeatError, ValueError):
+    """Test-run data cannot give a model (too short, not finite, not exciting)."""
+
+
+class InfeasibleError(DeadbeatError, ValueError):
+    """No control sequence meets the bounds or reaches the target."""
+
+
+class SolverError(DeadbeatError, RuntimeError):
+    """A numerical solver failed on a problem that should have a solution."""
+
+
+class ExportError(DeadbeatError, ValueError):
+    """A controller cannot be exported as C (hostile names, non-finite gains, sizes)."""
+
+
+class RigError(DeadbeatError, OSError):
+    """The rig, its transport or its counters failed."""

@@ -1,0 +1,3 @@
+"""hardware layer."""
+
+__all__: list[str] = []

@@ -1,0 +1,22 @@
+"""Models: energy expressions to linear discrete models, and models from test runs.
+
+    energy model (TOML) --load_energy_model--> MechanicalModel
+        --linearize()--> ContinuousModel --discretize(dt)--> DiscreteModel
+    test-run log (CSV) --identify--> DiscreteModel
+
+``load_model`` resolves any model argument (a JSON file, a TOML file, or a
+built-in name such as ``experiment``).
+"""
+
+from ._library import LibraryEntry, library_path, list_library, load_model
+from ._types import DISCRETE_MODEL_FORMAT, ContinuousModel, DiscreteModel
+
+__all__ = [
+    "ContinuousModel",
+    "DiscreteModel",
+    "DISCRETE_MODEL_FORMAT",
+    "LibraryEntry",
+    "library_path",
+    "list_library",
+    "load_model",
+]

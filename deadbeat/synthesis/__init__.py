@@ -1,0 +1,3 @@
+"""synthesis layer."""
+
+__all__: list[str] = []
