@@ -26,7 +26,16 @@ app = typer.Typer(
 
 # Command modules, in the order of the pipeline. A module that is not there yet is skipped,
 # so that a layer under construction does not break the others.
-_COMMAND_MODULES = ("models", "synthesis", "analysis", "hardware", "report")
+_COMMAND_MODULES = (
+    "models",  # derive, library
+    "identify",  # identify
+    "synthesis",  # gains, sequence, sweep
+    "analysis",  # saturate, robustness, limit-cycle
+    "shaping",  # shaper
+    "export",  # export-c
+    "hardware",  # rig ...
+    "report",  # demo, reproduce
+)
 
 for _name in _COMMAND_MODULES:
     try:

@@ -253,7 +253,11 @@ class DiscreteModel:
         """
         import control
 
-        return control.ss(self.A, self.B, np.eye(self.n), np.zeros((self.n, self.m)), self.dt)
+        return control.ss(
+            self.A, self.B, np.eye(self.n), np.zeros((self.n, self.m)), self.dt,
+            states=list(self.states), inputs=list(self.inputs), outputs=list(self.states),
+            name=self.name,
+        )
 
     # ---------------------------------------------------------------- files
     def to_dict(self) -> dict[str, Any]:

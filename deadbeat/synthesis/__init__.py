@@ -1,3 +1,9 @@
-"""synthesis layer."""
+"""Synthesis: deadbeat gains, N-step control sequences, saturation-aware feedback, C export.
 
-__all__: list[str] = []
+All gains follow the paper's sign convention ``u = G e`` with the error
+``e = x - x_target`` (python-control's ``K = -G``).
+"""
+
+from ._controller import Controller, LinearFeedback, saturate
+
+__all__ = ["Controller", "LinearFeedback", "saturate"]
