@@ -38,7 +38,8 @@ class ModelFileError(ModelError):
     """
 
     def __init__(self, message: str, *, path: str | None = None, field: str | None = None):
-        where = ", ".join(p for p in (str(path) if path else None, f"field '{field}'" if field else None) if p)
+        parts = (str(path) if path else None, f"field '{field}'" if field else None)
+        where = ", ".join(p for p in parts if p)
         super().__init__(f"{where}: {message}" if where else message)
         self.path = path
         self.field = field
