@@ -1,3 +1,5 @@
-"""analysis layer."""
+"""Analysis: saturated closed loops, limit cycles, the describing function, robustness, reports."""
 
-__all__: list[str] = []
+from ._report import Report, ReportFigure, ReportTable, prepare_output_dir
+
+__all__: list[str] = ["Report", "ReportFigure", "ReportTable", "prepare_output_dir"]
