@@ -5,5 +5,15 @@ All gains follow the paper's sign convention ``u = G e`` with the error
 """
 
 from ._controller import Controller, LinearFeedback, saturate
+from ._deadbeat import DeadbeatGain, Staircase, controllability_staircase, deadbeat_gain
 
-__all__ = ["Controller", "LinearFeedback", "saturate"]
+__all__ = [
+    "Controller",
+    "LinearFeedback",
+    "saturate",
+    # deadbeat gains (issue 4)
+    "DeadbeatGain",
+    "Staircase",
+    "controllability_staircase",
+    "deadbeat_gain",
+]
