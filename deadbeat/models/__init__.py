@@ -9,6 +9,7 @@ built-in name such as ``experiment``).
 """
 
 from ._library import LibraryEntry, library_path, list_library, load_model
+from ._log import LOG_FORMAT, LogWriter, TestLog, read_log
 from ._types import DISCRETE_MODEL_FORMAT, ContinuousModel, DiscreteModel
 
 __all__ = [
@@ -19,4 +20,8 @@ __all__ = [
     "library_path",
     "list_library",
     "load_model",
+    "LOG_FORMAT",
+    "LogWriter",
+    "TestLog",
+    "read_log",
 ]

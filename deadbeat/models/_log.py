@@ -1,0 +1,466 @@
+"""The test-run log: a CSV file with a metadata header, read by ``identify``.
+
+Format (``docs/log-format.md``)::
+
+    # deadbeat-log/1
+    # dt: 0.005
+    # inputs: ["dac"]
+    # positions: ["motor", "load"]
+    # target: [9000, 3000]
+    run,motor,load,dac
+    0,0,0,448
+    0,-12,-3,448
+    ...
+
+Metadata lines come first, each ``# key: <JSON value>``; then one header row
+of column names; then one data row per sample. Row numbers count data rows
+from 0. Row ``k`` holds the measurements taken at sample ``k`` and the command
+issued at sample ``k`` (held until sample ``k + 1``), so that
+``x(k+1) = A x(k) + B u(k)`` relates rows ``k`` and ``k + 1``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import re
+import warnings
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import IdentificationError
+
+__all__ = ["LOG_FORMAT", "TestLog", "read_log", "LogWriter"]
+
+#: The first line of a log file.
+LOG_FORMAT = "deadbeat-log/1"
+
+_KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]*\Z")
+_NAME_LIST_KEYS = ("inputs", "positions", "states")
+
+
+def _where(source: str | None) -> str:
+    return f"{source}: " if source else ""
+
+
+def _check_meta(meta: Mapping[str, Any], columns: Sequence[str], source: str | None) -> None:
+    """The keys ``identify`` reads must have the right types and name existing columns."""
+    where = _where(source)
+    for key in _NAME_LIST_KEYS:
+        if key not in meta:
+            continue
+        value = meta[key]
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value) or not value:
+            raise IdentificationError(
+                f"{where}field '{key}': expected a non-empty JSON list of column names, "
+                f"got {json.dumps(meta[key])}"
+            )
+        missing = [v for v in value if v not in columns]
+        if missing:
+            raise IdentificationError(
+                f"{where}field '{key}': no column named {', '.join(missing)} "
+                f"(columns: {', '.join(columns)})"
+            )
+    if "dt" in meta:
+        dt = meta["dt"]
+        ok = isinstance(dt, (int, float)) and not isinstance(dt, bool)
+        if not ok or not math.isfinite(dt) or dt <= 0:
+            raise IdentificationError(
+                f"{where}field 'dt': expected a positive number of seconds, got {json.dumps(dt)}"
+            )
+    if "run_column" in meta and meta["run_column"] not in columns:
+        raise IdentificationError(
+            f"{where}field 'run_column': no column named {json.dumps(meta['run_column'])} "
+            f"(columns: {', '.join(columns)})"
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class TestLog:
+    """A test run as recorded: named columns of samples plus metadata.
+
+    Parameters
+    ----------
+    columns : sequence of str
+        Column names, distinct.
+    data : (rows, columns) array_like
+        One row per sample; row numbers count from 0.
+    meta : mapping, optional
+        What the run was: ``dt`` (s), ``inputs`` (command columns),
+        ``positions`` (measured positions; ``identify`` differences them) or
+        ``states`` (all states as columns), ``target`` (aim point),
+        ``run_column``, and anything else (rig, operator, date).
+    source : str, optional
+        Where the log came from (a file name), used in error messages.
+
+    Examples
+    --------
+    >>> from deadbeat.models import TestLog
+    >>> log = TestLog(["x", "u"], [[0, 1], [1, 0]], {"inputs": ["u"], "states": ["x"]})
+    >>> log.column("x").tolist()
+    [0.0, 1.0]
+    """
+
+    __test__ = False  # not a pytest test class, despite the name
+
+    columns: tuple[str, ...]
+    data: np.ndarray
+    meta: Mapping[str, Any] = field(default_factory=dict)
+    source: str | None = None
+
+    def __post_init__(self) -> None:
+        columns = tuple(str(c) for c in self.columns)
+        where = _where(self.source)
+        if not columns:
+            raise IdentificationError(f"{where}a log needs at least one column")
+        dupes = sorted({c for c in columns if columns.count(c) > 1})
+        if dupes:
+            raise IdentificationError(f"{where}column names must be distinct, got {dupes} twice")
+        data = np.array(self.data, dtype=float)
+        if data.ndim == 1 and data.size == 0:
+            data = data.reshape(0, len(columns))
+        if data.ndim != 2 or data.shape[1] != len(columns):
+            raise IdentificationError(
+                f"{where}data must have {len(columns)} column(s) ({', '.join(columns)}), "
+                f"got shape {data.shape}"
+            )
+        data.setflags(write=False)
+        meta = dict(self.meta)
+        _check_meta(meta, columns, self.source)
+        object.__setattr__(self, "columns", columns)
+        object.__setattr__(self, "data", data)
+        object.__setattr__(self, "meta", meta)
+
+    @property
+    def rows(self) -> int:
+        """Number of data rows."""
+        return self.data.shape[0]
+
+    def index(self, name: str) -> int:
+        """Position of column ``name``; an unknown name is an :class:`IdentificationError`."""
+        try:
+            return self.columns.index(name)
+        except ValueError:
+            names = ", ".join(self.columns)
+            raise IdentificationError(
+                f"{_where(self.source)}no column named '{name}' (columns: {names})"
+            ) from None
+
+    def column(self, name: str) -> np.ndarray:
+        """The samples of one column (a read-only view)."""
+        return self.data[:, self.index(name)]
+
+    def select(self, names: Sequence[str]) -> np.ndarray:
+        """The samples of several columns, ``(rows, len(names))``."""
+        return self.data[:, [self.index(n) for n in names]]
+
+    def write(self, path: str | os.PathLike, *, force: bool = False) -> Path:
+        """Write the log in the CSV format (atomically; an existing file needs ``force``)."""
+        from .._files import write_atomic
+
+        buf = io.StringIO()
+        buf.write(_header_text(self.columns, self.meta))
+        for row in self.data:
+            buf.write(_row_text(row))
+        return write_atomic(path, buf.getvalue(), force=force)
+
+
+def _format_value(value: float) -> str:
+    v = float(value)
+    if math.isfinite(v) and v.is_integer() and abs(v) < 2**53:
+        return str(int(v))
+    return repr(v)  # shortest text that reads back to the same double; 'nan', 'inf'
+
+
+def _row_text(row: Iterable[float]) -> str:
+    return ",".join(_format_value(v) for v in row) + "\n"
+
+
+def _header_text(columns: Sequence[str], meta: Mapping[str, Any]) -> str:
+    from ._types import _jsonable
+
+    lines = [f"# {LOG_FORMAT}"]
+    for key, value in meta.items():
+        key = str(key)
+        if not _KEY.match(key):
+            raise IdentificationError(
+                f"log metadata key {key!r} must be a name (letters, digits, _ . -)"
+            )
+        lines.append(f"# {key}: {json.dumps(_jsonable(value))}")
+    for name in columns:
+        if not name or any(ch in name for ch in ",\n\r\"#") or name != name.strip():
+            raise IdentificationError(
+                f"log column name {name!r} must be non-empty, without commas, quotes, '#', "
+                "line breaks or surrounding spaces"
+            )
+    lines.append(",".join(columns))
+    return "\n".join(lines) + "\n"
+
+
+def read_log(path: str | os.PathLike) -> TestLog:
+    """Read a test-run log (``docs/log-format.md``).
+
+    A plain CSV file with a header row and no metadata reads too (then the
+    columns to use are named by the caller). An empty cell reads as NaN (a
+    sample that is missing), which ``identify`` reports by row number.
+
+    Parameters
+    ----------
+    path : path-like
+
+    Returns
+    -------
+    TestLog
+
+    Raises
+    ------
+    IdentificationError
+        The file cannot be read, has another format version, a metadata line is
+        not ``# key: <JSON>``, a row has the wrong number of fields, or a field
+        is not a number (the message names the file, the row and the column).
+        A final row cut short (a run that stopped while writing) is dropped
+        with a warning instead.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from deadbeat.models import LogWriter, read_log
+    >>> path = os.path.join(tempfile.mkdtemp(), "run.csv")
+    >>> with LogWriter(path, ["x", "u"], {"dt": 0.01, "inputs": ["u"]}) as log:
+    ...     log.append([0.0, 1.0])
+    ...     log.append([0.5, -1.0])
+    >>> read_log(path).column("u").tolist()
+    [1.0, -1.0]
+    """
+    path = Path(path)
+    source = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise IdentificationError(f"{source}: cannot read the log: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise IdentificationError(f"{source}: not a text (UTF-8) CSV file") from None
+    return _parse(text, source)
+
+
+def _parse(text: str, source: str) -> TestLog:
+    lines = text.splitlines(keepends=True)
+    meta: dict[str, Any] = {}
+    written_by_logwriter = False
+    i = 0
+    while i < len(lines) and (lines[i].startswith("#") or not lines[i].strip()):
+        raw = lines[i]
+        line = raw[1:].strip() if raw.startswith("#") else ""
+        i += 1
+        if not line:
+            continue
+        if line.startswith("deadbeat-log/"):
+            if line != LOG_FORMAT:
+                raise IdentificationError(
+                    f"{source}, line {i}: expected the format '{LOG_FORMAT}', got '{line}'"
+                )
+            written_by_logwriter = True
+            continue
+        key, sep, value = line.partition(":")
+        key = key.strip()
+        if not sep or not _KEY.match(key):
+            raise IdentificationError(
+                f"{source}, line {i}: expected a metadata line '# key: <JSON value>', got {raw!r}"
+            )
+        try:
+            meta[key] = json.loads(value)
+        except json.JSONDecodeError as exc:
+            raise IdentificationError(
+                f"{source}, line {i}: field '{key}': expected a JSON value, got "
+                f"{value.strip()!r} ({exc.msg})"
+            ) from None
+    if i >= len(lines):
+        raise IdentificationError(f"{source}: expected a header row of column names, got none")
+    columns = [c.strip() for c in lines[i].rstrip("\r\n").split(",")]
+    if any(not c for c in columns):
+        raise IdentificationError(
+            f"{source}, line {i + 1}: header row has an empty column name: {lines[i].strip()!r}"
+        )
+    header_line = i + 1
+    body = lines[i + 1 :]
+    while body and not body[-1].strip():
+        body.pop()
+    ncol = len(columns)
+    # A run that stopped while writing may leave its last row incomplete. LogWriter ends
+    # every row with a newline; other CSV writers may not, so there only a short row counts.
+    last_cut = bool(body) and not body[-1].endswith("\n")
+    if last_cut and (written_by_logwriter or body[-1].count(",") + 1 != ncol):
+        warnings.warn(
+            f"{source}: dropped the incomplete last row (data row {len(body) - 1}: "
+            f"{body[-1].strip()!r}); the run stopped while writing it",
+            stacklevel=3,
+        )
+        body.pop()
+    data = _parse_rows(body, columns, source, header_line)
+    return TestLog(tuple(columns), data, meta, source=source)
+
+
+def _parse_rows(body: list[str], columns: list[str], source: str, header_line: int) -> np.ndarray:
+    ncol = len(columns)
+    if not body:
+        return np.empty((0, ncol))
+    try:
+        data = np.loadtxt(
+            io.StringIO("".join(body)), delimiter=",", dtype=float, comments=None, ndmin=2,
+            converters=None,
+        )
+        if data.shape[1] == ncol and data.shape[0] == len(body):
+            return data
+    except ValueError:
+        pass
+    # Slow path: find the first bad row and say exactly what is wrong with it.
+    data = np.empty((len(body), ncol))
+    for r, line in enumerate(body):
+        fields = line.rstrip("\r\n").split(",")
+        where = f"{source}, data row {r} (line {header_line + 1 + r})"
+        if len(fields) != ncol:
+            raise IdentificationError(
+                f"{where}: expected {ncol} fields ({', '.join(columns)}), got {len(fields)}"
+            )
+        for c, value in enumerate(fields):
+            value = value.strip()
+            if not value:
+                data[r, c] = math.nan
+                continue
+            try:
+                data[r, c] = float(value)
+            except ValueError:
+                raise IdentificationError(
+                    f"{where}, column '{columns[c]}': expected a number, got {value!r}"
+                ) from None
+    return data
+
+
+class LogWriter:
+    """Write a test-run log one sample at a time, flushing every row.
+
+    A context manager: the header (format line, metadata, column names) is
+    written on entry, each :meth:`append` writes one CSV row and flushes it to
+    the operating system, so a run that fails keeps every sample logged up to
+    the failure. The file is opened exclusively: an existing file is an error
+    unless ``force``.
+
+    Parameters
+    ----------
+    path : path-like
+        The log file.
+    columns : sequence of str
+        Column names (no commas, quotes, ``#`` or line breaks).
+    meta : mapping
+        Metadata written as ``# key: <JSON>`` lines (``dt``, ``inputs``,
+        ``positions`` or ``states``, ``target``, ...).
+    force : bool, optional
+        Replace an existing file.
+    sync : bool, optional
+        Also ``fsync`` after every row (survives a power cut, costs a disk
+        write per sample). Default off: flushing survives a crash of the program.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from deadbeat.models import LogWriter
+    >>> path = os.path.join(tempfile.mkdtemp(), "run.csv")
+    >>> with LogWriter(path, ["motor", "load", "dac"], {"dt": 0.005}) as log:
+    ...     log.append([0, 0, 448])
+    >>> log.rows
+    1
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        columns: Sequence[str],
+        meta: Mapping[str, Any] | None = None,
+        *,
+        force: bool = False,
+        sync: bool = False,
+    ) -> None:
+        self.path = Path(path)
+        self.columns = tuple(str(c) for c in columns)
+        self.meta = dict(meta or {})
+        self.force = force
+        self.sync = sync
+        self.rows = 0
+        if not self.columns:
+            raise IdentificationError(f"{self.path}: a log needs at least one column")
+        dupes = sorted({c for c in self.columns if self.columns.count(c) > 1})
+        if dupes:
+            raise IdentificationError(f"{self.path}: column names must be distinct, got {dupes}")
+        _check_meta(self.meta, self.columns, str(self.path))
+        self._header = _header_text(self.columns, self.meta)  # validates names and keys
+        self._fh: io.TextIOWrapper | None = None
+
+    def open(self) -> LogWriter:
+        """Create the file and write the header (``with`` does this for you)."""
+        if self._fh is not None:
+            return self
+        if self.path.exists() and not self.force:
+            raise FileExistsError(f"{self.path} exists; pass --force to overwrite it")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "w" if self.force else "x", encoding="utf-8", newline="\n")
+        self._fh.write(self._header)
+        self._flush()
+        return self
+
+    def _flush(self) -> None:
+        assert self._fh is not None
+        self._fh.flush()
+        if self.sync:
+            os.fsync(self._fh.fileno())
+
+    def append(self, row: Sequence[float]) -> None:
+        """Write one sample (one value per column) and flush it.
+
+        Raises
+        ------
+        IdentificationError
+            The row has the wrong number of values, or a value is not a number.
+        """
+        if self._fh is None:
+            raise RuntimeError(f"{self.path}: LogWriter is not open (use it in a 'with' block)")
+        values = list(row)
+        if len(values) != len(self.columns):
+            raise IdentificationError(
+                f"{self.path}: data row {self.rows}: expected {len(self.columns)} values "
+                f"({', '.join(self.columns)}), got {len(values)}"
+            )
+        try:
+            text = _row_text(values)
+        except (TypeError, ValueError):
+            raise IdentificationError(
+                f"{self.path}: data row {self.rows}: expected numbers, got {values!r}"
+            ) from None
+        self._fh.write(text)
+        self._flush()
+        self.rows += 1
+
+    def extend(self, rows: Iterable[Sequence[float]]) -> None:
+        """Append several rows."""
+        for row in rows:
+            self.append(row)
+
+    def close(self) -> None:
+        """Flush and close the file (idempotent)."""
+        if self._fh is not None:
+            self._flush()
+            self._fh.close()
+            self._fh = None
+
+    def __enter__(self) -> LogWriter:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
