@@ -8,6 +8,7 @@
 built-in name such as ``experiment``).
 """
 
+from ._energy import MechanicalModel, load_energy_model
 from ._library import LibraryEntry, library_path, list_library, load_model
 from ._log import LOG_FORMAT, LogWriter, TestLog, read_log
 from ._types import DISCRETE_MODEL_FORMAT, ContinuousModel, DiscreteModel
@@ -20,6 +21,8 @@ __all__ = [
     "library_path",
     "list_library",
     "load_model",
+    "load_energy_model",
+    "MechanicalModel",
     "LOG_FORMAT",
     "LogWriter",
     "TestLog",

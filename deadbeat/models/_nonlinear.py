@@ -1,0 +1,89 @@
+"""sympy expressions to casadi, and the one-sample integrator under a held input."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import casadi as ca
+import sympy
+
+from ..errors import ModelError
+
+__all__ = ["to_casadi"]
+
+_FUNCS = {
+    sympy.sin: ca.sin,
+    sympy.cos: ca.cos,
+    sympy.tan: ca.tan,
+    sympy.exp: ca.exp,
+    sympy.log: ca.log,
+    sympy.sinh: ca.sinh,
+    sympy.cosh: ca.cosh,
+    sympy.tanh: ca.tanh,
+    sympy.asin: ca.asin,
+    sympy.acos: ca.acos,
+    sympy.atan: ca.atan,
+    sympy.Abs: ca.fabs,
+    sympy.sign: ca.sign,
+}
+
+
+def to_casadi(expr: sympy.Expr, symbols: Mapping[sympy.Symbol, ca.SX], _memo=None) -> ca.SX:
+    """Translate a sympy expression (of the allow-listed functions) to casadi ``SX``.
+
+    Parameters
+    ----------
+    expr : sympy.Expr
+        Free symbols must all be keys of ``symbols``.
+    symbols : mapping of sympy.Symbol to casadi.SX
+
+    Raises
+    ------
+    ModelError
+        A symbol or function that has no casadi counterpart.
+
+    Examples
+    --------
+    >>> import casadi as ca, sympy
+    >>> from deadbeat.models._nonlinear import to_casadi
+    >>> x = sympy.Symbol("x")
+    >>> X = ca.SX.sym("x")
+    >>> ca.Function("f", [X], [to_casadi(sympy.sin(x)**2 + x/2, {x: X})])(1.0)
+    DM(1.20807)
+    """
+    memo: dict = {} if _memo is None else _memo
+    if expr in memo:
+        return memo[expr]
+    if expr.is_Symbol:
+        if expr not in symbols:
+            raise ModelError(f"symbol '{expr}' has no value in the casadi model")
+        out = symbols[expr]
+    elif expr.is_number:
+        out = ca.SX(float(expr))
+    elif expr.is_Add:
+        out = ca.SX(0)
+        for a in expr.args:
+            out = out + to_casadi(a, symbols, memo)
+    elif expr.is_Mul:
+        out = ca.SX(1)
+        for a in expr.args:
+            out = out * to_casadi(a, symbols, memo)
+    elif expr.is_Pow:
+        base, exponent = expr.args
+        b = to_casadi(base, symbols, memo)
+        if exponent.is_Integer:
+            k = int(exponent)
+            out = b**k if k >= 0 else 1 / b ** (-k)
+        elif exponent == sympy.S.Half:
+            out = ca.sqrt(b)
+        else:
+            out = b ** to_casadi(exponent, symbols, memo)
+    elif expr.func is sympy.atan2:
+        y, x = (to_casadi(a, symbols, memo) for a in expr.args)
+        out = ca.atan2(y, x)
+    elif expr.func in _FUNCS:
+        out = _FUNCS[expr.func](to_casadi(expr.args[0], symbols, memo))
+    else:
+        raise ModelError(f"'{expr.func.__name__}' in '{expr}' has no casadi counterpart")
+    memo[expr] = out
+    return out
