@@ -6,6 +6,17 @@ All gains follow the paper's sign convention ``u = G e`` with the error
 
 from ._controller import Controller, LinearFeedback, saturate
 from ._deadbeat import DeadbeatGain, Staircase, controllability_staircase, deadbeat_gain
+from ._sequences import (
+    ControlSequence,
+    MinimaxProblem,
+    MinimumTimeSearch,
+    bounded_min_norm_sequence,
+    deadbeat_sequence,
+    min_norm_sequence,
+    min_time_sequence,
+    minimax_sequence,
+    reachability_matrix,
+)
 
 __all__ = [
     "Controller",
@@ -16,4 +27,14 @@ __all__ = [
     "Staircase",
     "controllability_staircase",
     "deadbeat_gain",
+    # open-loop sequences (issue 4)
+    "ControlSequence",
+    "MinimaxProblem",
+    "MinimumTimeSearch",
+    "bounded_min_norm_sequence",
+    "deadbeat_sequence",
+    "min_norm_sequence",
+    "min_time_sequence",
+    "minimax_sequence",
+    "reachability_matrix",
 ]
