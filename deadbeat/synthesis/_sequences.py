@@ -250,7 +250,7 @@ def min_norm_sequence(model, x0, *, steps: int, target=None) -> ControlSequence:
     >>> from deadbeat.synthesis import min_norm_sequence
     >>> m = DiscreteModel([[1, 1], [0, 1]], [[0.5], [1]], 1.0)
     >>> s = min_norm_sequence(m, [1, 0], steps=2)
-    >>> s.U.ravel().round(6).tolist(), abs(s.final_error).max() < 1e-12
+    >>> s.U.ravel().round(6).tolist(), bool(abs(s.final_error).max() < 1e-12)
     ([-1.0, 1.0], True)
     """
     steps = _steps(steps)
