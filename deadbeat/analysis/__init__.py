@@ -1,5 +1,50 @@
 """Analysis: saturated closed loops, limit cycles, the describing function, robustness, reports."""
 
+from ._describing import (
+    Crossing,
+    LimitCycleCandidate,
+    LoopTransfer,
+    describing_function,
+    faddeev_leverrier,
+    inverse_describing_function,
+    limit_cycle_candidates,
+    loop_transfer,
+    matching_candidate,
+    real_crossings,
+)
+from ._onset import DEFAULT_ONSET_RTOL, OnsetResult, bisect_onset, find_onset
 from ._report import Report, ReportFigure, ReportTable, prepare_output_dir
+from ._saturation import (
+    DEFAULT_STEPS,
+    DEFAULT_TOL_FRACTION,
+    SaturationRun,
+    saturated_deadbeat,
+    simulate_closed_loop,
+)
 
-__all__: list[str] = ["Report", "ReportFigure", "ReportTable", "prepare_output_dir"]
+__all__: list[str] = [
+    "Report",
+    "ReportFigure",
+    "ReportTable",
+    "prepare_output_dir",
+    # saturation, limit cycles, describing function (issue 5)
+    "SaturationRun",
+    "simulate_closed_loop",
+    "saturated_deadbeat",
+    "DEFAULT_STEPS",
+    "DEFAULT_TOL_FRACTION",
+    "describing_function",
+    "inverse_describing_function",
+    "faddeev_leverrier",
+    "LoopTransfer",
+    "loop_transfer",
+    "Crossing",
+    "real_crossings",
+    "LimitCycleCandidate",
+    "limit_cycle_candidates",
+    "matching_candidate",
+    "OnsetResult",
+    "find_onset",
+    "bisect_onset",
+    "DEFAULT_ONSET_RTOL",
+]

@@ -1,0 +1,253 @@
+"""The onset of sustained oscillation: the saturation level below which the loop no longer settles.
+
+For the paper's loop ``u = sat(G e)`` from a given ``x0``, the level ``S`` is
+searched to a stated relative precision. Each round simulates a whole grid of
+levels at once (:func:`deadbeat.analysis.saturated_deadbeat`'s vectorized
+core), so a round shrinks the bracket by ``levels_per_round + 1`` instead of
+bisection's 2; :func:`bisect_onset` is plain bisection on any predicate (any
+controller), the baseline ``benchmarks/saturation.py`` compares against.
+
+The search assumes that settling is monotone in ``S`` (true on the paper's
+study); a round whose grid shows a settling level below a failing one reports
+``monotone=False`` and the search keeps the highest transition.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ModelError
+from ..models import DiscreteModel
+from ._saturation import (
+    DEFAULT_STEPS,
+    _gain,
+    _plant,
+    _steps,
+    _tol,
+    _vector,
+    settled_steps,
+    simulate_batch,
+)
+
+__all__ = ["OnsetResult", "find_onset", "bisect_onset", "DEFAULT_ONSET_RTOL"]
+
+#: Default relative width of the final bracket (0.18 counts at the paper's 183,930).
+DEFAULT_ONSET_RTOL = 1e-6
+#: Default lowest level searched, as a fraction of the unsaturated peak command.
+DEFAULT_LOWER_FRACTION = 1e-6
+
+
+@dataclass(frozen=True)
+class OnsetResult:
+    """Where the saturated loop stops settling.
+
+    Attributes
+    ----------
+    onset : float or None
+        Midpoint of the final bracket (None when there is no transition in the
+        searched range: see ``note``).
+    lower : float or None
+        Highest level found not to settle.
+    upper : float or None
+        Lowest level above ``lower`` found to settle.
+    rtol : float
+        Requested relative precision: ``(upper - lower) / upper <= rtol``.
+    evaluations : int
+        Closed-loop runs simulated.
+    rounds : int
+        Search rounds (each one batch of runs).
+    monotone : bool
+        False if some round saw a level settle below one that failed.
+    note : str
+        Empty, or why there is no onset.
+    """
+
+    onset: float | None
+    lower: float | None
+    upper: float | None
+    rtol: float
+    evaluations: int
+    rounds: int
+    monotone: bool = True
+    note: str = ""
+
+
+def _check_rtol(rtol) -> float:
+    r = float(rtol)
+    if not (0 < r < 1):
+        raise ModelError(f"rtol must be in (0, 1), got {rtol!r}")
+    return r
+
+
+def find_onset(
+    model: DiscreteModel,
+    G,
+    x0,
+    *,
+    lower: float | None = None,
+    upper: float | None = None,
+    rtol: float = DEFAULT_ONSET_RTOL,
+    steps: int = DEFAULT_STEPS,
+    tol: float | None = None,
+    plant: DiscreteModel | None = None,
+    weights=None,
+    levels_per_round: int = 31,
+) -> OnsetResult:
+    """The saturation level below which ``u = sat(G e)`` from ``x0`` no longer settles.
+
+    Parameters
+    ----------
+    model : DiscreteModel
+    G : (m, n) array_like
+        Feedback gain (``deadbeat_gain(A, B).G``).
+    x0 : (n,) array_like
+        Initial error.
+    lower, upper : float, optional
+        Initial bracket. Default ``upper``: the unsaturated run's peak command
+        (no level above it saturates); ``lower``: ``1e-6`` of that.
+    rtol : float
+        Relative precision of the final bracket (default ``1e-6``).
+    steps, tol :
+        Run length and settling tolerance of each run (as in
+        :func:`saturated_deadbeat`).
+    plant : DiscreteModel, optional
+        The system driven (model error).
+    weights : (m,) array_like, optional
+        Per-input levels are ``S * weights`` (default: the same ``S`` on every input).
+    levels_per_round : int
+        Levels simulated at once per round.
+
+    Returns
+    -------
+    OnsetResult
+
+    Raises
+    ------
+    ModelError
+        Bad shapes, a bracket that is not ``0 < lower < upper``, ``rtol`` not in (0, 1).
+
+    Examples
+    --------
+    >>> from deadbeat.models import load_model
+    >>> from deadbeat.synthesis import deadbeat_gain
+    >>> from deadbeat.analysis import find_onset
+    >>> m = load_model("experiment"); G = deadbeat_gain(m.A, m.B).G
+    >>> r = find_onset(m, G, [-30, -10, 0, 0])
+    >>> 183_550 < r.lower < r.upper < 184_000
+    True
+    """
+    G = _gain(model, G)
+    x = _vector(x0, model.n)
+    K = _steps(steps)
+    t = _tol(tol, x)
+    p = _plant(model, plant)
+    rtol = _check_rtol(rtol)
+    if not isinstance(levels_per_round, (int, np.integer)) or levels_per_round < 1:
+        raise ModelError(f"levels_per_round must be a positive integer, got {levels_per_round!r}")
+    w = np.ones(model.m) if weights is None else np.broadcast_to(
+        np.asarray(weights, dtype=float), (model.m,)
+    )
+    if np.any(~np.isfinite(w)) or np.any(w <= 0):
+        raise ModelError(f"weights must be positive and finite, got {w.tolist()}")
+
+    def settle(levels: np.ndarray) -> np.ndarray:
+        X0 = np.broadcast_to(x, (levels.size, model.n))
+        states, _ = simulate_batch(p.A, p.B, G, X0, levels[:, None] * w, K)
+        return settled_steps(states, t) >= 0
+
+    evaluations = 0
+    if upper is None:
+        states, req = simulate_batch(p.A, p.B, G, x[None], np.full((1, model.m), np.inf), K)
+        evaluations += 1
+        peak = float(np.max(np.abs(req) / w))
+        if settled_steps(states, t)[0] < 0:
+            return OnsetResult(None, None, None, rtol, evaluations, 0,
+                               note="the loop does not settle even without saturation")
+        if peak == 0:
+            return OnsetResult(None, None, None, rtol, evaluations, 0,
+                               note="the loop never commands anything from this x0")
+        upper = peak * (1 + 1e-12)
+        upper_ok = True
+    else:
+        upper_ok = None
+    if lower is None:
+        lower = upper * DEFAULT_LOWER_FRACTION
+    lower, upper = float(lower), float(upper)
+    if not (0 < lower < upper) or not math.isfinite(upper):
+        raise ModelError(f"the bracket must satisfy 0 < lower < upper, got [{lower}, {upper}]")
+    ends = np.array([lower, upper]) if upper_ok is None else np.array([lower])
+    ok = settle(ends)
+    evaluations += ends.size
+    if upper_ok is None and not ok[-1]:
+        return OnsetResult(None, None, upper, rtol, evaluations, 0,
+                           note=f"the loop does not settle even at the upper level {upper:g}")
+    if ok[0]:
+        return OnsetResult(None, None, lower, rtol, evaluations, 0,
+                           note=f"the loop settles at every level down to {lower:g}")
+    rounds = 0
+    monotone = True
+    while (upper - lower) > rtol * upper:
+        levels = np.geomspace(lower, upper, levels_per_round + 2)[1:-1]
+        good = settle(levels)
+        evaluations += levels.size
+        rounds += 1
+        fails = np.nonzero(~good)[0]
+        if fails.size and good[: fails[-1]].any():
+            monotone = False
+        if fails.size:
+            j = fails[-1]
+            lower = float(levels[j])
+            upper = float(levels[j + 1]) if j + 1 < levels.size else upper
+        else:
+            upper = float(levels[0])
+    return OnsetResult(0.5 * (lower + upper), lower, upper, rtol, evaluations, rounds, monotone)
+
+
+def bisect_onset(
+    settles: Callable[[float], bool],
+    lower: float,
+    upper: float,
+    *,
+    rtol: float = DEFAULT_ONSET_RTOL,
+) -> OnsetResult:
+    """Plain bisection for the onset with any predicate ``settles(level) -> bool``.
+
+    ``settles(lower)`` must be False and ``settles(upper)`` True; each step
+    halves the bracket at its geometric midpoint. Use it for controllers the
+    vectorized path does not cover (``SaturatingController`` rebuilt per level).
+
+    Raises
+    ------
+    ModelError
+        A bracket that is not ``0 < lower < upper``, or ends that do not
+        bracket a transition.
+
+    Examples
+    --------
+    >>> from deadbeat.analysis import bisect_onset
+    >>> r = bisect_onset(lambda s: s >= 2.5, 1.0, 4.0, rtol=1e-9)
+    >>> round(r.onset, 6)
+    2.5
+    """
+    rtol = _check_rtol(rtol)
+    lower, upper = float(lower), float(upper)
+    if not (0 < lower < upper) or not math.isfinite(upper):
+        raise ModelError(f"the bracket must satisfy 0 < lower < upper, got [{lower}, {upper}]")
+    if settles(lower):
+        raise ModelError(f"the loop settles at the lower level {lower:g}: no onset above it")
+    if not settles(upper):
+        raise ModelError(f"the loop does not settle at the upper level {upper:g}")
+    evaluations, rounds = 2, 0
+    while (upper - lower) > rtol * upper:
+        mid = math.sqrt(lower * upper)
+        if settles(mid):
+            upper = mid
+        else:
+            lower = mid
+        evaluations += 1
+        rounds += 1
+    return OnsetResult(0.5 * (lower + upper), lower, upper, rtol, evaluations, rounds)
