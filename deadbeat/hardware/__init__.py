@@ -1,3 +1,22 @@
-"""hardware layer."""
+"""Hardware: drive the rig, a simulated rig and its emulator, the sample loop, procedures.
 
-__all__: list[str] = []
+    Rig (protocol) <- SimRig (in-process) | SerialRig (pyserial: a board, or the
+    emulator at socket://127.0.0.1:PORT serving a SimRig)
+    SampleLoop: fixed period, timing statistics, safety, every sample logged
+    procedures: test_run (identification data), move (verification), session
+"""
+
+from ._rig import CounterUnwrapper, Rig, RigInfo, check_command
+from ._simrig import DEFAULT_SIMRIG_CONFIG, SimPlant, SimRig, SimRigConfig, load_simrig_config
+
+__all__ = [
+    "CounterUnwrapper",
+    "DEFAULT_SIMRIG_CONFIG",
+    "Rig",
+    "RigInfo",
+    "SimPlant",
+    "SimRig",
+    "SimRigConfig",
+    "check_command",
+    "load_simrig_config",
+]

@@ -1,0 +1,245 @@
+"""The rig interface every driver implements, its description, and counter unwrapping.
+
+A rig has D/A channels for the motor commands and up/down counters on the
+encoders. The host writes a command and reads the counters in one round trip
+(:meth:`Rig.exchange`). The counters are narrow (12 bits on the paper's rig),
+so the host unwraps them into unbounded counts; a jump between two reads of more
+than half the counter range cannot be told from a wrap and is an error, which
+is why the paper's rig was read at least every 50 ms.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from ..errors import RigError
+
+__all__ = ["Rig", "RigInfo", "CounterUnwrapper", "check_command"]
+
+
+@dataclass(frozen=True)
+class RigInfo:
+    """What a rig reports about itself (the handshake's answer).
+
+    Attributes
+    ----------
+    name : str
+        The rig's name (``"simrig"`` for the simulated rig).
+    dac_channels : tuple of str
+        Names of the D/A (command) channels, e.g. ``("dac",)``.
+    counter_channels : tuple of str
+        Names of the encoder counters, e.g. ``("motor", "load")``.
+    counter_bits : int
+        Width of the up/down counters (12 on the paper's rig).
+    counts_per_rev : int
+        Encoder counts per revolution of the shaft each encoder is on.
+    dac_min, dac_max : int
+        The command range in DAC counts (-2048..2047 for 12 bits).
+    volts_per_count : float
+        D/A resolution (10 V / 4096 = 2.44 mV on the paper's rig).
+    dt : float
+        The sample period the rig runs at, in s.
+    dt_min, dt_max : float
+        The sample periods the rig supports (0.5 ms to 50 ms on the paper's rig).
+    clocked : bool
+        True when the rig keeps the sample clock itself (a board, or the emulator in
+        wall-clock mode): :meth:`Rig.exchange` then blocks until the next tick.
+        False for a simulated rig that advances one sample per exchange.
+    """
+
+    name: str
+    dac_channels: tuple[str, ...]
+    counter_channels: tuple[str, ...]
+    counter_bits: int
+    counts_per_rev: int
+    dac_min: int
+    dac_max: int
+    volts_per_count: float
+    dt: float
+    dt_min: float
+    dt_max: float
+    clocked: bool = False
+
+    @property
+    def counter_range(self) -> int:
+        """Number of distinct counter values, ``2**counter_bits``."""
+        return 1 << self.counter_bits
+
+    def radians(self, counts) -> np.ndarray:
+        """Encoder counts to shaft angle in rad."""
+        return np.asarray(counts, dtype=float) * (2.0 * np.pi / self.counts_per_rev)
+
+    def volts(self, dac) -> np.ndarray:
+        """DAC counts to volts."""
+        return np.asarray(dac, dtype=float) * self.volts_per_count
+
+    def as_dict(self) -> dict:
+        """The fields as plain JSON-able values (for log headers)."""
+        return {
+            "name": self.name,
+            "dac_channels": list(self.dac_channels),
+            "counter_channels": list(self.counter_channels),
+            "counter_bits": self.counter_bits,
+            "counts_per_rev": self.counts_per_rev,
+            "dac_min": self.dac_min,
+            "dac_max": self.dac_max,
+            "volts_per_count": self.volts_per_count,
+            "dt": self.dt,
+            "dt_min": self.dt_min,
+            "dt_max": self.dt_max,
+            "clocked": self.clocked,
+        }
+
+
+@runtime_checkable
+class Rig(Protocol):
+    """What the sample loop and the procedures need of a rig.
+
+    A rig is a context manager whose exit always commands 0 and closes it.
+    Counts are unwrapped encoder counts (int64), commands are DAC counts.
+    """
+
+    def info(self) -> RigInfo:
+        """The rig's description."""
+
+    def read(self) -> np.ndarray:
+        """The counters now, without changing the command (or advancing the plant)."""
+
+    def exchange(self, dac) -> np.ndarray:
+        """Apply ``dac`` and return the counters latched at the next sample instant."""
+
+    def zero(self) -> None:
+        """Set the counters to zero."""
+
+    def safe(self) -> None:
+        """Command 0 on every channel."""
+
+    def close(self) -> None:
+        """Command 0 and release the rig."""
+
+    def __enter__(self) -> Rig: ...
+
+    def __exit__(self, *exc) -> None: ...
+
+
+def check_command(dac, info: RigInfo) -> np.ndarray:
+    """A command as an int array of one value per D/A channel, within the DAC range.
+
+    Raises
+    ------
+    RigError
+        Wrong number of channels, not an integer, or outside ``dac_min..dac_max``.
+    """
+    arr = np.atleast_1d(np.asarray(dac))
+    n = len(info.dac_channels)
+    if arr.shape != (n,):
+        raise RigError(f"a command needs {n} value(s) (one per D/A channel), got shape {arr.shape}")
+    if arr.dtype.kind == "f":
+        if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
+            raise RigError(f"a command must be whole DAC counts, got {arr.tolist()}")
+    elif arr.dtype.kind not in "iu":
+        raise RigError(f"a command must be whole DAC counts, got {arr.tolist()}")
+    arr = arr.astype(np.int64)
+    if np.any(arr < info.dac_min) or np.any(arr > info.dac_max):
+        raise RigError(
+            f"a command must lie in {info.dac_min}..{info.dac_max} DAC counts, got {arr.tolist()}"
+        )
+    return arr
+
+
+class CounterUnwrapper:
+    """Unwrap narrow up/down counters into unbounded counts.
+
+    Between two reads the true change is taken as the raw difference folded into
+    ``[-2**(bits-1), 2**(bits-1))``. A fold that lands on either end of that
+    interval means the counter moved half its range or more, and the change is
+    ambiguous: that is a :class:`~deadbeat.errors.RigError`, never a silent wrap.
+
+    Parameters
+    ----------
+    bits : int
+        Counter width.
+    channels : sequence of str
+        Counter names (for messages).
+    max_step : int, optional
+        The largest change accepted between two reads; default just under half
+        the counter range.
+
+    Examples
+    --------
+    >>> from deadbeat.hardware import CounterUnwrapper
+    >>> u = CounterUnwrapper(12, ["motor"])
+    >>> u.update([0]).tolist(), u.update([4000]).tolist(), u.update([100]).tolist()
+    ([0], [-96], [100])
+    """
+
+    def __init__(self, bits: int, channels: Sequence[str], *, max_step: int | None = None):
+        if not 2 <= bits <= 32:
+            raise RigError(f"counter bits must be in 2..32, got {bits}")
+        self.bits = int(bits)
+        self.range = 1 << self.bits
+        self.channels = tuple(channels)
+        half = self.range // 2
+        self.max_step = half - 1 if max_step is None else int(max_step)
+        if not 0 < self.max_step < half:
+            raise RigError(f"max_step must be in 1..{half - 1}, got {self.max_step}")
+        self._raw: np.ndarray | None = None
+        self._counts = np.zeros(len(self.channels), dtype=np.int64)
+
+    def reset(self, raw=None) -> None:
+        """Start again at zero counts, taking ``raw`` (if given) as the zero reading."""
+        self._counts = np.zeros(len(self.channels), dtype=np.int64)
+        self._raw = None if raw is None else self._check_raw(raw)
+
+    @property
+    def counts(self) -> np.ndarray:
+        """The unwrapped counts after the last update."""
+        return self._counts.copy()
+
+    def _check_raw(self, raw) -> np.ndarray:
+        arr = np.asarray(raw, dtype=np.int64).reshape(-1)
+        if arr.shape != (len(self.channels),):
+            raise RigError(
+                f"expected {len(self.channels)} counter value(s), got {arr.size}"
+            )
+        if np.any(arr < 0) or np.any(arr >= self.range):
+            raise RigError(
+                f"counter values must lie in 0..{self.range - 1} for {self.bits}-bit counters, "
+                f"got {arr.tolist()}"
+            )
+        return arr
+
+    def update(self, raw) -> np.ndarray:
+        """Take one reading of the raw counters; return the unwrapped counts.
+
+        Raises
+        ------
+        RigError
+            A counter moved more than ``max_step`` counts since the last read.
+        """
+        arr = self._check_raw(raw)
+        if self._raw is None:
+            # The first reading defines the origin of the raw counter; the unwrapped count
+            # is that raw value read as a signed number.
+            half = self.range // 2
+            self._counts = np.where(arr >= half, arr - self.range, arr).astype(np.int64)
+            self._raw = arr
+            return self._counts.copy()
+        half = self.range // 2
+        delta = (arr - self._raw + half) % self.range - half
+        bad = np.abs(delta) > self.max_step
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise RigError(
+                f"counter '{self.channels[i]}' jumped from raw {int(self._raw[i])} to "
+                f"{int(arr[i])}: a change of {int(delta[i])} counts or "
+                f"{int(delta[i]) - int(np.sign(delta[i])) * self.range} after a wrap, more than "
+                f"the {self.max_step} a {self.bits}-bit counter can tell apart; read it more often"
+            )
+        self._raw = arr
+        self._counts = self._counts + delta
+        return self._counts.copy()
