@@ -14,6 +14,7 @@ from ._describing import (
 )
 from ._onset import DEFAULT_ONSET_RTOL, OnsetResult, bisect_onset, find_onset
 from ._report import Report, ReportFigure, ReportTable, prepare_output_dir
+from ._robustness import RobustnessResult, perturbed_models, robustness_study
 from ._saturation import (
     DEFAULT_STEPS,
     DEFAULT_TOL_FRACTION,
@@ -47,4 +48,7 @@ __all__: list[str] = [
     "find_onset",
     "bisect_onset",
     "DEFAULT_ONSET_RTOL",
+    "RobustnessResult",
+    "robustness_study",
+    "perturbed_models",
 ]

@@ -1,0 +1,194 @@
+"""Model-error study: the nominal gain applied to randomly perturbed models.
+
+The paper changed "the components of A and B arbitrarily by 10%" and found the
+deadbeat loop still settled, "in some cases [taking] an extra 6 steps". Here
+every entry is scaled independently by ``1 + F u`` with ``u`` uniform on
+``[-1, 1]`` (a relative perturbation: structural zeros stay zero), from a
+seeded generator, and all draws are simulated at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ModelError
+from ..models import DiscreteModel
+from ._saturation import (
+    DEFAULT_STEPS,
+    _gain,
+    _limit,
+    _steps,
+    _tol,
+    _vector,
+    settled_steps,
+    simulate_batch,
+)
+
+__all__ = ["RobustnessResult", "robustness_study", "perturbed_models"]
+
+#: Draws simulated per batch (bounds memory at ~30 MB for n = 4 and 1000 steps).
+_CHUNK = 256
+
+
+@dataclass(frozen=True, eq=False)
+class RobustnessResult:
+    """The distribution of settling over perturbed plants.
+
+    Attributes
+    ----------
+    perturb : float
+        Largest relative change of each entry of ``A`` and ``B``.
+    draws : int
+    seed : int
+    nominal_settled_step : int or None
+        Settling step on the unperturbed model.
+    settled_steps : (draws,) ndarray of int
+        Per draw, the settling step, or -1 where the run did not settle.
+    extra_steps : (k,) ndarray of int
+        ``settled_steps - nominal_settled_step`` over the draws that settled.
+    failed_fraction : float
+        Fraction of draws that did not settle within the run.
+    spectral_radius : (draws,) ndarray
+        ``max |eig(A_p + B_p G)|`` of each perturbed linear loop.
+    tol : float
+        Settling tolerance used.
+    """
+
+    perturb: float
+    draws: int
+    seed: int
+    nominal_settled_step: int | None
+    settled_steps: np.ndarray
+    extra_steps: np.ndarray
+    failed_fraction: float
+    spectral_radius: np.ndarray
+    tol: float
+
+    @property
+    def max_extra_steps(self) -> int | None:
+        """The most extra steps any settling draw took (None if none settled)."""
+        return int(self.extra_steps.max()) if self.extra_steps.size else None
+
+    def histogram(self) -> dict[int, int]:
+        """Extra steps to the number of draws that took them."""
+        values, counts = np.unique(self.extra_steps, return_counts=True)
+        return {int(v): int(c) for v, c in zip(values, counts, strict=True)}
+
+
+def perturbed_models(model: DiscreteModel, *, perturb: float, draws: int, seed: int = 0):
+    """The perturbed ``A`` (draws, n, n) and ``B`` (draws, n, m) of a study.
+
+    Examples
+    --------
+    >>> from deadbeat.models import load_model
+    >>> from deadbeat.analysis import perturbed_models
+    >>> A, B = perturbed_models(load_model("experiment"), perturb=0.1, draws=3, seed=1)
+    >>> A.shape, B.shape
+    ((3, 4, 4), (3, 4, 1))
+    """
+    perturb = _perturb(perturb)
+    draws = _draws(draws)
+    rng = np.random.default_rng(seed)
+    A = model.A * (1 + perturb * rng.uniform(-1, 1, (draws, *model.A.shape)))
+    B = model.B * (1 + perturb * rng.uniform(-1, 1, (draws, *model.B.shape)))
+    return A, B
+
+
+def _perturb(value) -> float:
+    f = float(value)
+    if not (0 <= f < 1):
+        raise ModelError(f"perturb must be a fraction in [0, 1), got {value!r}")
+    return f
+
+
+def _draws(value) -> int:
+    if not isinstance(value, (int, np.integer)) or value < 1:
+        raise ModelError(f"draws must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def robustness_study(
+    model: DiscreteModel,
+    G,
+    x0,
+    *,
+    perturb: float,
+    draws: int,
+    seed: int = 0,
+    limit=None,
+    steps: int = DEFAULT_STEPS,
+    tol: float | None = None,
+) -> RobustnessResult:
+    """Apply the nominal gain ``G`` to ``draws`` randomly perturbed models.
+
+    Parameters
+    ----------
+    model : DiscreteModel
+        The nominal (design) model.
+    G : (m, n) array_like
+        The nominal gain (``deadbeat_gain(model.A, model.B).G``).
+    x0 : (n,) array_like
+        Initial error.
+    perturb : float
+        Each entry of ``A`` and ``B`` is scaled by ``1 + perturb * u``, ``u ~ U[-1, 1]``.
+    draws : int
+        Number of perturbed models.
+    seed : int
+        Seed of ``numpy.random.default_rng``; the same seed gives the same study.
+    limit : float or (m,) array_like, optional
+        Saturation levels (default: none).
+    steps, tol :
+        Run length and settling tolerance (as in :func:`saturated_deadbeat`).
+
+    Returns
+    -------
+    RobustnessResult
+
+    Raises
+    ------
+    ModelError
+        ``perturb`` outside ``[0, 1)``, ``draws`` not a positive integer, bad shapes.
+
+    Examples
+    --------
+    >>> from deadbeat.models import load_model
+    >>> from deadbeat.synthesis import deadbeat_gain
+    >>> from deadbeat.analysis import robustness_study
+    >>> m = load_model("experiment"); G = deadbeat_gain(m.A, m.B).G
+    >>> r = robustness_study(m, G, [-30, -10, 0, 0], perturb=0.0, draws=4)
+    >>> r.failed_fraction, r.extra_steps.tolist()
+    (0.0, [0, 0, 0, 0])
+    """
+    G = _gain(model, G)
+    x = _vector(x0, model.n)
+    perturb = _perturb(perturb)
+    draws = _draws(draws)
+    K = _steps(steps)
+    t = _tol(tol, x)
+    lim = _limit(limit, model.m)
+    lim_row = np.full(model.m, np.inf) if lim is None else lim
+    nominal, _ = simulate_batch(model.A, model.B, G, x[None], lim_row[None], K)
+    nominal_step = int(settled_steps(nominal, t)[0])
+    A, B = perturbed_models(model, perturb=perturb, draws=draws, seed=seed)
+    steps_out = np.empty(draws, dtype=int)
+    for i in range(0, draws, _CHUNK):
+        sl = slice(i, min(i + _CHUNK, draws))
+        P = sl.stop - sl.start
+        states, _ = simulate_batch(
+            A[sl], B[sl], G, np.broadcast_to(x, (P, model.n)),
+            np.broadcast_to(lim_row, (P, model.m)), K,
+        )
+        steps_out[sl] = settled_steps(states, t)
+    radius = np.max(np.abs(np.linalg.eigvals(A + B @ G)), axis=1)
+    ok = steps_out >= 0
+    nominal_settled = nominal_step if nominal_step >= 0 else None
+    extra = steps_out[ok] - nominal_step if nominal_settled is not None else np.zeros(0, int)
+    for arr in (steps_out, extra, radius):
+        arr.setflags(write=False)
+    return RobustnessResult(
+        perturb=perturb, draws=draws, seed=int(seed), nominal_settled_step=nominal_settled,
+        settled_steps=steps_out, extra_steps=extra, failed_fraction=float(1 - ok.mean()),
+        spectral_radius=radius, tol=t,
+    )
