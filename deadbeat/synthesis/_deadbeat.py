@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from ..errors import ModelError, NotControllableError
+from ..errors import ModelError, NotControllableError, SolverError
 
 __all__ = ["DeadbeatGain", "deadbeat_gain", "controllability_staircase", "Staircase"]
 
@@ -271,7 +271,7 @@ def _paper_gain(A: np.ndarray, B: np.ndarray, tol: float) -> tuple[np.ndarray, t
             v = power[:, j]
             w = v - ortho @ (ortho.T @ v)
             w = w - ortho @ (ortho.T @ w)
-            if np.linalg.norm(w) > 1e3 * np.finfo(float).eps * max(np.linalg.norm(v), tol):
+            if np.linalg.norm(w) > n * np.finfo(float).eps * np.linalg.norm(v):  # matrix_rank
                 ortho = np.column_stack([ortho, w / np.linalg.norm(w)])
                 kept_cols.append(v)
                 kept_tags.append((j, k))
@@ -283,7 +283,7 @@ def _paper_gain(A: np.ndarray, B: np.ndarray, tol: float) -> tuple[np.ndarray, t
         power = scipy.linalg.lu_solve(lu, power, check_finite=False)
         k += 1
     if len(kept_cols) < n:
-        return None, tuple(indices)  # not controllable: the caller reports it
+        return None, tuple(indices)  # rank lost: the caller reports it
     F = np.column_stack(kept_cols)
     rhs = np.zeros((m, n))
     for col, (j, kk) in enumerate(kept_tags):
@@ -358,6 +358,9 @@ def deadbeat_gain(A, B, *, method: str = "default", tol: float | None = None) ->
     ModelError
         Bad shapes or values; ``method="paper"`` with singular ``A``; an
         unknown method.
+    SolverError
+        ``method="paper"`` only: the inverse powers of an ill-conditioned
+        ``A`` lost the rank of a controllable pair.
 
     Examples
     --------
@@ -376,8 +379,12 @@ def deadbeat_gain(A, B, *, method: str = "default", tol: float | None = None) ->
         _raise_not_controllable(A, B, st, tol)
     if method == "paper":
         G, indices = _paper_gain(A, B, tol)
-        if G is None:  # the inverse scan disagrees with the staircase: borderline rank
-            _raise_not_controllable(A, B, st, tol)
+        if G is None:  # the inverse powers lost the rank the staircase finds
+            raise SolverError(
+                f"the paper's method lost rank in the inverse powers A^-k B (cond(A) = "
+                f"{np.linalg.cond(A):.3g}): only {sum(indices)} of {n} columns stay "
+                "independent; use method='default'"
+            )
     else:
         G = _staircase_gain(st) @ st.Q.T
         indices = _luenberger_indices(A, B, tol)
