@@ -1,5 +1,6 @@
 """Analysis: saturated closed loops, limit cycles, the describing function, robustness, reports."""
 
+from ._certified import CertifiedRegion, certified_region
 from ._describing import (
     Crossing,
     LimitCycleCandidate,
@@ -51,4 +52,6 @@ __all__: list[str] = [
     "RobustnessResult",
     "robustness_study",
     "perturbed_models",
+    "CertifiedRegion",
+    "certified_region",
 ]
