@@ -549,8 +549,8 @@ class MechanicalModel:
             held = ", ".join(f"{nm} = {ph:.6g}" for nm, ph in zip(self.inputs, u, strict=True))
             raise _fail(
                 f"the endpoint is not an equilibrium and no constant input holds it: the "
-                f"equation of '{self.coordinates[i]}' is off by {f[i]:.6g} (generalized force "
-                f"M q'' - f at rest) even with the best constant input ({held})",
+                f"equation of '{self.coordinates[i]}' is off by {f[i]:.6g} (the net generalized "
+                f"force on it at rest) even with the best constant input ({held})",
                 source, "endpoint",
             )
         if not np.all(np.isfinite(u)):

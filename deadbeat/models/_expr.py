@@ -191,6 +191,8 @@ class _Walker:
 
     def visit_Call(self, node: ast.Call) -> sympy.Expr:
         func = node.func
+        if isinstance(func, (ast.Attribute, ast.Subscript, ast.Lambda)):
+            raise self.fail(self._not_allowed(func))
         if not isinstance(func, ast.Name):
             raise self.fail(
                 f"calls of '{self.segment(func)}' not allowed in '{self.text}' "
