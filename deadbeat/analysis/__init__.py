@@ -14,6 +14,7 @@ from ._describing import (
     real_crossings,
 )
 from ._onset import DEFAULT_ONSET_RTOL, OnsetResult, bisect_onset, find_onset
+from ._plots import plot_crossing_function, plot_describing_function, plot_saturation_run
 from ._report import Report, ReportFigure, ReportTable, prepare_output_dir
 from ._robustness import RobustnessResult, perturbed_models, robustness_study
 from ._saturation import (
@@ -54,4 +55,7 @@ __all__: list[str] = [
     "perturbed_models",
     "CertifiedRegion",
     "certified_region",
+    "plot_describing_function",
+    "plot_crossing_function",
+    "plot_saturation_run",
 ]
