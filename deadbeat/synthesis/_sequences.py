@@ -575,7 +575,7 @@ def bounded_min_norm_sequence(model, x0, *, steps: int, umax, target=None,
     solver = osqp.OSQP()
     solver.setup(P, np.zeros(N), Acon, lo, hi, eps_abs=eps, eps_rel=eps, polishing=True,
                  max_iter=200000, verbose=False, eps_prim_inf=1e-9)
-    res = solver.solve()
+    res = solver.solve(raise_error=False)  # statuses are handled below
     status = str(res.info.status).lower()
     if "primal infeasible" in status:
         t = MinimaxProblem(model, steps, umax_v).value(x0, target)
