@@ -6,11 +6,19 @@
     procedures: test_run (identification data), move (verification), session
 """
 
+from ._loop import LOG_COLUMNS, LoopResult, SampleLoop, TimingStats, timing_stats
 from ._rig import CounterUnwrapper, Rig, RigInfo, check_command
+from ._serial import SerialRig
 from ._simrig import DEFAULT_SIMRIG_CONFIG, SimPlant, SimRig, SimRigConfig, load_simrig_config
 
 __all__ = [
     "CounterUnwrapper",
+    "LOG_COLUMNS",
+    "LoopResult",
+    "SampleLoop",
+    "SerialRig",
+    "TimingStats",
+    "timing_stats",
     "DEFAULT_SIMRIG_CONFIG",
     "Rig",
     "RigInfo",

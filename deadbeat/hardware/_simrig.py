@@ -204,7 +204,7 @@ class SimRigConfig:
         """Period (s) and damping ratio of the belt mode of :meth:`linear_model`."""
         ev = np.linalg.eigvals(self.linear_model()[0])
         lam = ev[np.argmax(np.abs(ev.imag))]
-        return 2.0 * math.pi / abs(lam.imag), -lam.real / abs(lam)
+        return float(2.0 * math.pi / abs(lam.imag)), float(-lam.real / abs(lam))
 
 
 def _read_toml(path: Path) -> dict:

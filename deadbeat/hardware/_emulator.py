@@ -1,0 +1,483 @@
+"""The rig emulator: a simulated rig served over TCP with the rig wire protocol.
+
+``deadbeat rig emulate --listen 127.0.0.1:PORT`` runs :func:`serve`. A host
+reaches it with ``SerialRig("socket://127.0.0.1:PORT")``, exactly as it would a
+board on ``/dev/ttyUSB0``. Two modes:
+
+- lock-step: every EXCHANGE advances the plant exactly one sample under the new
+  command and is answered at once (deterministic tests);
+- wall-clock: the plant runs in real time on the board's own sample clock; an
+  EXCHANGE's command takes effect when it arrives and the reply carries the
+  counters latched at the next tick.
+
+One host is served at a time (others wait in the listen queue). The watchdog
+commands 0 when the host is silent for longer than it asked for in HELLO, and
+losing the connection commands 0. Faults can be injected for tests: drop an
+EXCHANGE, garble a reply's checksum, close the connection mid-move.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import select
+import socket
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from ..errors import RigError
+from . import _protocol as P
+from ._simrig import SimPlant, SimRigConfig
+
+__all__ = ["Fault", "parse_fault", "parse_listen", "Emulator", "serve"]
+
+#: Watchdog when HELLO asks for 0: this many sample periods, at least 100 ms.
+DEFAULT_WATCHDOG_PERIODS = 20
+#: Longest silence simulated when a new host connects in wall-clock mode (the rig is at
+#: rest long before: friction stops it within a second at command 0).
+MAX_CATCH_UP = 5.0
+#: In wall-clock mode, the last stretch before a tick is waited for by polling, since
+#: ``select`` oversleeps by tens of microseconds.
+SPIN_BEFORE_TICK = 3e-4
+
+
+@dataclass(frozen=True)
+class Fault:
+    """An injected fault: ``kind`` at the ``at``-th EXCHANGE frame (1-based), ``count`` times.
+
+    ``drop`` discards that many EXCHANGE frames (not executed, not answered);
+    ``crc`` garbles the checksum of that many replies (the command is executed);
+    ``close`` closes the connection instead of executing the ``at``-th EXCHANGE.
+    """
+
+    kind: str
+    at: int
+    count: int = 1
+
+    def hits(self, n: int) -> bool:
+        return self.at <= n < self.at + self.count
+
+
+def parse_fault(text: str) -> Fault:
+    """``KIND:AT[:COUNT]`` (``drop:20``, ``crc:15:3``, ``close:30``) to a :class:`Fault`.
+
+    Raises
+    ------
+    ValueError
+        Unknown kind or non-positive numbers.
+    """
+    parts = text.split(":")
+    kinds = ("drop", "crc", "close")
+    if len(parts) not in (2, 3) or parts[0] not in kinds:
+        raise ValueError(
+            f"--fault must be KIND:AT[:COUNT] with KIND one of {', '.join(kinds)}, got '{text}'"
+        )
+    try:
+        numbers = [int(p) for p in parts[1:]]
+    except ValueError:
+        raise ValueError(f"--fault AT and COUNT must be whole numbers, got '{text}'") from None
+    if any(n < 1 for n in numbers):
+        raise ValueError(f"--fault AT and COUNT must be at least 1, got '{text}'")
+    return Fault(parts[0], *numbers)
+
+
+def parse_listen(text: str, *, allow_remote: bool = False) -> tuple[str, int]:
+    """``HOST:PORT`` to an address; a host that is not loopback is refused.
+
+    Raises
+    ------
+    ValueError
+        Malformed, or not a loopback address and ``allow_remote`` is false.
+    """
+    host, sep, port_text = text.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"--listen must be HOST:PORT (for example 127.0.0.1:5555), got '{text}'")
+    host = host.strip("[]")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ValueError(f"--listen port must be a number in 0..65535, got '{port_text}'") from None
+    if not 0 <= port <= 65535:
+        raise ValueError(f"--listen port must be a number in 0..65535, got {port}")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror:
+        raise ValueError(f"--listen host '{host}' does not resolve") from None
+    addresses = {info[4][0] for info in infos}
+    if not allow_remote and not all(ipaddress.ip_address(a).is_loopback for a in addresses):
+        raise ValueError(
+            f"refusing to listen on {host} ({', '.join(sorted(addresses))}): the emulator "
+            "listens on loopback only (127.0.0.1 or ::1) unless --allow-remote is given"
+        )
+    return host, port
+
+
+class _EventLog:
+    def __init__(self, path: str | os.PathLike | None):
+        self._fh = open(path, "a", encoding="utf-8") if path else None
+        self._t0 = time.monotonic()
+
+    def __call__(self, event: str, **data: Any) -> None:
+        if self._fh is None:
+            return
+        record = {"t": round(time.monotonic() - self._t0, 6), "event": event, **data}
+        self._fh.write(json.dumps(record) + "\n")
+        self._fh.flush()
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+
+
+class _Closed(Exception):
+    """The connection ends (host closed, BYE, or an injected close)."""
+
+
+class Emulator:
+    """The board: a :class:`SimPlant` behind the wire protocol.
+
+    Parameters
+    ----------
+    config : SimRigConfig
+    lockstep : bool
+        Advance the plant one sample per EXCHANGE (else in real time).
+    faults : sequence of Fault
+        Injected faults, counted per connection.
+    events : path-like, optional
+        Append one JSON line per event (connections, handshakes, commands of 0 and
+        why, faults) to this file.
+    """
+
+    def __init__(self, config: SimRigConfig, *, lockstep: bool = False,
+                 faults: Sequence[Fault] = (), events: str | os.PathLike | None = None):
+        self.config = config
+        self.plant = SimPlant(config)
+        self.lockstep = lockstep
+        self.faults = tuple(faults)
+        self.event = _EventLog(events)
+        self.watchdog_trips = 0
+        self.exchanges_total = 0
+        self._last_wall = time.monotonic()
+
+    # Plant time ---------------------------------------------------------------------------
+
+    def _catch_up(self, now: float) -> None:
+        """Wall-clock mode: run the plant up to wall time ``now`` under the held command."""
+        if self.lockstep:
+            return
+        elapsed = min(now - self._last_wall, MAX_CATCH_UP)
+        if elapsed > 0:
+            self.plant.advance(elapsed)
+        self._last_wall = now
+
+    def _command_zero(self, reason: str) -> None:
+        if any(self.plant.command):
+            self._catch_up(time.monotonic())
+            self.plant.apply([0])
+        self.event("dac-zero", reason=reason)
+
+    # One connection ----------------------------------------------------------------------
+
+    def handle(self, conn: socket.socket, peer: Any = None) -> None:
+        """Serve one host until it leaves; the command is 0 afterwards."""
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        conn.setblocking(False)
+        self._catch_up(time.monotonic())
+        s = _Session(self, conn)
+        self.event("connect", peer=str(peer))
+        try:
+            s.run()
+        except _Closed as exc:
+            self.event("disconnect", why=str(exc))
+        except OSError as exc:
+            self.event("disconnect", why=f"socket error: {exc}")
+        finally:
+            self._command_zero("connection closed")
+            try:
+                conn.close()
+            except OSError:
+                pass
+
+
+class _Session:
+    def __init__(self, emu: Emulator, conn: socket.socket):
+        self.emu = emu
+        self.conn = conn
+        self.decoder = P.FrameDecoder()
+        self.ready = False
+        self.dt = emu.config.dt
+        self.watchdog = 0.1
+        self.last_frame = time.monotonic()
+        self.tick = 0
+        self.next_tick = 0.0
+        self.status = 0
+        self.exchanges = 0  # EXCHANGE frames received on this connection (for faults)
+        self.cache: tuple[int, int, bytes] | None = None  # (type, seq, reply frame)
+        self.pending: tuple[int, bool] | None = None  # (seq, garble) awaiting the next tick
+        self.running = False
+
+    # Transport ----------------------------------------------------------------------------
+
+    def send(self, frame: bytes) -> None:
+        view = memoryview(frame)
+        deadline = time.monotonic() + 1.0
+        while view:
+            try:
+                n = self.conn.send(view)
+                view = view[n:]
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise _Closed("host not reading") from None
+                select.select([], [self.conn], [], 0.01)
+
+    def reply(self, req: P.Frame, rtype: int, payload: bytes = b"", *, garble=False) -> None:
+        frame = P.encode_frame(rtype, req.seq, payload)
+        self.cache = (req.type, req.seq, frame)
+        if garble:
+            frame = frame[:-1] + bytes([frame[-1] ^ 0xFF])
+            self.emu.event("fault", kind="crc", seq=req.seq)
+        self.send(frame)
+
+    def error(self, req: P.Frame, code: int, message: str) -> None:
+        self.emu.event("error", code=P.ErrorCode.NAMES.get(code, code), message=message)
+        self.reply(req, P.MsgType.ERROR, P.pack_error(code, message))
+
+    # Main loop ----------------------------------------------------------------------------
+
+    def run(self) -> None:
+        emu = self.emu
+        while True:
+            now = time.monotonic()
+            timeout = 0.5
+            if self.ready:
+                timeout = min(timeout, max(0.0, self.last_frame + self.watchdog - now))
+                if not emu.lockstep:
+                    wait = self.next_tick - now
+                    timeout = min(timeout, 0.0 if wait < SPIN_BEFORE_TICK else
+                                  wait - SPIN_BEFORE_TICK)
+            readable, _, _ = select.select([self.conn], [], [], timeout)
+            now = time.monotonic()
+            if self.ready and not emu.lockstep:
+                while now >= self.next_tick:
+                    self.on_tick()
+                    now = time.monotonic()
+            if readable:
+                try:
+                    data = self.conn.recv(4096)
+                except BlockingIOError:
+                    data = None
+                except ConnectionError as exc:
+                    raise _Closed(f"connection error: {exc}") from None
+                if data == b"":
+                    raise _Closed("host closed the connection")
+                if data:
+                    for frame in self.decoder.feed(data):
+                        self.on_frame(frame)
+            now = time.monotonic()
+            if self.ready and now - self.last_frame > self.watchdog and any(emu.plant.command):
+                emu.watchdog_trips += 1
+                self.status |= P.Status.WATCHDOG | P.Status.SAFE
+                self.running = False
+                emu._command_zero(f"watchdog: host silent for more than {self.watchdog:g} s")
+
+    def on_tick(self) -> None:
+        emu = self.emu
+        emu._catch_up(self.next_tick)
+        self.tick += 1
+        self.next_tick += self.dt
+        if self.pending is not None:
+            seq, garble = self.pending
+            self.pending = None
+            req = P.Frame(P.MsgType.EXCHANGE, seq, b"")
+            payload = P.CountsReply.pack_values(self.tick, self.status, emu.plant.raw())
+            self.status = 0
+            self.reply(req, P.MsgType.EXCHANGE | P.MsgType.REPLY, payload, garble=garble)
+        elif self.running:
+            self.status |= P.Status.LATE
+
+    def on_frame(self, f: P.Frame) -> None:
+        emu = self.emu
+        if not f.crc_ok:
+            emu.event("bad-crc-request", type=P.MsgType.name(f.type), seq=f.seq)
+            return
+        self.last_frame = time.monotonic()
+        T = P.MsgType
+        if f.type == T.EXCHANGE:
+            self.exchanges += 1
+            for fault in emu.faults:
+                if fault.kind == "drop" and fault.hits(self.exchanges):
+                    emu.event("fault", kind="drop", seq=f.seq, exchange=self.exchanges)
+                    return
+                if fault.kind == "close" and fault.at == self.exchanges:
+                    emu.event("fault", kind="close", seq=f.seq, exchange=self.exchanges)
+                    raise _Closed("fault injection: closed mid-move")
+        # A retry of the last request: answer again, do not execute again.
+        if self.cache is not None and self.cache[0] == f.type and self.cache[1] == f.seq and (
+            f.type != T.HELLO
+        ):
+            garble = f.type == T.EXCHANGE and any(
+                x.kind == "crc" and x.hits(self.exchanges) for x in emu.faults
+            )
+            frame = self.cache[2]
+            if garble:
+                frame = frame[:-1] + bytes([frame[-1] ^ 0xFF])
+                emu.event("fault", kind="crc", seq=f.seq)
+            self.send(frame)
+            return
+        if self.pending is not None and f.type == T.EXCHANGE and f.seq == self.pending[0]:
+            return  # already applied, the reply goes out at the tick
+        if f.type == T.HELLO:
+            self.on_hello(f)
+            return
+        if not self.ready:
+            self.error(f, P.ErrorCode.NOT_READY, "send HELLO first")
+            return
+        handler = {
+            T.EXCHANGE: self.on_exchange, T.READ: self.on_read, T.ZERO: self.on_zero,
+            T.SAFE: self.on_safe, T.STATUS: self.on_status, T.BYE: self.on_bye,
+        }.get(f.type)
+        if handler is None:
+            self.error(f, P.ErrorCode.FRAME, f"unknown frame type 0x{f.type:02x}")
+            return
+        handler(f)
+
+    def on_hello(self, f: P.Frame) -> None:
+        emu, cfg = self.emu, self.emu.config
+        try:
+            hello = P.Hello.unpack(f.payload)
+        except RigError as exc:
+            self.error(f, P.ErrorCode.FRAME, str(exc))
+            return
+        if hello.version != P.PROTOCOL_VERSION:
+            self.error(f, P.ErrorCode.VERSION,
+                       f"the board speaks protocol version {P.PROTOCOL_VERSION}, "
+                       f"the host asked for {hello.version}")
+            return
+        dt = hello.dt_us * 1e-6 if hello.dt_us else cfg.dt
+        if not cfg.dt_min - 1e-12 <= dt <= cfg.dt_max + 1e-12:
+            self.error(f, P.ErrorCode.SAMPLE_TIME,
+                       f"sample period {dt * 1e3:g} ms is outside the board's "
+                       f"{cfg.dt_min * 1e3:g}..{cfg.dt_max * 1e3:g} ms")
+            return
+        self.dt = dt
+        self.watchdog = (hello.watchdog_ms * 1e-3 if hello.watchdog_ms
+                         else max(0.1, DEFAULT_WATCHDOG_PERIODS * dt))
+        emu._command_zero("hello")
+        self.ready = True
+        self.tick = 0
+        self.status = 0
+        self.running = False
+        self.pending = None
+        self.next_tick = time.monotonic() + dt
+        flags = P.HelloReply.LOCKSTEP if emu.lockstep else P.HelloReply.CLOCKED
+        reply = P.HelloReply(
+            P.PROTOCOL_VERSION, 1, 2, cfg.counter_bits, cfg.counts_per_rev, cfg.dac_min,
+            cfg.dac_max, round(dt * 1e6), round(cfg.dt_min * 1e6), round(cfg.dt_max * 1e6), flags,
+            round(2.0 * cfg.dac_volts / (1 << cfg.dac_bits) * 1e6), cfg.name,
+        )
+        emu.event("hello", dt=dt, watchdog=self.watchdog,
+                  mode="lockstep" if emu.lockstep else "wall-clock")
+        self.reply(f, P.MsgType.HELLO | P.MsgType.REPLY, reply.pack())
+
+    def on_exchange(self, f: P.Frame) -> None:
+        emu, cfg = self.emu, self.emu.config
+        try:
+            command = P.unpack_command(f.payload)
+        except RigError as exc:
+            self.error(f, P.ErrorCode.FRAME, str(exc))
+            return
+        if len(command) != 1:
+            self.error(f, P.ErrorCode.FRAME, f"EXCHANGE needs 1 command, got {len(command)}")
+            return
+        if not cfg.dac_min <= command[0] <= cfg.dac_max:
+            self.error(f, P.ErrorCode.COMMAND,
+                       f"command {command[0]} outside {cfg.dac_min}..{cfg.dac_max}")
+            return
+        emu.exchanges_total += 1
+        garble = any(x.kind == "crc" and x.hits(self.exchanges) for x in emu.faults)
+        self.running = True
+        if emu.lockstep:
+            emu.plant.apply(command)
+            emu.plant.advance(self.dt)
+            self.tick += 1
+            payload = P.CountsReply.pack_values(self.tick, self.status, emu.plant.raw())
+            self.status = 0
+            self.reply(f, P.MsgType.EXCHANGE | P.MsgType.REPLY, payload, garble=garble)
+        else:
+            emu._catch_up(time.monotonic())
+            emu.plant.apply(command)
+            self.pending = (f.seq, garble)
+
+    def on_read(self, f: P.Frame) -> None:
+        emu = self.emu
+        emu._catch_up(time.monotonic())
+        payload = P.CountsReply.pack_values(self.tick, self.status, emu.plant.raw())
+        self.reply(f, P.MsgType.READ | P.MsgType.REPLY, payload)
+
+    def on_zero(self, f: P.Frame) -> None:
+        self.emu._catch_up(time.monotonic())
+        self.emu.plant.zero()
+        self.emu.event("zero")
+        self.reply(f, P.MsgType.ZERO | P.MsgType.REPLY)
+
+    def on_safe(self, f: P.Frame) -> None:
+        self.running = False
+        self.pending = None
+        self.status |= P.Status.SAFE
+        self.emu._command_zero("host SAFE")
+        self.reply(f, P.MsgType.SAFE | P.MsgType.REPLY)
+
+    def on_status(self, f: P.Frame) -> None:
+        emu = self.emu
+        payload = P.StatusReply.pack_values(self.tick, emu.exchanges_total, emu.watchdog_trips,
+                                            self.status, emu.plant.command.tolist())
+        self.reply(f, P.MsgType.STATUS | P.MsgType.REPLY, payload)
+
+    def on_bye(self, f: P.Frame) -> None:
+        self.emu._command_zero("host BYE")
+        self.reply(f, P.MsgType.BYE | P.MsgType.REPLY)
+        raise _Closed("host said BYE")
+
+
+def serve(address: tuple[str, int], config: SimRigConfig, *, lockstep: bool = False,
+          faults: Sequence[Fault] = (), events: str | os.PathLike | None = None,
+          on_ready: Callable[[tuple[str, int]], None] | None = None,
+          should_stop: Callable[[], bool] | None = None) -> None:
+    """Listen on ``address`` and serve hosts one after another until stopped.
+
+    Parameters
+    ----------
+    address : (host, port)
+        Port 0 picks a free port; ``on_ready`` gets the bound address.
+    config, lockstep, faults, events
+        See :class:`Emulator`.
+    on_ready : callable, optional
+        Called once with the bound ``(host, port)``, when connections are accepted.
+    should_stop : callable, optional
+        Polled between connections; true ends the server.
+    """
+    host, port = address
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    emu = Emulator(config, lockstep=lockstep, faults=faults, events=events)
+    with socket.socket(family, socket.SOCK_STREAM) as srv:
+        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        srv.bind((host, port))
+        srv.listen(4)
+        bound = srv.getsockname()[:2]
+        emu.event("listen", host=bound[0], port=bound[1],
+                  mode="lockstep" if lockstep else "wall-clock")
+        if on_ready is not None:
+            on_ready((bound[0], bound[1]))
+        try:
+            while not (should_stop and should_stop()):
+                readable, _, _ = select.select([srv], [], [], 0.2)
+                if not readable:
+                    continue
+                conn, peer = srv.accept()
+                emu.handle(conn, peer)
+        finally:
+            emu._command_zero("emulator stopped")
+            emu.event.close()

@@ -1,0 +1,310 @@
+"""The fixed-period sample loop: timing, safety, and a log row per sample.
+
+Each sample ``k``: read ``x(k)`` (the counters the previous exchange returned),
+ask the policy for ``u(k)``, append the row ``(k, t, x(k), u(k), period, late)``
+to the log and flush it, then exchange ``u(k)`` for ``x(k+1)``. When the loop
+ends for any reason (done, the policy stops, a soft travel limit, too many
+overruns in a row, Ctrl-C, an exception, a lost rig) the rig is commanded 0;
+the log holds every sample taken.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import RigError
+from ._rig import Rig
+
+__all__ = ["SampleLoop", "LoopResult", "TimingStats", "LOG_COLUMNS", "timing_stats"]
+
+#: Columns of a rig log, in order. ``identify`` reads ``motor``, ``load`` (positions) and
+#: ``dac`` (input) from the header metadata; the rest are timing.
+LOG_COLUMNS = ("sample", "time", "motor", "load", "dac", "period", "late")
+
+#: A sample is an overrun when its work ends after the next tick. On a rig that keeps the
+#: clock itself, when the time between replies exceeds this many periods (a tick was missed).
+CLOCKED_OVERRUN_PERIODS = 1.5
+
+Policy = Callable[[int, np.ndarray], "int | Sequence[int] | None"]
+
+
+@dataclass(frozen=True)
+class TimingStats:
+    """How well the loop kept its period.
+
+    Attributes
+    ----------
+    dt : float
+        The nominal period, s.
+    samples : int
+        Periods measured.
+    median_error, p99_error, max_error : float
+        Of ``|actual period - dt|``, s.
+    jitter : float
+        Standard deviation of the actual period, s.
+    mean_period : float
+    overruns, max_consecutive_overruns : int
+    """
+
+    dt: float
+    samples: int
+    median_error: float
+    p99_error: float
+    max_error: float
+    jitter: float
+    mean_period: float
+    overruns: int
+    max_consecutive_overruns: int
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def timing_stats(periods: np.ndarray, late: np.ndarray, dt: float) -> TimingStats:
+    """Timing statistics of measured periods (the first sample has none: NaN is skipped)."""
+    p = np.asarray(periods, dtype=float)
+    p = p[np.isfinite(p)]
+    late = np.asarray(late, dtype=bool)
+    run = best = 0
+    for flag in late:
+        run = run + 1 if flag else 0
+        best = max(best, run)
+    if p.size == 0:
+        return TimingStats(dt, 0, math.nan, math.nan, math.nan, math.nan, math.nan,
+                           int(late.sum()), best)
+    err = np.abs(p - dt)
+    return TimingStats(dt, int(p.size), float(np.median(err)), float(np.percentile(err, 99)),
+                       float(err.max()), float(np.std(p)), float(p.mean()), int(late.sum()), best)
+
+
+@dataclass(frozen=True)
+class LoopResult:
+    """What a loop run did.
+
+    Attributes
+    ----------
+    reason : str
+        ``"done"`` (ran its samples), ``"stopped"`` (the policy said so),
+        ``"travel-limit"``, ``"overrun"``, ``"interrupted"`` (Ctrl-C).
+    counts : (N+1, channels) int ndarray
+        ``x(0) .. x(N)``.
+    commands : (N, dac channels) int ndarray
+        ``u(0) .. u(N-1)``.
+    times, periods : (N+1,) ndarray
+        Start of each sample from the loop's start, and the actual period before it.
+    late : (N+1,) bool ndarray
+        Deadline misses.
+    timing : TimingStats
+    message : str
+        Why it ended, in words.
+    """
+
+    reason: str
+    counts: np.ndarray
+    commands: np.ndarray
+    times: np.ndarray
+    periods: np.ndarray
+    late: np.ndarray
+    timing: TimingStats
+    message: str
+
+    @property
+    def samples(self) -> int:
+        """Commands issued (``N``)."""
+        return int(self.commands.shape[0])
+
+
+class _SigintGuard:
+    """Turn Ctrl-C into a flag the loop polls, so a frame is never cut in half."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled and threading.current_thread() is threading.main_thread()
+        self.hit = False
+        self._previous = None
+
+    def __enter__(self):
+        if self.enabled:
+            self._previous = signal.getsignal(signal.SIGINT)
+            signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def _handler(self, signum, frame):  # noqa: ARG002
+        self.hit = True
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+class SampleLoop:
+    """Run a policy on a rig at a fixed period, safely, logging every sample.
+
+    Parameters
+    ----------
+    rig : Rig
+    log : LogWriter, optional
+        An open :class:`deadbeat.models.LogWriter` with :data:`LOG_COLUMNS`; every
+        sample is appended (and flushed) as it is taken.
+    realtime : bool, optional
+        Pace samples on the wall clock. Default: only when the rig keeps the
+        clock itself is it paced by the rig; a simulated rig runs as fast as it
+        can (its time is simulated).
+    max_overruns : int, optional
+        Stop after this many overruns in a row (default 5).
+    travel_limit : sequence of (low, high), optional
+        Soft limits per counter in counts: outside them the loop commands 0 and stops.
+    handle_sigint : bool, optional
+        Catch Ctrl-C: command 0, keep the log, end with reason ``"interrupted"``.
+
+    Examples
+    --------
+    >>> from deadbeat.hardware import SampleLoop, SimRig
+    >>> with SimRig() as rig:
+    ...     result = SampleLoop(rig).run(lambda k, x: 600, steps=20)
+    >>> result.reason, result.samples, int(rig.command[0])
+    ('done', 20, 0)
+    """
+
+    def __init__(self, rig: Rig, *, log=None, realtime: bool | None = None,
+                 max_overruns: int = 5, travel_limit: Sequence[tuple[float, float]] | None = None,
+                 handle_sigint: bool = True):
+        self.rig = rig
+        self.info = rig.info()
+        dt = self.info.dt
+        if not self.info.dt_min - 1e-12 <= dt <= self.info.dt_max + 1e-12:
+            raise RigError(f"sample period {dt * 1e3:g} ms is outside the rig's "
+                           f"{self.info.dt_min * 1e3:g}..{self.info.dt_max * 1e3:g} ms")
+        if max_overruns < 1:
+            raise RigError(f"max_overruns must be at least 1, got {max_overruns}")
+        self.dt = dt
+        self.log = log
+        self.realtime = realtime
+        self.max_overruns = int(max_overruns)
+        self.travel_limit = None
+        if travel_limit is not None:
+            lim = np.asarray(travel_limit, dtype=float)
+            if lim.shape != (len(self.info.counter_channels), 2) or np.any(lim[:, 0] >= lim[:, 1]):
+                raise RigError(f"travel_limit needs one (low, high) per counter with low < high, "
+                               f"got {lim.tolist()}")
+            self.travel_limit = lim
+        self.handle_sigint = handle_sigint
+
+    def _travel_violation(self, x: np.ndarray) -> str | None:
+        if self.travel_limit is None:
+            return None
+        for i, name in enumerate(self.info.counter_channels):
+            lo, hi = self.travel_limit[i]
+            if not lo <= x[i] <= hi:
+                return (f"counter '{name}' at {int(x[i])} counts left the soft travel limit "
+                        f"{lo:g}..{hi:g}")
+        return None
+
+    def run(self, policy: Policy, *, steps: int) -> LoopResult:
+        """Run ``policy(k, x_k) -> u_k`` (``None`` stops) for at most ``steps`` samples.
+
+        Raises
+        ------
+        RigError
+            From the rig (lost, faulty), after commanding 0; the log keeps every
+            sample up to the failure.
+        """
+        if steps < 0:
+            raise RigError(f"steps must be 0 or more, got {steps}")
+        rig, dt, info = self.rig, self.dt, self.info
+        paced = info.clocked if self.realtime is None else self.realtime
+        host_paced = paced and not info.clocked
+        n_dac = len(info.dac_channels)
+        counts: list[np.ndarray] = []
+        commands: list[np.ndarray] = []
+        times: list[float] = []
+        periods: list[float] = []
+        late: list[bool] = []
+        reason, message = "done", f"ran {steps} samples"
+        consecutive = 0
+        guard = _SigintGuard(self.handle_sigint)
+        clock = time.perf_counter
+        try:
+            with guard:
+                t0 = clock()
+                x = rig.read()
+                prev_start = None
+                for k in range(steps + 1):
+                    if host_paced:
+                        target = t0 + k * dt
+                        while True:
+                            left = target - clock()
+                            if left <= 0:
+                                break
+                            if left > 2e-3:
+                                time.sleep(left - 1e-3)
+                    start = clock()
+                    period = math.nan if prev_start is None else start - prev_start
+                    prev_start = start
+                    if paced and k > 0:
+                        if info.clocked:
+                            is_late = period > CLOCKED_OVERRUN_PERIODS * dt
+                        else:
+                            is_late = start > t0 + k * dt + dt
+                    else:
+                        is_late = False
+                    consecutive = consecutive + 1 if is_late else 0
+                    counts.append(x)
+                    times.append(start - t0)
+                    periods.append(period)
+                    late.append(is_late)
+                    stop_reason = None
+                    if guard.hit:
+                        stop_reason = ("interrupted", "interrupted by Ctrl-C")
+                    elif (violation := self._travel_violation(x)) is not None:
+                        stop_reason = ("travel-limit", violation)
+                    elif consecutive >= self.max_overruns:
+                        stop_reason = ("overrun", f"{consecutive} overruns in a row (last period "
+                                       f"{period * 1e3:.2f} ms for {dt * 1e3:g} ms)")
+                    u = None
+                    if stop_reason is None and k < steps:
+                        u = policy(k, x)
+                        if u is None:
+                            stop_reason = ("stopped", f"the policy stopped at sample {k}")
+                    elif stop_reason is None:
+                        stop_reason = ("done", f"ran {steps} samples")
+                    if stop_reason is not None:
+                        reason, message = stop_reason
+                        self._log(k, start - t0, x, np.zeros(n_dac, dtype=np.int64), period,
+                                  is_late)
+                        break
+                    u = np.atleast_1d(np.asarray(u)).astype(np.int64)
+                    self._log(k, start - t0, x, u, period, is_late)
+                    commands.append(u)
+                    x = rig.exchange(u)
+        except BaseException as exc:
+            self._make_safe(exc)
+            raise
+        self._make_safe(None)
+        c = np.array(counts, dtype=np.int64).reshape(len(counts), -1)
+        u = np.array(commands, dtype=np.int64).reshape(len(commands), n_dac)
+        p = np.array(periods)
+        lt = np.array(late, dtype=bool)
+        return LoopResult(reason, c, u, np.array(times), p, lt, timing_stats(p, lt, dt), message)
+
+    def _log(self, k, t, x, u, period, is_late) -> None:
+        if self.log is None:
+            return
+        self.log.append([k, round(t, 6), *[int(v) for v in x], *[int(v) for v in u],
+                         period if math.isnan(period) else round(period, 6), int(is_late)])
+
+    def _make_safe(self, exc: BaseException | None) -> None:
+        try:
+            self.rig.safe()
+        except Exception as safe_exc:  # the link may be gone: the board's watchdog takes over
+            if exc is not None:
+                exc.add_note(f"commanding 0 also failed ({safe_exc}); the rig's watchdog "
+                             "commands 0 when the host goes silent")
+            else:
+                raise
