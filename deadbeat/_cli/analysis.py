@@ -1,0 +1,323 @@
+"""``deadbeat saturate``, ``robustness`` and ``limit-cycle``: the saturation analysis commands."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import typer
+
+from .common import (
+    DT_OPTION,
+    JSON_OPTION,
+    BadInput,
+    cli_errors,
+    emit,
+    parse_vector,
+    resolve_model,
+)
+
+__all__ = ["register", "make_saturating_controller"]
+
+_CONTROLLERS = ("deadbeat", "saturating")
+_MODES = ("robust", "time-optimal")
+
+
+def make_saturating_controller(model, *, limit: float, mode: str, horizon: int | None):
+    """Build ``deadbeat.synthesis.SaturatingController`` (issue 6) for ``--controller saturating``.
+
+    Imported lazily, so the other commands work without it.
+
+    Raises
+    ------
+    RuntimeError
+        The class is not available in this installation.
+    """
+    try:
+        from ..synthesis import SaturatingController
+    except ImportError:
+        raise RuntimeError(
+            "--controller saturating needs deadbeat.synthesis.SaturatingController "
+            "(the saturation-aware controller), which this installation does not provide yet"
+        ) from None
+    return SaturatingController(model, umax=limit, mode=mode, terminal_horizon=horizon)
+
+
+def _gain(model):
+    from ..synthesis import deadbeat_gain
+
+    return deadbeat_gain(model.A, model.B).G
+
+
+def _positive(value, name: str):
+    if value is None:
+        return None
+    if not math.isfinite(value) or value <= 0:
+        raise BadInput(f"{name} must be a positive number, got {value!r}")
+    return value
+
+
+def _choice(value: str, name: str, choices) -> str:
+    if value not in choices:
+        raise BadInput(f"{name} must be one of {', '.join(choices)}, got '{value}'")
+    return value
+
+
+def _run_json(run) -> dict:
+    return {
+        "settled_step": run.settled_step,
+        "limit_cycle": run.limit_cycle,
+        "period_samples": run.period_samples,
+        "period_s": run.period_s,
+        "amplitude": run.amplitude,
+        "command_amplitude": run.command_amplitude,
+        "peak_command": run.peak_command,
+        "outcome": run.outcome,
+        "tol": run.tol,
+        "steps": run.steps,
+        "limit": run.limit,
+        "statuses": list(run.statuses),
+    }
+
+
+@cli_errors
+def saturate(
+    model: str = typer.Argument(..., help="Model JSON, energy model .toml, or a built-in name."),
+    x0: str = typer.Option(..., "--x0", help="Initial error x(0) - x_target, comma-separated."),
+    limit: float = typer.Option(None, "--limit", help="Saturation level S (every input)."),
+    controller: str = typer.Option(
+        "deadbeat", "--controller", help="deadbeat (u = sat(G e)) or saturating (issue 6)."
+    ),
+    mode: str = typer.Option(
+        "robust", "--mode", help="Saturating controller mode: robust or time-optimal."
+    ),
+    horizon: int = typer.Option(
+        None, "--horizon", help="Saturating controller terminal horizon (default: its own)."
+    ),
+    plant: str = typer.Option(
+        None, "--plant", help="Drive this model instead of the design model (model error)."
+    ),
+    tol: float = typer.Option(
+        None, "--tol", help="Settling tolerance on every error; default 1e-3 * max|x0|."
+    ),
+    steps: int = typer.Option(1000, "--steps", help="Steps to simulate."),
+    find_onset_: bool = typer.Option(
+        False, "--find-onset", help="Search the level below which the loop no longer settles."
+    ),
+    rtol: float = typer.Option(1e-6, "--rtol", help="Relative precision of --find-onset."),
+    dt: float = DT_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Run the saturated closed loop: settling step, limit cycle, its period and amplitude."""
+    from ..analysis import (
+        bisect_onset,
+        find_onset,
+        saturated_deadbeat,
+        simulate_closed_loop,
+    )
+
+    _choice(controller, "--controller", _CONTROLLERS)
+    _choice(mode, "--mode", _MODES)
+    _positive(limit, "--limit")
+    _positive(tol, "--tol")
+    if steps < 1:
+        raise BadInput(f"--steps must be a positive integer, got {steps}")
+    if horizon is not None and horizon < 1:
+        raise BadInput(f"--horizon must be a positive integer, got {horizon}")
+    if not (0 < rtol < 1):
+        raise BadInput(f"--rtol must be in (0, 1), got {rtol}")
+    m = resolve_model(model, dt)
+    e0 = parse_vector(x0, "--x0", m.n)
+    p = resolve_model(plant, dt) if plant is not None else None
+    G = _gain(m)
+
+    if find_onset_:
+        if controller == "deadbeat":
+            r = find_onset(m, G, e0, rtol=rtol, steps=steps, tol=tol, plant=p)
+        else:
+            peak = saturated_deadbeat(m, G, e0, steps=steps, tol=tol, plant=p).peak_command
+
+            def settles(level: float) -> bool:
+                c = make_saturating_controller(m, limit=level, mode=mode, horizon=horizon)
+                return simulate_closed_loop(m, c, e0, steps=steps, tol=tol, plant=p).settled
+
+            lo, hi = peak * 1e-6, peak * (1 + 1e-12)
+            if settles(lo):
+                r = None
+                note = f"the loop settles at every level down to {lo:g}"
+            else:
+                r = bisect_onset(settles, lo, hi, rtol=rtol)
+        if controller == "deadbeat" or r is not None:
+            data = {"onset": r.onset, "lower": r.lower, "upper": r.upper, "rtol": r.rtol,
+                    "evaluations": r.evaluations, "monotone": r.monotone, "note": r.note}
+        else:
+            data = {"onset": None, "lower": None, "upper": lo, "rtol": rtol,
+                    "evaluations": 1, "monotone": True, "note": note}
+        data["controller"] = controller
+
+        def human(con):
+            if data["onset"] is None:
+                con.print(f"no onset: {data['note']}")
+            else:
+                con.print(
+                    f"onset of sustained oscillation: S = {data['onset']:,.2f} "
+                    f"(settles at {data['upper']:,.2f}, not at {data['lower']:,.2f}; "
+                    f"{data['evaluations']} runs)"
+                )
+
+        emit(data, human, as_json)
+        return
+
+    if limit is None:
+        raise BadInput("--limit is required (the saturation level S), unless --find-onset")
+    if controller == "deadbeat":
+        run = saturated_deadbeat(m, G, e0, limit=limit, steps=steps, tol=tol, plant=p)
+    else:
+        c = make_saturating_controller(m, limit=limit, mode=mode, horizon=horizon)
+        run = simulate_closed_loop(m, c, e0, steps=steps, tol=tol, plant=p)
+    data = _run_json(run)
+    data["controller"] = controller
+
+    def human(con):
+        con.print(f"{controller} control of {m.name} at limit {limit:,.6g} from x0 = {e0.tolist()}")
+        con.print(f"  peak command: {run.peak_command:,.6g}")
+        if run.settled:
+            con.print(f"  settled at step {run.settled_step} (tol {run.tol:.3g})")
+        elif run.limit_cycle:
+            con.print(
+                f"  limit cycle: period {run.period_samples:.2f} samples ({run.period_s:.4g} s), "
+                f"command swings to {float(np.max(run.command_amplitude)):,.6g}"
+            )
+            con.print(f"  state amplitude: {np.round(run.amplitude, 3).tolist()}")
+        else:
+            con.print(f"  did not settle in {run.steps} steps: {run.outcome}")
+
+    emit(data, human, as_json)
+
+
+@cli_errors
+def robustness(
+    model: str = typer.Argument(..., help="Model JSON, energy model .toml, or a built-in name."),
+    x0: str = typer.Option(..., "--x0", help="Initial error, comma-separated."),
+    perturb: float = typer.Option(
+        ..., "--perturb", help="Largest relative change of each entry of A and B (0.1 = 10%)."
+    ),
+    draws: int = typer.Option(..., "--draws", help="Number of perturbed models."),
+    seed: int = typer.Option(0, "--seed", help="Random seed (same seed, same study)."),
+    limit: float = typer.Option(None, "--limit", help="Saturation level (default: none)."),
+    tol: float = typer.Option(None, "--tol", help="Settling tolerance; default 1e-3 * max|x0|."),
+    steps: int = typer.Option(1000, "--steps", help="Steps to simulate per draw."),
+    dt: float = DT_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Apply the nominal deadbeat gain to randomly perturbed models: extra steps, failures."""
+    from ..analysis import robustness_study
+
+    _positive(limit, "--limit")
+    _positive(tol, "--tol")
+    if not (0 <= perturb < 1):
+        raise BadInput(f"--perturb must be a fraction in [0, 1), got {perturb}")
+    if draws < 1:
+        raise BadInput(f"--draws must be a positive integer, got {draws}")
+    if steps < 1:
+        raise BadInput(f"--steps must be a positive integer, got {steps}")
+    m = resolve_model(model, dt)
+    e0 = parse_vector(x0, "--x0", m.n)
+    r = robustness_study(m, _gain(m), e0, perturb=perturb, draws=draws, seed=seed,
+                         limit=limit, steps=steps, tol=tol)
+    data = {
+        "extra_steps": r.extra_steps,
+        "failed_fraction": r.failed_fraction,
+        "nominal_settled_step": r.nominal_settled_step,
+        "max_extra_steps": r.max_extra_steps,
+        "histogram": {str(k): v for k, v in r.histogram().items()},
+        "perturb": r.perturb,
+        "draws": r.draws,
+        "seed": r.seed,
+        "tol": r.tol,
+    }
+
+    def human(con):
+        con.print(f"{draws} models with every entry of A, B changed by up to {perturb:.0%} "
+                  f"(seed {seed}); nominal settles at step {r.nominal_settled_step}")
+        con.print(f"  failed to settle: {r.failed_fraction:.1%}")
+        if r.extra_steps.size:
+            q = np.percentile(r.extra_steps, [50, 90])
+            con.print(f"  extra steps: median {q[0]:g}, 90th percentile {q[1]:g}, "
+                      f"max {r.max_extra_steps}")
+
+    emit(data, human, as_json)
+
+
+@cli_errors
+def limit_cycle(
+    model: str = typer.Argument(..., help="Model JSON, energy model .toml, or a built-in name."),
+    channel: int = typer.Option(
+        None, "--channel", help="Saturating input (others linear); default: each in turn."
+    ),
+    limit: float = typer.Option(
+        None, "--limit", help="With --x0: simulate at this level and name the candidate it finds."
+    ),
+    x0: str = typer.Option(None, "--x0", help="With --limit: initial error, comma-separated."),
+    dt: float = DT_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Describing-function limit-cycle candidates, each judged stable or not."""
+    from ..analysis import limit_cycle_candidates, matching_candidate, saturated_deadbeat
+
+    _positive(limit, "--limit")
+    if (limit is None) != (x0 is None):
+        raise BadInput("--limit and --x0 go together (they set up the simulation to compare)")
+    m = resolve_model(model, dt)
+    if channel is not None and not (0 <= channel < m.m):
+        raise BadInput(f"--channel must be an input index in 0..{m.m - 1}, got {channel}")
+    G = _gain(m)
+    cands = limit_cycle_candidates(m, G, channel=channel)
+    rows = [
+        {
+            "omega_N": c.omega_N, "omega": c.omega, "period_s": c.period_s,
+            "period_samples": c.period_samples, "DF": c.DF, "amplitude_ratio": c.amplitude_ratio,
+            "stable": c.stable, "re_L": c.re_L, "loeb_slope": c.loeb_slope, "nyquist": c.nyquist,
+            "channel": c.channel, "simulated_period_samples": c.simulated_period_samples,
+            "attracting": c.attracting,
+        }
+        for c in cands
+    ]
+    data: dict = {"candidates": rows}
+    if limit is not None:
+        e0 = parse_vector(x0, "--x0", m.n)
+        run = saturated_deadbeat(m, G, e0, limit=limit)
+        match = matching_candidate(cands, run)
+        data["simulation"] = {
+            "limit_cycle": run.limit_cycle, "period_samples": run.period_samples,
+            "settled_step": run.settled_step,
+            "matches": None if match is None else cands.index(match),
+        }
+
+    def human(con):
+        if not cands:
+            con.print("no limit-cycle candidate (no real crossing with L >= 1)")
+        for i, c in enumerate(cands):
+            where = "Nyquist z = -1" if c.nyquist else f"w_N = {c.omega_N:.6g}"
+            con.print(
+                f"[{i}] {where}: w = {c.omega:.4g} rad/s, period {c.period_s:.4g} s "
+                f"({c.period_samples:.2f} samples), L = {c.re_L:.6g}, DF = {c.DF:.4g}, "
+                f"M/S = {c.amplitude_ratio:.4g}, {'stable' if c.stable else 'unstable'} (Loeb)"
+            )
+        if "simulation" in data:
+            s = data["simulation"]
+            if s["limit_cycle"]:
+                which = "none" if s["matches"] is None else f"candidate [{s['matches']}]"
+                con.print(f"simulation: limit cycle of {s['period_samples']:.2f} samples, "
+                          f"matches {which}")
+            else:
+                con.print(f"simulation: no limit cycle (settled at step {s['settled_step']})")
+
+    emit(data, human, as_json)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``saturate``, ``robustness`` and ``limit-cycle`` to the ``deadbeat`` command."""
+    app.command("saturate")(saturate)
+    app.command("robustness")(robustness)
+    app.command("limit-cycle")(limit_cycle)
