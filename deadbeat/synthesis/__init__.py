@@ -5,7 +5,9 @@ All gains follow the paper's sign convention ``u = G e`` with the error
 """
 
 from ._controller import Controller, LinearFeedback, saturate
+from ._counts import CountsController, round_half_away
 from ._deadbeat import DeadbeatGain, Staircase, controllability_staircase, deadbeat_gain
+from ._export import ExportResult, export_c
 from ._sequences import (
     ControlSequence,
     MinimaxProblem,
@@ -37,4 +39,9 @@ __all__ = [
     "min_time_sequence",
     "minimax_sequence",
     "reachability_matrix",
+    # C export (issue 7)
+    "CountsController",
+    "ExportResult",
+    "export_c",
+    "round_half_away",
 ]

@@ -1,0 +1,489 @@
+"""Generated C: compiled with the system compiler here and compared with the Python controllers.
+
+Each export is compiled under ``-std=c99 -Wall -Wextra -Werror -O2`` together
+with a small harness that reads commands from stdin and prints the step's
+results, so one process answers a whole batch of states.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+from string import Template
+
+import numpy as np
+import pytest
+
+from deadbeat.errors import ExportError
+from deadbeat.models import DiscreteModel, load_model
+from deadbeat.synthesis import (
+    CountsController,
+    LinearFeedback,
+    deadbeat_gain,
+    deadbeat_sequence,
+    export_c,
+    min_time_sequence,
+    round_half_away,
+)
+
+STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
+F32 = 2.0**-24  # unit roundoff of IEEE single precision
+MOVES = ([-30.0, -10.0, 0.0, 0.0], [-3000.0, -1000.0, 0.0, 0.0])
+
+# ----------------------------------------------------------------------------- harness
+_HARNESS = Template(r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include "$P.h"
+
+#define MAXTOK 256
+
+int main(void) {
+    static char line[65536];
+    while (fgets(line, sizeof line, stdin)) {
+        char *tok[MAXTOK];
+        int nt = 0, i, rc = 0;
+        char *t = strtok(line, " \t\r\n");
+        while (t && nt < MAXTOK) { tok[nt++] = t; t = strtok(NULL, " \t\r\n"); }
+        if (nt == 0) continue;
+        if (tok[0][0] == 'S') {
+            $REAL x[${P}_NX], u[${P}_NU];
+            for (i = 0; i < ${P}_NX; ++i) x[i] = ($REAL)strtod(tok[1 + i], NULL);
+            rc = ${P}_step(x, u);
+            printf("%d", rc);
+            for (i = 0; i < ${P}_NU; ++i) printf(" $FMT", (double)u[i]);
+            printf("\n");
+        } else if (tok[0][0] == 'Z') {
+            ${P}_reset();
+            printf("ok\n");
+#ifdef ${P}_NPOS
+        } else if (tok[0][0] == 'R') {
+            int32_t c[${P}_NPOS], d[${P}_NU];
+            for (i = 0; i < ${P}_NPOS; ++i) c[i] = (int32_t)strtol(tok[1 + i], NULL, 10);
+            rc = ${P}_rig_step(c, d);
+            printf("%d", rc);
+            for (i = 0; i < ${P}_NU; ++i) printf(" %ld", (long)d[i]);
+            printf("\n");
+        } else if (tok[0][0] == 'A') {
+            $REAL a[${P}_NPOS];
+            for (i = 0; i < ${P}_NPOS; ++i) a[i] = ($REAL)strtod(tok[1 + i], NULL);
+            ${P}_rig_set_aim(a);
+            printf("ok\n");
+        } else if (tok[0][0] == 'Q') {
+            ${P}_rig_reset();
+            printf("ok\n");
+#endif
+#ifdef ${P}_HAS_STATUS
+        } else if (tok[0][0] == 'T') {
+            printf("%d\n", ${P}_status());
+#endif
+        } else {
+            printf("?\n");
+        }
+    }
+    return 0;
+}
+""")
+
+
+@pytest.fixture(scope="module")
+def cc() -> str:
+    """The system C compiler; the test is skipped, saying so, only where there is none."""
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    pytest.skip("no C compiler on this machine (looked for $CC, cc, gcc, clang)")
+
+
+def _run(cmd: list[str]) -> None:
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 0, f"compile failed: {' '.join(cmd)}\n{proc.stdout}{proc.stderr}"
+    assert not proc.stderr.strip(), f"compiler diagnostics: {proc.stderr}"
+
+
+def _third_party(result, cc: str, workdir: Path) -> list[str]:
+    """Generated solver sources (OSQP), compiled with the flags the export's Makefile gives."""
+    own = {f"{result.prefix}.c", f"{result.prefix}_plant.c", "example_main.c"}
+    objs = []
+    flags = list(result.details.get("third_party_cflags", ()))
+    incs = [f"-I{result.out_dir / d}" for d in result.details.get("include_dirs", ())]
+    for i, src in enumerate(sorted(result.out_dir.glob("**/*.c"))):
+        if src.name in own and src.parent == result.out_dir:
+            continue
+        obj = workdir / f"tp{i}_{src.stem}.o"
+        _run([cc, *flags, *incs, "-c", str(src), "-o", str(obj)])
+        objs.append(str(obj))
+    return objs
+
+
+def build_harness(result, cc: str, workdir: Path) -> Path:
+    P = result.prefix
+    src = workdir / f"harness_{P}.c"
+    src.write_text(_HARNESS.substitute(
+        P=P, REAL="float" if result.use_float else "double",
+        FMT="%.9g" if result.use_float else "%.17g"))
+    exe = workdir / f"harness_{P}"
+    incs = [f"-I{result.out_dir / d}" for d in result.details.get("include_dirs", ())]
+    _run([cc, *STRICT, "-I", str(result.out_dir), *incs, str(result.source), str(src),
+          *_third_party(result, cc, workdir), "-o", str(exe), "-lm"])
+    return exe
+
+
+def build_example(result, cc: str, workdir: Path) -> Path:
+    P, d = result.prefix, result.out_dir
+    exe = workdir / f"example_{P}"
+    incs = [f"-I{d / sub}" for sub in result.details.get("include_dirs", ())]
+    _run([cc, *STRICT, "-I", str(d), *incs, str(d / f"{P}.c"), str(d / f"{P}_plant.c"),
+          str(d / "example_main.c"), *_third_party(result, cc, workdir), "-o", str(exe), "-lm"])
+    return exe
+
+
+def drive(exe: Path, lines: list[str]) -> list[list[str]]:
+    proc = subprocess.run([str(exe)], input="\n".join(lines) + "\n", capture_output=True,
+                          text=True, check=True, timeout=120)
+    out = [line.split() for line in proc.stdout.splitlines()]
+    assert len(out) == len(lines)
+    return out
+
+
+def c_steps(exe: Path, X) -> tuple[np.ndarray, np.ndarray]:
+    """``NAME_step`` on each row of ``X`` (after one reset): return codes, commands."""
+    lines = ["Z"] + ["S " + " ".join(repr(float(v)) for v in x) for x in np.atleast_2d(X)]
+    out = drive(exe, lines)[1:]
+    return (np.array([int(r[0]) for r in out]),
+            np.array([[float(v) for v in r[1:]] for r in out]))
+
+
+def run_example(exe: Path, nsteps: int, x0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``example_main``: states (nsteps+1, n), commands (nsteps, m), return codes."""
+    proc = subprocess.run([str(exe), str(nsteps), *[repr(float(v)) for v in x0]],
+                          capture_output=True, text=True, check=True, timeout=120)
+    rows = [line.split() for line in proc.stdout.splitlines() if not line.startswith("#")]
+    n = len(x0)
+    X = np.array([[float(v) for v in r[1:1 + n]] for r in rows])
+    U = np.array([[float(v) for v in r[1 + n:-1]] for r in rows[:-1]])
+    return X, U, np.array([int(r[-1]) for r in rows[:-1]])
+
+
+def dot_bound(G: np.ndarray, X: np.ndarray, unit: float) -> np.ndarray:
+    """Rounding bound of ``G x`` summed in order: ``(n + 1) unit |G| |x|`` (x rounded too)."""
+    n = G.shape[1]
+    return (n + 1) * unit * (np.abs(X) @ np.abs(G).T)
+
+
+@pytest.fixture(scope="module")
+def experiment() -> DiscreteModel:
+    return load_model("experiment")
+
+
+def _states(model, rng, count=300) -> np.ndarray:
+    """Errors from 1e-3 to 1e4 counts in each state, and the deadbeat trajectories of the moves."""
+    X = rng.normal(size=(count, model.n)) * 10.0 ** rng.uniform(-3, 4, size=(count, model.n))
+    G = deadbeat_gain(model.A, model.B).G
+    traj = []
+    for x0 in MOVES:
+        x = np.array(x0)
+        for _ in range(6):
+            traj.append(x[None])
+            x = model.A @ x + model.B @ (G @ x)
+    return np.vstack([X, *traj])
+
+
+# ----------------------------------------------------------------------------- deadbeat
+@pytest.mark.parametrize("limited", [True, False], ids=["umax1300", "unlimited"])
+def test_deadbeat_step_matches_python_law_to_1e12(experiment, tmp_path, cc, limited):
+    model = experiment if limited else experiment.replace(meta={"name": "experiment"})
+    r = export_c(model, out_dir=tmp_path / "out")
+    assert (r.umax is not None) == limited
+    exe = build_harness(r, cc, tmp_path)
+    X = _states(model, np.random.default_rng(7))
+    rc, U = c_steps(exe, X)
+    law = LinearFeedback(deadbeat_gain(model.A, model.B).G, umax=r.umax)
+    want = np.array([law.make_step(x) for x in X])
+    assert np.all(rc == 0)
+    np.testing.assert_array_equal(r.gain, law.G)
+    # 1e-12 relative to the command, and where G x nearly cancels, to the size of its terms
+    tol = 1e-12 * np.maximum(np.abs(want), np.abs(X) @ np.abs(law.G).T)
+    assert np.all(np.abs(U - want) <= tol), np.max(np.abs(U - want) / tol)
+    if limited:
+        assert np.max(np.abs(U)) == 1300.0 and np.any(np.abs(want) < 1300)
+
+
+def test_deadbeat_float_variant_to_float_precision(experiment, tmp_path, cc):
+    r = export_c(experiment, out_dir=tmp_path / "out", use_float=True, prefix="db32")
+    text = r.header.read_text()
+    assert "double" not in text
+    assert "int db32_step(const float x[db32_NX], float u[db32_NU]);" in text
+    assert "double" not in r.source.read_text().split("end of casadi code")[1].replace(
+        "(double)", "")
+    exe = build_harness(r, cc, tmp_path)
+    X = _states(experiment, np.random.default_rng(8))
+    rc, U = c_steps(exe, X)
+    G = r.gain
+    exact = np.clip(X @ G.T, -1300, 1300)
+    assert np.all(rc == 0)
+    assert np.all(np.abs(U - exact) <= dot_bound(G, X, F32) + F32 * np.abs(exact))
+    # and it really is single precision: some commands differ from the double law
+    assert np.any(U != exact)
+
+
+def test_deadbeat_example_settles_in_index_steps_unsaturated(experiment, tmp_path, cc):
+    # the paper's 0.3/0.1-count request, with a limit it never reaches: 4 steps to zero
+    x0 = [-0.3, -0.1, 0.0, 0.0]
+    r = export_c(experiment, out_dir=tmp_path / "out", x0=x0, umax=1e9)
+    X, U, rc = run_example(build_example(r, cc, tmp_path), 6, x0)
+    model_X = experiment.simulate(x0, U)
+    assert np.all(rc == 0)
+    np.testing.assert_allclose(X, model_X, rtol=1e-12, atol=1e-12)
+    assert np.max(np.abs(U)) < 1e4
+    assert np.all(np.abs(X[4:]) < 1e-9) and np.max(np.abs(X[3])) > 1e-3
+
+
+def test_nonfinite_error_gives_zero_command_and_code(experiment, tmp_path, cc):
+    r = export_c(experiment, out_dir=tmp_path / "out")
+    exe = build_harness(r, cc, tmp_path)
+    rc, U = c_steps(exe, [[np.nan, 0, 0, 0], [0, np.inf, 0, 0], [1, 0, 0, 0]])
+    assert rc.tolist() == [1, 1, 0]
+    assert U[:2].tolist() == [[0.0], [0.0]] and U[2, 0] == pytest.approx(r.gain[0, 0])
+
+
+def test_makefile_builds_and_runs_the_example(experiment, tmp_path, cc):
+    if shutil.which("make") is None:
+        pytest.skip("no make on this machine")
+    r = export_c(experiment, out_dir=tmp_path / "out", x0=[-30, -10, 0, 0])
+    proc = subprocess.run(["make", "-s", f"CC={cc}", "run"], cwd=r.out_dir, capture_output=True,
+                          text=True)
+    assert proc.returncode == 0, proc.stderr
+    lines = [ln for ln in proc.stdout.splitlines() if ln and not ln.startswith("#")]
+    assert len(lines) == 61 and lines[0].split()[1:5] == ["-30", "-10", "0", "0"]
+    assert (r.out_dir / f"lib{r.prefix}.a").exists()
+
+
+# ----------------------------------------------------------------------------- sequence
+@pytest.mark.parametrize("x0", MOVES, ids=["30-10", "3000-1000"])
+def test_min_time_sequence_tables_reach_the_target(experiment, tmp_path, cc, x0):
+    seq = min_time_sequence(experiment, x0, umax=1300)
+    r = export_c(experiment, controller="sequence", x0=x0, out_dir=tmp_path / "out")
+    assert r.table.shape == (seq.steps, 1) and seq.steps == {-30.0: 13, -3000.0: 55}[x0[0]]
+    np.testing.assert_array_equal(r.table, np.clip(seq.U, -1300, 1300))
+    exe = build_harness(r, cc, tmp_path)
+    rc, U = c_steps(exe, np.zeros((seq.steps + 3, 4)))
+    assert np.all(rc == 0)
+    np.testing.assert_array_equal(U[: seq.steps], r.table)  # const tables round-trip exactly
+    assert np.all(U[seq.steps:] == 0)
+    X, Ue, _ = run_example(build_example(r, cc, tmp_path), seq.steps + 2, x0)
+    np.testing.assert_array_equal(Ue[: seq.steps], r.table)
+    assert np.max(np.abs(X[seq.steps])) < 1e-8 * np.max(np.abs(x0))
+    assert np.max(np.abs(X[seq.steps - 1])) > 0.1
+
+
+def test_sequence_reset_index_and_float(experiment, tmp_path, cc):
+    seq = deadbeat_sequence(experiment, [-0.3, -0.1, 0, 0])
+    r = export_c(experiment, controller="sequence", x0=[-0.3, -0.1, 0, 0], umax=1e6,
+                 method="deadbeat", out_dir=tmp_path / "out", use_float=True, prefix="seq")
+    exe = build_harness(r, cc, tmp_path)
+    out = drive(exe, ["S 0 0 0 0", "S 0 0 0 0", "Z", "S 0 0 0 0"])
+    first = np.array([float(out[0][1]), float(out[1][1]), float(out[3][1])])
+    np.testing.assert_allclose(first, [seq.U[0, 0], seq.U[1, 0], seq.U[0, 0]], rtol=F32)
+    assert "#define seq_STEPS 4" in r.header.read_text()
+
+
+def test_sequence_exceeding_umax_is_refused(experiment, tmp_path):
+    with pytest.raises(ExportError, match="peaks at .* umax.*min-time"):
+        export_c(experiment, controller="sequence", x0=[-30, -10, 0, 0], method="deadbeat",
+                 out_dir=tmp_path / "out")
+    with pytest.raises(ExportError, match="needs x0"):
+        export_c(experiment, controller="sequence", out_dir=tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+# ----------------------------------------------------------------------------- rig step
+def _logged_run(tmp_path, model, G, aim, samples=160):
+    """A deadbeat move on the simulated rig (backlash, stiction, saturation), logged as it runs;
+    the logged DAC commands are the Python rig controller's."""
+    from deadbeat.hardware import SimRig
+    from deadbeat.models import LogWriter, read_log
+
+    ctl = CountsController(LinearFeedback(G, umax=1300), aim=aim)
+    path = tmp_path / "move.csv"
+    with SimRig(seed=3) as rig, LogWriter(
+        path, ["motor", "load", "dac"],
+        {"dt": model.dt, "positions": ["motor", "load"], "inputs": ["dac"], "target": aim},
+    ) as log:
+        rig.zero()
+        counts = rig.read()
+        for _ in range(samples):
+            dac = ctl.step(counts)
+            log.append([*counts.tolist(), int(dac[0])])
+            counts = rig.exchange(dac)
+    return read_log(path)
+
+
+@pytest.mark.parametrize("use_float", [False, True], ids=["double", "float"])
+@pytest.mark.parametrize("law", ["deadbeat", "pd"])
+def test_rig_step_reproduces_python_rig_controller_on_a_logged_run(experiment, tmp_path, cc,
+                                                                  use_float, law):
+    # deadbeat saturates at +-1300 throughout (the paper's Fig. 9); the paper's PD law
+    # (0.5 on the motor error, 3 on its difference) stays inside, so rounding is exercised
+    G = deadbeat_gain(experiment.A, experiment.B).G if law == "deadbeat" else np.array(
+        [[0.5, 0.0, 3.0, 0.0]])
+    aim = [3000.0, 1000.0]
+    log = _logged_run(tmp_path, experiment, G, aim)
+    counts = log.select(["motor", "load"]).astype(np.int64)
+    logged = log.column("dac").astype(np.int64)
+    assert np.ptp(counts[:, 0]) > 1000  # a real move
+    assert np.sum(np.abs(logged) < 1300) >= (100 if law == "pd" else 0)
+    r = export_c(experiment, gain=None if law == "deadbeat" else G, out_dir=tmp_path / "out",
+                 use_float=use_float)
+    assert r.rig and r.aim.tolist() == [0.0, 0.0]
+    exe = build_harness(r, cc, tmp_path)
+    lines = ["A 3000 1000", "Q"] + [f"R {c[0]} {c[1]}" for c in counts]
+    out = drive(exe, lines)[2:]
+    rc = np.array([int(o[0]) for o in out])
+    dac = np.array([int(o[1]) for o in out])
+    assert np.all(rc == 0)
+    if not use_float:
+        np.testing.assert_array_equal(dac, logged)  # sample by sample, exactly
+    else:
+        # single precision moves G x by at most its rounding bound: a DAC count or two
+        ref = CountsController(LinearFeedback(G), aim=aim)
+        states = np.array([(ref.step(c), ref.state)[1] for c in counts])
+        slack = dot_bound(G, states, F32)[:, 0]
+        assert np.all(np.abs(dac - logged) <= np.ceil(slack))
+
+
+def test_rig_step_rounds_half_away_and_clamps(experiment, tmp_path, cc):
+    # a gain that makes exact ties: u = 0.5 * (p1 - aim1)
+    G = np.array([[0.5, 0.0, 0.0, 0.0]])
+    model = experiment
+    r = export_c(model, gain=G, out_dir=tmp_path / "out", umax=2000.7)
+    exe = build_harness(r, cc, tmp_path)
+    counts = [[5, 0], [-5, 0], [1, 0], [-1, 0], [7000, 0], [-7000, 0], [3999, 0], [4003, 0]]
+    ref = CountsController(LinearFeedback(G, umax=2000.7), aim=[0, 0])
+    want = [int(ref.step(c)[0]) for c in counts]
+    out = drive(exe, ["Q"] + [f"R {a} {b}" for a, b in counts])[1:]
+    got = [int(o[1]) for o in out]
+    assert got == want == [3, -3, 1, -1, 2000, -2000, 2000, 2000]
+    assert [round_half_away(v) for v in (0.5, -0.5, 1.5, 2.5)] == [1.0, -1.0, 2.0, 3.0]
+
+
+def test_rig_step_first_sample_is_at_rest_and_differences_after(experiment, tmp_path, cc):
+    G = np.array([[0.0, 0.0, 1.0, 10.0]])  # only the differences
+    r = export_c(experiment, gain=G, out_dir=tmp_path / "out")
+    exe = build_harness(r, cc, tmp_path)
+    out = drive(exe, ["Q", "R 100 50", "R 103 49", "R 103 49", "Q", "R 7 7"])
+    assert [int(o[1]) for o in out[1:4]] == [0, 3 - 10, 0] and int(out[5][1]) == 0
+
+
+def test_rig_step_needs_positions_and_differences(tmp_path):
+    odd = DiscreteModel(np.diag([0.5, 0.6, 0.7]), np.ones((3, 1)), 0.01, meta={"name": "odd"})
+    with pytest.raises(ExportError, match="positions then their one-sample differences"):
+        export_c(odd, out_dir=tmp_path / "o", rig=True)
+    assert not export_c(odd, out_dir=tmp_path / "o").rig  # not a counts model: no rig step
+
+
+# ----------------------------------------------------------------------------- names, limits
+def test_hostile_model_and_state_names_give_valid_harmless_c(experiment, tmp_path, cc):
+    evil = 'x; system("rm -rf /")'
+    model = experiment.replace(
+        states=("*/ #include <stdio.h> /*", "a\\\nb", "??/", "load`"),
+        inputs=('"); abort(); ("',),
+        meta={**experiment.meta, "name": evil, "state_definition": "*/ int evil; /*"},
+    )
+    r = export_c(model, out_dir=tmp_path / "out", prefix=evil)
+    assert r.prefix == "x_system_rm_rf"
+    assert {p.parent for p in r.files} == {tmp_path / "out"}
+    for path in r.files:
+        text = path.read_text()
+        for bad in ('system("', "*/ #include", "*/ int evil", "??/", '"); abort', "\\\n"):
+            assert bad not in text, (path.name, bad)
+        if path.suffix in (".c", ".h"):
+            # outside comments, none of the names' text is left (comments cannot be closed
+            # early: the strict build below would flag a nested /*)
+            code = re.sub(r"/\*.*?\*/", " ", text, flags=re.S)
+            for word in ("system", "rm -rf", "abort", "evil"):
+                assert word not in code.replace("x_system_rm_rf", ""), (path.name, word)
+    exe = build_harness(r, cc, tmp_path)
+    build_example(r, cc, tmp_path)
+    rc, U = c_steps(exe, [[-30, -10, 0, 0]])
+    assert rc[0] == 0 and U[0, 0] == -1300.0
+
+
+@pytest.mark.parametrize(
+    ("prefix", "match"),
+    [("!!!", "no ASCII letter or digit"), ("", "no ASCII letter or digit"),
+     ("θ", "no ASCII letter or digit"), ("math", "clashes with the C standard header"),
+     ("example_main", "clashes with a generated file"), ("a" * 49, "at most 48"),
+     (3, "must be a string")],
+)
+def test_prefixes_that_cannot_be_sanitized_are_refused(experiment, tmp_path, prefix, match):
+    with pytest.raises(ExportError, match=match):
+        export_c(experiment, out_dir=tmp_path / "out", prefix=prefix)
+    assert not (tmp_path / "out").exists()
+
+
+def test_prefix_is_sanitized_into_an_identifier(experiment, tmp_path):
+    for given, want in [("../../etc/passwd", "etc_passwd"), ("9lives", "m_9lives"),
+                        ("int", "m_int"), ("my ctl", "my_ctl")]:
+        r = export_c(experiment, out_dir=tmp_path / want, prefix=given)
+        assert r.prefix == want and r.header.exists() and r.header.parent == tmp_path / want
+
+
+def test_huge_dimensions_nonfinite_and_bad_limits_are_refused(experiment, tmp_path):
+    big = DiscreteModel(np.eye(65) * 0.5, np.ones((65, 1)), 0.01)
+    with pytest.raises(ExportError, match="65 states; export_c writes at most 64"):
+        export_c(big, out_dir=tmp_path / "o")
+    wide = DiscreteModel(np.eye(2) * 0.5, np.ones((2, 17)), 0.01)
+    with pytest.raises(ExportError, match="17 inputs; export_c writes at most 16"):
+        export_c(wide, out_dir=tmp_path / "o")
+    G = np.array([[1.0, np.nan, 0.0, 0.0]])
+    with pytest.raises(ExportError, match=r"gain must be finite, got nan at \[0, 1\]"):
+        export_c(experiment, gain=G, out_dir=tmp_path / "o")
+    with pytest.raises(ExportError, match="gain must be 1x4"):
+        export_c(experiment, gain=[[1.0, 2.0]], out_dir=tmp_path / "o")
+    with pytest.raises(ExportError, match="umax must be positive and finite"):
+        export_c(experiment, umax=np.inf, out_dir=tmp_path / "o")
+    with pytest.raises(ExportError, match="umax must be positive and finite"):
+        export_c(experiment, umax=-1, out_dir=tmp_path / "o")
+    with pytest.raises(ExportError, match="x0 must be finite"):
+        export_c(experiment, x0=[np.nan, 0, 0, 0], out_dir=tmp_path / "o")
+    with pytest.raises(ExportError, match="x0 must have 4 numbers"):
+        export_c(experiment, x0=[1, 2], out_dir=tmp_path / "o")
+    with pytest.raises(ExportError, match="controller must be one of deadbeat, saturating"):
+        export_c(experiment, controller="pid", out_dir=tmp_path / "o")
+    with pytest.raises(ExportError, match="model must be a DiscreteModel"):
+        export_c("experiment", out_dir=tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_existing_files_need_force_and_nothing_is_half_written(experiment, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    mine = out / "README.md"
+    mine.write_text("my notes\n")
+    with pytest.raises(FileExistsError, match="README.md; pass --force"):
+        export_c(experiment, out_dir=out)
+    assert mine.read_text() == "my notes\n" and sorted(p.name for p in out.iterdir()) == [
+        "README.md"]
+    r = export_c(experiment, out_dir=out, force=True)
+    assert "deadbeat state feedback" in mine.read_text() and len(r.files) == 7
+
+
+def test_result_and_header_state_the_fixed_api(experiment, tmp_path):
+    r = export_c(experiment, out_dir=tmp_path / "out")
+    h = r.header.read_text()
+    for line in ("#define deadbeat_controller_NX 4", "#define deadbeat_controller_NU 1",
+                 "#define deadbeat_controller_DT 0.005",
+                 "int deadbeat_controller_step(const double x[deadbeat_controller_NX], "
+                 "double u[deadbeat_controller_NU]);"):
+        assert line in h
+    readme = (r.out_dir / "README.md").read_text()
+    for fact in ("0.005 s", "`motor`", "motor_diff", "encoder counts", "u = G x", "K = -G",
+                 "1300"):
+        assert fact in readme
+    assert r.functions[:2] == ("deadbeat_controller_step", "deadbeat_controller_reset")
+    assert "malloc" not in r.source.read_text() and "calloc" not in r.source.read_text()
