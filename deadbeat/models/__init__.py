@@ -9,8 +9,10 @@ built-in name such as ``experiment``).
 """
 
 from ._energy import MechanicalModel, load_energy_model
+from ._identify import IdentificationResult, identify
 from ._library import LibraryEntry, library_path, list_library, load_model
 from ._log import LOG_FORMAT, LogWriter, TestLog, read_log
+from ._test_signals import TestSignal, prbs, step_override
 from ._types import DISCRETE_MODEL_FORMAT, ContinuousModel, DiscreteModel
 
 __all__ = [
@@ -27,4 +29,9 @@ __all__ = [
     "LogWriter",
     "TestLog",
     "read_log",
+    "IdentificationResult",
+    "identify",
+    "TestSignal",
+    "prbs",
+    "step_override",
 ]

@@ -1,0 +1,967 @@
+"""Identification from test runs: the paper's least squares (eq. 3), done stably and robustly.
+
+The paper fits ``[A B] = X1 [X0; U]^+`` to the samples of one test run. Here:
+
+* the fit is one Householder QR of the column-scaled stacked data
+  ``[x(k)  u(k)  1  x(k+1)]`` (never a pseudoinverse of the badly scaled
+  regressor: encoder counts, count differences and DAC units differ by orders of
+  magnitude), from any number of runs stacked without pairing samples across a
+  run boundary;
+* states are the measured positions plus their differences
+  ``p(k) - p(k-1)`` (the experiment's ``x3 = x1(k) - x1(k-1)``), or every state
+  as a column; the difference rows of ``[A B]`` are then exact by construction
+  (``row(p_diff) = row(p) - e_p``);
+* bad data are named: too short, not finite (with the row numbers), constant
+  columns, and the input that a feedback law drove throughout (the paper's
+  excitation failure, with its remedy);
+* a robust mode finds spurious samples, reports their row numbers and skips
+  every equation that uses them;
+* the rigid-body eigenvalue at +1 can be imposed exactly (``A v = v``).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from ..errors import IdentificationError
+from ._log import TestLog, read_log
+from ._types import DiscreteModel
+
+__all__ = ["IdentificationResult", "identify"]
+
+#: An input whose variation is explained by an affine function of the states
+#: (``u = G x + c``) to within this fraction of its own variation carries no
+#: information of its own: the regressor is then rank deficient up to the
+#: measurement noise. A quantized PD law that ran throughout leaves ~3e-4 on the
+#: paper's run; six override steps out of forty leave ~0.7. 1% separates them
+#: with a wide margin on both sides.
+EXCITATION_TOL = 1e-2
+
+#: A column whose range over the data is below this fraction of its magnitude
+#: is constant (to rounding): it carries no information about the dynamics.
+CONSTANT_RTOL = 1e-12
+
+#: Above this condition number (of the column-scaled regressor) the estimate is
+#: dominated by noise in some direction; identification warns. 1/sqrt(eps):
+#: half the digits of double precision are gone.
+CONDITION_WARN = 1.0 / np.sqrt(np.finfo(float).eps)
+
+#: Tukey bisquare tuning constant (95% efficiency at Gaussian noise). A sample
+#: whose one-step residual exceeds this many robust standard deviations (MAD
+#: scale) in any state gets weight 0 and is reported as spurious.
+BISQUARE_C = 4.685
+
+#: Residual scales below this fraction of the RMS of the predicted states are
+#: rounding, not noise: the robust scale is floored there so that noise-free
+#: data do not turn rounding errors into outliers.
+SCALE_FLOOR = 1e-9
+
+#: The robust iterations stop when no weight changes by more than this.
+IRLS_TOL = 1e-8
+IRLS_MAX_ITER = 100
+#: Rounds of "flag, skip, refit, test the kept samples again" in robust mode.
+ROBUST_MAX_ROUNDS = 20
+
+_REMEDY = (
+    "override the controller with an input unrelated to the state for a few steps of the test "
+    "run (for example the paper's +448 counts for 6 steps: deadbeat.models.step_override, or "
+    "a PRBS: deadbeat.models.prbs)"
+)
+
+
+# ----------------------------------------------------------------------------- data preparation
+@dataclass(frozen=True)
+class _Run:
+    X: np.ndarray  # (T, n) states
+    U: np.ndarray  # (T, m) inputs; U[k] acts from sample k to k + 1
+    rows: np.ndarray  # (T,) data-row number of each state sample
+
+
+@dataclass(frozen=True)
+class _Data:
+    runs: tuple[_Run, ...]
+    states: tuple[str, ...]
+    inputs: tuple[str, ...]
+    npos: int  # > 0: states are npos positions followed by their npos differences
+    dt: float
+    target: np.ndarray | None
+    source: str
+    meta: dict[str, Any]
+
+
+def _names_arg(value: Any, what: str) -> list[str] | None:
+    if value is None:
+        return None
+    if isinstance(value, str):
+        value = [v.strip() for v in value.split(",") if v.strip()]
+    names = [str(v) for v in value]
+    if not names:
+        raise IdentificationError(f"{what} must name at least one column")
+    if len(set(names)) != len(names):
+        raise IdentificationError(f"{what} must be distinct, got {names}")
+    return names
+
+
+def _split_runs(log: TestLog, run_column: str | None) -> list[np.ndarray]:
+    """Row numbers of each run (contiguous blocks of one value of the run column)."""
+    if run_column is None:
+        return [np.arange(log.rows)]
+    ids = log.column(run_column)
+    bad = np.flatnonzero(~np.isfinite(ids))
+    if bad.size:
+        raise IdentificationError(
+            f"{log.source or 'log'}: run column '{run_column}' is not finite in data row(s) "
+            f"{_row_list(bad)}"
+        )
+    starts = np.r_[0, np.flatnonzero(np.diff(ids) != 0) + 1]
+    ends = np.r_[starts[1:], log.rows]
+    seen: dict[float, int] = {}
+    for s in starts:
+        value = float(ids[s])
+        if value in seen:
+            raise IdentificationError(
+                f"{log.source or 'log'}: run column '{run_column}': run {value:g} comes back at "
+                f"data row {s} after other runs (first seen at row {seen[value]}); the rows of "
+                "a run must be consecutive"
+            )
+        seen[value] = int(s)
+    return [np.arange(s, e) for s, e in zip(starts, ends, strict=True)]
+
+
+def _row_list(rows: Sequence[int] | np.ndarray, limit: int = 12) -> str:
+    rows = [int(r) for r in rows]
+    text = ", ".join(str(r) for r in rows[:limit])
+    return text + (f", ... ({len(rows)} rows)" if len(rows) > limit else "")
+
+
+def _prepare(
+    data: Any,
+    *,
+    inputs: Any,
+    positions: Any,
+    states: Any,
+    dt: float | None,
+    run_column: str | None,
+    target: Any,
+) -> _Data:
+    inputs_n = _names_arg(inputs, "inputs")
+    positions_n = _names_arg(positions, "positions")
+    states_n = _names_arg(states, "states")
+    if positions_n is not None and states_n is not None:
+        raise IdentificationError("give positions (states are positions and their differences) "
+                                  "or states (every state a column), not both")
+
+    if isinstance(data, (str, os.PathLike)):
+        data = read_log(data)
+    if isinstance(data, TestLog):
+        log = data
+        source = log.source or "log"
+        meta = dict(log.meta)
+        if inputs_n is None:
+            inputs_n = _names_arg(meta.get("inputs"), "inputs")
+        if positions_n is None and states_n is None:
+            positions_n = _names_arg(meta.get("positions"), "positions")
+            states_n = _names_arg(meta.get("states"), "states")
+            if positions_n is not None and states_n is not None:
+                raise IdentificationError(f"{source}: the metadata name both 'positions' and "
+                                          "'states'; give one of them")
+        if inputs_n is None:
+            raise IdentificationError(
+                f"{source}: which columns are the inputs? The log's metadata have no 'inputs'; "
+                f"name them (inputs=..., --inputs; columns: {', '.join(log.columns)})"
+            )
+        if positions_n is None and states_n is None:
+            raise IdentificationError(
+                f"{source}: which columns are the states? The log's metadata have neither "
+                "'positions' nor 'states'; name them (positions=... / --positions, or "
+                f"states=... / --states; columns: {', '.join(log.columns)})"
+            )
+        if run_column is None:
+            run_column = meta.get("run_column")
+        xcols = positions_n if positions_n is not None else states_n
+        overlap = sorted(set(xcols) & set(inputs_n))
+        if overlap:
+            raise IdentificationError(f"{source}: column(s) {overlap} named as state and input")
+        if run_column is not None and run_column in set(xcols) | set(inputs_n):
+            raise IdentificationError(f"{source}: run column '{run_column}' is also a state "
+                                      "or an input")
+        Xall = log.select(xcols)
+        Uall = log.select(inputs_n)
+        row_blocks = _split_runs(log, run_column)
+        blocks = [(Xall[r], Uall[r], r) for r in row_blocks]
+        if dt is None:
+            dt = meta.get("dt")
+    else:
+        source = "data"
+        meta = {}
+        if run_column is not None:
+            raise IdentificationError("run_column applies to a log; give arrays as a list of "
+                                      "(X, U) runs instead")
+        if isinstance(data, tuple) and len(data) == 2 and not isinstance(data[0], tuple):
+            data = [data]
+        try:
+            pairs = [(np.asarray(X, dtype=float), np.asarray(U, dtype=float)) for X, U in data]
+        except (TypeError, ValueError):
+            raise IdentificationError(
+                "data must be a TestLog, a log file, an (X, U) pair of arrays, or a list of "
+                "(X, U) runs"
+            ) from None
+        blocks = []
+        offset = 0
+        for i, (X, U) in enumerate(pairs):
+            X = X.reshape(-1, 1) if X.ndim == 1 else X
+            if U.ndim == 1:
+                U = U.reshape(-1, 1)
+            if X.ndim != 2 or U.ndim != 2:
+                raise IdentificationError(f"run {i}: X and U must be 2-D (samples x columns)")
+            if U.shape[0] == X.shape[0] - 1:  # the last sample's input is not needed
+                U = np.vstack([U, np.full((1, U.shape[1]), np.nan)])
+            if U.shape[0] != X.shape[0]:
+                raise IdentificationError(
+                    f"run {i}: U must have one row per sample of X ({X.shape[0]}) or one less, "
+                    f"got {U.shape[0]}"
+                )
+            blocks.append((X, U, np.arange(offset, offset + X.shape[0])))
+            offset += X.shape[0]
+        if not blocks:
+            raise IdentificationError("no runs given")
+        ncol = {b[0].shape[1] for b in blocks}
+        mcol = {b[1].shape[1] for b in blocks}
+        if len(ncol) != 1 or len(mcol) != 1:
+            raise IdentificationError(
+                f"every run must have the same columns; got state columns {sorted(ncol)}, "
+                f"input columns {sorted(mcol)}"
+            )
+        nx, nu = ncol.pop(), mcol.pop()
+        xcols = positions_n if positions_n is not None else states_n
+        if xcols is None:
+            xcols = [f"x{i + 1}" for i in range(nx)]
+            states_n = xcols
+        if len(xcols) != nx:
+            kind = "positions" if positions_n is not None else "states"
+            raise IdentificationError(f"{kind} names {len(xcols)} columns, X has {nx}")
+        if inputs_n is None:
+            inputs_n = [f"u{i + 1}" for i in range(nu)]
+        if len(inputs_n) != nu:
+            raise IdentificationError(f"inputs names {len(inputs_n)} columns, U has {nu}")
+
+    if dt is None:
+        raise IdentificationError(
+            f"{source}: the sample time is not known: the log's metadata have no 'dt'; give "
+            "dt=... (--dt)"
+        )
+    try:
+        dt = float(dt)
+    except (TypeError, ValueError):
+        raise IdentificationError(f"{source}: dt must be a number of seconds, got {dt!r}") from None
+    if not np.isfinite(dt) or dt <= 0:
+        raise IdentificationError(f"{source}: dt must be a positive number of seconds, got {dt}")
+
+    # Non-finite values in the cells that are used (the last input of a run is not).
+    bad_rows: set[int] = set()
+    bad_cols: set[str] = set()
+    for X, U, rows in blocks:
+        bx = ~np.isfinite(X)
+        bu = ~np.isfinite(U[:-1]) if U.shape[0] else np.zeros((0, U.shape[1]), bool)
+        for b, names, rr in ((bx, xcols, rows), (bu, inputs_n, rows[:-1])):
+            r, c = np.nonzero(b)
+            bad_rows.update(int(v) for v in rr[r])
+            bad_cols.update(names[j] for j in np.unique(c))
+    if bad_rows:
+        raise IdentificationError(
+            f"{source}: values are not finite (NaN, inf or empty) in data row(s) "
+            f"{_row_list(sorted(bad_rows))} (column(s) {', '.join(sorted(bad_cols))}); "
+            "remove or repair those rows, or split the log into runs around them"
+        )
+
+    npos = len(xcols) if positions_n is not None else 0
+    if npos:
+        state_names = tuple(xcols) + tuple(f"{p}_diff" for p in xcols)
+    else:
+        state_names = tuple(xcols)
+    n = len(state_names)
+
+    # Aim point: subtract it (identification in error coordinates).
+    tvec = None
+    if target is not None:
+        if isinstance(target, str):
+            if target != "log":
+                raise IdentificationError(f"target must be numbers or 'log', got {target!r}")
+            if "target" not in meta:
+                raise IdentificationError(f"{source}: target 'log' asked for, but the log's "
+                                          "metadata have no 'target'")
+            target = meta["target"]
+        try:
+            tvec = np.asarray(target, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise IdentificationError(f"{source}: target must be numbers, got {target!r}") from None
+        if tvec.size == npos and npos:
+            tvec = np.r_[tvec, np.zeros(npos)]
+        if tvec.size != n:
+            want = f"{npos} (one per position) or {n}" if npos else f"{n} (one per state)"
+            raise IdentificationError(f"{source}: target must have {want} numbers, got {tvec.size}")
+        if not np.all(np.isfinite(tvec)):
+            raise IdentificationError(f"{source}: target must be finite, got {tvec.tolist()}")
+
+    runs = []
+    for X, U, rows in blocks:
+        if npos:
+            if X.shape[0] < 1:
+                continue
+            Xs = np.hstack([X[1:], X[1:] - X[:-1]])
+            U, rows = U[1:], rows[1:]
+        else:
+            Xs = X
+        if tvec is not None:
+            Xs = Xs - tvec
+        runs.append(_Run(np.ascontiguousarray(Xs), np.ascontiguousarray(U), rows))
+    return _Data(tuple(runs), state_names, tuple(inputs_n), npos, dt, tvec, source, meta)
+
+
+# ----------------------------------------------------------------------------- the regression
+@dataclass(frozen=True)
+class _Regression:
+    Z: np.ndarray  # (N, p) regressor [x(k) u(k)]
+    Y: np.ndarray  # (N, q) fitted rows: x(k+1), positions only when states are differenced
+    eq_rows: np.ndarray  # (N,) data-row number of x(k) of each equation
+    scale: np.ndarray  # (p,) column scale of Z (RMS)
+    yscale: np.ndarray  # (q,)
+
+
+def _stack(d: _Data) -> _Regression:
+    n = len(d.states)
+    q = d.npos if d.npos else n
+    Zs, Ys, rows = [], [], []
+    for run in d.runs:
+        if run.X.shape[0] < 2:
+            continue
+        Zs.append(np.hstack([run.X[:-1], run.U[:-1]]))
+        Ys.append(run.X[1:, :q])
+        rows.append(run.rows[:-1])
+    p = n + len(d.inputs)
+    N = sum(z.shape[0] for z in Zs)
+    if N < p:
+        first = " (the first sample of each run has no difference and is not a state)" if (
+            d.npos) else ""
+        raise IdentificationError(
+            f"{d.source}: too short: {n} states and {len(d.inputs)} input(s) need at least "
+            f"{p} transitions (pairs of consecutive samples in one run), got {N} from "
+            f"{len(d.runs)} run(s){first}; record a longer test run"
+        )
+    Z = np.concatenate(Zs) if len(Zs) > 1 else Zs[0]
+    Y = np.concatenate(Ys) if len(Ys) > 1 else Ys[0]
+    eq_rows = np.concatenate(rows)
+    names = d.states + d.inputs
+    absmax = np.max(np.abs(Z), axis=0)
+    ptp = np.ptp(Z, axis=0)
+    const = np.flatnonzero(ptp <= CONSTANT_RTOL * absmax)
+    if const.size:
+        which = ", ".join(f"'{names[j]}' (= {Z[0, j]:g})" for j in const)
+        raise IdentificationError(
+            f"{d.source}: constant column(s) {which} over the {N} samples used: a constant "
+            "column says nothing about the dynamics; excite it in the test run or leave it out"
+        )
+    scale = np.sqrt(np.mean(Z * Z, axis=0))
+    yscale = np.sqrt(np.mean(Y * Y, axis=0))
+    yscale[yscale == 0] = 1.0
+    return _Regression(Z, Y, eq_rows, scale, yscale)
+
+
+@dataclass(frozen=True)
+class _Fit:
+    theta: np.ndarray  # (p, q) unscaled: Y ~ Z theta
+    R: np.ndarray  # (p, p) R factor of the scaled regressor
+    qty: np.ndarray  # (p, q) Q^T Y (scaled)
+    rss: np.ndarray  # (q,) residual sum of squares, data units
+    N: int
+
+
+def _qr_fit(reg: _Regression, keep: np.ndarray | None = None) -> tuple[_Fit, np.ndarray]:
+    """One Householder QR of ``[Z/s  1  Y/sy]``; returns the fit and the full R factor."""
+    Z, Y = reg.Z, reg.Y
+    if keep is not None:
+        Z, Y = Z[keep], Y[keep]
+    N, p = Z.shape
+    q = Y.shape[1]
+    M = np.empty((N, p + 1 + q))
+    np.divide(Z, reg.scale, out=M[:, :p])
+    M[:, p] = 1.0
+    np.divide(Y, reg.yscale, out=M[:, p + 1 :])
+    Rfull = np.linalg.qr(M, mode="r")
+    if Rfull.shape[0] < M.shape[1]:  # fewer rows than columns: pad
+        Rfull = np.vstack([Rfull, np.zeros((M.shape[1] - Rfull.shape[0], M.shape[1]))])
+    R = Rfull[:p, :p]
+    qty = Rfull[:p, p + 1 :]
+    # Residual of Y on Z alone: everything below the first p rows (the constant row included).
+    rss = np.sum(Rfull[p:, p + 1 :] ** 2, axis=0) * reg.yscale**2
+    with np.errstate(all="ignore"):
+        eta = scipy.linalg.solve_triangular(R, qty) if np.all(np.diag(R) != 0) else (
+            np.linalg.lstsq(R, qty, rcond=None)[0])
+    theta = eta * reg.yscale / reg.scale[:, None]
+    return _Fit(theta, R, qty, rss, N), Rfull
+
+
+def _excitation(Rfull: np.ndarray, n: int, m: int) -> np.ndarray:
+    """For each input: the part of its variation no affine function of the states and the
+    other inputs explains, as a fraction of its variation."""
+    p = n + m
+    const = p
+    out = np.empty(m)
+    for j in range(m):
+        col = n + j
+        others = [n + i for i in range(m) if i != j]
+        r = np.linalg.qr(Rfull[:, list(range(n)) + [const] + others + [col]], mode="r")
+        unexplained = abs(r[-1, -1]) if r.shape[0] >= r.shape[1] else 0.0
+        rc = np.linalg.qr(Rfull[:, [const, col]], mode="r")
+        variation = abs(rc[1, 1])
+        out[j] = unexplained / variation if variation > 0 else 0.0
+    return out
+
+
+def _weighted_theta(reg: _Regression, w: np.ndarray) -> np.ndarray:
+    """Weighted LS by the normal equations of the scaled regressor (robust iterations only;
+    the reported estimate is always a QR refit)."""
+    Zs = reg.Z / reg.scale
+    Ys = reg.Y / reg.yscale
+    Zw = Zs * w[:, None]
+    G = Zw.T @ Zs
+    eta = scipy.linalg.solve(G, Zw.T @ Ys, assume_a="pos")
+    return eta * reg.yscale / reg.scale[:, None]
+
+
+def _std_residuals(reg: _Regression, theta: np.ndarray, base: np.ndarray | None) -> np.ndarray:
+    """max over states of |residual| / robust scale, per equation. The scale is the MAD of the
+    equations in ``base`` (all when None)."""
+    Rz = reg.Y - reg.Z @ theta
+    Rb = Rz if base is None else Rz[base]
+    s = 1.4826 * np.median(np.abs(Rb - np.median(Rb, axis=0)), axis=0)
+    s = np.maximum(s, SCALE_FLOOR * reg.yscale)
+    return np.max(np.abs(Rz) / s, axis=1)
+
+
+def _robust_flags(reg: _Regression) -> np.ndarray:
+    """Equations a Tukey-bisquare IRLS fit gives weight 0 (boolean mask)."""
+    N = reg.Z.shape[0]
+    w = np.ones(N)
+    theta = _weighted_theta(reg, w)
+    for _ in range(IRLS_MAX_ITER):
+        t = _std_residuals(reg, theta, None)
+        u = np.minimum(t / BISQUARE_C, 1.0)
+        w_new = (1.0 - u * u) ** 2
+        done = np.max(np.abs(w_new - w)) < IRLS_TOL
+        w = w_new
+        if np.count_nonzero(w) < reg.Z.shape[1]:
+            break
+        try:
+            theta = _weighted_theta(reg, w)
+        except (np.linalg.LinAlgError, ValueError):
+            break
+        if done:
+            break
+    return _std_residuals(reg, theta, w > 0) > BISQUARE_C
+
+
+def _touched_rows(eq_rows: np.ndarray, differenced: bool) -> np.ndarray:
+    """Data rows whose state samples each equation uses, (N, 2 or 3)."""
+    if differenced:  # x(k) uses rows k-1, k; x(k+1) uses rows k, k+1
+        return np.c_[eq_rows - 1, eq_rows, eq_rows + 1]
+    return np.c_[eq_rows, eq_rows + 1]
+
+
+def _attribute(bad: np.ndarray, eq_rows: np.ndarray, differenced: bool) -> list[int]:
+    """The fewest data rows that explain the flagged equations.
+
+    A spurious state sample in row j spoils every equation that uses row j (three
+    with differenced states, two otherwise); a spurious input in row j spoils the
+    one equation of row j. Greedy cover: take the sample (state or input of a row)
+    all of whose equations are flagged and that explains the most flagged
+    equations; on a tie, the one that explains more in total.
+    """
+    touched = _touched_rows(eq_rows, differenced)
+    bad_idx = np.flatnonzero(bad)
+    if bad_idx.size == 0:
+        return []
+    # equations of each candidate state-row and input-row (only rows near flagged equations)
+    state_eqs: dict[int, set[int]] = {}
+    input_eqs: dict[int, set[int]] = {}
+    cand = np.unique(touched[bad_idx])
+    near = np.flatnonzero(np.isin(touched, cand).any(axis=1))
+    for e in near:
+        for r in touched[e]:
+            if r in cand:
+                state_eqs.setdefault(int(r), set()).add(int(e))
+    for e in bad_idx:
+        input_eqs.setdefault(int(eq_rows[e]), set()).add(int(e))
+    groups = [("s", r, eqs) for r, eqs in state_eqs.items()]
+    groups += [("u", r, eqs) for r, eqs in input_eqs.items()]
+    bad_set = set(int(e) for e in bad_idx)
+    uncovered = set(bad_set)
+    chosen: set[int] = set()
+    while uncovered:
+        best = None
+        best_key = None
+        for kind, r, eqs in groups:
+            gain = len(eqs & uncovered)
+            if gain == 0:
+                continue
+            pure = eqs <= bad_set
+            key = (pure, gain, len(eqs & bad_set), kind == "s")
+            if best_key is None or key > best_key:
+                best, best_key = (kind, r, eqs), key
+        if best is None:  # cannot happen: every flagged equation has its input group
+            break
+        chosen.add(best[1])
+        uncovered -= best[2]
+    return sorted(chosen)
+
+
+def _equations_using(rows: Sequence[int], reg: _Regression, differenced: bool) -> np.ndarray:
+    touched = _touched_rows(reg.eq_rows, differenced)
+    rows_arr = np.asarray(list(rows), dtype=int)
+    return np.isin(touched, rows_arr).any(axis=1) | np.isin(reg.eq_rows, rows_arr)
+
+
+# ----------------------------------------------------------------------------- assembling A, B
+def _assemble(theta: np.ndarray, npos: int, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """[A B] from the fitted rows; difference rows exactly row(p) - e_p."""
+    AB = np.empty((n, n + m))
+    AB[: theta.shape[1]] = theta.T
+    if npos:
+        AB[npos:] = theta.T
+        AB[npos:, :npos] -= np.eye(npos)
+    return AB[:, :n], AB[:, n:]
+
+
+def _unit_eigen_fit(
+    fit: _Fit, reg: _Regression, v: np.ndarray, npos: int, n: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares subject to ``A v = v`` (one equality per fitted row), from the QR.
+
+    For row i: minimize ||q_i - R eta||, c_s^T eta = v_i with c_s = D^-1 [v; 0]. With
+    w = R^-T c_s: eta = eta_u - R^-1 w (c_s^T eta_u - v_i) / ||w||^2; the residual sum of
+    squares grows by (c_s^T eta_u - v_i)^2 / ||w||^2 (in scaled units).
+    """
+    p = reg.Z.shape[1]
+    c = np.zeros(p)
+    c[:n] = v
+    cs = c / reg.scale
+    w = scipy.linalg.solve_triangular(fit.R, cs, trans="T")
+    ww = float(w @ w)
+    q = fit.theta.shape[1]
+    eta_u = fit.theta * reg.scale[:, None] / reg.yscale  # (p, q) scaled
+    vs = v[:q] / reg.yscale  # right-hand side in scaled units of each fitted row
+    gap = cs @ eta_u - vs  # (q,)
+    corr = scipy.linalg.solve_triangular(fit.R, w)
+    eta = eta_u - np.outer(corr, gap) / ww
+    theta = eta * reg.yscale / reg.scale[:, None]
+    rss = fit.rss + gap**2 / ww * reg.yscale**2
+    return theta, rss
+
+
+def _derive_eigenvector(A: np.ndarray, npos: int) -> np.ndarray:
+    """The direction v that (A - I) v is smallest on: the rigid-body motion. With differenced
+    states v has zero differences (constant positions)."""
+    n = A.shape[0]
+    M = A - np.eye(n)
+    if npos:
+        M = M[:, :npos]
+    _, _, vt = np.linalg.svd(M)
+    v = vt[-1]
+    v = v * np.sign(v[np.argmax(np.abs(v))])
+    if npos:
+        v = np.r_[v, np.zeros(npos)]
+    return v
+
+
+# ----------------------------------------------------------------------------- the result
+@dataclass(frozen=True, eq=False)
+class IdentificationResult:
+    """A model identified from test runs, with the numbers that say how far to trust it.
+
+    Attributes
+    ----------
+    model : DiscreteModel
+        The identified ``x(k+1) = A x(k) + B u(k)``. With differenced states
+        the state is ``[positions, their differences]`` (``motor``, ...,
+        ``motor_diff``, ...). ``meta`` records the source, the coordinates,
+        the target, the state definition and these diagnostics.
+    residual_rms : (n,) ndarray
+        One-step prediction residual, RMS per state, in data units.
+    rank : int
+        Numerical rank of the column-scaled regressor ``[x(k) u(k)]``
+        (full rank is ``n + m``).
+    condition : float
+        Its condition number (column-scaled: each column divided by its RMS).
+    condition_unscaled : float
+        The condition number of the raw regressor, for comparison.
+    singular_values : (n + m,) ndarray
+        Singular values of the column-scaled regressor.
+    column_scale : (n + m,) ndarray
+        The RMS of each regressor column (the scaling used).
+    excitation : (m,) ndarray
+        Per input, the fraction of its variation that no affine function of
+        the states (and the other inputs) explains; below
+        ``EXCITATION_TOL`` identification refuses.
+    outliers : tuple of int
+        Data-row numbers found spurious by the robust mode (empty otherwise);
+        every equation using them was skipped.
+    eigenvalues : (n,) complex ndarray
+        Eigenvalues of ``A``.
+    samples : int
+        Number of equations (transitions ``k -> k+1``) the fit used.
+    runs : int
+        Number of runs.
+    target : (n,) ndarray or None
+        The aim point subtracted before identifying (error coordinates), or
+        None (absolute coordinates: apply ``u = G (x - x_target)``).
+    unconstrained : DiscreteModel or None
+        With ``unit_eigenvalue``: the plain fit, for comparison.
+    unconstrained_residual_rms : (n,) ndarray or None
+        Its one-step residual.
+    eigenvector : (n,) ndarray or None
+        With ``unit_eigenvalue``: the ``v`` of ``A v = v``.
+    """
+
+    model: DiscreteModel
+    residual_rms: np.ndarray
+    rank: int
+    condition: float
+    condition_unscaled: float
+    singular_values: np.ndarray
+    column_scale: np.ndarray
+    excitation: np.ndarray
+    outliers: tuple[int, ...]
+    eigenvalues: np.ndarray
+    samples: int
+    runs: int
+    target: np.ndarray | None = None
+    unconstrained: DiscreteModel | None = None
+    unconstrained_residual_rms: np.ndarray | None = None
+    eigenvector: np.ndarray | None = None
+    _data: _Data | None = field(default=None, repr=False)
+
+    @property
+    def A(self) -> np.ndarray:
+        """The identified ``A``."""
+        return self.model.A
+
+    @property
+    def B(self) -> np.ndarray:
+        """The identified ``B``."""
+        return self.model.B
+
+    def free_run(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per run: ``(data, simulated)`` states, the model run free from the run's first state
+        (the second sample with differenced states) under the logged inputs (Figs. 4-7)."""
+        out = []
+        for run in self._data.runs if self._data is not None else ():
+            if run.X.shape[0] < 1:
+                continue
+            sim = self.model.simulate(run.X[0], run.U[:-1])
+            out.append((run.X, sim))
+        return out
+
+    @functools.cached_property
+    def fit(self) -> np.ndarray:
+        """Per state: normalized RMS error of the free run against the data,
+        ``rms(sim - data) / rms(data - mean(data))`` over all runs (0 is a perfect free
+        run, 1 is no better than the mean). Computed on first use."""
+        pairs = self.free_run()
+        data = np.concatenate([d for d, _ in pairs])
+        sim = np.concatenate([s for _, s in pairs])
+        err = np.sqrt(np.mean((sim - data) ** 2, axis=0))
+        spread = np.sqrt(np.mean((data - data.mean(axis=0)) ** 2, axis=0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(spread > 0, err / np.where(spread > 0, spread, 1), np.inf)
+
+    def summary(self) -> dict[str, Any]:
+        """The numbers a report shows (JSON-ready apart from numpy arrays)."""
+        out = {
+            "states": list(self.model.states),
+            "inputs": list(self.model.inputs),
+            "dt": self.model.dt,
+            "A": self.A,
+            "B": self.B,
+            "residual_rms": self.residual_rms,
+            "rank": self.rank,
+            "condition": self.condition,
+            "condition_unscaled": self.condition_unscaled,
+            "singular_values": self.singular_values,
+            "excitation": self.excitation,
+            "outliers": list(self.outliers),
+            "eigenvalues": self.eigenvalues,
+            "fit": self.fit,
+            "samples": self.samples,
+            "runs": self.runs,
+            "target": self.target,
+            "coordinates": "error" if self.target is not None else "absolute",
+        }
+        if self.unconstrained is not None:
+            out["eigenvector"] = self.eigenvector
+            out["unconstrained"] = {
+                "A": self.unconstrained.A,
+                "B": self.unconstrained.B,
+                "residual_rms": self.unconstrained_residual_rms,
+                "eigenvalues": self.unconstrained.eigenvalues(),
+            }
+        return out
+
+
+def _sorted_eigs(A: np.ndarray) -> np.ndarray:
+    ev = np.linalg.eigvals(A)
+    return ev[np.lexsort((ev.imag, -np.abs(ev)))]
+
+
+def identify(
+    data: Any,
+    *,
+    inputs: Sequence[str] | str | None = None,
+    positions: Sequence[str] | str | None = None,
+    states: Sequence[str] | str | None = None,
+    dt: float | None = None,
+    run_column: str | None = None,
+    target: Any = None,
+    robust: bool = False,
+    unit_eigenvalue: bool | Sequence[float] = False,
+    name: str | None = None,
+) -> IdentificationResult:
+    """Identify ``x(k+1) = A x(k) + B u(k)`` from test runs by least squares (paper eq. 3).
+
+    Parameters
+    ----------
+    data : TestLog, path, (X, U) or list of (X, U)
+        A log (``docs/log-format.md``) or its file; or arrays: ``X`` (T, n)
+        samples of the state (or of the positions, see ``positions``) and ``U``
+        (T or T-1, m) inputs, ``U[k]`` held from sample ``k`` to ``k + 1``; a
+        list of such pairs is several runs, and row numbers then count the
+        rows of all runs one after the other.
+    inputs : sequence of str, optional
+        Input columns (default: the log's ``inputs``; for arrays, names).
+    positions : sequence of str, optional
+        Position columns: the states are these and their differences
+        ``p(k) - p(k-1)``, the first sample of each run is dropped (it has no
+        difference), and the difference rows of ``[A B]`` are exactly
+        ``row(p) - e_p`` (they are that in exact arithmetic from such data).
+    states : sequence of str, optional
+        Or: every state measured, one column each.
+    dt : float, optional
+        Sample time (default: the log's ``dt``).
+    run_column : str, optional
+        Column that numbers the runs in one log (default: the log's
+        ``run_column``); no equation pairs samples of two runs.
+    target : array_like or "log", optional
+        Aim point to subtract before identifying (error coordinates: then
+        apply ``u = G x``). One number per position (differences aim at 0) or
+        per state; ``"log"`` takes the log's ``target``. Default: absolute
+        coordinates (then apply ``u = G (x - x_target)``); the log's target is
+        kept in ``model.meta['target']``. The paper found both ways equivalent
+        in practice; they differ by ``(A - I) x_target`` unless ``A`` has the
+        eigenvalue 1 in the target's direction.
+    robust : bool, optional
+        Find spurious samples (Tukey-bisquare iteratively reweighted least
+        squares on the one-step residuals, MAD scale), attribute the rejected
+        equations to the fewest data rows, skip every equation that uses those
+        rows and refit by QR; repeat until the kept data have no outlier.
+        Their row numbers are in ``outliers``. Clean data give exactly the
+        plain fit.
+    unit_eigenvalue : bool or array_like, optional
+        Impose ``A v = v`` exactly: ``True`` derives ``v`` from the plain fit
+        (the direction that ``A - I`` shrinks most; with differenced states
+        constant positions, zero differences), an array gives ``v``. The
+        plain fit is reported as ``unconstrained``.
+    name : str, optional
+        Name of the model (default ``"identified"``).
+
+    Returns
+    -------
+    IdentificationResult
+
+    Raises
+    ------
+    IdentificationError
+        Columns not named or unknown, no sample time, not finite values (the
+        row numbers), too few samples for ``n + m`` unknowns, a constant
+        column, an input that a feedback law drove throughout (with the
+        remedy: override the controller for a few steps), states that are
+        linearly dependent over the data, a bad ``target`` or eigenvector.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from deadbeat.models import DiscreteModel, identify, prbs
+    >>> true = DiscreteModel([[1.0, 0.1], [-0.2, 0.9]], [[0.0], [0.1]], 0.1)
+    >>> U = prbs(50, amplitude=1.0).values
+    >>> X = true.simulate([0.0, 0.0], U)
+    >>> res = identify((X, U), dt=0.1)
+    >>> bool(np.allclose(res.A, true.A)), res.rank
+    (True, 3)
+    """
+    d = _prepare(data, inputs=inputs, positions=positions, states=states, dt=dt,
+                 run_column=run_column, target=target)
+    n, m = len(d.states), len(d.inputs)
+    reg = _stack(d)
+    fit, Rfull = _qr_fit(reg)
+
+    sv = np.linalg.svd(fit.R, compute_uv=False)
+    N, p = reg.Z.shape
+    rank_tol = sv[0] * max(N, p) * np.finfo(float).eps
+    rank = int(np.count_nonzero(sv > rank_tol))
+    condition = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+
+    excitation = _excitation(Rfull, n, m)
+    poor = np.flatnonzero(excitation < EXCITATION_TOL)
+    if poor.size:
+        which = ", ".join(f"'{d.inputs[j]}' ({100 * excitation[j]:.2g}% of its variation left)"
+                          for j in poor)
+        raise IdentificationError(
+            f"{d.source}: not enough excitation: input {which} is (nearly) an affine function of "
+            "the states over the whole run, as when a feedback controller (PD) drove it "
+            "throughout; the data then give only A + B G, not A and B. Remedy: " + _REMEDY
+        )
+    if rank < p:
+        raise IdentificationError(
+            f"{d.source}: the regressor [x u] has rank {rank} < {p} (n + m): the states are "
+            f"linearly dependent over the data (singular values {np.array2string(sv, precision=3)}"
+            "); excite every mode in the test run (a longer run, an override input such as a "
+            "PRBS) or remove a redundant state column"
+        )
+    if condition > CONDITION_WARN:
+        warnings.warn(
+            f"{d.source}: the column-scaled regressor has condition number {condition:.3g}: "
+            "some combination of states and inputs is barely excited, and its part of the "
+            "estimate is mostly noise",
+            stacklevel=2,
+        )
+    sv_raw = np.linalg.svd(fit.R * reg.scale, compute_uv=False)
+    condition_unscaled = float(sv_raw[0] / sv_raw[-1]) if sv_raw[-1] > 0 else float("inf")
+
+    outliers: list[int] = []
+    if robust:
+        differenced = d.npos > 0
+        keep = np.ones(N, bool)
+        for _ in range(ROBUST_MAX_ROUNDS):
+            sub = _Regression(reg.Z[keep], reg.Y[keep], reg.eq_rows[keep], reg.scale,
+                              reg.yscale) if not keep.all() else reg
+            if sub.Z.shape[0] < p:
+                break
+            flags = np.zeros(N, bool)
+            flags[np.flatnonzero(keep)] = _robust_flags(sub)
+            if not flags.any():
+                break
+            new_rows = _attribute(flags, reg.eq_rows, differenced)
+            new_rows = [r for r in new_rows if r not in outliers]
+            if not new_rows:
+                break
+            outliers = sorted(set(outliers) | set(new_rows))
+            keep = ~_equations_using(outliers, reg, differenced)
+        if outliers:
+            if np.count_nonzero(keep) < p:
+                raise IdentificationError(
+                    f"{d.source}: robust mode rejected data rows {_row_list(outliers)}, which "
+                    f"leaves {np.count_nonzero(keep)} equations for {p} unknowns; the data do "
+                    "not follow one linear model; check the log"
+                )
+            fit, _ = _qr_fit(reg, keep)
+
+    samples = fit.N
+    theta, rss = fit.theta, fit.rss
+    unconstrained = None
+    unconstrained_rms = None
+    v_used = None
+    A, B = _assemble(theta, d.npos, n, m)
+
+    def rms_all(rss_q: np.ndarray) -> np.ndarray:
+        r = np.sqrt(rss_q / samples)
+        return np.r_[r, r] if d.npos else r  # a difference row's residual is its position's
+
+    base_meta = _model_meta(d, robust, outliers, samples, name)
+    if unit_eigenvalue is not False and unit_eigenvalue is not None:
+        if unit_eigenvalue is True:
+            v = _derive_eigenvector(A, d.npos)
+        else:
+            v = np.asarray(unit_eigenvalue, dtype=float).reshape(-1)
+            if v.size != n or not np.all(np.isfinite(v)) or not np.any(v):
+                raise IdentificationError(
+                    f"unit_eigenvalue: expected a nonzero finite eigenvector of {n} numbers, "
+                    f"got {v.tolist()}"
+                )
+            if d.npos and np.any(v[d.npos:] != 0):
+                raise IdentificationError(
+                    "unit_eigenvalue: with differenced states an eigenvector of eigenvalue 1 "
+                    "has constant positions, so its difference entries must be 0, got "
+                    f"{v.tolist()}"
+                )
+            v = v / np.linalg.norm(v)
+        unconstrained = DiscreteModel(A, B, d.dt, d.states, d.inputs,
+                                      {**base_meta, "name": (name or "identified") +
+                                       " (unconstrained)"})
+        unconstrained_rms = rms_all(rss)
+        theta, rss = _unit_eigen_fit(fit, reg, v[:n], d.npos, n)
+        A, B = _assemble(theta, d.npos, n, m)
+        v_used = v
+
+    residual_rms = rms_all(rss)
+    meta = dict(base_meta)
+    meta["identification"] = {
+        **meta["identification"],
+        "residual_rms": residual_rms.tolist(),
+        "rank": rank,
+        "condition": condition,
+        "unit_eigenvector": None if v_used is None else v_used.tolist(),
+    }
+    model = DiscreteModel(A, B, d.dt, d.states, d.inputs, meta)
+    return IdentificationResult(
+        model=model,
+        residual_rms=residual_rms,
+        rank=rank,
+        condition=condition,
+        condition_unscaled=condition_unscaled,
+        singular_values=sv,
+        column_scale=reg.scale.copy(),
+        excitation=excitation,
+        outliers=tuple(int(r) for r in outliers),
+        eigenvalues=_sorted_eigs(A),
+        samples=samples,
+        runs=len(d.runs),
+        target=d.target,
+        unconstrained=unconstrained,
+        unconstrained_residual_rms=unconstrained_rms,
+        eigenvector=v_used,
+        _data=d,
+    )
+
+
+def _model_meta(d: _Data, robust: bool, outliers: list[int], samples: int,
+                name: str | None) -> dict[str, Any]:
+    meta: dict[str, Any] = {"name": name or "identified"}
+    meta["source"] = d.source
+    if d.npos:
+        pos = d.states[: d.npos]
+        meta["state_definition"] = ", ".join(f"{p}_diff = {p}(k) - {p}(k-1)" for p in pos)
+        meta["differences"] = {f"{p}_diff": p for p in pos}
+    if d.target is not None:
+        meta["coordinates"] = "error"
+        meta["target"] = d.target.tolist()
+    else:
+        meta["coordinates"] = "absolute"
+        if "target" in d.meta:
+            meta["target"] = d.meta["target"]
+    meta["identification"] = {
+        "method": "least squares, Householder QR of the column-scaled regressor",
+        "runs": len(d.runs),
+        "samples": samples,
+        "robust": robust,
+        "outliers": list(outliers),
+    }
+    if isinstance(d.meta.get("units"), Mapping):
+        meta["units"] = d.meta["units"]
+    return meta
+
