@@ -19,6 +19,17 @@ from ._sequences import (
     minimax_sequence,
     reachability_matrix,
 )
+from ._sweeps import (
+    BangBang,
+    DtSweep,
+    StepsSweep,
+    SwitchOnSweep,
+    bang_bang_torque,
+    continuous_model,
+    dt_sweep,
+    steps_sweep,
+    switch_on_sweep,
+)
 
 __all__ = [
     "Controller",
@@ -39,6 +50,16 @@ __all__ = [
     "min_time_sequence",
     "minimax_sequence",
     "reachability_matrix",
+    # desaturation studies (issue 4)
+    "BangBang",
+    "DtSweep",
+    "StepsSweep",
+    "SwitchOnSweep",
+    "bang_bang_torque",
+    "continuous_model",
+    "dt_sweep",
+    "steps_sweep",
+    "switch_on_sweep",
     # C export (issue 7)
     "CountsController",
     "ExportResult",
