@@ -16,6 +16,7 @@ from ._describing import (
 from ._onset import DEFAULT_ONSET_RTOL, OnsetResult, bisect_onset, find_onset
 from ._plots import plot_crossing_function, plot_describing_function, plot_saturation_run
 from ._report import Report, ReportFigure, ReportTable, prepare_output_dir
+from ._reproduce import Comparison, Reproduction, reproduce
 from ._robustness import RobustnessResult, perturbed_models, robustness_study
 from ._saturation import (
     DEFAULT_STEPS,
@@ -30,6 +31,9 @@ __all__: list[str] = [
     "ReportFigure",
     "ReportTable",
     "prepare_output_dir",
+    "Comparison",
+    "Reproduction",
+    "reproduce",
     # saturation, limit cycles, describing function (issue 5)
     "SaturationRun",
     "simulate_closed_loop",

@@ -1,0 +1,314 @@
+"""The paper's results regenerated, each beside the printed value and its deviation.
+
+``reproduce(out_dir)`` rebuilds the paper's matrices, tables and figures from
+the library models and writes a report. Where a printed value is a misprint,
+the comparison cites the reading of ``paper/ERRATA.md`` it is held to, and
+every comparison says whether it is within its tolerance.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..models import load_model
+from ..synthesis import deadbeat_gain, deadbeat_sequence, min_time_sequence
+from ._certified import certified_region
+from ._describing import limit_cycle_candidates, loop_transfer
+from ._onset import find_onset
+from ._plots import plot_crossing_function, plot_describing_function, plot_saturation_run
+from ._report import Report, prepare_output_dir
+from ._saturation import saturated_deadbeat
+
+__all__ = ["Comparison", "Reproduction", "reproduce", "PAPER"]
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One reproduced number beside the paper's.
+
+    Attributes
+    ----------
+    item : str
+        What it is (``"belt-drive A[1,4]"``).
+    paper : float or None
+        As printed (None where the paper prints none).
+    target : float
+        The value the reproduction is held to (the printed value, or the
+        ``ERRATA.md`` reading where the print is a misprint).
+    derived : float
+        What the toolkit computes.
+    rtol : float
+        Relative tolerance on ``|derived - target| / |target|`` (``atol`` where
+        ``target`` is 0).
+    note : str
+        Where the target comes from when it is not the printed value.
+    """
+
+    item: str
+    paper: float | None
+    target: float
+    derived: float
+    rtol: float
+    note: str = ""
+
+    @property
+    def deviation(self) -> float:
+        """Relative deviation of ``derived`` from ``target``."""
+        scale = abs(self.target) if self.target != 0 else 1.0
+        return abs(self.derived - self.target) / scale
+
+    @property
+    def ok(self) -> bool:
+        """Whether the deviation is within ``rtol``."""
+        return bool(self.deviation <= self.rtol)
+
+
+@dataclass(frozen=True)
+class Reproduction:
+    """What :func:`reproduce` produced: the comparisons, the report and where it went."""
+
+    comparisons: tuple[Comparison, ...]
+    report: Report
+    path: Path | None
+
+    @property
+    def all_ok(self) -> bool:
+        """Whether every comparison is within its tolerance."""
+        return all(c.ok for c in self.comparisons)
+
+    def failed(self) -> list[Comparison]:
+        """The comparisons outside their tolerance."""
+        return [c for c in self.comparisons if not c.ok]
+
+
+#: The paper's printed numbers used below (misprints as printed; see ERRATA.md).
+PAPER = {
+    "belt_A": [[0.8958, 0.01350, 0.2084, 0.02411],
+               [-12.194, 0.8184, 24.388, 0.3612],
+               [0.1387, 0.001605, 0.7226, 0.01150],
+               [-16.237, 0.2418, -32.47, 0.5164]],
+    "belt_B": [0.000103, 0.01305, 0.000007, 0.001605],
+    # Table 1, flexible arm: sample time -> 4-step deadbeat sequence
+    "table1": {0.08: [-7.89, -10.63, -0.39, 4.03], 0.1: [-9.75, -0.823, -6.53, 5.2],
+               0.1169: [-29.79, 41.9, -44.0, 17.0], 0.1358: [-290.9, 721.5, -610.3, 167.9]},
+    "experiment_g": [-104.7, 8942.0, -184.5, 12760.4],
+    "experiment_peak": 241_001.0,
+    # saturation level -> settling steps printed (None: never settles)
+    "saturation_series": {240_000: 5, 230_000: 5, 200_000: 7, 190_000: 9, 184_000: 14,
+                          183_550: None, 150_000: None},
+}
+
+#: ERRATA.md's corrected readings of the belt-drive misprints: (row, col) -> value (0-based).
+BELT_ERRATA = {("A", 0, 3): 0.002411, ("A", 3, 0): 16.246, ("B", 1, 0): 0.013505,
+               ("B", 2, 0): 7.37e-6}
+#: ERRATA.md's derived Table 1 rows the reproduction holds within 1%.
+TABLE1_DERIVED = {0.08: [-7.887, -10.627, -0.376, 4.039], 0.1: [-9.71, -0.829, -6.513, 5.172]}
+#: ERRATA.md: the printed row 4 is reproduced at this sample time.
+TABLE1_ROW4_DT = 0.13697
+EXPERIMENT_X0 = np.array([-30.0, -10.0, 0.0, 0.0])
+EXPERIMENT_DAC_LIMIT = 1300.0
+
+
+def _fmt(v) -> str:
+    return "never" if v is None else f"{v:.6g}" if isinstance(v, float) else str(v)
+
+
+def _comparison_rows(rows: list[Comparison]) -> list[list[str]]:
+    return [[c.item, "-" if c.paper is None else _fmt(c.paper), _fmt(c.target), f"{c.derived:.6g}",
+             f"{100 * c.deviation:.3g}%", f"{100 * c.rtol:.3g}%", "yes" if c.ok else "NO", c.note]
+            for c in rows]
+
+
+_HEADER = ["item", "paper", "target", "derived", "deviation", "tolerance", "ok", "note"]
+
+
+# --------------------------------------------------------------------- sections
+def _belt_drive(report: Report) -> list[Comparison]:
+    report.section("Single-link belt drive: A and B at T = 0.01471 s (eq. 16-17)")
+    m = load_model("belt-drive", dt=0.01471)
+    rows = []
+    for name, M, printed in (("A", m.A, PAPER["belt_A"]), ("B", m.B, PAPER["belt_B"])):
+        printed = np.array(printed, dtype=float).reshape(M.shape)
+        for (i, j), p in np.ndenumerate(printed):
+            key = (name, i, j)
+            target, note = p, ""
+            if key in BELT_ERRATA:
+                target = BELT_ERRATA[key]
+                note = ("printed with one digit; ERRATA.md" if key == ("B", 2, 0)
+                        else "misprint; ERRATA.md reading")
+            label = f"{name}[{i + 1},{j + 1}]" if name == "A" else f"B[{i + 1}]"
+            rows.append(Comparison(f"belt-drive {label}", float(p), float(target),
+                                   float(M[i, j]), 0.005, note))
+    report.text("Derived from the energies (16) with the exact zero-order hold; the paper's "
+                "matrices are compared entry by entry (tolerance 0.5%).")
+    report.table(_HEADER, _comparison_rows(rows))
+    z = m.eigenvalues()
+    pair = z[np.argmax(z.imag)]
+    s = np.log(pair) / m.dt
+    report.text(f"Belt mode: {abs(s) / (2 * np.pi):.3f} Hz, damping ratio "
+                f"{-s.real / abs(s):.3f} (ERRATA.md: 0.209, not the 0.3 quoted for Fig. 2).")
+    return rows
+
+
+def _table1(report: Report) -> list[Comparison]:
+    report.section("Table 1: flexible arm, 4-step deadbeat sequence against sample time")
+    x0 = np.array([-0.0389, 1.08, 0.0, 0.0])
+    rows, table = [], []
+    for dt, printed in PAPER["table1"].items():
+        U = deadbeat_sequence(load_model("flexible-arm", dt=dt), x0).U.ravel()
+        table.append([f"{dt:g}", " ".join(f"{p:g}" for p in printed),
+                      " ".join(f"{u:.4g}" for u in U)])
+        if dt in TABLE1_DERIVED:
+            for k, (p, t, u) in enumerate(zip(printed, TABLE1_DERIVED[dt], U, strict=True)):
+                rows.append(Comparison(f"Table 1, T={dt:g}, u({k})", p, t, float(u), 0.01,
+                                       "ERRATA.md derived value"))
+    U4 = deadbeat_sequence(load_model("flexible-arm", dt=TABLE1_ROW4_DT), x0).U.ravel()
+    table.append([f"{TABLE1_ROW4_DT:g} (ERRATA)", " ".join(f"{p:g}" for p in
+                  PAPER["table1"][0.1358]), " ".join(f"{u:.4g}" for u in U4)])
+    report.text("Normalized time (t / 0.5 s) and control (tf^2 u / I), x0 = [-0.0389, 1.08, 0, "
+                "0]. Rows 1-2 are held within 1%; near the period the sequence is hypersensitive "
+                "to T, and the printed row 4 is reproduced at T = 0.13697 (ERRATA.md).")
+    report.table(["sample time", "paper", "derived"], table)
+    report.table(_HEADER, _comparison_rows(rows))
+    return rows
+
+
+def _experiment(report: Report) -> list[Comparison]:
+    m = load_model("experiment")
+    gain = deadbeat_gain(m.A, m.B)
+    G = gain.G
+    rows = []
+    report.section("The experiment: deadbeat gain of the identified model (eq. 19-20)")
+    for k, (p, g) in enumerate(zip(PAPER["experiment_g"], G.ravel(), strict=True)):
+        # printed with one decimal: agreement to all printed digits is half a unit there
+        rows.append(Comparison(f"g[{k + 1}]", p, p, float(g), 0.05 / abs(p),
+                               "to all printed digits"))
+    report.table(_HEADER, _comparison_rows(rows))
+    report.text("Closed-loop eigenvalues: " + ", ".join(
+        f"{z.real:.2e}{z.imag:+.2e}i" for z in gain.closed_loop_eigenvalues)
+        + f"; nilpotency residual {gain.nilpotency_residual:.2e}.")
+
+    report.section("Saturation series (Figs. 11-14)")
+    free = saturated_deadbeat(m, G, EXPERIMENT_X0)
+    rows_sat = [Comparison("unsaturated peak command", PAPER["experiment_peak"], 240_979.0,
+                           free.peak_command, 0.001, "ERRATA.md reconstruction (paper 241,001)")]
+    table = []
+    runs = {}
+    for level, printed in PAPER["saturation_series"].items():
+        run = saturated_deadbeat(m, G, EXPERIMENT_X0, limit=level)
+        runs[level] = run
+        table.append([f"{level:,}", _fmt(printed), _fmt(run.settled_step),
+                      "yes" if run.limit_cycle else "no",
+                      _fmt(None if run.period_samples is None else float(run.period_samples))])
+    report.table(["limit S", "paper: steps", "settled step", "limit cycle", "period (samples)"],
+                 table, caption=f"from error {EXPERIMENT_X0.tolist()}, tolerance "
+                                f"{free.tol:g} counts; step counts depend on that threshold")
+    onset = find_onset(m, G, EXPERIMENT_X0)
+    report.text(f"Onset of sustained oscillation: {onset.onset:,.0f} (bracket {onset.lower:,.0f}"
+                f" .. {onset.upper:,.0f}); the paper: between 184,000 and 183,550.")
+    rows_sat.append(Comparison("onset inside the paper's bracket", None, 183_775.0,
+                               float(onset.onset), 225.0 / 183_775.0,
+                               "paper: between 183,550 and 184,000"))
+    report.table(_HEADER, _comparison_rows(rows_sat))
+    for level, fig_no in ((None, 11), (184_000, 12), (183_550, 13), (150_000, 14)):
+        run = free if level is None else runs[level]
+        title = (f"Fig. {fig_no}: " + ("no saturation" if level is None
+                                       else f"saturation at {level:,} counts"))
+        report.figure(plot_saturation_run(run, states=list(m.states), title=title),
+                      f"fig{fig_no}.png", caption=title)
+
+    report.section("Describing-function prediction (Figs. 15-16)")
+    cands = limit_cycle_candidates(m, G)
+    cyc = runs[150_000]
+    report.table(["w_N", "w (rad/s)", "period (s)", "period (samples)", "Re L", "DF", "M/S",
+                  "Loeb stable", "simulation settles into it"],
+                 [[f"{c.omega_N:.4g}", f"{c.omega:.4g}", f"{c.period_s:.4g}",
+                   f"{c.period_samples:.3g}", f"{c.re_L:.4g}", f"{c.DF:.3g}",
+                   f"{c.amplitude_ratio:.4g}", "yes" if c.stable else "no",
+                   _fmt(c.attracting)] for c in cands])
+    report.text(f"The simulation at S = 150,000 oscillates with a period of "
+                f"{cyc.period_samples:.3g} samples ({cyc.period_s:.3f} s). The paper found its "
+                "prediction 'significantly shorter' than the simulated period: that is the "
+                "high-frequency crossing; the low-frequency one, which Loeb's criterion judges "
+                "stable, matches the simulation.")
+    report.figure(plot_describing_function(), "fig15.png",
+                  caption="Fig. 15: describing function of saturation")
+    report.figure(plot_crossing_function(loop_transfer(m, G)), "fig16.png",
+                  caption="Fig. 16: F(w_N), the limit-cycle frequency condition")
+    return rows + rows_sat
+
+
+def _beyond(report: Report) -> list[Comparison]:
+    report.section("Beyond the paper: minimum-time bounds and a certified region")
+    m = load_model("experiment")
+    rows, table = [], []
+    for x0, target_steps in ((EXPERIMENT_X0, 13), (100 * EXPERIMENT_X0, 55)):
+        seq = min_time_sequence(m, x0, umax=EXPERIMENT_DAC_LIMIT)
+        table.append([str(x0.tolist()), seq.steps, f"{seq.peak:.5g}",
+                      f"{seq.steps * m.dt:.3f}"])
+        rows.append(Comparison(f"minimum time from {x0[:2].tolist()} at |u| <= 1300", None,
+                               float(target_steps), float(seq.steps), 0.0, "ERRATA.md"))
+    report.table(["error", "minimum steps", "minimax peak", "time (s)"], table,
+                 caption="the physical limit with the real DAC limit of 1300 counts")
+    G = deadbeat_gain(m.A, m.B).G
+    level = 150_000.0
+    region = certified_region(m, G, EXPERIMENT_X0, limit=level)
+    onset = find_onset(m, G, EXPERIMENT_X0)
+    # the simulated largest safe scale at this level: onset scales linearly with the error
+    sim_alpha = level / onset.upper
+    report.text(f"At S = {level:,.0f} the Hu-Lin certificate guarantees convergence for every "
+                f"error alpha * [-30, -10, 0, 0] with alpha <= {region.alpha:.4g}; simulation "
+                f"settles up to alpha = {sim_alpha:.4g} (ratio {region.alpha / sim_alpha:.3g}).")
+    report.table(_HEADER, _comparison_rows(rows))
+    return rows
+
+
+_SECTIONS: tuple[Callable[[Report], list[Comparison]], ...] = (
+    _belt_drive, _table1, _experiment, _beyond,
+)
+
+
+def reproduce(out_dir: str | os.PathLike | None = None, *, force: bool = False,
+              write: bool = True, progress: Callable[[str], None] | None = None) -> Reproduction:
+    """Regenerate the paper's results and write ``report.md`` / ``report.html``.
+
+    Parameters
+    ----------
+    out_dir : path-like, optional
+        Where the report goes (default: a new ``deadbeat-reproduce`` folder in the
+        current directory). An existing non-empty folder needs ``force``.
+    force : bool
+        Write into an existing folder, replacing files.
+    write : bool
+        False: build the comparisons and the report without writing anything.
+    progress : callable, optional
+        Called with each section's name as it starts.
+
+    Returns
+    -------
+    Reproduction
+    """
+    report = Report("deadbeat: the paper reproduced",
+                    intro="Each value is computed by the toolkit from the library models and "
+                          "held to the paper's printed value, or to the reading of "
+                          "paper/ERRATA.md where the print is a misprint.")
+    rows: list[Comparison] = []
+    for section in _SECTIONS:
+        if progress is not None:
+            progress(section.__name__.strip("_").replace("_", " "))
+        rows += section(report)
+    report.section("Summary")
+    bad = [c for c in rows if not c.ok]
+    report.text(f"{len(rows) - len(bad)} of {len(rows)} reproduced values are within tolerance.")
+    if bad:
+        report.table(_HEADER, _comparison_rows(bad), caption="outside tolerance")
+    path = None
+    if write:
+        out = prepare_output_dir(out_dir, default_stem="deadbeat-reproduce", force=force)
+        path = report.write(out, force=True)
+    return Reproduction(tuple(rows), report, path)
