@@ -1,0 +1,76 @@
+"""``deadbeat export-c`` against the command-line contract."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from deadbeat.cli import app
+from deadbeat.models import load_model
+from deadbeat.synthesis import deadbeat_gain, min_time_sequence
+
+runner = CliRunner()
+
+
+def run(*args: str):
+    return runner.invoke(app, list(args))
+
+
+def test_export_deadbeat_json_names_the_files_and_the_law(tmp_path):
+    out = tmp_path / "c"
+    res = run("export-c", "experiment", "-o", str(out), "--json")
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout)
+    names = sorted(p.rsplit("/", 1)[1] for p in data["files"])
+    assert names == sorted(["deadbeat_controller.c", "deadbeat_controller.h", "Makefile",
+                            "README.md", "example_main.c", "deadbeat_controller_plant.c",
+                            "deadbeat_controller_plant.h"])
+    assert all((out / n).exists() for n in names)
+    m = load_model("experiment")
+    np.testing.assert_array_equal(data["gain"], deadbeat_gain(m.A, m.B).G)
+    assert data["umax"] == [1300.0] and data["nx"] == 4 and data["dt"] == 0.005
+    assert data["rig"] is True and "deadbeat_controller_rig_step" in data["functions"]
+
+
+def test_export_summary_and_force(tmp_path):
+    out = tmp_path / "c"
+    res = run("export-c", "experiment", "-o", str(out), "--prefix", "arm ctl")
+    assert res.exit_code == 0, res.output
+    assert "arm_ctl" in res.stdout and "sanitized" in res.stdout and "make run" in res.stdout
+    again = run("export-c", "experiment", "-o", str(out), "--prefix", "arm ctl")
+    assert again.exit_code == 2 and "--force" in again.stderr
+    assert run("export-c", "experiment", "-o", str(out), "--prefix", "arm ctl",
+               "--force").exit_code == 0
+
+
+def test_export_sequence_min_time_with_limit(tmp_path):
+    res = run("export-c", "experiment", "--controller", "sequence", "--x0", "-30,-10,0,0",
+              "--umax", "1300", "--float", "-o", str(tmp_path / "s"), "--json")
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout)
+    seq = min_time_sequence(load_model("experiment"), [-30, -10, 0, 0], umax=1300)
+    np.testing.assert_array_equal(data["table"], seq.U)
+    assert data["use_float"] is True and len(data["table"]) == 13
+    header = (tmp_path / "s" / "deadbeat_controller.h").read_text()
+    assert "#define deadbeat_controller_STEPS 13" in header and "float x[" in header
+
+
+def test_export_bad_input_exits_2_with_one_sentence(tmp_path):
+    cases = [
+        (["--controller", "pid"], "--controller must be one of"),
+        (["--controller", "sequence"], "needs --x0"),
+        (["--prefix", "!!!"], "no ASCII letter or digit"),
+        (["--umax", "0"], "--umax must be positive"),
+        (["--x0", "1,2"], "--x0 must have 4 numbers"),
+        (["--method", "min-time"], "--method applies to --controller sequence"),
+        (["--plant", "nonlinear"], "needs an energy model"),
+    ]
+    for extra, message in cases:
+        res = run("export-c", "experiment", "-o", str(tmp_path / "x"), *extra)
+        assert res.exit_code == 2, (extra, res.output)
+        assert message in res.stderr and res.stderr.count("\n") == 1, res.stderr
+    assert not (tmp_path / "x").exists()
+    res = run("export-c", "no-such-model", "-o", str(tmp_path / "x"))
+    assert res.exit_code == 2 and "no-such-model" in res.stderr
