@@ -503,22 +503,36 @@ class MechanicalModel:
     # ------------------------------------------------------------- numeric side
     @cached_property
     def _numeric(self):
-        """Lambdified ``M, f`` and the Jacobians of ``f``, parameters substituted."""
-        values = {s: sympy.Float(v.evalf(20), 20) for s, v in self.param_values.items()}
-        T = self.kinetic.xreplace(values)
-        V = self.potential.xreplace(values)
-        D = self.dissipation.xreplace(values)
-        Q = [f.xreplace(values) for f in self.forces]
-        M, f = lagrange_equations(T, V, D, Q, self.q, self.qd)
-        fq = f.jacobian(self.q)
-        fqd = f.jacobian(self.qd)
-        fu = f.jacobian(self.u)
-        args = [self.q, self.qd, self.u]
-        fun = sympy.lambdify(args, [M, f, fq, fqd, fu], modules="numpy", cse=True)
-        return M, f, fun
+        """casadi ``M, f`` and a Function of them and of the Jacobians of ``f``.
+
+        The energies go to casadi once (parameters as constants); casadi's
+        algorithmic differentiation then forms the equations and Jacobians in
+        milliseconds, where sympy's ``diff`` takes a good part of a second.
+        """
+        import casadi as ca
+
+        from ._nonlinear import lagrange_casadi, to_casadi
+
+        n, m = len(self.q), len(self.u)
+        q = ca.SX.sym("q", n)
+        qd = ca.SX.sym("qd", n)
+        u = ca.SX.sym("u", m)
+        table = {s: ca.SX(float(v)) for s, v in self.param_values.items()}
+        table.update({s: q[i] for i, s in enumerate(self.q)})
+        table.update({s: qd[i] for i, s in enumerate(self.qd)})
+        table.update({s: u[j] for j, s in enumerate(self.u)})
+        memo: dict = {}
+        T, V, D = (to_casadi(e, table, memo) for e in (self.kinetic, self.potential,
+                                                        self.dissipation))
+        Q = ca.vertcat(*[to_casadi(e, table, memo) for e in self.forces])
+        M, f = lagrange_casadi(T, V, D, Q, q, qd)
+        fun = ca.Function("lagrange", [q, qd, u],
+                          [M, f, ca.jacobian(f, q), ca.jacobian(f, qd), ca.jacobian(f, u)],
+                          ["q", "qd", "u"], ["M", "f", "fq", "fqd", "fu"])
+        return ca.Function("Mf", [q, qd, u], [M, f], ["q", "qd", "u"], ["M", "f"]), fun
 
     def _evaluate(self, q: np.ndarray, qd: np.ndarray, u: np.ndarray):
-        fun = self._numeric[2]
+        fun = self._numeric[1]
         M, f, fq, fqd, fu = (np.array(a, dtype=float) for a in fun(q, qd, u))
         return M, f.reshape(-1), fq, fqd, fu
 
@@ -694,28 +708,15 @@ class MechanicalModel:
     def _casadi(self):
         import casadi as ca
 
-        from ._nonlinear import to_casadi
-
-        M, f, _ = self._numeric
+        Mf = self._numeric[0]
         n, m = len(self.q), len(self.u)
         x = ca.SX.sym("x", 2 * n)
         u = ca.SX.sym("u", m)
         sx, su = self._scaling()
-        table = {}
-        for i in range(n):
-            table[self.q[i]] = x[2 * i]
-            table[self.qd[i]] = x[2 * i + 1] * sx[2 * i + 1]
-        for j in range(m):
-            table[self.u[j]] = u[j] * su[j]
-        memo: dict = {}
-        Mc = ca.SX(n, n)
-        for i in range(n):
-            for j in range(n):
-                if M[i, j] != 0:
-                    Mc[i, j] = to_casadi(M[i, j], table, memo)
-        fc = ca.vertcat(*[to_casadi(f[i], table, memo) for i in range(n)])
-        qdd = ca.solve(Mc, fc)
         ts = self.time_scale
+        # Model units to physical: q as is, dq/dt = (dq/dtau) / ts, u_phys = su * u.
+        M, f = Mf(x[0::2], x[1::2] / ts, u * ca.DM(su))
+        qdd = ca.solve(M, f)
         rows = []
         for i in range(n):
             rows += [x[2 * i + 1], ts * ts * qdd[i]]

@@ -9,7 +9,7 @@ import sympy
 
 from ..errors import ModelError
 
-__all__ = ["to_casadi"]
+__all__ = ["to_casadi", "lagrange_casadi"]
 
 _FUNCS = {
     sympy.sin: ca.sin,
@@ -87,3 +87,27 @@ def to_casadi(expr: sympy.Expr, symbols: Mapping[sympy.Symbol, ca.SX], _memo=Non
         raise ModelError(f"'{expr.func.__name__}' in '{expr}' has no casadi counterpart")
     memo[expr] = out
     return out
+
+
+def lagrange_casadi(T: ca.SX, V: ca.SX, D: ca.SX, Q: ca.SX, q: ca.SX, qd: ca.SX
+                    ) -> tuple[ca.SX, ca.SX]:
+    """``M`` and ``f`` of ``M q'' = f`` by casadi's algorithmic differentiation.
+
+    The same formula as :func:`deadbeat.models._lagrange.lagrange_equations`
+    (``f = Q - C q' + dT/dq - dV/dq - dD/dq'``, ``C = d2T/dq' dq``), on casadi
+    expressions: the fast route to numbers.
+
+    Examples
+    --------
+    >>> import casadi as ca
+    >>> from deadbeat.models._nonlinear import lagrange_casadi
+    >>> x, v, F = ca.SX.sym("x"), ca.SX.sym("v"), ca.SX.sym("F")
+    >>> M, f = lagrange_casadi(v**2, 4 * x**2, ca.SX(0), F, x, v)
+    >>> ca.Function("g", [x, F], [M, f])(1.0, 0.0)
+    (DM(2), DM(-8))
+    """
+    dT_dqd = ca.gradient(T, qd)
+    M = ca.jacobian(dT_dqd, qd)
+    C = ca.jacobian(dT_dqd, q)
+    f = Q - ca.mtimes(C, qd) + ca.gradient(T, q) - ca.gradient(V, q) - ca.gradient(D, qd)
+    return M, f
