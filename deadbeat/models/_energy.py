@@ -733,8 +733,8 @@ class MechanicalModel:
         >>> from deadbeat.models import load_energy_model, library_path
         >>> m = load_energy_model(library_path("belt-drive"))
         >>> f = m.dynamics_function()
-        >>> float(abs(f(m.equilibrium_state, m.holding_input)).max())
-        0.0
+        >>> f(m.equilibrium_state, m.holding_input).full().ravel().tolist()
+        [0.0, 0.0, 0.0, 0.0]
         """
         return self._casadi
 

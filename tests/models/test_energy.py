@@ -293,3 +293,13 @@ def test_options_are_checked():
         model(bad, options={"drive": "geared"})
     geared = model(bad.replace(", gear = 10", ""), options={"drive": "geared"})
     assert geared.linearize().Bc[1, 0] == pytest.approx(10 / (2.0 * 0.25))
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    from deadbeat.models import _energy, _expr, _lagrange, _nonlinear
+
+    for module in (_energy, _expr, _lagrange, _nonlinear):
+        result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+        assert result.attempted > 0 and result.failed == 0, module.__name__
