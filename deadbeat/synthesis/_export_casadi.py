@@ -51,6 +51,65 @@ def linear_step_function(name: str, A: np.ndarray, B: np.ndarray):
     return ca.Function(name, [x, u], [xn], ["x", "u"], ["xnext"])
 
 
+#: RK4 substep size: ``h * max|eig(Ac)|`` at most this. The local error of RK4 on a mode
+#: ``lambda`` is about ``(h lambda)^5 / 120``: 3e-11 per substep at 0.02, so about 1e-9 of
+#: the state over a sample of ``dt |lambda| / 0.02`` substeps on the fastest mode of the
+#: linearization, well inside what a hardware-in-the-loop test resolves.
+RK4_STEP = 0.02
+#: Most RK4 substeps per sample the generated plant step may take (a stiffer model is refused).
+MAX_SUBSTEPS = 10_000
+
+
+def nonlinear_step_function(name: str, mechanical, model):
+    """One sample of the mechanical model under a held input, as code-generatable casadi.
+
+    ``MechanicalModel.step_function`` integrates with CVODES, which casadi cannot
+    generate as C; this is the same one-sample map by classical RK4 on
+    ``dynamics_function()`` with ``N`` equal substeps (``N`` from :data:`RK4_STEP`),
+    folded so that the C is a loop, not ``N`` copies.
+
+    Returns
+    -------
+    (casadi.Function, x_star, u_star)
+        ``name(x, u) -> xnext`` in absolute coordinates, and the endpoint and its
+        holding input (the discrete model's deviation coordinates are ``x - x*``).
+    """
+    import casadi as ca
+
+    from ..errors import ExportError
+
+    f = mechanical.dynamics_function()
+    n, m = int(f.size1_in(0)), int(f.size1_in(1))
+    if (n, m) != (model.n, model.m):
+        raise ExportError(
+            f"mechanical model has {n} states and {m} inputs; the discrete model has "
+            f"{model.n} and {model.m}"
+        )
+    lin = mechanical.linearize()
+    rate = float(np.max(np.abs(np.linalg.eigvals(lin.Ac)))) if lin.n else 0.0
+    substeps = max(1, int(np.ceil(model.dt * rate / RK4_STEP)))
+    if substeps > MAX_SUBSTEPS:
+        raise ExportError(
+            f"the mechanical model is too stiff for a fixed-step plant step at dt = {model.dt}: "
+            f"{substeps} RK4 substeps (at most {MAX_SUBSTEPS})"
+        )
+    h = model.dt / substeps
+    x = ca.SX.sym("x", n)
+    u = ca.SX.sym("u", m)
+    k1 = f(x, u)
+    k2 = f(x + h / 2 * k1, u)
+    k3 = f(x + h / 2 * k2, u)
+    k4 = f(x + h * k3, u)
+    rk4 = ca.Function(f"{name}_rk4", [x, u], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    xm = ca.MX.sym("x", n)
+    um = ca.MX.sym("u", m)
+    xn = rk4.fold(substeps)(xm, ca.repmat(um, 1, substeps))
+    fn = ca.Function(name, [xm, um], [xn], ["x", "u"], ["xnext"])
+    x_star = np.asarray(mechanical.equilibrium_state, dtype=float).reshape(-1)
+    u_star = np.asarray(mechanical.holding_input, dtype=float).reshape(-1)
+    return fn, x_star, u_star
+
+
 def generate(functions, *, prefix: str, use_float: bool) -> CasadiCode:
     """C text of ``functions`` from one casadi ``CodeGenerator``.
 

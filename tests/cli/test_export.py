@@ -74,3 +74,12 @@ def test_export_bad_input_exits_2_with_one_sentence(tmp_path):
     assert not (tmp_path / "x").exists()
     res = run("export-c", "no-such-model", "-o", str(tmp_path / "x"))
     assert res.exit_code == 2 and "no-such-model" in res.stderr
+
+
+def test_export_nonlinear_plant_for_hardware_in_the_loop(tmp_path):
+    res = run("export-c", "belt-drive", "--plant", "nonlinear", "-o", str(tmp_path / "h"),
+              "--json")
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout)
+    assert data["plant"] == "nonlinear" and data["umax"] == [20.0] and data["rig"] is False
+    assert "RK4" not in res.stdout and (tmp_path / "h" / "deadbeat_controller_plant.c").exists()

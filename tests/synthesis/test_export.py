@@ -487,3 +487,73 @@ def test_result_and_header_state_the_fixed_api(experiment, tmp_path):
         assert fact in readme
     assert r.functions[:2] == ("deadbeat_controller_step", "deadbeat_controller_reset")
     assert "malloc" not in r.source.read_text() and "calloc" not in r.source.read_text()
+
+
+# ----------------------------------------------------------------------------- plant step
+_PLANT_HARNESS = Template(r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "${P}_plant.h"
+
+int main(void) {
+    $REAL x[${P}_NX], u[${P}_NU], xn[${P}_NX];
+    double v;
+    int i, rc;
+    for (;;) {
+        for (i = 0; i < ${P}_NX; ++i) { if (scanf("%lf", &v) != 1) return 0; x[i] = ($REAL)v; }
+        for (i = 0; i < ${P}_NU; ++i) { if (scanf("%lf", &v) != 1) return 1; u[i] = ($REAL)v; }
+        rc = ${P}_plant_step(x, u, xn);
+        printf("%d", rc);
+        for (i = 0; i < ${P}_NX; ++i) printf(" %.17g", (double)xn[i]);
+        printf("\n");
+    }
+}
+""")
+
+
+def plant_steps(result, cc, workdir, X, U) -> np.ndarray:
+    P, d = result.prefix, result.out_dir
+    src = workdir / "plant_harness.c"
+    src.write_text(_PLANT_HARNESS.substitute(P=P, REAL="float" if result.use_float else "double"))
+    exe = workdir / "plant_harness"
+    _run([cc, *STRICT, "-I", str(d), str(d / f"{P}_plant.c"), str(src), "-o", str(exe), "-lm"])
+    text = "\n".join(" ".join(repr(float(v)) for v in [*x, *u]) for x, u in zip(X, U, strict=True))
+    proc = subprocess.run([str(exe)], input=text + "\n", capture_output=True, text=True,
+                          check=True, timeout=120)
+    rows = [line.split() for line in proc.stdout.splitlines()]
+    assert all(r[0] == "0" for r in rows) and len(rows) == len(X)
+    return np.array([[float(v) for v in r[1:]] for r in rows])
+
+
+def test_linear_plant_step_is_the_model(experiment, tmp_path, cc):
+    r = export_c(experiment, out_dir=tmp_path / "out")
+    rng = np.random.default_rng(2)
+    X, U = rng.normal(size=(50, 4)) * 1e3, rng.normal(size=(50, 1)) * 1e3
+    got = plant_steps(r, cc, tmp_path, X, U)
+    want = X @ experiment.A.T + U @ experiment.B.T
+    scale = np.abs(X) @ np.abs(experiment.A).T + np.abs(U) @ np.abs(experiment.B).T
+    assert np.all(np.abs(got - want) <= 1e-15 * 8 * scale)
+
+
+def test_nonlinear_plant_step_matches_the_mechanical_model(tmp_path, cc):
+    from deadbeat.models import library_path, load_energy_model
+
+    mech = load_energy_model(library_path("belt-drive"))
+    model = mech.to_discrete()
+    r = export_c(model, out_dir=tmp_path / "out", mechanical=mech, x0=[0.01, 0, 0, 0])
+    assert r.plant == "nonlinear" and not r.rig and r.umax.tolist() == [20.0]
+    assert "_X_STAR" in (r.out_dir / f"{r.prefix}_plant.h").read_text()
+    rng = np.random.default_rng(4)
+    X = mech.equilibrium_state + rng.normal(size=(12, 4)) * [0.05, 0.5, 0.01, 0.5]
+    U = mech.holding_input + rng.uniform(-20, 20, size=(12, 1))
+    got = plant_steps(r, cc, tmp_path, X, U)
+    F = mech.step_function(model.dt)  # CVODES at rtol = atol = 1e-12
+    want = np.array([F(x, u).full().ravel() for x, u in zip(X, U, strict=True)])
+    # RK4 substeps at h |lambda_max| <= 0.02: ~1e-9 of the state's excursion per sample
+    err = np.abs(got - want) / np.max(np.abs(want), axis=0)
+    assert np.max(err) < 1e-8, np.max(err)
+    # near the endpoint it is the linear model to first order
+    dx = np.array([1e-6, 0, 0, 0])
+    lin = plant_steps(r, cc, tmp_path, [mech.equilibrium_state + dx], [mech.holding_input])[0]
+    np.testing.assert_allclose(lin - mech.equilibrium_state, model.A @ dx, rtol=1e-5, atol=1e-13)
+    build_example(r, cc, tmp_path)
