@@ -1,0 +1,98 @@
+"""Onset of sustained oscillation: vectorized multisection and plain bisection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deadbeat.analysis import (
+    DEFAULT_ONSET_RTOL,
+    bisect_onset,
+    find_onset,
+    saturated_deadbeat,
+    simulate_closed_loop,
+)
+from deadbeat.errors import ModelError
+from deadbeat.models import DiscreteModel, load_model
+from deadbeat.synthesis import LinearFeedback, deadbeat_gain
+
+E0 = np.array([-30.0, -10.0, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def experiment():
+    m = load_model("experiment")
+    return m, deadbeat_gain(m.A, m.B).G
+
+
+@pytest.fixture(scope="module")
+def onset(experiment):
+    m, G = experiment
+    return find_onset(m, G, E0)
+
+
+def test_onset_between_paper_levels(onset):
+    assert 183_550 < onset.lower < onset.upper < 184_000
+    assert (onset.upper - onset.lower) <= DEFAULT_ONSET_RTOL * onset.upper
+    # This reconstruction: about 183,930.
+    assert onset.onset == pytest.approx(183_930, rel=1e-4)
+    assert onset.monotone and onset.note == ""
+
+
+def test_bracket_ends_behave_as_reported(experiment, onset):
+    m, G = experiment
+    assert saturated_deadbeat(m, G, E0, limit=onset.upper).settled
+    low = saturated_deadbeat(m, G, E0, limit=onset.lower)
+    assert not low.settled and low.limit_cycle
+
+
+def test_vectorized_agrees_with_plain_bisection(experiment, onset):
+    m, G = experiment
+
+    def settles(level):
+        return simulate_closed_loop(m, LinearFeedback(G, umax=level), E0, steps=400).settled
+
+    plain = bisect_onset(settles, 150_000, 240_000, rtol=1e-5)
+    assert plain.lower <= onset.upper and onset.lower <= plain.upper
+    assert plain.onset == pytest.approx(onset.onset, rel=1e-5)
+
+
+def test_levels_per_round_one_is_bisection_like(experiment, onset):
+    m, G = experiment
+    r = find_onset(m, G, E0, lower=150_000, upper=240_000, rtol=1e-4, levels_per_round=1)
+    assert r.evaluations == 2 + r.rounds
+    assert r.lower <= onset.upper and onset.lower <= r.upper
+
+
+def test_no_onset_when_it_always_settles():
+    m = DiscreteModel([[0.5]], [[1.0]], 0.1)  # stable: any level settles
+    r = find_onset(m, [[-0.5]], [1.0])
+    assert r.onset is None and "settles at every level" in r.note
+
+
+def test_no_onset_when_it_never_settles():
+    m = DiscreteModel([[2.0]], [[1.0]], 0.1)
+    r = find_onset(m, [[0.0]], [1.0])  # no feedback on an unstable plant
+    assert r.onset is None and "does not settle even without saturation" in r.note
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"rtol": 0.0}, "rtol must be in"),
+        ({"lower": 5.0, "upper": 1.0}, "bracket must satisfy"),
+        ({"levels_per_round": 0}, "levels_per_round must be a positive integer"),
+        ({"weights": [-1.0]}, "weights must be positive"),
+    ],
+)
+def test_find_onset_bad_input(experiment, kwargs, match):
+    m, G = experiment
+    with pytest.raises(ModelError, match=match):
+        find_onset(m, G, E0, **kwargs)
+
+
+def test_bisect_onset_needs_a_bracket():
+    with pytest.raises(ModelError, match="settles at the lower level"):
+        bisect_onset(lambda s: True, 1.0, 2.0)
+    with pytest.raises(ModelError, match="does not settle at the upper level"):
+        bisect_onset(lambda s: False, 1.0, 2.0)
