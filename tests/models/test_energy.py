@@ -216,6 +216,8 @@ def test_negative_kinetic_energy():
         (("g = 9.81", "g = \"9.81*k\""), r"field 'parameters.g'.*unknown name 'k'.*before it"),
         (("g = 9.81", "g = \"l/0\""), r"field 'parameters.g'.*division by zero"),
         (("g = 9.81", "g = true"), r"field 'parameters.g'.*expected a number or an expression"),
+        (("g = 9.81", "g = \"sqrt(-1)\""), r"field 'parameters.g'.*finite real number"),
+        (("g = 9.81", "g = \"log(0)\""), r"field 'parameters.g'.*finite real number"),
         (("g = 9.81", "phi = 9.81"), r"field 'parameters.phi'.*already a coordinate"),
         (("g = 9.81", "sin = 9.81"), r"field 'parameters.sin'.*function or constant name"),
         (("phi = \"tau\"", "psi = \"tau\""), r"field 'forces.psi'.*expected a coordinate name"),
@@ -303,3 +305,24 @@ def test_docstring_examples_run():
     for module in (_energy, _expr, _lagrange, _nonlinear):
         result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
         assert result.attempted > 0 and result.failed == 0, module.__name__
+
+
+def test_holding_input_of_forces_nonlinear_in_the_input():
+    # Gauss-Newton: tau + tau**3/10 = m g l sin(phi*) has one real root.
+    text = PENDULUM.replace('phi = "tau"', 'phi = "tau + tau**3/10"')
+    p = model(text + "[endpoint]\nphi = 0.3\n")
+    (tau,) = p.holding_input
+    assert tau + tau**3 / 10 == pytest.approx(2.0 * 9.81 * 0.5 * np.sin(0.3), rel=1e-12)
+    assert p.linearize().Bc[1, 0] == pytest.approx((1 + 0.3 * tau**2) / (2.0 * 0.25), rel=1e-12)
+
+
+def test_the_documented_example_is_the_belt_drive():
+    import re
+    from pathlib import Path
+
+    doc = (Path(__file__).parents[2] / "docs" / "model-format.md").read_text()
+    example = re.search(r"## Example\n\n```toml\n(.*?)```", doc, re.S).group(1)
+    d = MechanicalModel.from_toml(example, source="docs").to_discrete()
+    ref = load_model("belt-drive")
+    np.testing.assert_allclose(d.A, ref.A, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(d.B, ref.B, rtol=1e-14, atol=1e-18)
