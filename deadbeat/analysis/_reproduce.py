@@ -16,7 +16,15 @@ from pathlib import Path
 import numpy as np
 
 from ..models import load_model
-from ..synthesis import deadbeat_gain, deadbeat_sequence, min_time_sequence
+from ..synthesis import (
+    bang_bang_torque,
+    continuous_model,
+    deadbeat_gain,
+    deadbeat_sequence,
+    dt_sweep,
+    min_time_sequence,
+    steps_sweep,
+)
 from ._certified import certified_region
 from ._describing import limit_cycle_candidates, loop_transfer
 from ._onset import find_onset
@@ -178,6 +186,134 @@ def _table1(report: Report) -> list[Comparison]:
     return rows
 
 
+def _new_axes(rows: int = 1, size=(7.0, 4.0)):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(size[0], size[1] * rows))
+    axes = [fig.add_subplot(rows, 1, k + 1) for k in range(rows)]
+    return fig, axes
+
+
+def _desaturation(report: Report) -> list[Comparison]:
+    report.section("Desaturation by sample time and by number of steps (Tables 1-2)")
+    period = 1 / 7
+    dts = np.concatenate([np.round(np.arange(0.010, 0.1405, 0.002), 6), [0.98 * period]])
+    arm = dt_sweep("flexible-arm", [-0.0389, 1.08, 0.0, 0.0], dts)
+    small = dt_sweep("flexible-arm", [-0.0389, 1.08, 0.0, 0.0], [0.005, 0.01, 0.02])
+    halving = small.peaks[:-1] / small.peaks[1:]
+    report.text(
+        f"Flexible arm: the peak of the 4-step deadbeat sequence has its minimum "
+        f"{arm.min_peak:.3g} at T = {arm.best_dt:.3g} ({arm.best_dt / period:.2f} of the period), "
+        f"and at 0.98 of the period it is {arm.peaks[-1] / arm.min_peak:.3g} times that minimum: "
+        "the paper's 'minimum near half the period, then a steep rise'. For small T the paper "
+        "says doubling T halves the peak; on this model each doubling from 0.005 to 0.02 "
+        f"divides it by {', '.join(f'{r:.3g}' for r in halving)} (faster than T^-4), so that "
+        "claim holds only as 'falls steeply'.")
+    fig, (ax,) = _new_axes()
+    ax.semilogy(arm.dts / period, arm.peaks, "o-", ms=3)
+    ax.set_xlabel("sample time / period")
+    ax.set_ylabel("peak |u| (normalized)")
+    ax.set_title("Flexible arm: peak deadbeat control against sample time")
+    ax.grid(True, which="both", alpha=0.3)
+    report.figure(fig, "table1_dt_sweep.png", caption="Table 1's trend on the flexible arm")
+
+    x0_two = [-2.18e-3, 3.49e-4, 1.79e-3, -1.24e-3, -1.12e-4, -4.11e-4, 8.86e-4, -3.13e-3]
+    two = dt_sweep("two-link-belt", x0_two, np.linspace(0.005, 0.11, 106))
+    report.text(
+        "Two-link belt drive (Table 1, lower half; the printed rows do not reproduce, see "
+        "ERRATA.md): from the printed switch-on error the peak falls steeply with T, rises "
+        "sharply near the periods of the belt modes ("
+        + ", ".join(f"{p:.4g} s" for p in two.periods if p < 1) + "), and is smallest at "
+        f"T = {two.best_dt:.3g} s (peak {two.min_peak:.3g} N m), between the two periods.")
+    fig, (ax,) = _new_axes()
+    ax.semilogy(two.dts, two.peaks, "o-", ms=3)
+    for p in two.periods:
+        if p < 0.11:
+            ax.axvline(p, color="C3", lw=0.8, ls="--")
+    ax.set_xlabel("sample time (s)")
+    ax.set_ylabel("peak |u| (N m)")
+    ax.set_title("Two-link belt drive: peak deadbeat torque against sample time")
+    ax.grid(True, which="both", alpha=0.3)
+    report.figure(fig, "table1_two_link.png", caption="Table 1's two-link trend; dashed: "
+                                                      "belt-mode periods")
+
+    table2 = steps_sweep("flexible-arm", [0.0014, 0.00015, -0.00013, -0.000014], range(4, 10),
+                         level=2.0, dt_range=(0.004, 0.06), grid=80)
+    report.text("Table 2's claim: N-step minimum-norm sequences tuned (by the sample time) to "
+                "the same peak control take nearly the same total time N T "
+                f"(spread {100 * table2.spread:.3g}% over N = 4..9).")
+    report.table(["N", "sample time", "total time N T", "peak"],
+                 [[int(n), f"{dt:.5g}", f"{t:.4g}", f"{p:.4g}"] for n, dt, t, p in
+                  zip(table2.steps, table2.dts, table2.totals, table2.peaks, strict=True)])
+    return [Comparison("Table 2: spread of N T over N = 4..9 (under 15%)", None, 0.0,
+                       table2.spread, 0.15, "paper: 'nearly invariant'")]
+
+
+def _fig2(report: Report) -> list[Comparison]:
+    report.section("Fig. 2: single-link belt drive, bang-bang move then deadbeat")
+    cm = continuous_model("belt-drive")
+    dt, T, d4 = 0.01471, 0.5, 0.4
+    r3, r4 = 0.04, 0.08
+    inertia = 1.0 + (r3 / r4) ** 2 * (0.7 + 1.25 * 0.8**2)  # rigid body, motor side
+    bb = bang_bang_torque((r4 / r3) * d4, T, inertia=inertia)
+    h = T / 500
+    fine = cm.discretize(h)
+    target = np.array([(r4 / r3) * d4, 0.0, d4, 0.0])
+    x = np.zeros(4)
+    t_hist, x_hist, u_hist = [0.0], [x.copy()], [bb.level]
+    for k in range(500):
+        u = float(bb.torque(k * h + h / 2))
+        x = fine.A @ x + fine.B[:, 0] * u
+        t_hist.append((k + 1) * h)
+        x_hist.append(x.copy())
+        u_hist.append(u)
+    x_switch = x.copy()
+    d = cm.discretize(dt)
+    G = deadbeat_gain(d.A, d.B).G
+    sub = cm.discretize(dt / 15)
+    free = x_switch.copy()
+    t_free, x_free = [T], [free.copy()]
+    settled_at, peak = None, 0.0
+    for k in range(12):
+        u = float((G @ (x - target))[0])
+        peak = max(peak, abs(u))
+        for j in range(15):
+            x = sub.A @ x + sub.B[:, 0] * u
+            free = sub.A @ free
+            t_hist.append(T + k * dt + (j + 1) * dt / 15)
+            x_hist.append(x.copy())
+            u_hist.append(u)
+            t_free.append(t_hist[-1])
+            x_free.append(free.copy())
+        if settled_at is None and np.max(np.abs(x - target)) < 1e-9 * d4:
+            settled_at = k + 1
+    for _ in range(int(0.4 / (dt / 15))):
+        free = sub.A @ free
+        t_free.append(t_free[-1] + dt / 15)
+        x_free.append(free.copy())
+    X, XF = np.array(x_hist), np.array(x_free)
+    fig, (ax1, ax2) = _new_axes(2, size=(7.0, 3.0))
+    ax1.plot(t_hist, u_hist, color="C0")
+    ax1.set_ylabel("torque (N m)")
+    ax1.set_title("Fig. 2: bang-bang to t = 0.5 s, then deadbeat (T = 0.01471 s)")
+    ax1.grid(True, alpha=0.3)
+    ax2.plot(t_hist, (r3 / r4) * X[:, 0] - X[:, 2], color="C0", label="deadbeat from 0.5 s")
+    ax2.plot(t_free, (r3 / r4) * XF[:, 0] - XF[:, 2], "--", color="C1", label="free decay")
+    ax2.set_xlabel("time (s)")
+    ax2.set_ylabel("(r3/r4) theta3 - theta4 (rad)")
+    ax2.legend(fontsize=8)
+    ax2.grid(True, alpha=0.3)
+    ax1.set_xlim(ax2.get_xlim())
+    report.figure(fig, "fig2.png", caption="Fig. 2: belt stretch, deadbeat against free decay")
+    report.text(f"A load move of {d4} rad in 0.5 s (bang-bang {bb.level:.3g} N m, within the "
+                f"20 N m limit). At 0.5 s the belt is still vibrating; the deadbeat law, peak "
+                f"{peak:.3g} N m, brings every state to the endpoint after {settled_at} steps "
+                f"({settled_at * dt:.3f} s; the paper: 4 steps, about 0.06 s), while the free "
+                "vibration decays at the belt's damping ratio of 0.209.")
+    return [Comparison("Fig. 2: deadbeat steps to kill the vibration", 4.0, 4.0,
+                       float(settled_at if settled_at is not None else np.inf), 0.0)]
+
+
 def _experiment(report: Report) -> list[Comparison]:
     m = load_model("experiment")
     gain = deadbeat_gain(m.A, m.B)
@@ -269,7 +405,7 @@ def _beyond(report: Report) -> list[Comparison]:
 
 
 _SECTIONS: tuple[Callable[[Report], list[Comparison]], ...] = (
-    _belt_drive, _table1, _experiment, _beyond,
+    _belt_drive, _table1, _desaturation, _fig2, _experiment, _beyond,
 )
 
 
