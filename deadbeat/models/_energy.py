@@ -11,7 +11,7 @@ import os
 from collections.abc import Mapping, Sequence
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import sympy
@@ -25,6 +25,9 @@ from ..errors import ModelError, ModelFileError
 from ._expr import RESERVED, parse_expression
 from ._lagrange import lagrange_equations
 from ._types import ContinuousModel, DiscreteModel, _check_dt
+
+if TYPE_CHECKING:
+    import casadi
 
 __all__ = ["MechanicalModel", "load_energy_model", "ENERGY_MODEL_KEYS"]
 
@@ -723,7 +726,7 @@ class MechanicalModel:
         xdot = ca.vertcat(*rows)
         return ca.Function("f", [x, u], [xdot], ["x", "u"], ["xdot"])
 
-    def dynamics_function(self):
+    def dynamics_function(self) -> casadi.Function:
         """The nonlinear model as a casadi ``Function('f', [x, u], [xdot])``.
 
         Absolute coordinates (not deviations), model units.
@@ -739,7 +742,7 @@ class MechanicalModel:
         return self._casadi
 
     def step_function(self, dt: float | None = None, *, rtol: float = 1e-12,
-                      atol: float = 1e-12):
+                      atol: float = 1e-12) -> casadi.Function:
         """A casadi ``Function('step', [x, u], [xn])`` advancing one sample under a held input.
 
         Parameters
@@ -760,13 +763,18 @@ class MechanicalModel:
         import casadi as ca
 
         dt = self._dt(dt)
+        key = (dt, float(rtol), float(atol))
+        cache = self.__dict__.setdefault("_steps", {})
+        if key in cache:
+            return cache[key]
         f = self._casadi
         x = ca.SX.sym("x", self.n)
         u = ca.SX.sym("u", self.m)
         integ = ca.integrator("F", "cvodes", {"x": x, "p": u, "ode": f(x, u)}, 0.0, dt,
                               {"abstol": atol, "reltol": rtol})
         xn = integ(x0=x, p=u)["xf"]
-        return ca.Function("step", [x, u], [xn], ["x", "u"], ["xn"])
+        cache[key] = ca.Function("step", [x, u], [xn], ["x", "u"], ["xn"])
+        return cache[key]
 
     def _dt(self, dt: float | None) -> float:
         if dt is None:
