@@ -1,0 +1,362 @@
+"""``deadbeat gains``, ``deadbeat sequence`` and ``deadbeat sweep dt|steps|switch-on``."""
+
+from __future__ import annotations
+
+from enum import Enum
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from ..synthesis import (
+    bang_bang_torque,
+    bounded_min_norm_sequence,
+    deadbeat_gain,
+    deadbeat_sequence,
+    dt_sweep,
+    min_norm_sequence,
+    min_time_sequence,
+    minimax_sequence,
+    steps_sweep,
+    switch_on_sweep,
+)
+from .common import DT_OPTION, JSON_OPTION, BadInput, cli_errors, emit, parse_vector, resolve_model
+
+__all__ = ["register"]
+
+
+class GainMethod(str, Enum):
+    default = "default"
+    paper = "paper"
+
+
+class SequenceMethod(str, Enum):
+    deadbeat = "deadbeat"
+    min_norm = "min-norm"
+    minimax = "minimax"
+    min_time = "min-time"
+    bounded_min_norm = "bounded-min-norm"
+
+
+_MODEL = typer.Argument(
+    ..., help="Model: a discrete-model JSON file, an energy model (.toml) or a built-in name "
+    "(experiment, flexible-arm, belt-drive, two-link-belt)."
+)
+_SWEEP_MODEL = typer.Argument(
+    ..., help="A model with continuous dynamics to re-discretize: an energy model (.toml) or a "
+    "built-in energy model (flexible-arm, belt-drive, two-link-belt)."
+)
+_X0 = typer.Option(..., "--x0", help="Initial state (the error x - x_target), comma-separated.")
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.6g}"
+
+
+def _eig_text(z: complex) -> str:
+    return f"{z.real:.3g}{z.imag:+.3g}j" if abs(z.imag) > 0 else f"{z.real:.3g}"
+
+
+def _model_umax(model, text: str | None, method: str) -> np.ndarray | None:
+    if text is not None:
+        umax = parse_vector(text, "--umax")
+        if umax.size not in (1, model.m):
+            raise BadInput(f"--umax must give 1 or {model.m} numbers (one per input), "
+                           f"got {umax.size}")
+        if np.any(umax <= 0):
+            raise BadInput(f"--umax must be positive, got '{text}'")
+        return umax
+    meta = model.meta
+    if meta.get("umax") is not None:
+        return np.asarray(meta["umax"], dtype=float)
+    if meta.get("dac_limit") is not None:
+        return np.asarray([meta["dac_limit"]], dtype=float)
+    if method in ("min-time", "bounded-min-norm"):
+        raise BadInput(f"--umax is required for --method {method} (the model records no "
+                       "input limit)")
+    return None
+
+
+# ----------------------------------------------------------------------------- gains
+@cli_errors
+def gains(
+    model: str = _MODEL,
+    method: GainMethod = typer.Option(
+        GainMethod.default, "--method",
+        help="default: controllability staircase (any A); paper: eq. (5)-(6) with inverse "
+        "powers of A (needs A invertible).",
+    ),
+    dt: float = DT_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Deadbeat state feedback u = G e (python-control: K = -G)."""
+    m = resolve_model(model, dt)
+    dg = deadbeat_gain(m.A, m.B, method=method.value)
+    data = {
+        "model": m.name,
+        "states": list(m.states),
+        "inputs": list(m.inputs),
+        "dt": m.dt,
+        "method": dg.method,
+        "G": dg.G,
+        "K": dg.K,
+        "index": dg.index,
+        "controllability_indices": list(dg.controllability_indices),
+        "closed_loop_eigenvalues": dg.closed_loop_eigenvalues,
+        "nilpotency_residual": dg.nilpotency_residual,
+    }
+
+    def human(console: Console) -> None:
+        console.print(f"[bold]{m.name}[/bold]: deadbeat gain u = G e ({dg.method} method), "
+                      f"dt {m.dt:g}")
+        table = Table(box=None, pad_edge=False)
+        table.add_column("")
+        for s in m.states:
+            table.add_column(s, justify="right")
+        for name, row in zip(m.inputs, dg.G, strict=True):
+            table.add_row(name, *(f"{v:.6g}" for v in row))
+        console.print(table)
+        console.print(f"error gone in {dg.index} steps (controllability indices "
+                      f"{', '.join(map(str, dg.controllability_indices))}); "
+                      f"nilpotency residual {dg.nilpotency_residual:.2e}")
+        console.print("closed-loop eigenvalues (ideally 0): "
+                      + ", ".join(_eig_text(z) for z in dg.closed_loop_eigenvalues),
+                      markup=False, highlight=False)
+
+    emit(data, human, as_json)
+
+
+# ----------------------------------------------------------------------------- sequence
+@cli_errors
+def sequence(
+    model: str = _MODEL,
+    x0: str = _X0,
+    method: SequenceMethod = typer.Option(
+        ..., "--method", help="deadbeat (fewest steps), min-norm (eq. 9), minimax (LP), "
+        "min-time (fewest steps within --umax), bounded-min-norm (QP within --umax).",
+    ),
+    target: str = typer.Option(None, "--target",
+                               help="Required final state x(N), comma-separated (default 0)."),
+    steps: int = typer.Option(None, "--steps", help="Number of steps N (min-norm, minimax, "
+                              "bounded-min-norm)."),
+    umax: str = typer.Option(None, "--umax", help="Input limit(s), one number or one per "
+                             "input (default: the model's recorded limit)."),
+    max_steps: int = typer.Option(1000, "--max-steps", help="Largest N min-time tries."),
+    dt: float = DT_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Open-loop N-step control sequence that takes x0 to the target."""
+    m = resolve_model(model, dt)
+    x = parse_vector(x0, "--x0", m.n)
+    tgt = parse_vector(target, "--target", m.n)
+    name = method.value
+    needs_steps = name in ("min-norm", "minimax", "bounded-min-norm")
+    if needs_steps and steps is None:
+        raise BadInput(f"--method {name} needs --steps N")
+    if not needs_steps and steps is not None:
+        raise BadInput(f"--steps does not apply to --method {name} (it finds the number of "
+                       "steps itself)")
+    limit = _model_umax(m, umax, name) if name != "min-norm" and name != "deadbeat" else None
+    if name == "deadbeat":
+        seq = deadbeat_sequence(m, x, target=tgt)
+    elif name == "min-norm":
+        seq = min_norm_sequence(m, x, steps=steps, target=tgt)
+    elif name == "minimax":
+        seq = minimax_sequence(m, x, steps=steps, umax=limit, target=tgt)
+    elif name == "min-time":
+        seq = min_time_sequence(m, x, umax=limit, target=tgt, max_steps=max_steps)
+    else:
+        seq = bounded_min_norm_sequence(m, x, steps=steps, umax=limit, target=tgt)
+    data = {
+        "model": m.name,
+        "method": seq.method,
+        "status": seq.status,
+        "steps": seq.steps,
+        "dt": seq.dt,
+        "duration": seq.duration,
+        "U": seq.U,
+        "max_abs_u": seq.max_abs_u,
+        "peak": seq.peak,
+        "umax": seq.umax,
+        "peak_ratio": seq.peak_ratio,
+        "final_error": seq.final_error,
+        "final_error_norm": seq.final_error_norm,
+        "inputs": list(m.inputs),
+    }
+
+    def human(console: Console) -> None:
+        console.print(f"[bold]{m.name}[/bold]: {seq.method} sequence, {seq.steps} steps of "
+                      f"{seq.dt:g} ({seq.duration:g} in all)")
+        table = Table(box=None, pad_edge=False)
+        table.add_column("k", justify="right")
+        for name_ in m.inputs:
+            table.add_column(name_, justify="right")
+        for k, row in enumerate(seq.U):
+            table.add_row(str(k), *(_fmt(v) for v in row))
+        console.print(table)
+        peak = f"peak |u| {seq.peak:.6g}"
+        if seq.umax is not None:
+            peak += f" ({seq.peak_ratio:.4g} x umax {', '.join(_fmt(v) for v in seq.umax)})"
+        console.print(peak)
+        console.print(f"final error (simulated) {seq.final_error_norm:.3g}")
+        if seq.status != "ok":
+            console.print(f"[yellow]status {seq.status}[/yellow]: no sequence of {seq.steps} "
+                          "steps stays within umax; this is the smallest peak possible")
+
+    emit(data, human, as_json)
+
+
+# ----------------------------------------------------------------------------- sweeps
+sweep_app = typer.Typer(
+    help="The paper's desaturation studies: peak control against the sample time, the number "
+    "of steps, or the controller's switch-on time.",
+    no_args_is_help=True,
+)
+
+
+def _values(listed: str | None, start: float | None, stop: float | None, count: int,
+            name: str) -> np.ndarray:
+    if listed is not None:
+        if start is not None or stop is not None:
+            raise BadInput(f"give either --{name} or --from/--to, not both")
+        return parse_vector(listed, f"--{name}")
+    if start is None or stop is None:
+        raise BadInput(f"give --{name} (comma-separated) or --from and --to")
+    if count < 1:
+        raise BadInput(f"--count must be at least 1, got {count}")
+    return np.linspace(start, stop, count)
+
+
+_FROM = typer.Option(None, "--from", help="First value of an evenly spaced range.")
+_TO = typer.Option(None, "--to", help="Last value of an evenly spaced range.")
+_COUNT = typer.Option(14, "--count", help="Number of values from --from to --to.")
+_STEPS_N = typer.Option(None, "--steps", help="Use N-step minimum-norm sequences instead of "
+                        "the deadbeat sequence.")
+
+
+def _table(console: Console, title: str, header: list[str], rows: list[list[str]]) -> None:
+    table = Table(title=title, title_justify="left", box=None, pad_edge=False)
+    for h in header:
+        table.add_column(h, justify="right")
+    for r in rows:
+        table.add_row(*r)
+    console.print(table)
+
+
+@sweep_app.command("dt")
+@cli_errors
+def sweep_dt(
+    model: str = _SWEEP_MODEL,
+    x0: str = _X0,
+    dts: str = typer.Option(None, "--dts", help="Sample times, comma-separated (model time "
+                            "unit)."),
+    start: float = _FROM,
+    stop: float = _TO,
+    count: int = _COUNT,
+    steps: int = _STEPS_N,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Peak control of the deadbeat sequence as a function of the sample time."""
+    values = _values(dts, start, stop, count, "dts")
+    x = parse_vector(x0, "--x0")
+    s = dt_sweep(model, x, values, steps=steps)
+    rows = s.rows()
+    data = {"rows": rows, "steps": s.steps, "periods": list(s.periods), "best_dt": s.best_dt,
+            "min_peak": s.min_peak}
+
+    def human(console: Console) -> None:
+        period = s.periods[0] if s.periods else None
+        _table(console, f"{s.steps}-step sequence, peak against dt"
+               + (f" (period {period:.4g})" if period else ""),
+               ["dt", "dt/period", "peak |u|", "U"],
+               [[_fmt(r["dt"]),
+                 "-" if r["dt_over_period"] is None else f"{r['dt_over_period']:.3f}",
+                 _fmt(r["peak"]), " ".join(f"{v:.4g}" for v in np.ravel(r["U"]))]
+                for r in rows])
+        console.print(f"smallest peak {s.min_peak:.4g} at dt {s.best_dt:.4g}")
+
+    emit(data, human, as_json)
+
+
+@sweep_app.command("steps")
+@cli_errors
+def sweep_steps(
+    model: str = _SWEEP_MODEL,
+    x0: str = _X0,
+    steps: str = typer.Option("4,5,6,7,8,9", "--steps", help="Numbers of steps, "
+                              "comma-separated."),
+    level: float = typer.Option(..., "--level", help="Peak control to tune every N to."),
+    dt_min: float = typer.Option(..., "--dt-min", help="Smallest sample time searched (the "
+                                 "peak there must exceed --level)."),
+    dt_max: float = typer.Option(..., "--dt-max", help="Largest sample time searched."),
+    grid: int = typer.Option(200, "--grid", help="Points of the scan before the root find."),
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """For each N, the sample time at which the N-step minimum-norm peak equals --level."""
+    ns = parse_vector(steps, "--steps")
+    if np.any(ns != np.round(ns)) or np.any(ns < 1):
+        raise BadInput(f"--steps must be whole numbers of steps, got '{steps}'")
+    x = parse_vector(x0, "--x0")
+    s = steps_sweep(model, x, [int(n) for n in ns], level=level, dt_range=(dt_min, dt_max),
+                    grid=grid)
+    rows = s.rows()
+    data = {"rows": rows, "level": s.level, "spread": s.spread}
+
+    def human(console: Console) -> None:
+        _table(console, f"minimum-norm sequences tuned to peak {level:g}",
+               ["N", "dt", "N dt", "peak |u|"],
+               [[str(r["steps"]), _fmt(r["dt"]), _fmt(r["total"]), _fmt(r["peak"])]
+                for r in rows])
+        console.print(f"total time spread {100 * s.spread:.1f}%")
+
+    emit(data, human, as_json)
+
+
+@sweep_app.command("switch-on")
+@cli_errors
+def sweep_switch_on(
+    model: str = _SWEEP_MODEL,
+    distance: float = typer.Option(..., "--distance", help="Rigid-body angle of the "
+                                   "bang-bang move (model units)."),
+    duration: float = typer.Option(..., "--duration", help="Duration of the bang-bang move "
+                                   "(model time unit)."),
+    inertia: float = typer.Option(1.0, "--inertia", help="Rigid-body inertia in model units, "
+                                  "theta'' = u / inertia (flexible-arm: 1.1)."),
+    switch_time: float = typer.Option(None, "--switch-time", help="When the torque reverses "
+                                      "(default half the duration)."),
+    times: str = typer.Option(None, "--times", help="Switch-on times, comma-separated."),
+    start: float = _FROM,
+    stop: float = _TO,
+    count: int = _COUNT,
+    dt: float = typer.Option(..., "--dt", help="Sample time of the terminal controller."),
+    x_start: str = typer.Option(None, "--x-start", help="State at time 0 (default at rest "
+                                "--distance before the endpoint)."),
+    steps: int = _STEPS_N,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Peak terminal control as a function of when the terminal controller starts."""
+    values = _values(times, start, stop, count, "times")
+    bb = bang_bang_torque(distance, duration, inertia=inertia, switch_time=switch_time)
+    xs = parse_vector(x_start, "--x-start")
+    s = switch_on_sweep(model, bb, values, dt=dt, x_start=xs, steps=steps)
+    rows = s.rows()
+    data = {"rows": rows, "level": bb.level, "switch_time": bb.switch_time,
+            "duration": bb.duration, "dt": s.dt}
+
+    def human(console: Console) -> None:
+        console.print(f"bang-bang torque {bb.level:.4g} until {bb.switch_time:g}, "
+                      f"{-bb.level:.4g} until {bb.duration:g}, then 0")
+        _table(console, "peak terminal control against switch-on time",
+               ["t_on", "peak |u|", "error at t_on"],
+               [[_fmt(r["t_on"]), _fmt(r["peak"]), " ".join(f"{v:.3g}" for v in r["error"])]
+                for r in rows])
+
+    emit(data, human, as_json)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``gains``, ``sequence`` and ``sweep`` to the ``deadbeat`` command."""
+    app.command("gains")(gains)
+    app.command("sequence")(sequence)
+    app.add_typer(sweep_app, name="sweep")
