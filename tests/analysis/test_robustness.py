@@ -1,0 +1,93 @@
+"""Model-error study: seeded perturbations, the nominal gain on perturbed plants."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deadbeat.analysis import (
+    perturbed_models,
+    robustness_study,
+    saturated_deadbeat,
+    simulate_closed_loop,
+)
+from deadbeat.errors import ModelError
+from deadbeat.models import load_model
+from deadbeat.synthesis import LinearFeedback, deadbeat_gain
+
+E0 = np.array([-30.0, -10.0, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def experiment():
+    m = load_model("experiment")
+    return m, deadbeat_gain(m.A, m.B).G
+
+
+def test_perturbations_are_seeded_relative_and_bounded(experiment):
+    m, _ = experiment
+    A1, B1 = perturbed_models(m, perturb=0.1, draws=50, seed=5)
+    A2, B2 = perturbed_models(m, perturb=0.1, draws=50, seed=5)
+    A3, _ = perturbed_models(m, perturb=0.1, draws=50, seed=6)
+    np.testing.assert_array_equal(A1, A2)
+    np.testing.assert_array_equal(B1, B2)
+    assert not np.array_equal(A1, A3)
+    ratio = A1 / m.A
+    assert np.all(np.abs(ratio - 1) <= 0.1) and np.max(np.abs(ratio - 1)) > 0.09
+    assert np.all(np.abs(B1 / m.B - 1) <= 0.1)
+
+
+def test_zero_perturbation_changes_nothing(experiment):
+    m, G = experiment
+    r = robustness_study(m, G, E0, perturb=0.0, draws=5)
+    assert r.failed_fraction == 0.0
+    assert r.nominal_settled_step == 4
+    assert r.extra_steps.tolist() == [0] * 5
+
+
+def test_vectorized_study_matches_one_run_per_plant(experiment):
+    m, G = experiment
+    r = robustness_study(m, G, E0, perturb=0.02, draws=8, seed=11, limit=200_000, steps=600)
+    A, B = perturbed_models(m, perturb=0.02, draws=8, seed=11)
+    for i in range(8):
+        plant = m.replace(A=A[i], B=B[i])
+        run = simulate_closed_loop(m, LinearFeedback(G, umax=200_000), E0, plant=plant, steps=600)
+        assert r.settled_steps[i] == (run.settled_step if run.settled else -1)
+        fast = saturated_deadbeat(m, G, E0, limit=200_000, plant=plant, steps=600)
+        assert fast.settled_step == run.settled_step
+    ok = r.settled_steps >= 0
+    assert r.failed_fraction == pytest.approx(1 - ok.mean())
+    np.testing.assert_array_equal(r.extra_steps, r.settled_steps[ok] - r.nominal_settled_step)
+
+
+def test_spectral_radius_explains_failures(experiment):
+    m, G = experiment
+    r = robustness_study(m, G, E0, perturb=0.05, draws=200, seed=1)
+    # An unstable perturbed loop (radius > 1, no saturation) can never settle.
+    assert np.all(r.settled_steps[r.spectral_radius > 1.0 + 1e-9] == -1)
+    assert r.histogram() and sum(r.histogram().values()) == r.extra_steps.size
+
+
+def test_belt_drive_tolerates_ten_percent():
+    # The paper's claim (A and B changed by 10%, still settles, a few extra steps),
+    # on the simulated belt drive the paper ran it on.
+    m = load_model("belt-drive")
+    G = deadbeat_gain(m.A, m.B).G
+    r = robustness_study(m, G, [0.1, 0.0, 0.0, 0.0], perturb=0.1, draws=300, seed=0)
+    assert r.nominal_settled_step == 4
+    assert r.failed_fraction < 0.05
+    assert r.extra_steps.min() >= 1  # model error costs steps
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"perturb": 1.5, "draws": 3}, r"perturb must be a fraction in \[0, 1\)"),
+        ({"perturb": 0.1, "draws": 0}, "draws must be a positive integer"),
+        ({"perturb": 0.1, "draws": 3, "limit": 0.0}, "limit must be positive"),
+    ],
+)
+def test_bad_input(experiment, kwargs, match):
+    m, G = experiment
+    with pytest.raises(ModelError, match=match):
+        robustness_study(m, G, E0, **kwargs)
