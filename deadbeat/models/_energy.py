@@ -96,10 +96,11 @@ def _number_text(value: Any, source: str, field: str) -> str:
 class MechanicalModel:
     """A mechanical model from energies: ``M(q, q') q'' = f(q, q', u)`` and its endpoint.
 
-    Built by :func:`load_energy_model` (or :meth:`from_toml`). The symbolic
-    equations are formed lazily; the route to ``A, B`` differentiates the
-    energies once and evaluates the Jacobians numerically at the endpoint
-    (no ``simplify``).
+    Built by :func:`load_energy_model` (or :meth:`from_toml`). The sympy
+    equations (``mass_matrix``, ``forcing``, ``state_equations``) are formed
+    only when asked for; the route to ``A, B`` hands the energies to casadi,
+    whose algorithmic differentiation forms the Lagrange equations and their
+    Jacobians, evaluated at the endpoint (no ``simplify``).
 
     Everything numeric (``linearize``, ``to_discrete``, the casadi functions,
     ``simulate``, ``equilibrium_state``, ``holding_input``, ``default_dt``) is
@@ -182,18 +183,21 @@ class MechanicalModel:
             self.option_choices[name] = tuple(choices)
             self.option_descriptions[name] = str(spec.get("description", ""))
             self.options[name] = pick
-            choice = choices[pick]
-            cfield = f"{field}.choices.{pick}"
-            if not isinstance(choice, Mapping):
-                raise _fail("expected a table", source, cfield)
-            for key, value in choice.items():
+            for cname, choice in choices.items():  # check every choice, not only the pick
+                cfield = f"{field}.choices.{cname}"
+                if not isinstance(choice, Mapping):
+                    raise _fail("expected a table", source, cfield)
+                for key, value in choice.items():
+                    if key == "description":
+                        continue
+                    if key not in _OPTION_TABLES:
+                        raise _fail(f"unknown key '{key}' (a choice may set description, "
+                                    f"{', '.join(_OPTION_TABLES)})", source, cfield)
+                    if not isinstance(value, Mapping):
+                        raise _fail("expected a table", source, f"{cfield}.{key}")
+            for key, value in choices[pick].items():
                 if key == "description":
                     continue
-                if key not in _OPTION_TABLES:
-                    raise _fail(f"unknown key '{key}' (a choice may set description, "
-                                f"{', '.join(_OPTION_TABLES)})", source, cfield)
-                if not isinstance(value, Mapping):
-                    raise _fail("expected a table", source, f"{cfield}.{key}")
                 base = merged.get(key, {})
                 if not isinstance(base, Mapping):
                     raise _fail("expected a table", source, key)

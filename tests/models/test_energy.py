@@ -290,9 +290,10 @@ def test_options_are_checked():
         choices.direct = { forces = { phi = "tau" } }
         choices.geared = { forces = { phi = "10*tau" }, gear = 10 }
     """)
-    with pytest.raises(ModelFileError, match=r"field 'options.drive.choices.geared'.*unknown key "
-                                             r"'gear'"):
-        model(bad, options={"drive": "geared"})
+    for pick in ("geared", "direct"):  # every choice is checked, not only the one picked
+        with pytest.raises(ModelFileError, match=r"field 'options.drive.choices.geared'.*"
+                                                 r"unknown key 'gear'"):
+            model(bad, options={"drive": pick})
     geared = model(bad.replace(", gear = 10", ""), options={"drive": "geared"})
     assert geared.linearize().Bc[1, 0] == pytest.approx(10 / (2.0 * 0.25))
 
