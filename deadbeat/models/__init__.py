@@ -9,7 +9,7 @@ built-in name such as ``experiment``).
 """
 
 from ._energy import MechanicalModel, load_energy_model
-from ._identify import IdentificationResult, identify
+from ._identify import IdentificationResult, SpuriousSample, identify
 from ._library import LibraryEntry, library_path, list_library, load_model
 from ._log import LOG_FORMAT, LogWriter, TestLog, read_log
 from ._test_signals import TestSignal, prbs, step_override
@@ -31,6 +31,7 @@ __all__ = [
     "read_log",
     "IdentificationResult",
     "identify",
+    "SpuriousSample",
     "TestSignal",
     "prbs",
     "step_override",

@@ -35,7 +35,7 @@ from ..errors import IdentificationError
 from ._log import TestLog, read_log
 from ._types import DiscreteModel
 
-__all__ = ["IdentificationResult", "identify"]
+__all__ = ["IdentificationResult", "SpuriousSample", "identify"]
 
 #: An input whose variation is explained by an affine function of the states
 #: (``u = G x + c``) to within this fraction of its own variation carries no
@@ -54,10 +54,19 @@ CONSTANT_RTOL = 1e-12
 #: half the digits of double precision are gone.
 CONDITION_WARN = 1.0 / np.sqrt(np.finfo(float).eps)
 
-#: Tukey bisquare tuning constant (95% efficiency at Gaussian noise). A sample
-#: whose one-step residual exceeds this many robust standard deviations (MAD
-#: scale) in any state gets weight 0 and is reported as spurious.
+#: Tukey bisquare tuning constant (95% efficiency at Gaussian noise): in the
+#: robust iterations an equation whose one-step residual exceeds this many
+#: robust standard deviations (MAD scale) in any state gets weight 0.
 BISQUARE_C = 4.685
+
+#: A sample is reported spurious (and every equation using it skipped) when it
+#: leaves a residual beyond this many robust standard deviations. Gaussian noise
+#: never gets there (P < 1e-50 per value, so a 10^6-sample log has no false
+#: alarm), while unmodelled dynamics do reach ~10: on the paper's simulated run
+#: the experiment model's own rounding (b3 != b1) leaves up to 10.4 at the switch
+#: from the override to the PD law (200 random runs). The paper's spurious points
+#: were "clearly spurious": hundreds of counts against a residual of ~0.7 count.
+SPURIOUS_Z = 15.0
 
 #: Residual scales below this fraction of the RMS of the predicted states are
 #: rounding, not noise: the robust scale is floored there so that noise-free
@@ -369,10 +378,17 @@ def _stack(d: _Data) -> _Regression:
             f"{d.source}: constant column(s) {which} over the {N} samples used: a constant "
             "column says nothing about the dynamics; excite it in the test run or leave it out"
         )
-    scale = np.sqrt(np.mean(Z * Z, axis=0))
-    yscale = np.sqrt(np.mean(Y * Y, axis=0))
+    scale = _rms(Z)
+    yscale = _rms(Y)
     yscale[yscale == 0] = 1.0
     return _Regression(Z, Y, eq_rows, scale, yscale)
+
+
+def _rms(M: np.ndarray) -> np.ndarray:
+    """Column RMS without overflow (values up to the largest double)."""
+    big = np.max(np.abs(M), axis=0)
+    safe = np.where(big > 0, big, 1.0)
+    return safe * np.sqrt(np.mean((M / safe) ** 2, axis=0)) * (big > 0)
 
 
 @dataclass(frozen=True)
@@ -437,36 +453,128 @@ def _weighted_theta(reg: _Regression, w: np.ndarray) -> np.ndarray:
     return eta * reg.yscale / reg.scale[:, None]
 
 
-def _std_residuals(reg: _Regression, theta: np.ndarray, base: np.ndarray | None) -> np.ndarray:
-    """max over states of |residual| / robust scale, per equation. The scale is the MAD of the
-    equations in ``base`` (all when None)."""
-    Rz = reg.Y - reg.Z @ theta
-    Rb = Rz if base is None else Rz[base]
+def _robust_scale(R: np.ndarray, base: np.ndarray | None, yscale: np.ndarray) -> np.ndarray:
+    """Per fitted state: 1.4826 MAD of the residuals of the equations in ``base`` (all when
+    None), floored at ``SCALE_FLOOR`` times the state's RMS."""
+    Rb = R if base is None else R[base]
     s = 1.4826 * np.median(np.abs(Rb - np.median(Rb, axis=0)), axis=0)
-    s = np.maximum(s, SCALE_FLOOR * reg.yscale)
-    return np.max(np.abs(Rz) / s, axis=1)
+    return np.maximum(s, SCALE_FLOOR * yscale)
 
 
-def _robust_flags(reg: _Regression) -> np.ndarray:
-    """Equations a Tukey-bisquare IRLS fit gives weight 0 (boolean mask)."""
-    N = reg.Z.shape[0]
-    w = np.ones(N)
+def _robust_fit(reg: _Regression, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tukey-bisquare IRLS on the equations in ``keep``; returns ``theta`` and the robust
+    residual scale (per fitted state)."""
+    w = keep.astype(float)
     theta = _weighted_theta(reg, w)
     for _ in range(IRLS_MAX_ITER):
-        t = _std_residuals(reg, theta, None)
+        R = reg.Y - reg.Z @ theta
+        s = _robust_scale(R, keep, reg.yscale)
+        t = np.max(np.abs(R) / s, axis=1)
         u = np.minimum(t / BISQUARE_C, 1.0)
-        w_new = (1.0 - u * u) ** 2
+        w_new = np.where(keep, (1.0 - u * u) ** 2, 0.0)
         done = np.max(np.abs(w_new - w)) < IRLS_TOL
-        w = w_new
-        if np.count_nonzero(w) < reg.Z.shape[1]:
+        if np.count_nonzero(w_new) < reg.Z.shape[1]:
             break
+        w = w_new
         try:
             theta = _weighted_theta(reg, w)
         except (np.linalg.LinAlgError, ValueError):
             break
         if done:
             break
-    return _std_residuals(reg, theta, w > 0) > BISQUARE_C
+    R = reg.Y - reg.Z @ theta
+    return theta, _robust_scale(R, keep & (w > 0), reg.yscale)
+
+
+def _signatures(row: int, theta: np.ndarray, eq_at, n: int, npos: int, m: int):
+    """For each sample of data row ``row`` (each state or position column, each input): the
+    change of the one-step residuals per unit error in that sample, as a list of
+    ``(kind, column, [(equation, vector), ...])``."""
+    q = theta.shape[1]
+    out = []
+    e_now, e_next, e_prev = eq_at(row), eq_at(row + 1), eq_at(row - 1)
+    if npos:  # x(k) = [p(k), p(k) - p(k-1)]; fitted rows are the positions
+        for j in range(npos):
+            parts = []
+            if e_prev is not None:  # row is x(k+1) of equation row-1
+                v = np.zeros(q)
+                v[j] = 1.0
+                parts.append((e_prev, v))
+            if e_now is not None:  # row is x(k): position and difference
+                parts.append((e_now, -(theta[j] + theta[npos + j])))
+            if e_next is not None:  # row is p(k-1) in the difference of x(k) = row + 1
+                parts.append((e_next, theta[npos + j].copy()))
+            if parts:
+                out.append(("state", j, parts))
+    else:
+        for j in range(n):
+            parts = []
+            if e_prev is not None:
+                v = np.zeros(q)
+                v[j] = 1.0
+                parts.append((e_prev, v))
+            if e_now is not None:
+                parts.append((e_now, -theta[j]))
+            if parts:
+                out.append(("state", j, parts))
+    if e_now is not None:
+        for j in range(m):
+            out.append(("input", j, [(e_now, -theta[n + j])]))
+    return out
+
+
+def _attribute(
+    R: np.ndarray, s: np.ndarray, usable: np.ndarray, theta: np.ndarray, reg: _Regression,
+    n: int, npos: int, m: int,
+) -> list[tuple[int, str, int, float]]:
+    """The spurious samples that explain the flagged equations: ``(row, kind, column, size)``.
+
+    A wrong sample spoils the one-step residuals of the equations that use it with
+    a known pattern (a state sample: the equation it ends and the ones it starts;
+    a position with differenced states: three equations; an input: one equation,
+    along its column of ``B``). Matching pursuit on the standardized residuals:
+    take the sample whose pattern explains the most, estimate its error, take it
+    out of the residuals, repeat until no usable equation exceeds the bisquare
+    limit.
+    """
+    eq_rows = reg.eq_rows
+    N = eq_rows.size
+
+    def eq_at(row: int):
+        i = int(np.searchsorted(eq_rows, row))
+        if i < N and eq_rows[i] == row and usable[i]:
+            return i
+        return None
+
+    R = np.where(usable[:, None], R, 0.0) / s
+    t = np.max(np.abs(R), axis=1)
+    found: list[tuple[int, str, int, float]] = []
+    for _ in range(4 * int(np.count_nonzero(t > SPURIOUS_Z)) + 8):
+        active = np.flatnonzero(t > SPURIOUS_Z)
+        if active.size == 0:
+            break
+        rows = set()
+        for e in active:
+            k = int(eq_rows[e])
+            rows.update(range(k - 1, k + 2) if npos else (k, k + 1))
+        best = None
+        for row in sorted(rows):
+            for kind, col, parts in _signatures(row, theta, eq_at, n, npos, m):
+                num = sum(float(v / s @ R[e]) for e, v in parts)
+                den = sum(float((v / s) @ (v / s)) for e, v in parts)
+                if den <= 0:
+                    continue
+                score = num * num / den
+                if best is None or score > best[0]:
+                    best = (score, row, kind, col, num / den, parts)
+        if best is None:
+            break
+        _, row, kind, col, delta, parts = best
+        for e, v in parts:
+            R[e] -= delta * v / s
+            t[e] = np.max(np.abs(R[e]))
+        found.append((row, kind, col, delta))
+    return found
 
 
 def _touched_rows(eq_rows: np.ndarray, differenced: bool) -> np.ndarray:
@@ -474,53 +582,6 @@ def _touched_rows(eq_rows: np.ndarray, differenced: bool) -> np.ndarray:
     if differenced:  # x(k) uses rows k-1, k; x(k+1) uses rows k, k+1
         return np.c_[eq_rows - 1, eq_rows, eq_rows + 1]
     return np.c_[eq_rows, eq_rows + 1]
-
-
-def _attribute(bad: np.ndarray, eq_rows: np.ndarray, differenced: bool) -> list[int]:
-    """The fewest data rows that explain the flagged equations.
-
-    A spurious state sample in row j spoils every equation that uses row j (three
-    with differenced states, two otherwise); a spurious input in row j spoils the
-    one equation of row j. Greedy cover: take the sample (state or input of a row)
-    all of whose equations are flagged and that explains the most flagged
-    equations; on a tie, the one that explains more in total.
-    """
-    touched = _touched_rows(eq_rows, differenced)
-    bad_idx = np.flatnonzero(bad)
-    if bad_idx.size == 0:
-        return []
-    # equations of each candidate state-row and input-row (only rows near flagged equations)
-    state_eqs: dict[int, set[int]] = {}
-    input_eqs: dict[int, set[int]] = {}
-    cand = np.unique(touched[bad_idx])
-    near = np.flatnonzero(np.isin(touched, cand).any(axis=1))
-    for e in near:
-        for r in touched[e]:
-            if r in cand:
-                state_eqs.setdefault(int(r), set()).add(int(e))
-    for e in bad_idx:
-        input_eqs.setdefault(int(eq_rows[e]), set()).add(int(e))
-    groups = [("s", r, eqs) for r, eqs in state_eqs.items()]
-    groups += [("u", r, eqs) for r, eqs in input_eqs.items()]
-    bad_set = set(int(e) for e in bad_idx)
-    uncovered = set(bad_set)
-    chosen: set[int] = set()
-    while uncovered:
-        best = None
-        best_key = None
-        for kind, r, eqs in groups:
-            gain = len(eqs & uncovered)
-            if gain == 0:
-                continue
-            pure = eqs <= bad_set
-            key = (pure, gain, len(eqs & bad_set), kind == "s")
-            if best_key is None or key > best_key:
-                best, best_key = (kind, r, eqs), key
-        if best is None:  # cannot happen: every flagged equation has its input group
-            break
-        chosen.add(best[1])
-        uncovered -= best[2]
-    return sorted(chosen)
 
 
 def _equations_using(rows: Sequence[int], reg: _Regression, differenced: bool) -> np.ndarray:
@@ -582,6 +643,16 @@ def _derive_eigenvector(A: np.ndarray, npos: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- the result
+@dataclass(frozen=True)
+class SpuriousSample:
+    """A sample the robust mode found wrong: data ``row``, ``column`` and the estimated
+    ``error`` (how far the logged value is off, in the column's units)."""
+
+    row: int
+    column: str
+    error: float
+
+
 @dataclass(frozen=True, eq=False)
 class IdentificationResult:
     """A model identified from test runs, with the numbers that say how far to trust it.
@@ -613,6 +684,8 @@ class IdentificationResult:
     outliers : tuple of int
         Data-row numbers found spurious by the robust mode (empty otherwise);
         every equation using them was skipped.
+    spurious : tuple of SpuriousSample
+        The same, per sample: row, column and estimated error.
     eigenvalues : (n,) complex ndarray
         Eigenvalues of ``A``.
     samples : int
@@ -646,6 +719,7 @@ class IdentificationResult:
     unconstrained: DiscreteModel | None = None
     unconstrained_residual_rms: np.ndarray | None = None
     eigenvector: np.ndarray | None = None
+    spurious: tuple[SpuriousSample, ...] = ()
     _data: _Data | None = field(default=None, repr=False)
 
     @property
@@ -697,6 +771,8 @@ class IdentificationResult:
             "singular_values": self.singular_values,
             "excitation": self.excitation,
             "outliers": list(self.outliers),
+            "spurious": [{"row": c.row, "column": c.column, "error": c.error}
+                         for c in self.spurious],
             "eigenvalues": self.eigenvalues,
             "fit": self.fit,
             "samples": self.samples,
@@ -844,24 +920,24 @@ def identify(
     condition_unscaled = float(sv_raw[0] / sv_raw[-1]) if sv_raw[-1] > 0 else float("inf")
 
     outliers: list[int] = []
+    details: list[SpuriousSample] = []
     if robust:
-        differenced = d.npos > 0
         keep = np.ones(N, bool)
         for _ in range(ROBUST_MAX_ROUNDS):
-            sub = _Regression(reg.Z[keep], reg.Y[keep], reg.eq_rows[keep], reg.scale,
-                              reg.yscale) if not keep.all() else reg
-            if sub.Z.shape[0] < p:
+            if np.count_nonzero(keep) < p:
                 break
-            flags = np.zeros(N, bool)
-            flags[np.flatnonzero(keep)] = _robust_flags(sub)
-            if not flags.any():
+            theta_r, scale_r = _robust_fit(reg, keep)
+            R = reg.Y - reg.Z @ theta_r
+            cells = _attribute(R, scale_r, keep, theta_r, reg, n, d.npos, m)
+            new = [c for c in cells if c[0] not in outliers]
+            if not new:
                 break
-            new_rows = _attribute(flags, reg.eq_rows, differenced)
-            new_rows = [r for r in new_rows if r not in outliers]
-            if not new_rows:
-                break
-            outliers = sorted(set(outliers) | set(new_rows))
-            keep = ~_equations_using(outliers, reg, differenced)
+            for row, kind, col, delta in new:
+                names = d.states[: d.npos] if d.npos else d.states
+                column = names[col] if kind == "state" else d.inputs[col]
+                details.append(SpuriousSample(int(row), column, float(delta)))
+            outliers = sorted(set(outliers) | {c[0] for c in new})
+            keep = ~_equations_using(outliers, reg, d.npos > 0)
         if outliers:
             if np.count_nonzero(keep) < p:
                 raise IdentificationError(
@@ -935,6 +1011,7 @@ def identify(
         unconstrained=unconstrained,
         unconstrained_residual_rms=unconstrained_rms,
         eigenvector=v_used,
+        spurious=tuple(sorted(details, key=lambda c: (c.row, c.column))),
         _data=d,
     )
 
