@@ -206,9 +206,13 @@ def test_deadbeat_step_matches_python_law_to_1e12(experiment, tmp_path, cc, limi
     want = np.array([law.make_step(x) for x in X])
     assert np.all(rc == 0)
     np.testing.assert_array_equal(r.gain, law.G)
-    # 1e-12 relative to the command, and where G x nearly cancels, to the size of its terms
-    tol = 1e-12 * np.maximum(np.abs(want), np.abs(X) @ np.abs(law.G).T)
-    assert np.all(np.abs(U - want) <= tol), np.max(np.abs(U - want) / tol)
+    np.testing.assert_allclose(U, want, rtol=1e-12, atol=0)
+    # casadi's straight-line code sums G_ij x_j in state order: exactly that, bit for bit
+    in_order = np.array([[sum((g * v for g, v in zip(row, x, strict=True)), 0.0)
+                          for row in law.G] for x in X])
+    if law.umax is not None:
+        in_order = np.clip(in_order, -law.umax, law.umax)
+    np.testing.assert_array_equal(U, in_order)
     if limited:
         assert np.max(np.abs(U)) == 1300.0 and np.any(np.abs(want) < 1300)
 
