@@ -7,6 +7,8 @@ import textwrap
 import numpy as np
 import pytest
 import sympy
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from deadbeat.errors import ModelError, ModelFileError
 from deadbeat.models import MechanicalModel, library_path, load_energy_model, load_model
@@ -327,3 +329,45 @@ def test_the_documented_example_is_the_belt_drive():
     ref = load_model("belt-drive")
     np.testing.assert_allclose(d.A, ref.A, rtol=1e-14, atol=1e-14)
     np.testing.assert_allclose(d.B, ref.B, rtol=1e-14, atol=1e-18)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(1, 3).flatmap(lambda n: st.tuples(
+    st.lists(st.floats(0.1, 10), min_size=n, max_size=n),       # masses
+    st.lists(st.floats(0.1, 100), min_size=n, max_size=n),      # springs, k_i between i-1 and i
+    st.lists(st.floats(0.0, 5), min_size=n, max_size=n),        # dampers, alongside
+)))
+def test_mass_spring_damper_chains_match_the_assembled_matrices(chain):
+    masses, springs, dampers = chain
+    n = len(masses)
+    xs = [f"x{i}" for i in range(n)]
+    rel = [xs[0]] + [f"({xs[i]} - {xs[i - 1]})" for i in range(1, n)]
+    relv = [f"{xs[0]}_dot"] + [f"({xs[i]}_dot - {xs[i - 1]}_dot)" for i in range(1, n)]
+    def terms(template: str, coefs, names) -> str:
+        return " + ".join(template.format(c=c, x=x) for c, x in zip(coefs, names, strict=True))
+
+    text = "\n".join([
+        'name = "chain"',
+        "coordinates = [" + ", ".join(f'"{x}"' for x in xs) + "]",
+        'inputs = ["F"]',
+        "[energy]",
+        'kinetic = "' + terms("1/2*{c!r}*{x}_dot**2", masses, xs) + '"',
+        'potential = "' + terms("1/2*{c!r}*{x}**2", springs, rel) + '"',
+        'dissipation = "' + terms("1/2*{c!r}*{x}**2", dampers, relv) + '"',
+        "[forces]",
+        f'{xs[-1]} = "F"',
+    ])
+    lin = MechanicalModel.from_toml(text).linearize()
+    M = np.diag(masses)
+    K = np.zeros((n, n))
+    C = np.zeros((n, n))
+    for i in range(n):  # element i joins mass i-1 (or the ground) and mass i
+        for mat, val in ((K, springs[i]), (C, dampers[i])):
+            mat[i, i] += val
+            if i > 0:
+                mat[i - 1, i - 1] += val
+                mat[i - 1, i] -= val
+                mat[i, i - 1] -= val
+    np.testing.assert_allclose(lin.Ac[1::2, 0::2], -np.linalg.solve(M, K), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(lin.Ac[1::2, 1::2], -np.linalg.solve(M, C), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(lin.Bc[1::2, 0], np.eye(n)[-1] / masses[-1], rtol=1e-12)
