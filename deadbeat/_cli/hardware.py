@@ -1,4 +1,9 @@
-"""``deadbeat rig ...``: the emulator, the test run, verification moves, the whole session."""
+"""``deadbeat rig ...``: the emulator, the test run, verification moves, the whole session.
+
+``--port sim`` (or no ``--port``) is the in-process simulated rig; any other value
+is a pyserial URL: ``socket://127.0.0.1:PORT`` reaches ``deadbeat rig emulate``,
+``/dev/ttyUSB0`` a board.
+"""
 
 from __future__ import annotations
 
@@ -8,10 +13,9 @@ from pathlib import Path
 
 import typer
 
-from ..hardware import load_simrig_config
-from .common import BadInput, cli_errors
+from .common import BadInput, cli_errors, emit, err_console, parse_vector, resolve_model
 
-__all__ = ["register", "rig_app"]
+__all__ = ["register", "rig_app", "open_rig"]
 
 rig_app = typer.Typer(
     name="rig",
@@ -19,25 +23,82 @@ rig_app = typer.Typer(
     no_args_is_help=True,
 )
 
+PORT_OPTION = typer.Option(
+    None, "--port",
+    help="Rig URL: sim (default, in-process simulated rig), socket://127.0.0.1:PORT (the "
+    "emulator) or a serial device such as /dev/ttyUSB0.",
+)
+CONFIG_OPTION = typer.Option(
+    None, "--config", help="Simulated rig TOML (keys of simrig.toml); default: the paper's rig."
+)
+RIG_DT_OPTION = typer.Option(0.005, "--dt", help="Sample period in s (0.0005 to 0.05).")
+TIMEOUT_OPTION = typer.Option(0.1, "--timeout", help="Wait for a reply beyond one period, s.")
+RETRIES_OPTION = typer.Option(2, "--retries", help="Retries of a lost or garbled reply.")
+REALTIME_OPTION = typer.Option(
+    False, "--realtime", help="Pace the in-process simulated rig on the wall clock."
+)
+FORCE = typer.Option(False, "--force", help="Overwrite existing output files.")
+JSON = typer.Option(False, "--json", help="Print one JSON object instead of a summary.")
+INTERRUPTED_EXIT = 130
+
+
+def open_rig(port: str | None, *, config: Path | None, dt: float, timeout: float = 0.1,
+             retries: int = 2):
+    """The rig a command names: the in-process SimRig or a SerialRig on a URL."""
+    from ..hardware import SerialRig, SimRig, load_simrig_config
+
+    if dt is not None and not dt > 0:
+        raise BadInput(f"--dt must be a positive number of seconds, got {dt}")
+    if port in (None, "", "sim"):
+        cfg = load_simrig_config(config)
+        if not cfg.dt_min <= dt <= cfg.dt_max:
+            raise BadInput(f"--dt must lie in {cfg.dt_min:g}..{cfg.dt_max:g} s for this rig, "
+                           f"got {dt:g}")
+        return SimRig(cfg, dt=dt)
+    if config is not None:
+        raise BadInput("--config applies to the simulated rig (--port sim) only; give it to "
+                       "'deadbeat rig emulate' instead")
+    return SerialRig(port, dt=dt, timeout=timeout, retries=retries)
+
+
+def _parse_target(text: str) -> list[float]:
+    v = parse_vector(text, "--target")
+    if v is None or v.size != 2:
+        raise BadInput(f"--target must be two counts 'motor,load' (for example 3000,1000), "
+                       f"got '{text}'")
+    return v.tolist()
+
+
+def _interrupted(exc: Exception) -> None:
+    err_console.print(f"interrupted: {exc}", markup=False, highlight=False, soft_wrap=True)
+    raise typer.Exit(INTERRUPTED_EXIT)
+
+
+def _timing_line(t: dict) -> str:
+    return (f"period error median {t['median_error'] * 1e3:.3f} ms, p99 "
+            f"{t['p99_error'] * 1e3:.3f} ms, max {t['max_error'] * 1e3:.3f} ms; overruns "
+            f"{t['overruns']}")
+
 
 @rig_app.command("emulate")
 @cli_errors
 def emulate(
     listen: str = typer.Option("127.0.0.1:5555", "--listen",
-                               help="HOST:PORT to listen on; port 0 picks a free one."),
-    config: Path = typer.Option(None, "--config",
-                                help="Rig TOML (simrig.toml keys); default: the paper's rig."),
+                               help="HOST:PORT to listen on; port 0 picks a free one (printed)."),
+    config: Path = CONFIG_OPTION,
     lockstep: bool = typer.Option(False, "--lockstep",
                                   help="Advance one sample per exchange (else real time)."),
     allow_remote: bool = typer.Option(False, "--allow-remote",
-                                      help="Allow an address other than loopback."),
-    fault: list[str] = typer.Option([], "--fault",
-                                    help="Inject KIND:AT[:COUNT], KIND drop, crc or close "
-                                    "(AT counts EXCHANGE frames from 1; for tests)."),
+                                      help="Allow listening on an address other than loopback."),
+    fault: list[str] = typer.Option(
+        [], "--fault",
+        help="Inject KIND:AT[:COUNT] (KIND drop, crc or close; AT counts EXCHANGE frames of a "
+        "connection from 1); for tests. Repeatable."),
     events: Path = typer.Option(None, "--events",
                                 help="Append one JSON line per event (commands of 0, faults)."),
 ) -> None:
     """Serve the simulated rig over TCP with the rig wire protocol (docs/rig-protocol.md)."""
+    from ..hardware import load_simrig_config
     from ..hardware._emulator import parse_fault, parse_listen, serve
 
     try:
@@ -46,12 +107,11 @@ def emulate(
     except ValueError as exc:
         raise BadInput(str(exc)) from None
     cfg = load_simrig_config(config)
-    stop = {"flag": False}
 
-    def on_signal(signum, frame):  # noqa: ARG001
+    def on_term(signum, frame):  # noqa: ARG001
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGTERM, on_term)
 
     def ready(bound):
         mode = "lock-step" if lockstep else "wall-clock"
@@ -59,10 +119,169 @@ def emulate(
         sys.stdout.flush()
 
     try:
-        serve(address, cfg, lockstep=lockstep, faults=faults, events=events, on_ready=ready,
-              should_stop=lambda: stop["flag"])
+        serve(address, cfg, lockstep=lockstep, faults=faults, events=events, on_ready=ready)
     except KeyboardInterrupt:
         pass
+
+
+@rig_app.command("test-run")
+@cli_errors
+def test_run_cmd(
+    output: Path = typer.Option(..., "-o", "--output", help="The log file to write (CSV)."),
+    port: str = PORT_OPTION,
+    config: Path = CONFIG_OPTION,
+    dt: float = RIG_DT_OPTION,
+    premove: int = typer.Option(-448, "--premove", help="Command held before logging, DAC."),
+    premove_time: float = typer.Option(10.0, "--premove-time", help="How long, s (0: none)."),
+    override: int = typer.Option(448, "--override", help="Command of the first logged steps."),
+    override_steps: int = typer.Option(6, "--override-steps", help="How many steps."),
+    target: str = typer.Option("9000,3000", "--target", help="PD aim point 'motor,load', counts."),
+    samples: int = typer.Option(41, "--samples", help="Logged samples."),
+    realtime: bool = REALTIME_OPTION,
+    timeout: float = TIMEOUT_OPTION,
+    retries: int = RETRIES_OPTION,
+    force: bool = FORCE,
+    as_json: bool = JSON,
+) -> None:
+    """The identification test run as the paper ran it; the log feeds 'deadbeat identify'."""
+    from ..hardware import MoveInterrupted, test_run
+
+    aim = _parse_target(target)
+    if output.exists() and not force:
+        raise FileExistsError(f"{output} exists; pass --force to overwrite it")
+    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries)
+    try:
+        with rig:
+            run = test_run(rig, output, premove=premove, premove_time=premove_time,
+                           override=override, override_steps=override_steps, target=aim,
+                           samples=samples, force=force, realtime=realtime or None)
+    except MoveInterrupted as exc:
+        _interrupted(exc)
+    data = {"log": str(run.path), "rows": run.rows, "dt": run.meta["dt"],
+            "peak_command": int(abs(run.loop.commands).max()) if run.loop.samples else 0,
+            "timing": run.loop.timing.as_dict()}
+
+    def human(con):
+        con.print(f"test run: {run.rows} samples at {run.meta['dt'] * 1e3:g} ms logged to "
+                  f"{run.path}")
+        con.print(f"next: deadbeat identify {run.path}")
+
+    emit(data, human, as_json)
+
+
+@rig_app.command("move")
+@cli_errors
+def move_cmd(
+    target: str = typer.Option(..., "--target", help="Aim point 'motor,load' in counts from "
+                               "the start (counters zeroed first)."),
+    output: Path = typer.Option(None, "-o", "--output", help="Log every sample to this CSV."),
+    model: str = typer.Option(None, "--model",
+                              help="Model JSON (e.g. from 'deadbeat identify') or built-in "
+                              "name; needed for all but --controller pd."),
+    controller: str = typer.Option("pd", "--controller",
+                                   help="pd, deadbeat, saturating or shaped."),
+    duration: float = typer.Option(10.0, "--duration", help="Longest run, s."),
+    port: str = PORT_OPTION,
+    config: Path = CONFIG_OPTION,
+    dt: float = RIG_DT_OPTION,
+    tol: float = typer.Option(25.0, "--tol", help="Settled: position errors within this, counts."),
+    umax: float = typer.Option(1300.0, "--umax",
+                               help="Saturating controller's command limit, DAC counts."),
+    shaper: str = typer.Option("zv", "--shaper", help="Shaper of --controller shaped: zv, zvd, "
+                               "ei."),
+    travel: float = typer.Option(86400.0, "--travel",
+                                 help="Soft travel limit, counts either side of the start."),
+    realtime: bool = REALTIME_OPTION,
+    timeout: float = TIMEOUT_OPTION,
+    retries: int = RETRIES_OPTION,
+    force: bool = FORCE,
+    as_json: bool = JSON,
+) -> None:
+    """A verification move: runs until the error settles or --duration runs out."""
+    from ..hardware import CONTROLLERS, MoveInterrupted, move
+
+    aim = _parse_target(target)
+    if controller not in CONTROLLERS:
+        raise BadInput(f"--controller must be one of {', '.join(CONTROLLERS)}, got "
+                       f"'{controller}'")
+    if not duration > 0:
+        raise BadInput(f"--duration must be positive, got {duration}")
+    if controller != "pd" and model is None:
+        raise BadInput(f"--controller {controller} needs --model (identify one from a test "
+                       "run: deadbeat rig test-run, then deadbeat identify)")
+    m = resolve_model(model) if model is not None else None
+    if output is not None and output.exists() and not force:
+        raise FileExistsError(f"{output} exists; pass --force to overwrite it")
+    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries)
+    try:
+        with rig:
+            res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
+                       force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
+                       realtime=realtime or None)
+    except MoveInterrupted as exc:
+        _interrupted(exc)
+    data = res.summary()
+
+    def human(con):
+        if res.settled_step is not None:
+            how = f"settled at step {res.settled_step} ({res.settled_step * dt:.3f} s)"
+        elif res.limit_cycle:
+            how = "did not settle: sustained oscillation (limit cycle)"
+        else:
+            how = "did not settle within the duration"
+        err = ", ".join(f"{e:+.0f}" for e in res.final_error)
+        con.print(f"{controller} move to {aim[0]:g},{aim[1]:g}: {how}; final error {err} counts; "
+                  f"peak command {res.peak_command}")
+        con.print(f"timing: {_timing_line(data['timing'])}")
+        if output is not None:
+            con.print(f"log: {output}")
+
+    emit(data, human, as_json)
+
+
+@rig_app.command("session")
+@cli_errors
+def session_cmd(
+    output: Path = typer.Option(..., "-o", "--output", help="Folder for logs, model, report."),
+    port: str = PORT_OPTION,
+    config: Path = CONFIG_OPTION,
+    dt: float = RIG_DT_OPTION,
+    target: str = typer.Option("3000,1000", "--target",
+                               help="Verification moves' aim 'motor,load', counts."),
+    duration: float = typer.Option(3.0, "--duration", help="Longest verification move, s."),
+    umax: float = typer.Option(1300.0, "--umax", help="The rig's real command limit, DAC."),
+    realtime: bool = REALTIME_OPTION,
+    timeout: float = TIMEOUT_OPTION,
+    retries: int = RETRIES_OPTION,
+    force: bool = FORCE,
+    as_json: bool = JSON,
+) -> None:
+    """The whole procedure: test run, identification, gains, verification moves, report."""
+    from ..hardware import MoveInterrupted, session
+
+    aim = _parse_target(target)
+    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries)
+    try:
+        with rig:
+            res = session(rig, output, target=aim, duration=duration, umax=umax, force=force,
+                          realtime=realtime or None)
+    except MoveInterrupted as exc:
+        _interrupted(exc)
+    data = res.summary()
+
+    def human(con):
+        con.print(f"session in {res.out_dir}: belt period {res.belt_period:.3f} s identified "
+                  f"from {res.test_run.rows} samples")
+        for name, mv in res.moves.items():
+            s = "settled" if mv.settled_step is not None else (
+                "limit cycle" if mv.limit_cycle else "not settled")
+            err = ", ".join(f"{e:+.0f}" for e in mv.final_error)
+            con.print(f"  {name:<11} {s:<12} final error {err} counts, peak {mv.peak_command}")
+        for note in res.notes:
+            con.print(f"  note: {note}")
+        con.print(f"report: {res.report}")
+
+    emit(data, human, as_json)
 
 
 def register(app: typer.Typer) -> None:

@@ -7,12 +7,36 @@
 """
 
 from ._loop import LOG_COLUMNS, LoopResult, SampleLoop, TimingStats, timing_stats
+from ._procedures import (
+    CONTROLLERS,
+    MoveInterrupted,
+    MoveResult,
+    SessionResult,
+    TestRunResult,
+    detect_limit_cycle,
+    move,
+    oscillation_period,
+    session,
+    settling,
+    test_run,
+)
 from ._rig import CounterUnwrapper, Rig, RigInfo, check_command
 from ._serial import SerialRig
 from ._simrig import DEFAULT_SIMRIG_CONFIG, SimPlant, SimRig, SimRigConfig, load_simrig_config
 
 __all__ = [
+    "CONTROLLERS",
     "CounterUnwrapper",
+    "MoveInterrupted",
+    "MoveResult",
+    "SessionResult",
+    "oscillation_period",
+    "session",
+    "TestRunResult",
+    "detect_limit_cycle",
+    "move",
+    "settling",
+    "test_run",
     "LOG_COLUMNS",
     "LoopResult",
     "SampleLoop",

@@ -29,7 +29,8 @@ __all__ = ["SampleLoop", "LoopResult", "TimingStats", "LOG_COLUMNS", "timing_sta
 LOG_COLUMNS = ("sample", "time", "motor", "load", "dac", "period", "late")
 
 #: A sample is an overrun when its work ends after the next tick. On a rig that keeps the
-#: clock itself, when the time between replies exceeds this many periods (a tick was missed).
+#: clock itself, when the rig reports a missed tick (``ticks_missed`` grew), or, for a rig
+#: that cannot say, when the time between replies exceeds this many periods.
 CLOCKED_OVERRUN_PERIODS = 1.5
 
 Policy = Callable[[int, np.ndarray], "int | Sequence[int] | None"]
@@ -50,7 +51,12 @@ class TimingStats:
     jitter : float
         Standard deviation of the actual period, s.
     mean_period : float
+        Mean time from one sample to the next, s (for an unpaced simulated rig: the
+        computing time per sample).
     overruns, max_consecutive_overruns : int
+    paced : bool
+        Whether the loop kept a wall-clock period; unpaced (a simulated rig run as fast as
+        it can) has no period to keep, and its errors are NaN.
     """
 
     dt: float
@@ -62,12 +68,14 @@ class TimingStats:
     mean_period: float
     overruns: int
     max_consecutive_overruns: int
+    paced: bool = True
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-def timing_stats(periods: np.ndarray, late: np.ndarray, dt: float) -> TimingStats:
+def timing_stats(periods: np.ndarray, late: np.ndarray, dt: float, *,
+                 paced: bool = True) -> TimingStats:
     """Timing statistics of measured periods (the first sample has none: NaN is skipped)."""
     p = np.asarray(periods, dtype=float)
     p = p[np.isfinite(p)]
@@ -78,10 +86,14 @@ def timing_stats(periods: np.ndarray, late: np.ndarray, dt: float) -> TimingStat
         best = max(best, run)
     if p.size == 0:
         return TimingStats(dt, 0, math.nan, math.nan, math.nan, math.nan, math.nan,
-                           int(late.sum()), best)
+                           int(late.sum()), best, paced)
+    if not paced:
+        return TimingStats(dt, int(p.size), math.nan, math.nan, math.nan, float(np.std(p)),
+                           float(p.mean()), 0, 0, False)
     err = np.abs(p - dt)
     return TimingStats(dt, int(p.size), float(np.median(err)), float(np.percentile(err, 99)),
-                       float(err.max()), float(np.std(p)), float(p.mean()), int(late.sum()), best)
+                       float(err.max()), float(np.std(p)), float(p.mean()), int(late.sum()), best,
+                       True)
 
 
 @dataclass(frozen=True)
@@ -235,6 +247,7 @@ class SampleLoop:
                 t0 = clock()
                 x = rig.read()
                 prev_start = None
+                missed_before = getattr(rig, "ticks_missed", 0)
                 for k in range(steps + 1):
                     if host_paced:
                         target = t0 + k * dt
@@ -249,7 +262,12 @@ class SampleLoop:
                     prev_start = start
                     if paced and k > 0:
                         if info.clocked:
-                            is_late = period > CLOCKED_OVERRUN_PERIODS * dt
+                            missed = getattr(rig, "ticks_missed", None)
+                            if missed is not None:
+                                is_late = missed > missed_before
+                                missed_before = missed
+                            else:
+                                is_late = period > CLOCKED_OVERRUN_PERIODS * dt
                         else:
                             is_late = start > t0 + k * dt + dt
                     else:
@@ -291,7 +309,8 @@ class SampleLoop:
         u = np.array(commands, dtype=np.int64).reshape(len(commands), n_dac)
         p = np.array(periods)
         lt = np.array(late, dtype=bool)
-        return LoopResult(reason, c, u, np.array(times), p, lt, timing_stats(p, lt, dt), message)
+        return LoopResult(reason, c, u, np.array(times), p, lt,
+                          timing_stats(p, lt, dt, paced=paced), message)
 
     def _log(self, k, t, x, u, period, is_late) -> None:
         if self.log is None:

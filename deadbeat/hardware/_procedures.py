@@ -1,0 +1,689 @@
+"""The operator's procedures, as the paper ran them: test run, verification move, session.
+
+- :func:`test_run`: the identification test (EXPERIMENTS, "The Identification
+  Step"): a pre-move at -448 DAC counts, the counters zeroed, then 41 samples at
+  5 ms: +448 for the first six, then the PD law (gains 0.5 on motor position, 3
+  on motor difference) aimed at 9000/3000 counts. The log's header names its
+  inputs and positions, so ``deadbeat identify log.csv`` needs no options.
+- :func:`move`: a verification move to a target under a PD, deadbeat,
+  saturation-aware or input-shaped controller, run until the error settles or
+  the time is up; the answer says whether it settled, how far off it ended, the
+  peak command, whether it limit-cycled, and how well the loop kept time.
+- :func:`session`: the whole procedure for an operator who knows no control theory.
+
+All controllers work in error coordinates on the differenced state
+``[x1 - t1, x2 - t2, x1(k) - x1(k-1), x2(k) - x2(k-1)]`` in counts; commands are
+rounded (half away from zero) and limited to the DAC range.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import RigError
+from ..models import DiscreteModel, LogWriter
+from ..synthesis import CountsController, LinearFeedback
+from ._loop import LOG_COLUMNS, LoopResult, SampleLoop, TimingStats
+from ._rig import Rig
+
+__all__ = [
+    "MoveInterrupted",
+    "SessionResult",
+    "TestRunResult",
+    "oscillation_period",
+    "session",
+    "MoveResult",
+    "test_run",
+    "move",
+    "settling",
+    "detect_limit_cycle",
+    "CONTROLLERS",
+    "DEFAULT_TOL",
+    "DEFAULT_SETTLE_TIME",
+    "PAPER_PD_GAINS",
+]
+
+class MoveInterrupted(RigError):
+    """A procedure was stopped by Ctrl-C; the DAC is at 0 and the log is intact."""
+
+
+#: The paper's PD gains: 0.5 on motor position error, 3 on the motor difference x3.
+PAPER_PD_GAINS = (0.5, 3.0)
+#: Controllers a move can run.
+CONTROLLERS = ("pd", "deadbeat", "saturating", "shaped")
+#: Settled: every position error within this many counts. Stiction holds the rig still
+#: wherever the command is below ~350 DAC counts, and the gearhead backlash is 120 counts
+#: at the motor pulley, so a few tens of counts is as close as a fixed-gain loop can hold.
+DEFAULT_TOL = 25.0
+#: ... and the differences at most this many counts per sample (at rest: 0 or a jitter count).
+DEFAULT_RATE_TOL = 2.0
+#: ... for this long in a row, s.
+DEFAULT_SETTLE_TIME = 0.25
+#: Default soft travel limit: one revolution of either pulley from the start, counts.
+DEFAULT_TRAVEL = 86400
+
+
+def _rig_meta(rig: Rig) -> dict[str, Any]:
+    meta = {"rig": rig.info().as_dict()}
+    config = getattr(rig, "config", None)
+    if config is not None and hasattr(config, "__dataclass_fields__"):
+        from ._simrig import config_dict
+
+        meta["rig_config"] = config_dict(config)
+    return meta
+
+
+def _travel(info, travel: float | Sequence[tuple[float, float]] | None, start: np.ndarray):
+    if travel is None:
+        return None
+    if np.isscalar(travel):
+        t = float(travel)
+        return [(float(s) - t, float(s) + t) for s in start]
+    return travel
+
+
+@dataclass(frozen=True)
+class TestRunResult:
+    """A test run: where its log is and what was done.
+
+    Attributes
+    ----------
+    path : Path
+        The log (``deadbeat identify PATH`` reads it).
+    rows : int
+        Data rows (the paper: 41).
+    loop : LoopResult
+    meta : dict
+        The log's header metadata.
+    """
+
+    __test__ = False  # not a pytest test class
+
+    path: Path
+    rows: int
+    loop: LoopResult
+    meta: dict
+
+
+def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
+             premove_time: float = 10.0, override: int = 448, override_steps: int = 6,
+             gains: tuple[float, float] = PAPER_PD_GAINS,
+             target: Sequence[float] = (9000, 3000), samples: int = 41, force: bool = False,
+             realtime: bool | None = None) -> TestRunResult:
+    """Run the paper's identification test and log it.
+
+    Parameters
+    ----------
+    rig : Rig
+    path : path-like
+        The log file (not overwritten unless ``force``).
+    premove : int, optional
+        Command held before the logged samples (the paper: -448 for about 10 s), so
+        that the run starts with a velocity; 0 with ``premove_time=0`` starts at rest.
+    premove_time : float, optional
+        How long, s.
+    override : int, optional
+        Command of the first ``override_steps`` logged samples (the paper: +448 for 6):
+        without it the PD law drives the input throughout and ``A``, ``B`` cannot be
+        told apart.
+    gains : (float, float), optional
+        PD gains on motor position error and motor difference.
+    target : (float, float), optional
+        The PD law's aim point, counts.
+    samples : int, optional
+        Logged samples (the paper: 41 at 5 ms).
+    force : bool, optional
+        Overwrite ``path``.
+    realtime : bool, optional
+        Passed to :class:`SampleLoop`.
+
+    Returns
+    -------
+    TestRunResult
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from deadbeat.hardware import SimRig, test_run
+    >>> from deadbeat.models import identify
+    >>> path = os.path.join(tempfile.mkdtemp(), "test.csv")
+    >>> with SimRig() as rig:
+    ...     run = test_run(rig, path)
+    >>> run.rows, identify(path).model.states
+    (41, ('motor', 'load', 'motor_diff', 'load_diff'))
+    """
+    info = rig.info()
+    if samples < 2:
+        raise RigError(f"a test run needs at least 2 samples, got {samples}")
+    if override_steps < 0 or premove_time < 0:
+        raise RigError("override_steps and premove_time must be 0 or more")
+    for name, v in (("premove", premove), ("override", override)):
+        if not info.dac_min <= int(v) <= info.dac_max:
+            raise RigError(f"{name} must lie in {info.dac_min}..{info.dac_max}, got {v}")
+    target = [float(t) for t in target]
+    if len(target) != len(info.counter_channels):
+        raise RigError(f"target needs {len(info.counter_channels)} counts, got {len(target)}")
+    pd = CountsController(LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), aim=target,
+                          dac_range=(info.dac_min, info.dac_max))
+    meta = {
+        "dt": info.dt,
+        "inputs": ["dac"],
+        "positions": ["motor", "load"],
+        "target": target,
+        "procedure": "test-run",
+        "controller": "pd",
+        "gains": [[gains[0], 0.0, gains[1], 0.0]],
+        "premove": {"command": int(premove), "time": premove_time},
+        "override": {"command": int(override), "steps": override_steps},
+        "units": {"positions": "encoder counts", "inputs": "DAC counts", "time": "s"},
+        **_rig_meta(rig),
+    }
+    log = LogWriter(path, LOG_COLUMNS, meta, force=force)
+    log.open()  # fails now, before the rig moves, if the file exists
+    try:
+        if premove_time > 0:
+            n = max(1, round(premove_time / info.dt))
+            pre = SampleLoop(rig, realtime=realtime).run(lambda k, x: int(premove), steps=n)
+            if pre.reason == "interrupted":
+                raise MoveInterrupted("the test run was interrupted by Ctrl-C during the "
+                                      "pre-move (DAC at 0; nothing logged)")
+            if pre.reason != "done":
+                raise RigError(f"the test run's pre-move ended early: {pre.message} (DAC at 0)")
+        rig.zero()
+        pd.reset()
+
+        def policy(k: int, x: np.ndarray):
+            u = pd.step(x)  # keep the differencing current through the override
+            return [int(override)] if k < override_steps else u
+
+        loop = SampleLoop(rig, log=log, realtime=realtime).run(policy, steps=samples - 1)
+    finally:
+        log.close()
+        rig.safe()
+    if loop.reason == "interrupted":
+        raise MoveInterrupted(f"the test run was interrupted by Ctrl-C after {loop.samples} "
+                              f"samples (DAC at 0; log: {path})")
+    if loop.reason != "done":
+        raise RigError(f"the test run ended early: {loop.message} (DAC at 0; log: {path})")
+    return TestRunResult(Path(path), log.rows, loop, meta)
+
+
+# Moves ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MoveResult:
+    """A verification move.
+
+    Attributes
+    ----------
+    controller : str
+    target : (2,) ndarray
+        Aim point, counts (from the counters' zero at the start of the move).
+    settled_step : int or None
+        First sample of the stretch that stayed settled to the end, if any.
+    final_error : (2,) ndarray
+        Position error at the last sample, counts.
+    peak_command : int
+        Largest ``|u|``, DAC counts.
+    limit_cycle : bool
+        A sustained oscillation at the end of the run (never settled).
+    reason : str
+        Why the loop ended (``"stopped"``: settled; ``"done"``: time up; ...).
+    counts : (N+1, 2) ndarray
+    commands : (N, 1) ndarray
+    timing : TimingStats
+    tol : float
+    log : Path or None
+    """
+
+    controller: str
+    target: np.ndarray
+    settled_step: int | None
+    final_error: np.ndarray
+    peak_command: int
+    limit_cycle: bool
+    reason: str
+    counts: np.ndarray
+    commands: np.ndarray
+    timing: TimingStats
+    tol: float
+    log: Path | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def overshoot(self) -> float:
+        """Largest excursion of the motor position past its target, as a fraction of the move."""
+        e = self.counts[:, 0] - self.target[0]
+        span = self.target[0] - self.counts[0, 0]
+        if span == 0:
+            return 0.0
+        past = e * np.sign(span)
+        return float(max(0.0, past.max()) / abs(span))
+
+    def summary(self) -> dict[str, Any]:
+        """The numbers ``rig move --json`` prints."""
+        return {
+            "controller": self.controller,
+            "target": self.target.tolist(),
+            "settled_step": self.settled_step,
+            "settled_time": None if self.settled_step is None
+            else self.settled_step * self.timing.dt,
+            "final_error": self.final_error.tolist(),
+            "peak_command": self.peak_command,
+            "limit_cycle": self.limit_cycle,
+            "overshoot": self.overshoot,
+            "samples": int(self.commands.shape[0]),
+            "reason": self.reason,
+            "tol": self.tol,
+            "timing": self.timing.as_dict(),
+            "log": None if self.log is None else str(self.log),
+        }
+
+
+def settling(counts: np.ndarray, target: Sequence[float], *, tol: float = DEFAULT_TOL,
+             rate_tol: float = DEFAULT_RATE_TOL) -> int | None:
+    """The first sample from which every later one is settled, or None.
+
+    Settled: every position within ``tol`` counts of the target and every
+    one-sample difference at most ``rate_tol`` counts.
+    """
+    c = np.asarray(counts, dtype=float)
+    err = np.abs(c - np.asarray(target, dtype=float)).max(axis=1)
+    rate = np.zeros(len(c))
+    rate[1:] = np.abs(np.diff(c, axis=0)).max(axis=1)
+    ok = (err <= tol) & (rate <= rate_tol)
+    if not ok[-1]:
+        return None
+    bad = np.flatnonzero(~ok)
+    return 0 if bad.size == 0 else int(bad[-1] + 1)
+
+
+def detect_limit_cycle(counts: np.ndarray, target: Sequence[float], *, tol: float = DEFAULT_TOL,
+                       window: int) -> bool:
+    """A sustained oscillation over the last ``window`` samples.
+
+    The motor error must swing more than ``2 tol`` peak to peak in both halves of
+    the window (it is not decaying), and its difference must change sign at
+    least 4 times in the window (at least two cycles).
+    """
+    c = np.asarray(counts, dtype=float)
+    if len(c) < max(window, 8):
+        return False
+    e = c[-window:, 0] - float(target[0])
+    half = window // 2
+    p2p = [np.ptp(e[:half]), np.ptp(e[half:])]
+    d = np.diff(e)
+    d = d[np.abs(d) >= 1.0]
+    flips = int(np.count_nonzero(np.diff(np.sign(d)) != 0)) if d.size > 1 else 0
+    return bool(min(p2p) > 2.0 * tol and flips >= 4)
+
+
+def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_kind, target,
+                dt):
+    """The error-state controller and, for ``shaped``, the reference schedule."""
+    if kind == "pd":
+        return LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), None, {"gains": [
+            [gains[0], 0.0, gains[1], 0.0]]}
+    if model is None:
+        raise RigError(f"the {kind} controller needs a model (identify one from a test run)")
+    if model.A.shape != (4, 4) or model.B.shape[1] != 1:
+        raise RigError(f"the rig's controllers need a 4-state, 1-input model "
+                       f"[motor, load, motor_diff, load_diff], got {model.A.shape[0]} states and "
+                       f"{model.B.shape[1]} inputs")
+    if abs(model.dt - dt) > 1e-9:
+        raise RigError(f"the model's sample time {model.dt:g} s differs from the rig's {dt:g} s")
+    if kind == "deadbeat":
+        from ..synthesis import deadbeat_gain
+
+        g = deadbeat_gain(model.A, model.B)
+        return LinearFeedback(g.G), None, {"gains": np.asarray(g.G).tolist(), "index": g.index}
+    if kind == "saturating":
+        from ..synthesis import SaturatingController
+
+        return SaturatingController(model, umax=umax), None, {"umax": umax}
+    if kind == "shaped":
+        from ..synthesis import input_shaper
+
+        shaper = input_shaper(model, kind=shaper_kind)
+        times = np.asarray(shaper.times, dtype=float)
+        amps = np.asarray(shaper.amplitudes, dtype=float)
+        steps = np.round(times / dt).astype(int)
+        return LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), (steps, amps), {
+            "gains": [[gains[0], 0.0, gains[1], 0.0]], "shaper": shaper_kind,
+            "shaper_times": times.tolist(), "shaper_amplitudes": amps.tolist()}
+    raise RigError(f"controller must be one of {', '.join(CONTROLLERS)}, got '{kind}'")
+
+
+def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
+         controller: str = "pd", duration: float = 10.0, log: str | os.PathLike | None = None,
+         force: bool = False, tol: float = DEFAULT_TOL, rate_tol: float = DEFAULT_RATE_TOL,
+         settle_time: float = DEFAULT_SETTLE_TIME, gains: tuple[float, float] = PAPER_PD_GAINS,
+         umax: float = 1300.0, shaper: str = "zv", zero: bool = True,
+         travel: float | Sequence[tuple[float, float]] | None = DEFAULT_TRAVEL,
+         realtime: bool | None = None, stop_when_settled: bool = True) -> MoveResult:
+    """Move to ``target`` under one of :data:`CONTROLLERS` and judge the result.
+
+    Parameters
+    ----------
+    rig : Rig
+    model : DiscreteModel or None
+        The rig's model in counts (4 states ``[motor, load, motor_diff, load_diff]``,
+        DAC input), e.g. identified from a test run; not needed for ``pd``.
+    target : (float, float)
+        Aim point in counts, from the counters' zero (``zero=True``: the start).
+    controller : {"pd", "deadbeat", "saturating", "shaped"}
+        ``pd``: the paper's PD law; ``deadbeat``: ``u = sat(g e)``, the paper's
+        deadbeat feedback (``deadbeat_gain``), limited only by the DAC;
+        ``saturating``: the saturation-aware terminal controller, limited to ``umax``;
+        ``shaped``: the PD law tracking a target stepped through an input shaper.
+    duration : float, optional
+        Longest run, s (default 10).
+    log : path-like, optional
+        Log every sample there.
+    tol, rate_tol, settle_time : float, optional
+        Settled: position errors within ``tol`` counts, differences within
+        ``rate_tol``, for ``settle_time`` s in a row.
+    gains : (float, float), optional
+        PD gains (``pd`` and ``shaped``).
+    umax : float, optional
+        Command limit of the saturating controller (the rig's torque saturation,
+        1300 DAC counts on the paper's rig).
+    shaper : {"zv", "zvd", "ei"}, optional
+    zero : bool, optional
+        Zero the counters first (the target is then relative to the start).
+    travel : float or sequence of (low, high), optional
+        Soft travel limit: counts either side of the start, or per-counter bounds;
+        None for none.
+    realtime : bool, optional
+        Passed to :class:`SampleLoop`.
+    stop_when_settled : bool, optional
+        End the run once settled for ``settle_time``.
+
+    Returns
+    -------
+    MoveResult
+
+    Raises
+    ------
+    RigError
+        From the rig (after commanding 0), or a model that does not fit the rig.
+
+    Examples
+    --------
+    >>> from deadbeat.hardware import SimRig, move
+    >>> with SimRig() as rig:
+    ...     res = move(rig, None, target=[3000, 1000], controller="pd", duration=2.0)
+    >>> res.overshoot > 0, res.peak_command
+    (True, 1500)
+    """
+    info = rig.info()
+    dt = info.dt
+    if controller not in CONTROLLERS:
+        raise RigError(f"controller must be one of {', '.join(CONTROLLERS)}, got '{controller}'")
+    target_arr = np.asarray([float(t) for t in target])
+    if target_arr.shape != (len(info.counter_channels),) or not np.all(np.isfinite(target_arr)):
+        raise RigError(f"target needs {len(info.counter_channels)} finite counts, got "
+                       f"{list(target)}")
+    if not duration > 0:
+        raise RigError(f"duration must be positive, got {duration}")
+    ctrl, schedule, ctrl_meta = _controller(controller, model, gains=gains, umax=float(umax),
+                                            shaper_kind=shaper, target=target_arr, dt=dt)
+    counts_ctrl = CountsController(ctrl, aim=target_arr, dac_range=(info.dac_min, info.dac_max))
+    steps = max(1, math.ceil(duration / dt - 1e-9))
+    window = max(2, math.ceil(settle_time / dt))
+    meta = {
+        "dt": dt,
+        "inputs": ["dac"],
+        "positions": ["motor", "load"],
+        "target": target_arr.tolist(),
+        "procedure": "move",
+        "controller": controller,
+        **ctrl_meta,
+        "model": None if model is None else {"name": model.meta.get("name"), "A": model.A.tolist(),
+                                             "B": model.B.tolist(), "dt": model.dt},
+        "settle": {"tol": tol, "rate_tol": rate_tol, "time": settle_time},
+        **_rig_meta(rig),
+    }
+    writer = None
+    if log is not None:
+        writer = LogWriter(log, LOG_COLUMNS, meta, force=force)
+        writer.open()
+    try:
+        if zero:
+            rig.zero()
+        start = rig.read()
+        counts_ctrl.reset()
+        calm = 0
+
+        def policy(k: int, x: np.ndarray):
+            nonlocal calm
+            if schedule is not None:
+                s, a = schedule
+                frac = float(a[s <= k].sum())
+                counts_ctrl.aim = start + frac * (target_arr - start)
+            u = counts_ctrl.step(x)
+            st = counts_ctrl.state
+            settled = (np.max(np.abs(x - target_arr)) <= tol and st is not None
+                       and np.max(np.abs(st[2:])) <= rate_tol)
+            calm = calm + 1 if settled else 0
+            if stop_when_settled and calm >= window:
+                return None
+            return u
+
+        loop = SampleLoop(rig, log=writer, realtime=realtime,
+                          travel_limit=_travel(info, travel, start)).run(policy, steps=steps)
+    finally:
+        if writer is not None:
+            writer.close()
+        rig.safe()
+    if loop.reason == "interrupted":
+        raise MoveInterrupted(f"the {controller} move was interrupted by Ctrl-C after "
+                              f"{loop.samples} samples (DAC at 0"
+                              + (f"; log: {log})" if log is not None else ")"))
+    if loop.reason not in ("done", "stopped"):
+        raise RigError(f"the {controller} move ended early: {loop.message} (DAC at 0"
+                       + (f"; log: {log})" if log is not None else ")"))
+    settled_step = settling(loop.counts, target_arr, tol=tol, rate_tol=rate_tol)
+    if settled_step is not None and loop.counts.shape[0] - settled_step < window and (
+        loop.reason != "stopped"
+    ):
+        settled_step = None  # not settled long enough before the time ran out
+    lc_window = min(len(loop.counts) // 2, max(window, round(1.0 / dt)))
+    limit_cycle = settled_step is None and detect_limit_cycle(loop.counts, target_arr, tol=tol,
+                                                              window=lc_window)
+    peak = int(np.abs(loop.commands).max()) if loop.commands.size else 0
+    return MoveResult(controller, target_arr, settled_step,
+                      (loop.counts[-1] - target_arr), peak, limit_cycle, loop.reason,
+                      loop.counts, loop.commands, loop.timing, float(tol),
+                      None if log is None else Path(log), meta)
+
+
+# Session ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SessionResult:
+    """The whole procedure's results.
+
+    Attributes
+    ----------
+    out_dir : Path
+    test_run : TestRunResult
+    identification : IdentificationResult
+    model_path : Path
+    belt_period : float
+        Period of the identified model's oscillatory mode, s.
+    gain : (1, 4) ndarray
+        Deadbeat gain on the identified model.
+    moves : dict of str to MoveResult
+        ``pd``, ``deadbeat`` and (when available) ``saturating``.
+    report : Path
+        ``report.html`` in ``out_dir``.
+    notes : tuple of str
+        What the operator should know (a controller that was not available, outliers).
+    """
+
+    out_dir: Path
+    test_run: TestRunResult
+    identification: Any
+    model_path: Path
+    belt_period: float
+    gain: np.ndarray
+    moves: dict
+    report: Path
+    notes: tuple[str, ...]
+
+    def summary(self) -> dict[str, Any]:
+        ident = self.identification
+        return {
+            "out_dir": str(self.out_dir),
+            "test_run_log": str(self.test_run.path),
+            "model": str(self.model_path),
+            "belt_period": self.belt_period,
+            "eigenvalues": [[float(z.real), float(z.imag)] for z in ident.eigenvalues],
+            "outliers": list(ident.outliers),
+            "residual_rms": np.asarray(ident.residual_rms).tolist(),
+            "G": np.asarray(self.gain).tolist(),
+            "moves": {k: v.summary() for k, v in self.moves.items()},
+            "report": str(self.report),
+            "notes": list(self.notes),
+        }
+
+
+def oscillation_period(model: DiscreteModel) -> float:
+    """Period (s) of the discrete model's eigenvalue with the largest angle (the belt mode)."""
+    ev = np.linalg.eigvals(model.A)
+    z = ev[np.argmax(np.abs(np.angle(ev)))]
+    ang = abs(float(np.angle(z)))
+    return math.inf if ang == 0 else 2.0 * math.pi / ang * model.dt
+
+
+def _plot_move(moves: dict, target, dt):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.5, 5.0))
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    for name, mv in moves.items():
+        t = np.arange(mv.counts.shape[0]) * dt
+        ax1.plot(t, mv.counts[:, 0], label=name, lw=1)
+        ax2.step(np.arange(mv.commands.shape[0]) * dt, mv.commands[:, 0], where="post", lw=1,
+                 label=name)
+    ax1.axhline(target[0], color="k", lw=0.5, ls="--")
+    ax1.set_ylabel("motor, counts")
+    ax2.set_ylabel("command, DAC counts")
+    ax2.set_xlabel("time, s")
+    ax1.legend(loc="best", fontsize=8)
+    return fig
+
+
+def _plot_fit(log_path, model: DiscreteModel):
+    from matplotlib.figure import Figure
+
+    from ..models import read_log
+
+    log = read_log(log_path)
+    p = np.column_stack([log.column("motor"), log.column("load")])
+    u = log.column("dac")
+    X = np.column_stack([p[1:], p[1:] - p[:-1]])
+    U = u[1:-1].reshape(-1, 1)
+    pred = model.simulate(X[0], U)
+    target = np.asarray(model.meta.get("target") or [0, 0, 0, 0], dtype=float)
+    if target.size == 4 and np.any(target):
+        pred = model.simulate(X[0] - target, U) + target
+    fig = Figure(figsize=(7.5, 5.0))
+    axes = fig.subplots(2, 2, sharex=True).ravel()
+    names = ["motor", "load", "motor difference", "load difference"]
+    for i, ax in enumerate(axes):
+        ax.plot(X[:, i], "o", ms=3, label="data")
+        ax.plot(pred[:, i], "-", lw=1, label="model")
+        ax.set_title(names[i], fontsize=9)
+    axes[0].legend(fontsize=8)
+    return fig
+
+
+def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (3000, 1000),
+            duration: float = 3.0, umax: float = 1300.0, force: bool = False,
+            realtime: bool | None = None, test_run_options: dict | None = None) -> SessionResult:
+    """Test run, robust identification, deadbeat gains, verification moves and a report.
+
+    Parameters
+    ----------
+    rig : Rig
+    out_dir : path-like
+        A new or empty folder (an existing non-empty one only with ``force``).
+    target : (float, float), optional
+        The verification moves' aim (the paper's Figs. 8-9: 3000 and 1000 counts).
+    duration : float, optional
+        Longest verification move, s.
+    umax : float, optional
+        The rig's real command limit (torque saturation), for the saturating controller.
+    force : bool, optional
+    realtime : bool, optional
+    test_run_options : dict, optional
+        Keyword arguments of :func:`test_run`.
+
+    Returns
+    -------
+    SessionResult
+    """
+    from ..analysis import Report, prepare_output_dir
+    from ..models import identify
+    from ..synthesis import deadbeat_gain
+
+    out = prepare_output_dir(out_dir, default_stem="rig-session", force=force)
+    notes: list[str] = []
+    run = test_run(rig, out / "test-run.csv", force=force, realtime=realtime,
+                   **(test_run_options or {}))
+    ident = identify(run.path, robust=True, name="rig-identified")
+    model = ident.model
+    if ident.outliers:
+        notes.append(f"identification skipped spurious test-run rows {list(ident.outliers)}")
+    model_path = model.save(out / "model.json", force=force)
+    period = oscillation_period(model)
+    gain = deadbeat_gain(model.A, model.B)
+    moves: dict[str, MoveResult] = {}
+    for kind in ("pd", "deadbeat", "saturating"):
+        if kind == "saturating":
+            try:
+                from ..synthesis import SaturatingController  # noqa: F401
+            except ImportError:
+                notes.append("the saturating controller is not available in this installation")
+                continue
+        moves[kind] = move(rig, model, target=target, controller=kind, duration=duration,
+                           log=out / f"move-{kind}.csv", force=force, umax=umax,
+                           realtime=realtime)
+    dt = rig.info().dt
+    rep = Report("Rig session", intro=(
+        "The paper's operator workflow on this rig: an identification test run, a model by "
+        "least squares (spurious samples skipped), the deadbeat gain, and verification moves."))
+    rep.section("Identification")
+    rep.text(f"Test run: {run.rows} samples at {dt * 1e3:g} ms (`{run.path.name}`). "
+             f"Identified oscillatory mode: period {period:.4f} s. Model: `{model_path.name}`.")
+    rep.table(["eigenvalue", "|z|", "angle, rad"],
+              [[f"{z.real:.4f}{z.imag:+.4f}i", abs(z), float(np.angle(z))]
+               for z in ident.eigenvalues])
+    rep.figure(_plot_fit(run.path, model), "fit.png",
+               caption="Test-run data and the identified model's prediction (Figs. 4-7).")
+    rep.section("Deadbeat gain")
+    rep.table(["g1", "g2", "g3", "g4"], [list(np.asarray(gain.G).ravel())])
+    rep.section("Verification moves")
+    rep.table(["controller", "settled step", "final error (counts)", "peak command",
+               "limit cycle"],
+              [[k, "-" if v.settled_step is None else v.settled_step,
+                ", ".join(f"{e:+.0f}" for e in v.final_error), v.peak_command,
+                "yes" if v.limit_cycle else "no"] for k, v in moves.items()])
+    rep.figure(_plot_move(moves, target, dt), "moves.png",
+               caption="Motor position and command of each verification move (Figs. 8-9).")
+    for note in notes:
+        rep.text(f"Note: {note}.")
+    report = rep.write(out, force=True)
+    return SessionResult(out, run, ident, model_path, period, np.asarray(gain.G), moves, report,
+                         tuple(notes))
