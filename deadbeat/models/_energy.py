@@ -128,6 +128,16 @@ class MechanicalModel:
         Each option's possible values.
     source : str
         The file (or ``<string>``).
+    endpoint : dict of str to float
+        The endpoint coordinates ``q*``.
+    parameters : dict of str to float
+        Parameter values; ``param_values`` maps their symbols to exact values.
+    q, qd, u : list of sympy.Symbol
+        Coordinates, velocities and inputs (real symbols); ``symbols`` has them by name.
+    kinetic, potential, dissipation : sympy.Expr
+        ``T``, ``V`` and ``D`` as parsed, parameters as symbols.
+    forces : list of sympy.Expr
+        The generalized force on each coordinate.
     """
 
     def __init__(self, data: Mapping[str, Any], *, source: str = "<dict>",
