@@ -10,9 +10,11 @@ Two constructions:
     when ``A`` is ill-conditioned.
 
 ``method="default"``
-    The controllability staircase (orthogonal similarity to block Hessenberg
-    form, as in SLICOT's AB01ND) followed by a block back-substitution that
-    only solves with the full-row-rank subdiagonal blocks of the staircase.
+    Balancing (an exact power-of-two diagonal scaling of states and inputs,
+    LAPACK's ``gebal``), then the controllability staircase (orthogonal
+    similarity to block Hessenberg form, as in SLICOT's AB01ND) followed by a
+    block back-substitution that only solves with the full-row-rank
+    subdiagonal blocks of the staircase.
     No power of ``A`` and no inverse of ``A`` is formed, so singular ``A``
     (delay states) is fine, and every rank decision is made on an orthogonally
     reduced block, where it is well-conditioned.
@@ -178,6 +180,20 @@ def controllability_staircase(A, B, *, tol: float | None = None) -> Staircase:
     return Staircase(Q, H, Bt, tuple(blocks))
 
 
+def _balance(A: np.ndarray, B: np.ndarray):
+    """Diagonal scaling of ``[[A, B], [0, 0]]`` by powers of two (LAPACK's balancing).
+
+    Returns ``A' = D^-1 A D``, ``B' = D^-1 B E`` and the diagonals ``d``, ``e``.
+    """
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n] = A
+    M[:n, n:] = B
+    _, (scale, _) = scipy.linalg.matrix_balance(M, permute=False, separate=True)
+    d, e = scale[:n], scale[n:]
+    return A * d[None, :] / d[:, None], B * e[None, :] / d[:, None], d, e
+
+
 def _pbh_uncontrollable(A: np.ndarray, B: np.ndarray, tol: float) -> list[complex]:
     """Eigenvalues ``lam`` of ``A`` with ``rank [A - lam I, B] < n`` (the PBH test)."""
     n = A.shape[0]
@@ -334,9 +350,9 @@ def deadbeat_gain(A, B, *, method: str = "default", tol: float | None = None) ->
     method : {"default", "paper"}
         ``"paper"``: the paper's eq. (5)-(6) as read in ``ERRATA.md`` (inverse
         powers of ``A``, columns scanned from the left, ``g^T F_sel = [-I 0]``);
-        needs ``A`` invertible. ``"default"``: the controllability staircase by
-        orthogonal transformations and a block back-substitution on its
-        full-row-rank subdiagonal blocks. The default never inverts ``A`` or
+        needs ``A`` invertible. ``"default"``: balancing, the controllability
+        staircase by orthogonal transformations and a block back-substitution on
+        its full-row-rank subdiagonal blocks. The default never inverts ``A`` or
         forms its powers, so it works with singular ``A`` (delay states) and
         keeps the nilpotency residual near machine precision where the inverse
         powers of an ill-conditioned ``A`` lose digits. For a single input both
@@ -373,8 +389,12 @@ def deadbeat_gain(A, B, *, method: str = "default", tol: float | None = None) ->
         raise ModelError(f"method must be one of {list(_METHODS)}, got {method!r}")
     A, B = _check_pair(A, B)
     n = A.shape[0]
+    # Balance first: x = diag(d) x', u = diag(e) u' with powers of two (exact), so that
+    # badly scaled states (counts next to radians) do not mix in the orthogonal steps.
+    Ab, Bb, d, e = _balance(A, B)
+    tol_b = _default_tol(Ab, Bb) if tol is None else float(tol)
     tol = _default_tol(A, B) if tol is None else float(tol)
-    st = controllability_staircase(A, B, tol=tol)
+    st = controllability_staircase(Ab, Bb, tol=tol_b)
     if st.controllable_dimension < n:
         _raise_not_controllable(A, B, st, tol)
     if method == "paper":
@@ -386,8 +406,9 @@ def deadbeat_gain(A, B, *, method: str = "default", tol: float | None = None) ->
                 "independent; use method='default'"
             )
     else:
-        G = _staircase_gain(st) @ st.Q.T
-        indices = _luenberger_indices(A, B, tol)
+        Gb = _staircase_gain(st) @ st.Q.T  # u' = Gb x'
+        G = Gb * e[:, None] / d[None, :]  # u = diag(e) Gb diag(1/d) x
+        indices = _luenberger_indices(Ab, Bb, tol_b)
     index = len(st.blocks)
     Ac = A + B @ G
     normA = np.linalg.norm(A, 2)
