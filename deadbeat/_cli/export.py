@@ -34,6 +34,8 @@ def _choice(value: str | None, name: str, choices) -> str | None:
 def _umax(text: str | None, m: int):
     if text is None:
         return None
+    if text.strip().lower() in ("none", "inf"):
+        return math.inf
     values = parse_vector(text, "--umax")
     if values.size not in (1, m):
         raise BadInput(f"--umax must be one number or {m} (one per input), got {values.size}")
@@ -73,7 +75,8 @@ def export_c_command(
     ),
     umax: str = typer.Option(
         None, "--umax",
-        help="Command limit, one number or one per input; default the model's recorded limit.",
+        help="Command limit, one number or one per input, or 'none'; default the model's "
+        "recorded limit.",
     ),
     x0: str = typer.Option(
         None, "--x0",

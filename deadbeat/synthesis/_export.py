@@ -184,8 +184,11 @@ def _resolve_umax(model, umax) -> np.ndarray | None:
         raise ExportError(
             f"{source} must be one number or {model.m} (one per input), got {umax!r}"
         ) from None
+    if source == "umax" and np.all(np.isposinf(arr)):
+        return None  # asked for explicitly: no limit (the rig step still clamps to the DAC)
     if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ExportError(f"{source} must be positive and finite, got {arr.tolist()}")
+        hint = " (or inf for every input: no limit)" if source == "umax" else ""
+        raise ExportError(f"{source} must be positive and finite{hint}, got {arr.tolist()}")
     return arr
 
 
@@ -334,7 +337,8 @@ def export_c(
         ``NAME``; sanitized into a C identifier (``ExportResult.prefix``).
     umax : float or (m,) array_like, optional
         Command limits; default the model's recorded limits (``meta['umax']`` or
-        ``meta['dac_limit']``), else none (deadbeat only).
+        ``meta['dac_limit']``), else none. ``math.inf`` asks for no limit (deadbeat,
+        sequence; the rig step still clamps to the DAC range).
     x0 : (n,) array_like, optional
         Initial error: the sequence's, and the example's (default ``[1, 0, ...]``).
     use_float : bool
@@ -577,7 +581,9 @@ def _regenerate_command(model, controller, P, prefix, umax, x0, use_float, *, me
     args = ["deadbeat", "export-c", c_comment_text(model.name, limit=60).replace(" ", "_"),
             "--controller", controller]
     if umax is not None:
-        args += ["--umax", ",".join(repr(float(v)) for v in np.atleast_1d(umax))]
+        values = np.atleast_1d(np.asarray(umax, dtype=float))
+        args += ["--umax", "none" if np.all(np.isposinf(values)) else
+                 ",".join(repr(float(v)) for v in values)]
     if x0 is not None:
         args += ["--x0", ",".join(repr(float(v)) for v in x0)]
     if method:

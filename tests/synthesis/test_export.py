@@ -306,46 +306,44 @@ def test_sequence_exceeding_umax_is_refused(experiment, tmp_path):
 
 
 # ----------------------------------------------------------------------------- rig step
-def _logged_run(tmp_path, model, G, aim, samples=160):
-    """A deadbeat move on the simulated rig (backlash, stiction, saturation), logged as it runs;
-    the logged DAC commands are the Python rig controller's."""
-    from deadbeat.hardware import SimRig
-    from deadbeat.models import LogWriter, read_log
+def _logged_move(tmp_path, model, controller):
+    """A verification move on the simulated rig (backlash, stiction, saturation) by the
+    hardware layer's procedure, logged as it runs: its DAC column is the Python rig
+    controller's output, sample by sample."""
+    from deadbeat.hardware import SimRig, move
+    from deadbeat.models import read_log
 
-    ctl = CountsController(LinearFeedback(G, umax=1300), aim=aim)
-    path = tmp_path / "move.csv"
-    with SimRig(seed=3) as rig, LogWriter(
-        path, ["motor", "load", "dac"],
-        {"dt": model.dt, "positions": ["motor", "load"], "inputs": ["dac"], "target": aim},
-    ) as log:
-        rig.zero()
-        counts = rig.read()
-        for _ in range(samples):
-            dac = ctl.step(counts)
-            log.append([*counts.tolist(), int(dac[0])])
-            counts = rig.exchange(dac)
-    return read_log(path)
+    path = tmp_path / f"{controller}.csv"
+    with SimRig(seed=3) as rig:
+        res = move(rig, model, target=[3000, 1000], controller=controller, duration=1.0,
+                   log=path, stop_when_settled=False)
+    log = read_log(path)
+    assert res.reason == "done" and log.rows == 201  # 200 controller samples, then the stop row
+    return log, res
 
 
 @pytest.mark.parametrize("use_float", [False, True], ids=["double", "float"])
 @pytest.mark.parametrize("law", ["deadbeat", "pd"])
 def test_rig_step_reproduces_python_rig_controller_on_a_logged_run(experiment, tmp_path, cc,
                                                                   use_float, law):
-    # deadbeat saturates at +-1300 throughout (the paper's Fig. 9); the paper's PD law
-    # (0.5 on the motor error, 3 on its difference) stays inside, so rounding is exercised
-    G = deadbeat_gain(experiment.A, experiment.B).G if law == "deadbeat" else np.array(
-        [[0.5, 0.0, 3.0, 0.0]])
-    aim = [3000.0, 1000.0]
-    log = _logged_run(tmp_path, experiment, G, aim)
+    # the hardware layer's deadbeat move is u = G e limited only by the DAC (-2048..2047),
+    # the paper's Fig. 9, so the clamp is exercised at both ends; its PD move (0.5 on the
+    # motor error, 3 on its difference) stays inside, so rounding is exercised every sample
+    log, res = _logged_move(tmp_path, experiment, law)
+    G = np.array(res.meta["gains"])
     counts = log.select(["motor", "load"]).astype(np.int64)
-    logged = log.column("dac").astype(np.int64)
+    logged = log.column("dac").astype(np.int64)[:-1]
     assert np.ptp(counts[:, 0]) > 1000  # a real move
-    assert np.sum(np.abs(logged) < 1300) >= (100 if law == "pd" else 0)
-    r = export_c(experiment, gain=None if law == "deadbeat" else G, out_dir=tmp_path / "out",
-                 use_float=use_float)
-    assert r.rig and r.aim.tolist() == [0.0, 0.0]
+    if law == "pd":
+        assert np.all(np.abs(logged) < 2047) and len(np.unique(logged)) > 50
+    else:  # bang-bang on the asymmetric DAC range
+        assert {-2048, 2047} <= set(logged.tolist())
+    r = export_c(experiment, gain=G, umax=np.inf, out_dir=tmp_path / "out", use_float=use_float)
+    assert r.rig and r.umax is None and r.aim.tolist() == [0.0, 0.0]
+    if law == "deadbeat":
+        np.testing.assert_array_equal(G, deadbeat_gain(experiment.A, experiment.B).G)
     exe = build_harness(r, cc, tmp_path)
-    lines = ["A 3000 1000", "Q"] + [f"R {c[0]} {c[1]}" for c in counts]
+    lines = ["A 3000 1000", "Q"] + [f"R {c[0]} {c[1]}" for c in counts[:-1]]
     out = drive(exe, lines)[2:]
     rc = np.array([int(o[0]) for o in out])
     dac = np.array([int(o[1]) for o in out])
@@ -354,8 +352,8 @@ def test_rig_step_reproduces_python_rig_controller_on_a_logged_run(experiment, t
         np.testing.assert_array_equal(dac, logged)  # sample by sample, exactly
     else:
         # single precision moves G x by at most its rounding bound: a DAC count or two
-        ref = CountsController(LinearFeedback(G), aim=aim)
-        states = np.array([(ref.step(c), ref.state)[1] for c in counts])
+        ref = CountsController(LinearFeedback(G), aim=[3000, 1000])
+        states = np.array([(ref.step(c), ref.state)[1] for c in counts[:-1]])
         slack = dot_bound(G, states, F32)[:, 0]
         assert np.all(np.abs(dac - logged) <= np.ceil(slack))
 
@@ -450,7 +448,9 @@ def test_huge_dimensions_nonfinite_and_bad_limits_are_refused(experiment, tmp_pa
     with pytest.raises(ExportError, match="gain must be 1x4"):
         export_c(experiment, gain=[[1.0, 2.0]], out_dir=tmp_path / "o")
     with pytest.raises(ExportError, match="umax must be positive and finite"):
-        export_c(experiment, umax=np.inf, out_dir=tmp_path / "o")
+        export_c(experiment, umax=[np.nan], out_dir=tmp_path / "o")
+    with pytest.raises(ExportError, match=r"meta\['dac_limit'\] must be positive and finite"):
+        export_c(experiment.replace(meta={"dac_limit": np.inf}), out_dir=tmp_path / "o")
     with pytest.raises(ExportError, match="umax must be positive and finite"):
         export_c(experiment, umax=-1, out_dir=tmp_path / "o")
     with pytest.raises(ExportError, match="x0 must be finite"):
