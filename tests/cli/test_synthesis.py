@@ -184,3 +184,17 @@ def test_sweep_bad_input_exits_2(args, message):
     res = run("sweep", *args)
     assert res.exit_code == 2, res.output
     assert message in res.stderr
+
+
+def test_json_stdout_is_one_object_in_a_fresh_process():
+    # HiGHS prints a banner to the C-level stdout on first use; --json must stay clean
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-m", "deadbeat.cli", "sequence", "experiment", "--x0", "-30,-10,0,0",
+         "--method", "min-time", "--json"],
+        capture_output=True, text=True, timeout=120, check=False,
+    )
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["steps"] == 13

@@ -276,3 +276,13 @@ def test_vector_b_is_one_input():
     dg = deadbeat_gain([[1, 1], [0, 1]], [0.5, 1])
     np.testing.assert_allclose(dg.G, [[-1.0, -1.5]], rtol=1e-12)
     np.testing.assert_allclose(dg.closed_loop_eigenvalues, 0, atol=1e-6)
+
+
+@pytest.mark.parametrize("module", ["_deadbeat", "_sequences", "_sweeps"])
+def test_docstring_examples_run(module):
+    import doctest
+    import importlib
+
+    mod = importlib.import_module(f"deadbeat.synthesis.{module}")
+    result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0
