@@ -54,6 +54,9 @@ DEFAULT_STEPS = 1000
 AMPLITUDE_DRIFT_TOL = 0.02
 #: A command within this fraction of its limit counts as saturated (general controllers).
 SATURATION_RTOL = 1e-9
+#: Magnitudes flushed to zero in the vectorized core (far below any tolerance).
+_FLUSH_BELOW = 1e-280
+_FLUSH_EVERY = 4
 #: Fewest full periods the tail must hold before a period is reported.
 MIN_PERIODS = 2
 
@@ -216,27 +219,46 @@ def simulate_batch(A, B, G, X0, limits, steps: int):
     X0 = np.asarray(X0, dtype=float)
     P, n = X0.shape
     m = G.shape[0]
-    states = np.empty((P, steps + 1, n))
-    requested = np.empty((P, steps, m))
-    states[:, 0] = X0
-    x = X0
+    # Time-major buffers: each step reads and writes one contiguous (P, n) block.
+    states = np.empty((steps + 1, P, n))
+    requested = np.empty((steps, P, m))
+    states[0] = X0
     hi = np.asarray(limits, dtype=float)
     lo = -hi
     batched = np.ndim(A) == 3
-    At = np.swapaxes(A, -1, -2)
     Bt = np.swapaxes(B, -1, -2)
-    GT = G.T
     with np.errstate(over="ignore", invalid="ignore"):
-        for k in range(steps):
-            v = x @ GT
-            requested[:, k] = v
-            u = np.minimum(np.maximum(v, lo), hi)
-            if batched:
-                x = (x[:, None, :] @ At)[:, 0] + (u[:, None, :] @ Bt)[:, 0]
-            else:
-                x = x @ At + u @ Bt
-            states[:, k + 1] = x
-    return states, requested
+        if batched:
+            At = np.swapaxes(A, -1, -2)
+            GT = G.T
+            for k in range(steps):
+                x = states[k]
+                v = np.matmul(x, GT, out=requested[k])
+                u = np.minimum(np.maximum(v, lo), hi)
+                np.add((x[:, None, :] @ At)[:, 0], (u[:, None, :] @ Bt)[:, 0], out=states[k + 1])
+                if k % _FLUSH_EVERY == 0:
+                    _flush(states[k + 1])
+        else:
+            # One product gives both A x and G x: x @ [A^T | G^T].
+            W = np.ascontiguousarray(np.hstack([A.T, G.T]))
+            for k in range(steps):
+                y = states[k] @ W
+                v = y[:, n:]
+                requested[k] = v
+                u = np.minimum(np.maximum(v, lo), hi)
+                np.add(y[:, :n], u @ Bt, out=states[k + 1])
+                if k % _FLUSH_EVERY == 0:
+                    _flush(states[k + 1])
+    return states.transpose(1, 0, 2), requested.transpose(1, 0, 2)
+
+
+def _flush(x: np.ndarray) -> None:
+    """Zero magnitudes below ``_FLUSH_BELOW`` in place.
+
+    A settled deadbeat run decays through subnormal numbers, whose arithmetic is
+    ~100x slower; values this small are zero for any tolerance.
+    """
+    np.copyto(x, 0.0, where=np.abs(x) < _FLUSH_BELOW)
 
 
 def settled_steps(states: np.ndarray, tol) -> np.ndarray:
