@@ -209,9 +209,22 @@ def _check_gain(gain, model) -> np.ndarray:
 
 
 def _is_counts_model(model) -> bool:
+    """States are encoder positions then their one-sample differences, in counts.
+
+    Either the identification layer's ``meta['differences']`` says so (``{"motor_diff":
+    "motor", ...}`` for the last half of the states, in order), or the units say counts
+    (the library's ``experiment``).
+    """
+    if model.n % 2:
+        return False
+    diffs = model.meta.get("differences")
+    if isinstance(diffs, Mapping):
+        half = model.n // 2
+        pos, dif = model.states[:half], model.states[half:]
+        return all(diffs.get(d) == p for p, d in zip(pos, dif, strict=True))
     units = model.meta.get("units")
     text = units.get("states", "") if isinstance(units, Mapping) else str(units or "")
-    return "count" in str(text).lower() and model.n % 2 == 0
+    return "count" in str(text).lower()
 
 
 def _units_text(model) -> str:
@@ -431,6 +444,12 @@ def export_c(
             raise ExportError(
                 f"the rig step needs states that are positions then their one-sample "
                 f"differences (an even count); model has {n} states"
+            )
+        if isinstance(model.meta.get("differences"), Mapping) and not _is_counts_model(model):
+            raise ExportError(
+                "the rig step needs states that are positions then their one-sample "
+                f"differences in the same order; the model's are {list(model.states)} with "
+                f"differences {dict(model.meta['differences'])}"
             )
         npos = n // 2
         aim_arr = (

@@ -561,3 +561,13 @@ def test_nonlinear_plant_step_matches_the_mechanical_model(tmp_path, cc):
     lin = plant_steps(r, cc, tmp_path, [mech.equilibrium_state + dx], [mech.holding_input])[0]
     np.testing.assert_allclose(lin - mech.equilibrium_state, model.A @ dx, rtol=1e-5, atol=1e-13)
     build_example(r, cc, tmp_path)
+
+
+def test_identified_models_get_the_rig_step_from_their_differences(experiment, tmp_path):
+    ident = experiment.replace(meta={"name": "identified",
+                                     "differences": {"motor_diff": "motor", "load_diff": "load"}})
+    assert export_c(ident, out_dir=tmp_path / "a").rig
+    shuffled = ident.replace(states=("motor", "motor_diff", "load", "load_diff"))
+    assert not export_c(shuffled, out_dir=tmp_path / "b").rig
+    with pytest.raises(ExportError, match="positions then their one-sample differences in"):
+        export_c(shuffled, out_dir=tmp_path / "c", rig=True)
