@@ -378,6 +378,8 @@ class MinimaxProblem:
         )
         if not self._problem.is_dcp(dpp=True):  # pragma: no cover - construction guarantees it
             raise SolverError("the minimax problem is not DPP")
+        self._last_key: tuple[bytes, bytes] | None = None
+        self._last: tuple[np.ndarray, float] | None = None
 
     # ------------------------------------------------------------------ core
     def _rhs(self, x0: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -387,6 +389,14 @@ class MinimaxProblem:
         """The optimal scaled sequence ``v`` and value ``t``; ``None`` when unreachable."""
         import cvxpy as cp
 
+        key = (x0.tobytes(), target.tobytes())
+        if key == self._last_key:  # value() then solve() for the same x0: one LP
+            return self._last
+        out = self._solve_v_uncached(x0, target, cp)
+        self._last_key, self._last = key, out
+        return out
+
+    def _solve_v_uncached(self, x0: np.ndarray, target: np.ndarray, cp):
         r = self._rhs(x0, target)
         if not np.any(r):
             return np.zeros(self._Cs.shape[1]), 0.0
