@@ -546,9 +546,11 @@ def _attribute(
             return i
         return None
 
-    R = np.where(usable[:, None], R, 0.0) / s
+    R0 = np.where(usable[:, None], R, 0.0) / s
+    R = R0.copy()
     t = np.max(np.abs(R), axis=1)
-    found: list[tuple[int, str, int, float]] = []
+    chosen: dict[tuple[int, str, int], list] = {}
+    deltas = np.zeros(0)
     for _ in range(4 * int(np.count_nonzero(t > SPURIOUS_Z)) + 8):
         active = np.flatnonzero(t > SPURIOUS_Z)
         if active.size == 0:
@@ -560,21 +562,31 @@ def _attribute(
         best = None
         for row in sorted(rows):
             for kind, col, parts in _signatures(row, theta, eq_at, n, npos, m):
+                if (row, kind, col) in chosen:
+                    continue
                 num = sum(float(v / s @ R[e]) for e, v in parts)
                 den = sum(float((v / s) @ (v / s)) for e, v in parts)
                 if den <= 0:
                     continue
                 score = num * num / den
                 if best is None or score > best[0]:
-                    best = (score, row, kind, col, num / den, parts)
+                    best = (score, (row, kind, col), parts)
         if best is None:
             break
-        _, row, kind, col, delta, parts = best
-        for e, v in parts:
-            R[e] -= delta * v / s
-            t[e] = np.max(np.abs(R[e]))
-        found.append((row, kind, col, delta))
-    return found
+        chosen[best[1]] = best[2]
+        # all chosen errors again, jointly (adjacent samples share equations)
+        eqs = sorted({e for parts in chosen.values() for e, _ in parts})
+        where = {e: i for i, e in enumerate(eqs)}
+        S = np.zeros((len(eqs), R.shape[1], len(chosen)))
+        for c, parts in enumerate(chosen.values()):
+            for e, v in parts:
+                S[where[e], :, c] += v / s
+        S2 = S.reshape(-1, len(chosen))
+        deltas = np.linalg.lstsq(S2, R0[eqs].reshape(-1), rcond=None)[0]
+        R[eqs] = R0[eqs] - (S2 @ deltas).reshape(len(eqs), -1)
+        t[eqs] = np.max(np.abs(R[eqs]), axis=1)
+    return [(row, kind, col, float(dv)) for (row, kind, col), dv in zip(chosen, deltas,
+                                                                        strict=True)]
 
 
 def _touched_rows(eq_rows: np.ndarray, differenced: bool) -> np.ndarray:
@@ -791,8 +803,18 @@ class IdentificationResult:
         return out
 
 
-def _sorted_eigs(A: np.ndarray) -> np.ndarray:
-    ev = np.linalg.eigvals(A)
+def _sorted_eigs(A: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
+    """Eigenvalues of ``A``, largest modulus first. With ``A v = v`` imposed, 1 is deflated
+    exactly (a reflection with first column ``v`` makes ``Q^T A Q = [[1, *], [0, A22]]``):
+    the rigid-body eigenvalue is often double and defective (position and velocity), and
+    ``eigvals`` of a defective matrix is only accurate to ~sqrt(eps)."""
+    if v is None:
+        ev = np.linalg.eigvals(A)
+    else:
+        n = A.shape[0]
+        Q, _ = np.linalg.qr(np.reshape(v, (-1, 1)), mode="complete")  # Householder, Q e1 ~ v
+        T = Q.T @ A @ Q
+        ev = np.r_[1.0 + 0j, np.linalg.eigvals(T[1:, 1:])] if n > 1 else np.array([1.0 + 0j])
     return ev[np.lexsort((ev.imag, -np.abs(ev)))]
 
 
@@ -1004,7 +1026,7 @@ def identify(
         column_scale=reg.scale.copy(),
         excitation=excitation,
         outliers=tuple(int(r) for r in outliers),
-        eigenvalues=_sorted_eigs(A),
+        eigenvalues=_sorted_eigs(A, v_used),
         samples=samples,
         runs=len(d.runs),
         target=d.target,
