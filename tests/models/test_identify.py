@@ -283,7 +283,7 @@ def test_runs_are_not_crossed():
     rng = np.random.default_rng(0)
     true = DiscreteModel([[0.8, 0.3], [-0.2, 0.9]], [[1.0], [0.2]], 0.05)
     runs = []
-    for i in range(3):
+    for _ in range(3):
         U = rng.normal(size=(5, 1))
         runs.append((true.simulate(rng.normal(size=2) * 10, U), U))
     res = identify(runs, dt=0.05)  # 3 runs of 5 transitions; each alone still fits
