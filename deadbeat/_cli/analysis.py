@@ -105,12 +105,17 @@ def saturate(
         False, "--find-onset", help="Search the level below which the loop no longer settles."
     ),
     rtol: float = typer.Option(1e-6, "--rtol", help="Relative precision of --find-onset."),
+    certify: bool = typer.Option(
+        False, "--certify",
+        help="Also prove convergence: the largest alpha with alpha * x0 in a Hu-Lin ellipsoid.",
+    ),
     dt: float = DT_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Run the saturated closed loop: settling step, limit cycle, its period and amplitude."""
     from ..analysis import (
         bisect_onset,
+        certified_region,
         find_onset,
         saturated_deadbeat,
         simulate_closed_loop,
@@ -170,6 +175,8 @@ def saturate(
 
     if limit is None:
         raise BadInput("--limit is required (the saturation level S), unless --find-onset")
+    if certify and controller != "deadbeat":
+        raise BadInput("--certify applies to --controller deadbeat (u = sat(G e))")
     if controller == "deadbeat":
         run = saturated_deadbeat(m, G, e0, limit=limit, steps=steps, tol=tol, plant=p)
     else:
@@ -177,6 +184,10 @@ def saturate(
         run = simulate_closed_loop(m, c, e0, steps=steps, tol=tol, plant=p)
     data = _run_json(run)
     data["controller"] = controller
+    if certify:
+        region = certified_region(m, G, e0, limit=limit)
+        data["certified_alpha"] = region.alpha
+        data["certified"] = region.alpha >= 1.0
 
     def human(con):
         con.print(f"{controller} control of {m.name} at limit {limit:,.6g} from x0 = {e0.tolist()}")
@@ -191,6 +202,10 @@ def saturate(
             con.print(f"  state amplitude: {np.round(run.amplitude, 3).tolist()}")
         else:
             con.print(f"  did not settle in {run.steps} steps: {run.outcome}")
+        if certify:
+            verdict = "x0 is certified" if data["certified"] else "x0 is not certified"
+            con.print(f"  certified region: alpha * x0 converges for alpha <= "
+                      f"{data['certified_alpha']:.4g} ({verdict})")
 
     emit(data, human, as_json)
 

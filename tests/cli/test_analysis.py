@@ -63,6 +63,14 @@ def test_saturate_summary_is_readable():
     assert "settled at step" in res.stdout
 
 
+def test_certify_never_contradicts_the_run():
+    d = run_json("saturate", "experiment", X0, "--limit", "150000", "--certify")
+    assert d["limit_cycle"] and not d["certified"]
+    assert 0 < d["certified_alpha"] < 150_000 / 183_929  # below the simulated onset scale
+    d = run_json("saturate", "experiment", "--x0=-3,-1,0,0", "--limit", "150000", "--certify")
+    assert d["settled_step"] is not None and d["certified"]
+
+
 def test_find_onset():
     d = run_json("saturate", "experiment", X0, "--find-onset")
     assert 183_550 < d["onset"] < 184_000
@@ -158,6 +166,8 @@ def test_saturating_onset_uses_bisection(monkeypatch):
         (("robustness", "experiment", X0, "--perturb", "0.1", "--draws", "0"),
          "--draws must be a positive integer"),
         (("limit-cycle", "experiment", "--limit", "5"), "--limit and --x0 go together"),
+        (("saturate", "experiment", X0, "--limit", "5", "--certify", "--controller",
+          "saturating"), "--certify applies to --controller deadbeat"),
         (("limit-cycle", "experiment", "--channel", "3"), "--channel must be an input index"),
     ],
 )
