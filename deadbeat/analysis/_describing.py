@@ -417,7 +417,10 @@ def real_crossings(
             continue
         accepted.append(r)
         crossings.append(Crossing(r, omega_from_omega_N(r, loop.dt), float(Lz.real), False))
-    L_nyq = loop(-1.0 + 0j)
+    try:
+        L_nyq = loop(-1.0 + 0j)
+    except np.linalg.LinAlgError:  # an eigenvalue at z = -1: a pole, not a crossing
+        L_nyq = complex(math.inf)
     if np.isfinite(L_nyq):
         crossings.append(Crossing(math.inf, math.pi / loop.dt, float(L_nyq.real), True))
     return crossings

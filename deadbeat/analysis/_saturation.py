@@ -21,6 +21,8 @@ A run is classified from its states, not from "did not settle in K steps":
     (by more than 2% per period);
 ``diverging`` / ``decaying``
     the tail grows / shrinks (oscillating or not) without settling;
+``offset``
+    the error stays at a constant nonzero value;
 ``undecided``
     none of these over the run (run longer).
 """
@@ -57,6 +59,8 @@ SATURATION_RTOL = 1e-9
 #: Magnitudes flushed to zero in the vectorized core (far below any tolerance).
 _FLUSH_BELOW = 1e-280
 _FLUSH_EVERY = 4
+#: A tail that varies by less than this (relative) is a constant offset, not an oscillation.
+OFFSET_RTOL = 1e-9
 #: Fewest full periods the tail must hold before a period is reported.
 MIN_PERIODS = 2
 
@@ -93,7 +97,8 @@ class SaturationRun:
     tol : float
         The settling tolerance used.
     outcome : str
-        ``"settled"``, ``"limit-cycle"``, ``"diverging"``, ``"decaying"`` or ``"undecided"``.
+        ``"settled"``, ``"limit-cycle"``, ``"diverging"``, ``"decaying"``, ``"offset"``
+        or ``"undecided"``.
     dt : float
         Sample time in seconds.
     limit : (m,) ndarray or None
@@ -310,6 +315,8 @@ def _classify(states, saturated, tol):
     scale[scale == 0] = 1.0
     Z = tail / scale
     Zc = Z - Z.mean(axis=0)
+    if np.max(np.abs(Zc)) <= OFFSET_RTOL * np.max(np.abs(Z)):
+        return None, "offset", None, None  # a constant error the loop cannot remove
     # Dominant direction of the tail's variation; its projection is the signal whose
     # zero crossings give the period when the saturation pattern does not repeat exactly.
     _, _, vt = np.linalg.svd(Zc, full_matrices=False)

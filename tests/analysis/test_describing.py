@@ -268,3 +268,16 @@ def test_python_control_reports_a_different_frequency(experiment, candidates):
         assert abs(w - c.omega) > 0.9 * c.omega  # far from the true frequency
     for (_, w), c in zip(refined, ours, strict=True):
         assert abs(w - c.omega) > 0.9 * c.omega
+
+
+def test_poles_on_the_unit_circle_are_not_crossings():
+    # Eigenvalues at z = -1 and at e^{+-i pi/10}: L is infinite there, F vanishes with D.
+    th = np.pi / 10
+    rot = [[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]
+    m = DiscreteModel(np.block([[np.array(rot), np.zeros((2, 1))], [np.zeros((1, 2)), -1.0]]),
+                      [[0.0], [1.0], [1.0]], 0.01)
+    cs = real_crossings(loop_transfer(m, [[1.0, 0.3, 0.2]]))
+    assert not any(c.nyquist for c in cs)
+    for c in cs:
+        assert abs(c.omega * m.dt - th) > 1e-6
+        assert np.isfinite(c.re_L)

@@ -191,3 +191,9 @@ def test_controller_returning_wrong_size_raises(experiment):
     bad = LinearFeedback(np.ones((2, 4)))
     with pytest.raises(ModelError, match="controller returned 2 command"):
         simulate_closed_loop(m, bad, E0)
+
+
+def test_constant_error_is_an_offset_not_an_oscillation():
+    m = DiscreteModel([[1.0]], [[0.0]], 0.01)  # the input cannot move the state
+    run = saturated_deadbeat(m, [[1.0]], [1.0], limit=0.5)
+    assert run.outcome == "offset" and not run.limit_cycle and not run.settled
