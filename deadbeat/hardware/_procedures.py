@@ -259,14 +259,15 @@ class MoveResult:
     meta: dict = field(default_factory=dict)
 
     @property
-    def overshoot(self) -> float:
-        """Largest excursion of the motor position past its target, as a fraction of the move."""
-        e = self.counts[:, 0] - self.target[0]
-        span = self.target[0] - self.counts[0, 0]
-        if span == 0:
-            return 0.0
-        past = e * np.sign(span)
-        return float(max(0.0, past.max()) / abs(span))
+    def overshoot(self) -> np.ndarray:
+        """Largest excursion of each position past its target, as a fraction of its move."""
+        out = np.zeros(self.target.size)
+        for i in range(self.target.size):
+            span = self.target[i] - self.counts[0, i]
+            if span != 0:
+                past = (self.counts[:, i] - self.target[i]) * np.sign(span)
+                out[i] = max(0.0, float(past.max())) / abs(span)
+        return out
 
     def summary(self) -> dict[str, Any]:
         """The numbers ``rig move --json`` prints."""
@@ -279,7 +280,7 @@ class MoveResult:
             "final_error": self.final_error.tolist(),
             "peak_command": self.peak_command,
             "limit_cycle": self.limit_cycle,
-            "overshoot": self.overshoot,
+            "overshoot": self.overshoot.tolist(),
             "samples": int(self.commands.shape[0]),
             "reason": self.reason,
             "tol": self.tol,
@@ -421,7 +422,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     >>> from deadbeat.hardware import SimRig, move
     >>> with SimRig() as rig:
     ...     res = move(rig, None, target=[3000, 1000], controller="pd", duration=2.0)
-    >>> res.overshoot > 0, res.peak_command
+    >>> bool(res.overshoot[1] > 0), res.peak_command   # the load overshoots
     (True, 1500)
     """
     info = rig.info()

@@ -63,6 +63,7 @@ _TOML_FIELDS: dict[tuple[str, str], tuple[str, type, bool]] = {
     ("motor", "backlash_deg"): ("backlash_deg", float, False),
     ("motor", "torque_per_count"): ("torque_per_count", float, True),
     ("motor", "torque_limit_counts"): ("torque_limit_counts", float, True),
+    ("motor", "saturation"): ("saturation", str, False),
     ("motor", "static_friction_counts"): ("static_friction_counts", float, False),
     ("motor", "kinetic_friction_counts"): ("kinetic_friction_counts", float, False),
     ("motor", "viscous"): ("motor_viscous", float, False),
@@ -109,6 +110,7 @@ class SimRigConfig:
     backlash_deg: float
     torque_per_count: float
     torque_limit_counts: float
+    saturation: str
     static_friction_counts: float
     kinetic_friction_counts: float
     motor_viscous: float
@@ -149,6 +151,8 @@ class SimRigConfig:
             raise bad("kinetic_friction_counts", "at most static_friction_counts")
         if not 0.0 <= self.spurious_rate <= 1.0:
             raise bad("spurious_rate", "a probability in 0..1")
+        if self.saturation not in ("voltage", "torque"):
+            raise bad("saturation", "'voltage' or 'torque'")
         if self.max_substep > self.dt_min:
             raise bad("max_substep", f"at most dt_min ({self.dt_min} s)")
 
@@ -173,6 +177,24 @@ class SimRigConfig:
         m = self.disk_mass_lb * _LB
         r = 0.5 * self.rod_length_in * _INCH
         return 2.0 * m * r * r + self.hub_inertia
+
+    @property
+    def rigid_viscous(self) -> float:
+        """Viscous friction of the rigid drive at the gearhead output, N m s/rad."""
+        ratio = self.load_radius / self.motor_radius
+        return self.motor_viscous + self.load_viscous / ratio**2
+
+    @property
+    def no_load_speed(self) -> float:
+        """Voltage saturation: gearhead-output speed at which no motoring torque is left, rad/s.
+
+        Chosen so that the steady speed stops rising at ``torque_limit_counts``: at the
+        speed a command of that level sustains, the torque left is exactly that command's.
+        """
+        full = float(1 << (self.dac_bits - 1))
+        w_star = self.torque_per_count * (self.torque_limit_counts - self.kinetic_friction_counts)
+        w_star /= self.rigid_viscous
+        return w_star / (1.0 - self.torque_limit_counts / full)
 
     @property
     def backlash_counts(self) -> float:
@@ -322,6 +344,11 @@ class SimPlant:
         self._half_gap = 0.5 * math.radians(c.backlash_deg)
         self._kt = c.torque_per_count
         self._tau_lim = c.torque_per_count * c.torque_limit_counts
+        self._voltage = c.saturation == "voltage" and c.torque_limit_counts < (
+            1 << (c.dac_bits - 1))
+        if self._voltage:
+            self._tau_lim = c.torque_per_count * float(1 << (c.dac_bits - 1))
+            self._w0 = c.no_load_speed
         self._tau_s = c.torque_per_count * c.static_friction_counts
         self._tau_c = c.torque_per_count * c.kinetic_friction_counts
         self._kb = c.belt_strands * c.belt_stiffness
@@ -396,7 +423,19 @@ class SimPlant:
             self.th_m, self.w_m, self.th_p, self.w_p, self.th_l, self.w_l, self.stuck
         )
         hJm, hJp, hJl = h / Jm, h / Jp, h / Jl
+        voltage = self._voltage
+        tau_cmd = tau
+        if voltage:
+            tau_full, inv_w0 = self._tau_lim, 1.0 / self._w0
         for _ in range(n):
+            if voltage and tau_cmd * wm > 0.0:
+                # Motoring: the back-EMF leaves only part of the supply voltage for current.
+                avail = tau_full * (1.0 - abs(wm) * inv_w0)
+                if avail < 0.0:
+                    avail = 0.0
+                tau = tau_cmd if abs(tau_cmd) <= avail else (avail if tau_cmd > 0 else -avail)
+            else:
+                tau = tau_cmd
             d = thm - thp
             if d > hg:
                 tg = kg * (d - hg) + cg * (wm - wp)
