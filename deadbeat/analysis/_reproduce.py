@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..models import load_model
+from ..models import identify, library_path, load_energy_model, load_model, prbs
 from ..synthesis import (
     bang_bang_torque,
     continuous_model,
@@ -55,6 +55,9 @@ class Comparison:
         ``target`` is 0).
     note : str
         Where the target comes from when it is not the printed value.
+    kind : str
+        ``"equal"``: within ``rtol`` of ``target``; ``"at most"``: ``target`` is an
+        upper bound (``rtol`` unused).
     """
 
     item: str
@@ -63,6 +66,7 @@ class Comparison:
     derived: float
     rtol: float
     note: str = ""
+    kind: str = "equal"
 
     @property
     def deviation(self) -> float:
@@ -72,7 +76,9 @@ class Comparison:
 
     @property
     def ok(self) -> bool:
-        """Whether the deviation is within ``rtol``."""
+        """Whether the deviation is within ``rtol`` (or the bound holds, for ``"at most"``)."""
+        if self.kind == "at most":
+            return bool(self.derived <= self.target)
         return bool(self.deviation <= self.rtol)
 
 
@@ -127,8 +133,11 @@ def _fmt(v) -> str:
 
 
 def _comparison_rows(rows: list[Comparison]) -> list[list[str]]:
-    return [[c.item, "-" if c.paper is None else _fmt(c.paper), _fmt(c.target), f"{c.derived:.6g}",
-             f"{100 * c.deviation:.3g}%", f"{100 * c.rtol:.3g}%", "yes" if c.ok else "NO", c.note]
+    return [[c.item, "-" if c.paper is None else _fmt(c.paper),
+             ("at most " if c.kind == "at most" else "") + _fmt(c.target), f"{c.derived:.6g}",
+             "-" if c.kind == "at most" else f"{100 * c.deviation:.3g}%",
+             "-" if c.kind == "at most" else f"{100 * c.rtol:.3g}%",
+             "yes" if c.ok else "NO", c.note]
             for c in rows]
 
 
@@ -189,7 +198,7 @@ def _table1(report: Report) -> list[Comparison]:
 def _new_axes(rows: int = 1, size=(7.0, 4.0)):
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(size[0], size[1] * rows))
+    fig = Figure(figsize=(size[0], size[1] * rows), layout="constrained")
     axes = [fig.add_subplot(rows, 1, k + 1) for k in range(rows)]
     return fig, axes
 
@@ -245,8 +254,8 @@ def _desaturation(report: Report) -> list[Comparison]:
     report.table(["N", "sample time", "total time N T", "peak"],
                  [[int(n), f"{dt:.5g}", f"{t:.4g}", f"{p:.4g}"] for n, dt, t, p in
                   zip(table2.steps, table2.dts, table2.totals, table2.peaks, strict=True)])
-    return [Comparison("Table 2: spread of N T over N = 4..9 (under 15%)", None, 0.0,
-                       table2.spread, 0.15, "paper: 'nearly invariant'")]
+    return [Comparison("Table 2: spread of N T over N = 4..9", None, 0.15, table2.spread, 0.0,
+                       "paper: 'nearly invariant'", kind="at most")]
 
 
 def _fig2(report: Report) -> list[Comparison]:
@@ -312,6 +321,112 @@ def _fig2(report: Report) -> list[Comparison]:
                 "vibration decays at the belt's damping ratio of 0.209.")
     return [Comparison("Fig. 2: deadbeat steps to kill the vibration", 4.0, 4.0,
                        float(settled_at if settled_at is not None else np.inf), 0.0)]
+
+
+#: Fig. 3: the manoeuvre ends and the terminal controller starts at this time (s).
+FIG3_SWITCH_ON = 0.499
+
+
+def _fig3(report: Report) -> list[Comparison]:
+    import scipy.optimize
+
+    report.section("Fig. 3: two-link nonlinear robot, identified model, deadbeat")
+    mech = load_energy_model(library_path("two-link-belt"))
+    xstar = np.asarray(mech.equilibrium_state, dtype=float)
+    dt, h = mech.default_dt, 0.001
+    steps = int(round(FIG3_SWITCH_ON / h))
+    edges = np.arange(steps + 1) * h
+
+    def torque(level: float, switch: float) -> np.ndarray:
+        # +level before the switch, -level after: the step holding the switch gets the mean
+        before = np.clip(np.minimum(edges[1:], switch) - edges[:-1], 0.0, h)
+        return level * (2 * before - h) / h
+
+    def manoeuvre(p) -> tuple[np.ndarray, np.ndarray]:
+        U = np.c_[torque(p[0], p[2]), torque(p[1], p[3])]
+        return mech.simulate(np.zeros(mech.n), U, h), U
+
+    def miss(p) -> np.ndarray:
+        # the links' angles and rates at switch-on (rad, and rad/s scaled to rad over 0.1 s)
+        e = manoeuvre(p)[0][-1] - xstar
+        return e[[2, 3, 6, 7]] * np.array([1.0, 0.1, 1.0, 0.1])
+
+    # The paper: both motors at their maxima (20, 16 N m) to 0.24 s, reversed to 0.499 s. On
+    # this model that stops short of the endpoint; solve for the levels and switch times
+    # that bring both links to the endpoint at rest, as a rigid-body design would.
+    sol = scipy.optimize.least_squares(miss, [20.0, 16.0, 0.24, 0.24],
+                                       x_scale=[10.0, 10.0, 0.1, 0.1], xtol=1e-12, ftol=1e-12)
+    X_move, U_move = manoeuvre(sol.x)
+    e_on = X_move[-1] - xstar
+
+    # identification test run at the endpoint: a PD law holding the motors, plus a PRBS
+    # override on both torques (the paper's remedy for a feedback-driven input)
+    kp, kd, test_steps = 30.0, 5.0, 120
+    sig = prbs(test_steps, amplitude=[1.0, 0.8], inputs=2)
+    step = mech.step_function(dt)
+    x, X_test, U_test = xstar.copy(), [xstar.copy()], []
+    for k in range(test_steps):
+        e = x - xstar
+        u = -kp * e[[0, 4]] - kd * e[[1, 5]] + sig.values[k]
+        x = np.asarray(step(x, u)).ravel()
+        X_test.append(x)
+        U_test.append(u)
+    fit = identify((np.array(X_test), np.array(U_test)), states=list(mech.state_names), dt=dt)
+    lin = mech.to_discrete(dt)
+    G = deadbeat_gain(fit.model.A, fit.model.B).G
+    rho = float(max(abs(np.linalg.eigvals(lin.A + lin.B @ G))))
+
+    # the deadbeat law from the identified model, on the nonlinear robot
+    sub = 20
+    x = X_move[-1].copy()
+    t_hist = list(np.arange(steps + 1) * h)
+    X_hist, U_hist = list(X_move), list(U_move) + [U_move[-1]]
+    peak = np.zeros(2)
+    err = [float(np.max(np.abs(e_on)))]
+    for k in range(10):
+        u = G @ (x - xstar)
+        peak = np.maximum(peak, np.abs(u))
+        Xs = mech.simulate(x, np.tile(u, (sub, 1)), dt / sub)
+        t_hist += list(FIG3_SWITCH_ON + k * dt + np.arange(1, sub + 1) * dt / sub)
+        X_hist += list(Xs[1:])
+        U_hist[-1] = u
+        U_hist += [u] * sub
+        x = Xs[-1]
+        err.append(float(np.max(np.abs(x - xstar))))
+    X_hist, U_hist = np.array(X_hist), np.array(U_hist)
+    r = {k: float(mech.parameters[k]) for k in ("r1", "r2", "r3", "r4")}
+    fig, axes = _new_axes(4, size=(7.0, 2.2))
+    for j, (ax_u, ax_v, num, den, qa, qb) in enumerate(
+            ((axes[0], axes[1], "r1", "r2", 0, 2), (axes[2], axes[3], "r3", "r4", 4, 6))):
+        ax_u.step(t_hist, U_hist[:, j], where="post", color="C0")
+        ax_u.set_ylabel(f"tau{j + 1} (N m)")
+        ax_u.set_title(("Fig. 3a: inner link" if j == 0 else "Fig. 3b: outer link")
+                       + ", bang-bang then deadbeat from the identified model")
+        ax_v.plot(t_hist, r[num] / r[den] * X_hist[:, qa] - X_hist[:, qb], color="C1")
+        ax_v.set_ylabel(f"({num}/{den})th{qa // 2 + 1} - th{qb // 2 + 1}")
+        for ax in (ax_u, ax_v):
+            ax.axvline(FIG3_SWITCH_ON, color="k", lw=0.6, ls="--")
+            ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("time (s)")
+    report.figure(fig, "fig3.png", caption="Fig. 3: belt vibrations of both links, killed by "
+                                           "deadbeat from the model identified on the nonlinear "
+                                           "simulation")
+    ev_fit = np.sort_complex(fit.model.eigenvalues())
+    ev_lin = np.sort_complex(lin.eigenvalues())
+    report.text(
+        f"Manoeuvre: {sol.x[0]:.4g} and {sol.x[1]:.4g} N m, reversed at {sol.x[2]:.4g} and "
+        f"{sol.x[3]:.4g} s (the paper: the maxima 20 and 16 N m, reversed at 0.24 s, which on "
+        "this model stops short of the endpoint). Error at switch-on: "
+        + ", ".join(f"{v:.3g}" for v in e_on) + ". Identification from a 120-sample test run "
+        f"at the endpoint (PD hold plus PRBS): condition {fit.condition:.3g}, belt-mode "
+        "eigenvalues " + ", ".join(f"{z:.4f}" for z in ev_fit[:4:2]) + " against the analytic "
+        "linearization's " + ", ".join(f"{z:.4f}" for z in ev_lin[:4:2]) + ". The gain from the "
+        f"identified model leaves the true linear loop a spectral radius of {rho:.3g} (0 would "
+        "be exact deadbeat). On the nonlinear robot the largest state error falls from "
+        f"{err[0]:.3g} to {err[4]:.3g} after 4 steps and {err[-1]:.3g} after 10, with peak "
+        f"torques {peak[0]:.3g} and {peak[1]:.3g} N m (limits 20 and 16).")
+    return [Comparison("Fig. 3: error after 10 steps relative to switch-on", None, 0.01,
+                       err[-1] / err[0], 0.0, "the paper: oscillations killed", kind="at most")]
 
 
 def _experiment(report: Report) -> list[Comparison]:
@@ -405,7 +520,7 @@ def _beyond(report: Report) -> list[Comparison]:
 
 
 _SECTIONS: tuple[Callable[[Report], list[Comparison]], ...] = (
-    _belt_drive, _table1, _desaturation, _fig2, _experiment, _beyond,
+    _belt_drive, _table1, _desaturation, _fig2, _fig3, _experiment, _beyond,
 )
 
 

@@ -13,6 +13,7 @@ SECTIONS = [
     "Table 1: flexible arm",
     "Desaturation by sample time",
     "Fig. 2",
+    "Fig. 3",
     "The experiment: deadbeat gain",
     "Saturation series (Figs. 11-14)",
     "Describing-function prediction (Figs. 15-16)",
@@ -42,7 +43,7 @@ def test_every_section_and_figure_is_in_the_report(result):
     page = result.path.read_text()
     images = re.findall(r"src='data:image/png;base64,([^']+)'", page)
     names = [f.filename for f in result.report.figures()]
-    assert {"fig2.png", "fig11.png", "fig12.png", "fig13.png", "fig14.png", "fig15.png",
+    assert {"fig2.png", "fig3.png", "fig11.png", "fig12.png", "fig13.png", "fig14.png", "fig15.png",
             "fig16.png"} <= set(names)
     assert len(images) == len(names)
     for data in images:
@@ -57,3 +58,5 @@ def test_comparison_deviation_and_verdict():
     c = Comparison("x", 1.0, 2.0, 2.01, 0.01)
     assert c.deviation == pytest.approx(0.005) and c.ok
     assert not Comparison("x", None, 0.0, 0.2, 0.15).ok
+    assert Comparison("x", None, 0.15, 0.1, 0.0, kind="at most").ok
+    assert not Comparison("x", None, 0.15, 0.2, 0.0, kind="at most").ok
