@@ -3,10 +3,11 @@
 1. Minimax re-solve on ``experiment`` (N = 55, new x0 each time): the DPP
    ``MinimaxProblem`` built once and re-solved, against a fresh cvxpy problem
    built and solved each time (the same formulation), and against a direct
-   ``scipy.optimize.linprog`` (HiGHS) call on the raw LP.
+   ``scipy.optimize.linprog`` (HiGHS) call on the raw LP; and the persistent,
+   warm-started HiGHS backend against all three.
 2. Minimum time for the 3000/1000-count error at umax 1300 (answer 55): the
    doubling-then-bisection search against a linear scan N = 1, 2, ... with the
-   same LP (each builds its own problems: no shared cache).
+   same LP (each builds its own problems: no shared cache), for both backends.
 3. Accuracy of the deadbeat gain on ill-conditioned single-input systems (a
    nearly singular A, a badly scaled state): nilpotency residual of the default
    (staircase) method against the paper's inverse-power method and
@@ -65,10 +66,15 @@ def bench_minimax(repeat: int) -> None:
     x0s = [LARGE * rng.uniform(0.5, 1.0) + rng.normal(size=4) for _ in range(20)]
     problem = MinimaxProblem(model, N, UMAX)
     problem.value(x0s[0])  # compile once (charged to nobody: built once per model and N)
+    persistent = MinimaxProblem(model, N, UMAX, backend="highs")
+    persistent.value(x0s[0])
     C, AN = reachability_matrix(model.A, model.B, N)
 
     def resolve():
         return [problem.value(x) for x in x0s]
+
+    def resolve_highs():
+        return [persistent.value(x) for x in x0s]
 
     def fresh():
         return [MinimaxProblem(model, N, UMAX).value(x) for x in x0s]
@@ -76,9 +82,10 @@ def bench_minimax(repeat: int) -> None:
     def linprog():
         return [_linprog_minimax(C, AN, x, UMAX) for x in x0s]
 
-    a, b, c = resolve(), fresh(), linprog()
+    a, b, c, d = resolve(), fresh(), linprog(), resolve_highs()
     agree = max(abs(x - y) / abs(y) for x, y in zip(a, c, strict=True))
-    assert np.allclose(a, b, rtol=1e-9)
+    assert np.allclose(a, b, rtol=1e-9) and np.allclose(a, d, rtol=1e-9)
+    t_hi = _time(resolve_highs, repeat) / len(x0s)
     t_re = _time(resolve, repeat) / len(x0s)
     t_fresh = _time(fresh, repeat) / len(x0s)
     t_lp = _time(linprog, repeat) / len(x0s)
@@ -88,31 +95,57 @@ def bench_minimax(repeat: int) -> None:
           f"{t_fresh / t_re:5.2f}")
     print(f"   direct HiGHS linprog          {1e3 * t_lp:8.2f} ms   ratio linprog/re-solve "
           f"{t_lp / t_re:5.2f}")
+    print(f"   persistent HiGHS (warm basis) {1e3 * t_hi:8.2f} ms   ratio re-solve/persistent "
+          f"{t_re / t_hi:5.2f}, linprog/persistent {t_lp / t_hi:5.2f}")
     print(f"   largest relative difference of the minimax value vs linprog: {agree:.1e}")
 
 
 def bench_min_time(repeat: int) -> None:
     model = load_model("experiment")
-
-    def search():
-        s = MinimumTimeSearch(model, UMAX)
-        return s.steps(LARGE), len(s.tried)
-
-    def scan():
-        s = MinimumTimeSearch(model, UMAX)
-        for N in range(1, 1000):
-            if s.problem(N).feasible(LARGE):
-                return N, N
-        raise RuntimeError("not found")
-
-    (n1, lps1), (n2, lps2) = search(), scan()
-    assert n1 == n2 == 55
-    t_search = _time(search, repeat)
-    t_scan = _time(scan, repeat)
     print("2. minimum time, error [-3000, -1000, 0, 0], umax 1300 (answer 55)")
-    print(f"   doubling + bisection  {1e3 * t_search:8.1f} ms ({lps1} LPs)")
-    print(f"   linear scan from 1    {1e3 * t_scan:8.1f} ms ({lps2} LPs)   ratio scan/search "
-          f"{t_scan / t_search:5.2f}")
+    for backend in ("cvxpy", "highs"):
+        def search(backend=backend):
+            s = MinimumTimeSearch(model, UMAX, backend=backend)
+            return s.steps(LARGE), len(s.tried)
+
+        def scan(backend=backend):
+            s = MinimumTimeSearch(model, UMAX, backend=backend)
+            for N in range(1, 1000):
+                if s.problem(N).feasible(LARGE):
+                    return N, N
+            raise RuntimeError("not found")
+
+        (n1, lps1), (n2, lps2) = search(), scan()
+        assert n1 == n2 == 55
+        t_search = _time(search, repeat)
+        t_scan = _time(scan, repeat)
+        print(f"   {backend} backend:")
+        print(f"     doubling + bisection  {1e3 * t_search:8.1f} ms ({lps1} LPs)")
+        print(f"     linear scan from 1    {1e3 * t_scan:8.1f} ms ({lps2} LPs)   "
+              f"ratio scan/search {t_scan / t_search:5.2f}")
+    # a receding-horizon loop: re-search every sample from the last horizon minus one
+    for backend in ("cvxpy", "highs"):
+        s = MinimumTimeSearch(model, UMAX, backend=backend)
+        s.solve(LARGE)  # build the problems once (a controller does this at setup)
+        for N in range(1, 56):
+            s.problem(N)
+
+        def loop(s=s):
+            x, N, lps = LARGE.copy(), None, 0
+            while N != 0:
+                seq = s.solve(x, hint=None if N is None else max(N - 1, 1))
+                lps += len(s.tried)
+                N = seq.steps
+                if N:
+                    x = model.A @ x + model.B @ seq.U[0]
+                if np.linalg.norm(x) < 1e-6:
+                    break
+            return lps
+
+        lps = loop()
+        t_loop = _time(loop, repeat)
+        print(f"     receding-horizon loop, {backend}: {1e3 * t_loop:7.1f} ms for 55 samples "
+              f"({1e3 * t_loop / 55:5.2f} ms per sample, {lps} LPs)")
 
 
 def _systems(kind: str, count: int, rng) -> list[tuple[np.ndarray, np.ndarray]]:

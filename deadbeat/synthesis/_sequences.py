@@ -51,6 +51,8 @@ REACH_RTOL = 1e-9
 #: bounds (the polished LP vertex is exact to rounding; this only absorbs rounding).
 FEASIBILITY_RTOL = 1e-9
 
+_BACKENDS = ("cvxpy", "highs")
+
 #: Default largest horizon the minimum-time search tries.
 DEFAULT_MAX_STEPS = 1000
 
@@ -332,7 +334,14 @@ class MinimaxProblem:
         ``|u_i| / umax_i``; ``t <= 1`` means the bounds can be met at this ``N``.
         Default 1 (minimize the largest ``|u|``).
     solver : str
-        A cvxpy LP solver name (default ``"HIGHS"``).
+        A cvxpy LP solver name (default ``"HIGHS"``; ``backend="cvxpy"`` only).
+    backend : {"cvxpy", "highs"}
+        ``"cvxpy"``: the DPP-parametrized cvxpy problem (any LP solver cvxpy
+        knows). ``"highs"``: the same LP as one persistent HiGHS model whose
+        equality bounds are updated per solve, so the dual simplex restarts
+        from the previous optimal basis: about 20 times faster per re-solve
+        (0.2 ms against 4 ms at ``N = 55`` on ``experiment``), for
+        receding-horizon use. Both give the same polished vertex.
 
     Examples
     --------
@@ -346,15 +355,17 @@ class MinimaxProblem:
     False
     """
 
-    def __init__(self, model, steps: int, umax=None, *, solver: str = "HIGHS"):
-        import cvxpy as cp
-
-        if solver.upper() == "HIGHS":
+    def __init__(self, model, steps: int, umax=None, *, solver: str = "HIGHS",
+                 backend: str = "cvxpy"):
+        if backend not in _BACKENDS:
+            raise ModelError(f"backend must be one of {list(_BACKENDS)}, got {backend!r}")
+        if backend == "highs" or solver.upper() == "HIGHS":
             _highs_ready()
         self.model = model
         self.steps = _steps(steps)
         self.umax = None if umax is None else _umax(umax, model.m)
-        self.solver = solver
+        self.solver = "HIGHS" if backend == "highs" else solver
+        self.backend = backend
         n, m = model.n, model.m
         weights = np.ones(m) if self.umax is None else self.umax
         C, AN = reachability_matrix(model.A, model.B, self.steps)
@@ -367,6 +378,13 @@ class MinimaxProblem:
         self._Cs = Cs * D[:, None]
         self._D = D
         self._weights = np.tile(weights, self.steps)
+        self._last_key: tuple[bytes, bytes] | None = None
+        self._last: tuple[np.ndarray, float] | None = None
+        if backend == "highs":
+            self._build_highs()
+            return
+        import cvxpy as cp
+
         self.x0 = cp.Parameter(n, name="x0")
         self.target = cp.Parameter(n, name="target")
         self._v = cp.Variable(self.steps * m, name="v")
@@ -378,8 +396,42 @@ class MinimaxProblem:
         )
         if not self._problem.is_dcp(dpp=True):  # pragma: no cover - construction guarantees it
             raise SolverError("the minimax problem is not DPP")
-        self._last_key: tuple[bytes, bytes] | None = None
-        self._last: tuple[np.ndarray, float] | None = None
+
+    def _build_highs(self) -> None:
+        """The same LP as one persistent HiGHS model: columns ``[v, t]``, rows
+        ``Cs v = r`` (only their bounds change per solve), ``v - t <= 0``, ``-v - t <= 0``.
+        The simplex restarts from the previous optimal basis."""
+        import highspy
+        import scipy.sparse as sp
+
+        n = self._Cs.shape[0]
+        nv = self._Cs.shape[1]
+        inf = highspy.kHighsInf
+        ones = np.ones((nv, 1))
+        A = sp.vstack([
+            sp.hstack([sp.csr_matrix(self._Cs), sp.csr_matrix((n, 1))]),
+            sp.hstack([sp.identity(nv), -ones]),
+            sp.hstack([-sp.identity(nv), -ones]),
+        ]).tocsc()
+        lp = highspy.HighsLp()
+        lp.num_col_ = nv + 1
+        lp.num_row_ = n + 2 * nv
+        lp.col_cost_ = np.r_[np.zeros(nv), 1.0]
+        lp.col_lower_ = np.r_[np.full(nv, -inf), 0.0]
+        lp.col_upper_ = np.full(nv + 1, inf)
+        lp.row_lower_ = np.r_[np.zeros(n), np.full(2 * nv, -inf)]
+        lp.row_upper_ = np.zeros(n + 2 * nv)
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+        lp.a_matrix_.start_ = A.indptr
+        lp.a_matrix_.index_ = A.indices
+        lp.a_matrix_.value_ = A.data
+        h = highspy.Highs()
+        h.setOptionValue("output_flag", False)
+        status = h.passModel(lp)
+        if status == highspy.HighsStatus.kError:  # pragma: no cover - construction guarantees
+            raise SolverError("HiGHS rejected the minimax LP")
+        self._highs = h
+        self._eq_rows = np.arange(n, dtype=np.int32)
 
     # ------------------------------------------------------------------ core
     def _rhs(self, x0: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -400,6 +452,8 @@ class MinimaxProblem:
         r = self._rhs(x0, target)
         if not np.any(r):
             return np.zeros(self._Cs.shape[1]), 0.0
+        if self.backend == "highs":
+            return self._solve_highs(r)
         self.x0.value = x0
         self.target.value = target
         try:
@@ -413,6 +467,21 @@ class MinimaxProblem:
             raise SolverError(f"the minimax LP ended with status {status!r} in {self.solver}")
         v, t = self._polish(np.asarray(self._v.value, dtype=float), float(self._t.value), r)
         return v, t
+
+    def _solve_highs(self, r: np.ndarray) -> tuple[np.ndarray, float] | None:
+        import highspy
+
+        h = self._highs
+        h.changeRowsBounds(len(self._eq_rows), self._eq_rows, r, r)
+        h.run()
+        status = h.getModelStatus()
+        if status == highspy.HighsModelStatus.kInfeasible:
+            return None
+        if status != highspy.HighsModelStatus.kOptimal:
+            raise SolverError(f"the minimax LP ended with status {h.modelStatusToString(status)!r}"
+                              " in HiGHS")
+        x = np.asarray(h.getSolution().col_value, dtype=float)
+        return self._polish(x[:-1], float(x[-1]), r)
 
     def _polish(self, v: np.ndarray, t: float, r: np.ndarray) -> tuple[np.ndarray, float]:
         """Solve the LP vertex's active set exactly: ``v_i = s_i t`` on the active entries.
@@ -618,7 +687,10 @@ class MinimumTimeSearch:
     max_steps : int
         Largest horizon tried.
     solver : str
-        cvxpy LP solver (default HiGHS).
+        cvxpy LP solver (``backend="cvxpy"`` only).
+    backend : {"highs", "cvxpy"}
+        The :class:`MinimaxProblem` backend; default ``"highs"`` (persistent,
+        warm-started: a receding-horizon controller re-solves every sample).
 
     Examples
     --------
@@ -630,11 +702,14 @@ class MinimumTimeSearch:
     """
 
     def __init__(self, model, umax, *, max_steps: int = DEFAULT_MAX_STEPS,
-                 solver: str = "HIGHS"):
+                 solver: str = "HIGHS", backend: str = "highs"):
+        if backend not in _BACKENDS:
+            raise ModelError(f"backend must be one of {list(_BACKENDS)}, got {backend!r}")
         self.model = model
         self.umax = _umax(umax, model.m)
         self.max_steps = _steps(max_steps, "max_steps")
         self.solver = solver
+        self.backend = backend
         self._problems: dict[int, MinimaxProblem] = {}
         #: Horizons whose LP was solved by the last search, in order.
         self.tried: list[int] = []
@@ -644,7 +719,7 @@ class MinimumTimeSearch:
         steps = _steps(steps)
         if steps not in self._problems:
             self._problems[steps] = MinimaxProblem(self.model, steps, self.umax,
-                                                   solver=self.solver)
+                                                   solver=self.solver, backend=self.backend)
         return self._problems[steps]
 
     def _feasible(self, steps: int, x0, target) -> bool:
@@ -744,11 +819,11 @@ class MinimumTimeSearch:
 
 
 def min_time_sequence(model, x0, *, umax, target=None, max_steps: int = DEFAULT_MAX_STEPS,
-                      solver: str = "HIGHS") -> ControlSequence:
+                      solver: str = "HIGHS", backend: str = "highs") -> ControlSequence:
     """The fewest steps in which ``|u_i| <= umax_i`` reaches ``target``; its minimax sequence.
 
     A doubling-then-bisection search on ``N`` with the minimax LP as the
-    feasibility test (see :class:`MinimumTimeSearch`).
+    feasibility test (see :class:`MinimumTimeSearch`; ``backend`` as there).
 
     Raises
     ------
@@ -763,6 +838,6 @@ def min_time_sequence(model, x0, *, umax, target=None, max_steps: int = DEFAULT_
     >>> s.steps, round(s.peak)
     (13, 1005)
     """
-    search = MinimumTimeSearch(model, umax, max_steps=max_steps, solver=solver)
+    search = MinimumTimeSearch(model, umax, max_steps=max_steps, solver=solver, backend=backend)
     return search.solve(x0, target)
 

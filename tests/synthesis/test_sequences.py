@@ -51,9 +51,10 @@ def test_flexible_arm_four_step_deadbeat_matches_table_1(dt):
     assert seq.dt == dt
 
 
-def test_experiment_minimum_times(experiment):
-    small = min_time_sequence(experiment, SMALL, umax=DAC)
-    large = min_time_sequence(experiment, LARGE, umax=DAC)
+@pytest.mark.parametrize("backend", ["highs", "cvxpy"])
+def test_experiment_minimum_times(experiment, backend):
+    small = min_time_sequence(experiment, SMALL, umax=DAC, backend=backend)
+    large = min_time_sequence(experiment, LARGE, umax=DAC, backend=backend)
     assert small.steps == 13
     assert large.steps == 55
     for seq in (small, large):
@@ -130,14 +131,20 @@ def test_min_time_beyond_max_steps(experiment):
 
 
 # ----------------------------------------------------------------------------- parametrized LP
-def test_minimax_problem_is_dpp_and_resolves_like_a_fresh_one(experiment):
-    problem = MinimaxProblem(experiment, 20, umax=DAC)
+def test_minimax_problem_is_dpp():
+    problem = MinimaxProblem(load_model("experiment"), 20, umax=DAC)
     assert problem._problem.is_dcp(dpp=True)
+    assert problem._problem.parameters() and len(problem._problem.parameters()) == 2
+
+
+@pytest.mark.parametrize("backend", ["cvxpy", "highs"])
+def test_minimax_problem_resolves_like_a_fresh_one(experiment, backend):
+    problem = MinimaxProblem(experiment, 20, umax=DAC, backend=backend)
     rng = np.random.default_rng(1)
     for _ in range(3):
         x0 = rng.normal(size=4) * [30, 10, 1, 1]
         again = problem.solve(x0)
-        fresh = MinimaxProblem(experiment, 20, umax=DAC).solve(x0)
+        fresh = MinimaxProblem(experiment, 20, umax=DAC, backend="cvxpy").solve(x0)
         assert again.peak == pytest.approx(fresh.peak, rel=1e-9)
         assert again.final_error_norm < 1e-9 * np.linalg.norm(x0)
     assert problem.feasible(SMALL) is True
@@ -152,8 +159,16 @@ def test_minimax_with_target(experiment):
     np.testing.assert_array_equal(seq.target, target)
 
 
-def test_minimax_value_is_inf_when_unreachable(experiment):
-    problem = MinimaxProblem(experiment, 2, umax=DAC)
+@pytest.mark.parametrize("backend", ["cvxpy", "highs"])
+def test_minimax_backends_agree_with_linprog(experiment, backend):
+    for x0, steps in ((SMALL, 12), (SMALL, 13), (LARGE, 54), (LARGE, 55)):
+        t = MinimaxProblem(experiment, steps, umax=DAC, backend=backend).value(x0)
+        assert t == pytest.approx(_linprog_minimax(experiment, x0, steps, DAC), rel=1e-9)
+
+
+@pytest.mark.parametrize("backend", ["cvxpy", "highs"])
+def test_minimax_value_is_inf_when_unreachable(experiment, backend):
+    problem = MinimaxProblem(experiment, 2, umax=DAC, backend=backend)
     assert problem.value(SMALL) == np.inf
     assert problem.feasible(SMALL) is False
     with pytest.raises(InfeasibleError, match="below the controllability index 4"):
@@ -279,5 +294,7 @@ def test_bad_arguments(experiment):
         minimax_sequence(experiment, SMALL, steps=13, umax=-1)
     with pytest.raises(ModelError, match="umax must be one number or 1"):
         minimax_sequence(experiment, SMALL, steps=13, umax=[1, 2])
+    with pytest.raises(ModelError, match="backend must be one of"):
+        MinimaxProblem(experiment, 13, umax=DAC, backend="glpk")
     with pytest.raises(TypeError):
         min_norm_sequence(experiment, SMALL, 5)  # options are keyword-only
