@@ -49,6 +49,21 @@ def _gain(model):
     return deadbeat_gain(model.A, model.B).G
 
 
+def _model_limit(model):
+    """The input limits the model records (``meta['umax']``, or the rig's ``dac_limit``)."""
+    value = model.meta.get("umax", model.meta.get("dac_limit"))
+    if value is None:
+        raise BadInput(
+            f"--limit is required: model '{model.name}' records no input limit "
+            "(meta 'umax' or 'dac_limit')"
+        )
+    arr = np.broadcast_to(np.asarray(value, dtype=float), (model.m,))
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise BadInput(f"model '{model.name}' records input limits {arr.tolist()}: "
+                       "expected positive numbers, one per input")
+    return arr if model.m > 1 else float(arr[0])
+
+
 def _positive(value, name: str):
     if value is None:
         return None
@@ -84,7 +99,10 @@ def _run_json(run) -> dict:
 def saturate(
     model: str = typer.Argument(..., help="Model JSON, energy model .toml, or a built-in name."),
     x0: str = typer.Option(..., "--x0", help="Initial error x(0) - x_target, comma-separated."),
-    limit: float = typer.Option(None, "--limit", help="Saturation level S (every input)."),
+    limit: float = typer.Option(
+        None, "--limit",
+        help="Saturation level S (every input); default: the limits the model file records.",
+    ),
     controller: str = typer.Option(
         "deadbeat", "--controller", help="deadbeat (u = sat(G e)) or saturating (issue 6)."
     ),
@@ -174,7 +192,7 @@ def saturate(
         return
 
     if limit is None:
-        raise BadInput("--limit is required (the saturation level S), unless --find-onset")
+        limit = _model_limit(m)
     if certify and controller != "deadbeat":
         raise BadInput("--certify applies to --controller deadbeat (u = sat(G e))")
     if controller == "deadbeat":
@@ -190,7 +208,8 @@ def saturate(
         data["certified"] = region.alpha >= 1.0
 
     def human(con):
-        con.print(f"{controller} control of {m.name} at limit {limit:,.6g} from x0 = {e0.tolist()}")
+        level = ", ".join(f"{v:,.6g}" for v in np.atleast_1d(limit))
+        con.print(f"{controller} control of {m.name} at limit {level} from x0 = {e0.tolist()}")
         con.print(f"  peak command: {run.peak_command:,.6g}")
         if run.settled:
             con.print(f"  settled at step {run.settled_step} (tol {run.tol:.3g})")

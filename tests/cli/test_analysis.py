@@ -71,6 +71,13 @@ def test_certify_never_contradicts_the_run():
     assert d["settled_step"] is not None and d["certified"]
 
 
+def test_limit_defaults_to_the_model_record():
+    d = run_json("saturate", "experiment", X0, "--steps", "200")
+    assert d["limit"] == [1300.0]  # the rig's DAC limit (meta dac_limit)
+    d = run_json("saturate", "two-link-belt", "--x0=0.01,0,0,0,0,0,0,0", "--steps", "200")
+    assert d["limit"] == [20.0, 16.0]
+
+
 def test_find_onset():
     d = run_json("saturate", "experiment", X0, "--find-onset")
     assert 183_550 < d["onset"] < 184_000
@@ -152,7 +159,7 @@ def test_saturating_onset_uses_bisection(monkeypatch):
     ("args", "match"),
     [
         (("saturate", "experiment", "--x0=-30,-10,0", "--limit", "5"), "--x0 must have 4 numbers"),
-        (("saturate", "experiment", X0), "--limit is required"),
+        (("saturate", "flexible-arm", "--x0=0.1,0,0,0"), "--limit is required: model"),
         (("saturate", "experiment", X0, "--limit", "-3"), "--limit must be a positive number"),
         (("saturate", "experiment", X0, "--limit", "5", "--controller", "pid"),
          "--controller must be one of deadbeat, saturating"),
