@@ -71,6 +71,20 @@ class DeadbeatGain:
         """The gain in python-control's convention ``u = -K x`` (``K = -G``)."""
         return -self.G
 
+    def controller(self, umax=None):
+        """The saturated feedback ``u = sat(G e)`` as a :class:`LinearFeedback`.
+
+        Examples
+        --------
+        >>> from deadbeat.synthesis import deadbeat_gain
+        >>> c = deadbeat_gain([[1, 1], [0, 1]], [[0.5], [1]]).controller(umax=1.0)
+        >>> c.make_step([1.0, 0.0]).tolist()
+        [-1.0]
+        """
+        from ._controller import LinearFeedback
+
+        return LinearFeedback(self.G, umax=umax)
+
 
 @dataclass(frozen=True, eq=False)
 class Staircase:

@@ -34,6 +34,8 @@ def test_experiment_reproduces_printed_gain_to_every_digit(experiment, method):
     assert dg.method == method
     assert dg.nilpotency_residual < 1e-9
     np.testing.assert_array_equal(dg.K, -dg.G)
+    law = dg.controller(umax=1300)
+    assert law.make_step([-30, -10, 0, 0]).tolist() == [-1300.0]  # G e = -86279 saturates
 
 
 @pytest.mark.parametrize("method", METHODS)

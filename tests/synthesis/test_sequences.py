@@ -96,6 +96,12 @@ def _linprog_minimax(model, x0, steps, umax):
     return res.x[-1]
 
 
+@pytest.mark.parametrize(("x0", "steps"), [(SMALL, range(12, 17)), (LARGE, range(52, 58))])
+def test_minimax_peak_falls_monotonically_with_n(experiment, x0, steps):
+    peaks = [MinimaxProblem(experiment, N, umax=DAC, backend="highs").value(x0) for N in steps]
+    assert np.all(np.diff(peaks) < 0)
+
+
 def test_minimax_at_13_equals_independent_highs_lp(experiment):
     seq = minimax_sequence(experiment, SMALL, steps=13, umax=DAC)
     t = _linprog_minimax(experiment, SMALL, 13, DAC)
