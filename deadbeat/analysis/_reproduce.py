@@ -30,6 +30,7 @@ from ._describing import limit_cycle_candidates, loop_transfer
 from ._onset import find_onset
 from ._plots import plot_crossing_function, plot_describing_function, plot_saturation_run
 from ._report import Report, prepare_output_dir
+from ._robustness import robustness_study
 from ._saturation import saturated_deadbeat
 
 __all__ = ["Comparison", "Reproduction", "reproduce", "PAPER"]
@@ -429,6 +430,36 @@ def _fig3(report: Report) -> list[Comparison]:
                        err[-1] / err[0], 0.0, "the paper: oscillations killed", kind="at most")]
 
 
+def _robustness(report: Report) -> list[Comparison]:
+    report.section("Robustness: 10% model error")
+    x0_two = [-2.18e-3, 3.49e-4, 1.79e-3, -1.24e-3, -1.12e-4, -4.11e-4, 8.86e-4, -3.13e-3]
+    cases = (("belt-drive", [0.01, 0.0, 0.0, 0.0]), ("two-link-belt", x0_two))
+    rows = []
+    for name, x0 in cases:
+        m = load_model(name)
+        G = deadbeat_gain(m.A, m.B).G
+        for frac in (1e-3, 1e-2, 5e-2):
+            tol = frac * float(np.max(np.abs(x0)))
+            r = robustness_study(m, G, x0, perturb=0.1, draws=400, seed=1, tol=tol)
+            ex = r.extra_steps
+            rows.append([name, f"{frac:g}", r.nominal_settled_step,
+                         f"{np.median(ex):.0f}" if ex.size else "-",
+                         f"{np.percentile(ex, 90):.0f}" if ex.size else "-",
+                         f"{100 * r.failed_fraction:.1f}%"])
+    report.text("Every entry of A and B scaled by 1 + 0.1 u, u uniform in [-1, 1] (400 seeded "
+                "draws); the nominal deadbeat gain applied to each perturbed plant; extra steps "
+                "to settle against the nominal 4, for three settling tolerances (fractions of "
+                "the largest initial error). The paper reports 'in some cases an extra 6 "
+                "steps'. Element-wise 10% errors are harsher on these models than that: a 10% "
+                "change of a diagonal entry near 0.9 moves an eigenvalue by up to 0.09 per "
+                "step, the loop keeps slow poles, and a few perturbed loops are unstable. See "
+                "the saturation-aware controller's robust mode for a law that tolerates model "
+                "error by design.")
+    report.table(["model", "tolerance (of max |x0|)", "nominal steps", "median extra",
+                  "90th pct extra", "never settle"], rows)
+    return []
+
+
 def _experiment(report: Report) -> list[Comparison]:
     m = load_model("experiment")
     gain = deadbeat_gain(m.A, m.B)
@@ -520,7 +551,7 @@ def _beyond(report: Report) -> list[Comparison]:
 
 
 _SECTIONS: tuple[Callable[[Report], list[Comparison]], ...] = (
-    _belt_drive, _table1, _desaturation, _fig2, _fig3, _experiment, _beyond,
+    _belt_drive, _table1, _desaturation, _fig2, _fig3, _robustness, _experiment, _beyond,
 )
 
 

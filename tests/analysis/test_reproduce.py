@@ -14,6 +14,7 @@ SECTIONS = [
     "Desaturation by sample time",
     "Fig. 2",
     "Fig. 3",
+    "Robustness",
     "The experiment: deadbeat gain",
     "Saturation series (Figs. 11-14)",
     "Describing-function prediction (Figs. 15-16)",
