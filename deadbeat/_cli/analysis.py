@@ -241,14 +241,20 @@ def robustness(
     limit: float = typer.Option(None, "--limit", help="Saturation level (default: none)."),
     tol: float = typer.Option(None, "--tol", help="Settling tolerance; default 1e-3 * max|x0|."),
     steps: int = typer.Option(1000, "--steps", help="Steps to simulate per draw."),
+    design: str = typer.Option(
+        "nominal", "--design",
+        help="nominal: the nominal gain drives each perturbed model; perturbed: a gain "
+        "designed on each perturbed model drives the nominal one (the paper's wording).",
+    ),
     dt: float = DT_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """Apply the nominal deadbeat gain to randomly perturbed models: extra steps, failures."""
+    """Deadbeat feedback with a wrong model: extra steps to settle, fraction that fail."""
     from ..analysis import robustness_study
 
     _positive(limit, "--limit")
     _positive(tol, "--tol")
+    _choice(design, "--design", ("nominal", "perturbed"))
     if not (0 <= perturb < 1):
         raise BadInput(f"--perturb must be a fraction in [0, 1), got {perturb}")
     if draws < 1:
@@ -258,7 +264,7 @@ def robustness(
     m = resolve_model(model, dt)
     e0 = parse_vector(x0, "--x0", m.n)
     r = robustness_study(m, _gain(m), e0, perturb=perturb, draws=draws, seed=seed,
-                         limit=limit, steps=steps, tol=tol)
+                         limit=limit, steps=steps, tol=tol, design=design)
     data = {
         "extra_steps": r.extra_steps,
         "failed_fraction": r.failed_fraction,
@@ -266,6 +272,7 @@ def robustness(
         "max_extra_steps": r.max_extra_steps,
         "histogram": {str(k): v for k, v in r.histogram().items()},
         "perturb": r.perturb,
+        "design": design,
         "draws": r.draws,
         "seed": r.seed,
         "tol": r.tol,

@@ -1,10 +1,16 @@
-"""Model-error study: the nominal gain applied to randomly perturbed models.
+"""Model-error study: deadbeat feedback when the model is wrong.
 
 The paper changed "the components of A and B arbitrarily by 10%" and found the
 deadbeat loop still settled, "in some cases [taking] an extra 6 steps". Here
 every entry is scaled independently by ``1 + F u`` with ``u`` uniform on
 ``[-1, 1]`` (a relative perturbation: structural zeros stay zero), from a
-seeded generator, and all draws are simulated at once.
+seeded generator, and all draws are simulated at once. Two readings:
+
+``design="nominal"`` (default)
+    the nominal gain drives each perturbed model (the plant is wrong);
+``design="perturbed"``
+    the paper's wording: the gain is designed on each perturbed ("incorrect")
+    model and drives the nominal one.
 """
 
 from __future__ import annotations
@@ -120,8 +126,9 @@ def robustness_study(
     limit=None,
     steps: int = DEFAULT_STEPS,
     tol: float | None = None,
+    design: str = "nominal",
 ) -> RobustnessResult:
-    """Apply the nominal gain ``G`` to ``draws`` randomly perturbed models.
+    """Deadbeat feedback over ``draws`` randomly perturbed models.
 
     Parameters
     ----------
@@ -141,15 +148,23 @@ def robustness_study(
         Saturation levels (default: none).
     steps, tol :
         Run length and settling tolerance (as in :func:`saturated_deadbeat`).
+    design : str
+        ``"nominal"``: ``G`` drives each perturbed model. ``"perturbed"``: a
+        deadbeat gain designed on each perturbed model (``deadbeat_gain``)
+        drives the nominal model (``G`` is then the nominal loop's gain, used
+        for ``nominal_settled_step``); a draw whose model is not controllable
+        counts as failed.
 
     Returns
     -------
     RobustnessResult
+        ``spectral_radius`` is that of the loop actually run.
 
     Raises
     ------
     ModelError
-        ``perturb`` outside ``[0, 1)``, ``draws`` not a positive integer, bad shapes.
+        ``perturb`` outside ``[0, 1)``, ``draws`` not a positive integer, an
+        unknown ``design``, bad shapes.
 
     Examples
     --------
@@ -171,17 +186,37 @@ def robustness_study(
     lim_row = np.full(model.m, np.inf) if lim is None else lim
     nominal, _ = simulate_batch(model.A, model.B, G, x[None], lim_row[None], K)
     nominal_step = int(settled_steps(nominal, t)[0])
-    A, B = perturbed_models(model, perturb=perturb, draws=draws, seed=seed)
+    if design not in ("nominal", "perturbed"):
+        raise ModelError(f"design must be 'nominal' or 'perturbed', got {design!r}")
+    Ap, Bp = perturbed_models(model, perturb=perturb, draws=draws, seed=seed)
+    designable = np.ones(draws, dtype=bool)
+    if design == "nominal":
+        A, B, Gs = Ap, Bp, G
+    else:
+        from ..errors import NotControllableError
+        from ..synthesis import deadbeat_gain
+
+        Gs = np.empty((draws, model.m, model.n))
+        for i in range(draws):
+            try:
+                Gs[i] = deadbeat_gain(Ap[i], Bp[i]).G
+            except NotControllableError:
+                Gs[i] = 0.0
+                designable[i] = False
+        A, B = model.A, model.B
     steps_out = np.empty(draws, dtype=int)
     for i in range(0, draws, _CHUNK):
         sl = slice(i, min(i + _CHUNK, draws))
         P = sl.stop - sl.start
         states, _ = simulate_batch(
-            A[sl], B[sl], G, np.broadcast_to(x, (P, model.n)),
+            A if A.ndim == 2 else A[sl], B if B.ndim == 2 else B[sl],
+            Gs if Gs.ndim == 2 else Gs[sl], np.broadcast_to(x, (P, model.n)),
             np.broadcast_to(lim_row, (P, model.m)), K,
         )
         steps_out[sl] = settled_steps(states, t)
-    radius = np.max(np.abs(np.linalg.eigvals(A + B @ G)), axis=1)
+    steps_out[~designable] = -1
+    radius = np.max(np.abs(np.linalg.eigvals(A + B @ Gs)), axis=-1)
+    radius = np.broadcast_to(radius, (draws,)).copy()
     ok = steps_out >= 0
     nominal_settled = nominal_step if nominal_step >= 0 else None
     extra = steps_out[ok] - nominal_step if nominal_settled is not None else np.zeros(0, int)

@@ -210,7 +210,7 @@ def simulate_batch(A, B, G, X0, limits, steps: int):
     ----------
     A : (n, n) or (P, n, n) ndarray
     B : (n, m) or (P, n, m) ndarray
-    G : (m, n) ndarray
+    G : (m, n) or (P, m, n) ndarray
     X0 : (P, n) ndarray
     limits : (P, m) ndarray (``inf`` for no limit)
     steps : int
@@ -223,22 +223,23 @@ def simulate_batch(A, B, G, X0, limits, steps: int):
     """
     X0 = np.asarray(X0, dtype=float)
     P, n = X0.shape
-    m = G.shape[0]
+    m = G.shape[-2]
     # Time-major buffers: each step reads and writes one contiguous (P, n) block.
     states = np.empty((steps + 1, P, n))
     requested = np.empty((steps, P, m))
     states[0] = X0
     hi = np.asarray(limits, dtype=float)
     lo = -hi
-    batched = np.ndim(A) == 3
+    batched = max(np.ndim(A), np.ndim(B), np.ndim(G)) == 3
     Bt = np.swapaxes(B, -1, -2)
     with np.errstate(over="ignore", invalid="ignore"):
         if batched:
             At = np.swapaxes(A, -1, -2)
-            GT = G.T
+            GT = np.swapaxes(G, -1, -2)
             for k in range(steps):
                 x = states[k]
-                v = np.matmul(x, GT, out=requested[k])
+                v = (x[:, None, :] @ GT)[:, 0]
+                requested[k] = v
                 u = np.minimum(np.maximum(v, lo), hi)
                 np.add((x[:, None, :] @ At)[:, 0], (u[:, None, :] @ Bt)[:, 0], out=states[k + 1])
                 if k % _FLUSH_EVERY == 0:

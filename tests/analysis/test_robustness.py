@@ -79,12 +79,39 @@ def test_belt_drive_tolerates_ten_percent():
     assert r.extra_steps.min() >= 1  # model error costs steps
 
 
+def test_paper_reading_gain_designed_on_the_wrong_model(experiment):
+    m, G = experiment
+    r0 = robustness_study(m, G, E0, perturb=0.0, draws=3, design="perturbed")
+    assert r0.extra_steps.tolist() == [0, 0, 0]
+    r = robustness_study(m, G, E0, perturb=0.01, draws=6, seed=2, design="perturbed", steps=500)
+    A, B = perturbed_models(m, perturb=0.01, draws=6, seed=2)
+    for i in range(6):
+        Gi = deadbeat_gain(A[i], B[i]).G  # designed on the incorrect model, run on the true one
+        run = saturated_deadbeat(m, Gi, E0, steps=500)
+        assert r.settled_steps[i] == (run.settled_step if run.settled else -1)
+        assert r.spectral_radius[i] == pytest.approx(
+            np.max(np.abs(np.linalg.eigvals(m.A + m.B @ Gi))))
+
+
+def test_flexible_arm_extra_steps_as_in_the_paper():
+    # "A and B changed by 10% ... in some cases took an extra 6 steps": all settle, and
+    # 90% within 6 extra steps when "killed" means within 1% of the initial error.
+    m = load_model("flexible-arm")
+    x0 = [-0.0389, 1.08, 0.0, 0.0]
+    for design in ("nominal", "perturbed"):
+        r = robustness_study(m, deadbeat_gain(m.A, m.B).G, x0, perturb=0.1, draws=500,
+                             seed=0, tol=0.01 * 1.08, design=design)
+        assert r.failed_fraction == 0.0
+        assert np.percentile(r.extra_steps, 90) <= 6
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
         ({"perturb": 1.5, "draws": 3}, r"perturb must be a fraction in \[0, 1\)"),
         ({"perturb": 0.1, "draws": 0}, "draws must be a positive integer"),
         ({"perturb": 0.1, "draws": 3, "limit": 0.0}, "limit must be positive"),
+        ({"perturb": 0.1, "draws": 3, "design": "both"}, "design must be 'nominal' or"),
     ],
 )
 def test_bad_input(experiment, kwargs, match):

@@ -93,6 +93,9 @@ def test_robustness_keys():
     assert again == d
     assert 0.0 <= d["failed_fraction"] <= 1.0
     assert len(d["extra_steps"]) == round(20 * (1 - d["failed_fraction"]))
+    p = run_json("robustness", "experiment", X0, "--perturb", "0.01", "--draws", "20",
+                 "--seed", "3", "--design", "perturbed")
+    assert p["design"] == "perturbed" and p["extra_steps"] != d["extra_steps"]
 
 
 def test_limit_cycle_keys_and_match():
