@@ -78,7 +78,7 @@ class DeadbeatGain:
         --------
         >>> from deadbeat.synthesis import deadbeat_gain
         >>> c = deadbeat_gain([[1, 1], [0, 1]], [[0.5], [1]]).controller(umax=1.0)
-        >>> c.make_step([1.0, 0.0]).tolist()
+        >>> c.make_step([4.0, 0.0]).tolist()   # G e = -4, limited to -1
         [-1.0]
         """
         from ._controller import LinearFeedback
