@@ -51,6 +51,20 @@ def test_flexible_arm_four_step_deadbeat_matches_table_1(dt):
     assert seq.dt == dt
 
 
+@pytest.mark.parametrize(
+    ("dt", "row"),
+    [
+        (0.1169, [-19.07, 26.25, -27.71, 10.37]),
+        (0.1358, [-204.6, 502.6, -419.8, 113.0]),
+        (0.13697, [-290.9, 723.3, -601.9, 160.9]),  # where the printed row 4 comes from
+    ],
+)
+def test_flexible_arm_rows_near_the_period_match_errata_derivation(dt, row):
+    # ERRATA: the printed rows 3-4 are at rounded sample times; its derived values hold
+    seq = deadbeat_sequence(load_model("flexible-arm", dt=dt), ARM_X0)
+    np.testing.assert_allclose(seq.U.ravel(), row, rtol=0.01)
+
+
 @pytest.mark.parametrize("backend", ["highs", "cvxpy"])
 def test_experiment_minimum_times(experiment, backend):
     small = min_time_sequence(experiment, SMALL, umax=DAC, backend=backend)
