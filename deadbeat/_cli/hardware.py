@@ -7,8 +7,6 @@ is a pyserial URL: ``socket://127.0.0.1:PORT`` reaches ``deadbeat rig emulate``,
 
 from __future__ import annotations
 
-import signal
-import sys
 from pathlib import Path
 
 import typer
@@ -96,32 +94,15 @@ def emulate(
         "connection from 1); for tests. Repeatable."),
     events: Path = typer.Option(None, "--events",
                                 help="Append one JSON line per event (commands of 0, faults)."),
+    reset_on_connect: bool = typer.Option(
+        False, "--reset-on-connect",
+        help="Give every connection a fresh rig (at rest, counters 0); for tests."),
 ) -> None:
     """Serve the simulated rig over TCP with the rig wire protocol (docs/rig-protocol.md)."""
-    from ..hardware import load_simrig_config
-    from ..hardware._emulator import parse_fault, parse_listen, serve
+    from ..hardware._emulator import run_emulator
 
-    try:
-        address = parse_listen(listen, allow_remote=allow_remote)
-        faults = [parse_fault(f) for f in fault]
-    except ValueError as exc:
-        raise BadInput(str(exc)) from None
-    cfg = load_simrig_config(config)
-
-    def on_term(signum, frame):  # noqa: ARG001
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, on_term)
-
-    def ready(bound):
-        mode = "lock-step" if lockstep else "wall-clock"
-        sys.stdout.write(f"listening on {bound[0]}:{bound[1]} ({mode}, dt {cfg.dt * 1e3:g} ms)\n")
-        sys.stdout.flush()
-
-    try:
-        serve(address, cfg, lockstep=lockstep, faults=faults, events=events, on_ready=ready)
-    except KeyboardInterrupt:
-        pass
+    run_emulator(listen, config=config, lockstep=lockstep, allow_remote=allow_remote,
+                 faults=fault, events=events, reset_on_connect=reset_on_connect)
 
 
 @rig_app.command("test-run")

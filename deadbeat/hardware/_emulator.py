@@ -149,11 +149,16 @@ class Emulator:
     events : path-like, optional
         Append one JSON line per event (connections, handshakes, commands of 0 and
         why, faults) to this file.
+    reset_on_connect : bool, optional
+        Every connection finds a fresh plant (at rest, counters 0): a power-cycled
+        rig, for deterministic tests. Default: the rig keeps its state.
     """
 
     def __init__(self, config: SimRigConfig, *, lockstep: bool = False,
-                 faults: Sequence[Fault] = (), events: str | os.PathLike | None = None):
+                 faults: Sequence[Fault] = (), events: str | os.PathLike | None = None,
+                 reset_on_connect: bool = False):
         self.config = config
+        self.reset_on_connect = reset_on_connect
         self.plant = SimPlant(config)
         self.lockstep = lockstep
         self.faults = tuple(faults)
@@ -186,6 +191,8 @@ class Emulator:
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         conn.setblocking(False)
         self._catch_up(time.monotonic())
+        if self.reset_on_connect:
+            self.plant.reset()
         s = _Session(self, conn)
         self.event("connect", peer=str(peer))
         try:
@@ -444,7 +451,7 @@ class _Session:
 
 def serve(address: tuple[str, int], config: SimRigConfig, *, lockstep: bool = False,
           faults: Sequence[Fault] = (), events: str | os.PathLike | None = None,
-          on_ready: Callable[[tuple[str, int]], None] | None = None,
+          reset_on_connect: bool = False, on_ready: Callable[[tuple[str, int]], None] | None = None,
           should_stop: Callable[[], bool] | None = None) -> None:
     """Listen on ``address`` and serve hosts one after another until stopped.
 
@@ -452,7 +459,7 @@ def serve(address: tuple[str, int], config: SimRigConfig, *, lockstep: bool = Fa
     ----------
     address : (host, port)
         Port 0 picks a free port; ``on_ready`` gets the bound address.
-    config, lockstep, faults, events
+    config, lockstep, faults, events, reset_on_connect
         See :class:`Emulator`.
     on_ready : callable, optional
         Called once with the bound ``(host, port)``, when connections are accepted.
@@ -461,7 +468,8 @@ def serve(address: tuple[str, int], config: SimRigConfig, *, lockstep: bool = Fa
     """
     host, port = address
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    emu = Emulator(config, lockstep=lockstep, faults=faults, events=events)
+    emu = Emulator(config, lockstep=lockstep, faults=faults, events=events,
+                   reset_on_connect=reset_on_connect)
     with socket.socket(family, socket.SOCK_STREAM) as srv:
         srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         srv.bind((host, port))
@@ -481,3 +489,45 @@ def serve(address: tuple[str, int], config: SimRigConfig, *, lockstep: bool = Fa
         finally:
             emu._command_zero("emulator stopped")
             emu.event.close()
+
+
+def run_emulator(listen: str, *, config: str | os.PathLike | None = None, lockstep: bool = False,
+                 allow_remote: bool = False, faults: Sequence[str] = (),
+                 events: str | os.PathLike | None = None, reset_on_connect: bool = False,
+                 out=None) -> None:
+    """What ``deadbeat rig emulate`` does: check the arguments, announce, serve until stopped.
+
+    Prints ``listening on HOST:PORT (...)`` (one line, flushed) once connections are
+    accepted; ends on SIGINT or SIGTERM with the command at 0.
+
+    Raises
+    ------
+    ValueError
+        A bad ``--listen`` (or one that is not loopback without ``allow_remote``) or
+        ``--fault``; a bad rig configuration file.
+    """
+    import signal
+    import sys
+
+    from ._simrig import load_simrig_config
+
+    address = parse_listen(listen, allow_remote=allow_remote)
+    parsed = [parse_fault(f) for f in faults]
+    cfg = load_simrig_config(config)
+    out = sys.stdout if out is None else out
+
+    def on_term(signum, frame):  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+
+    def ready(bound):
+        mode = "lock-step" if lockstep else "wall-clock"
+        out.write(f"listening on {bound[0]}:{bound[1]} ({mode}, dt {cfg.dt * 1e3:g} ms)\n")
+        out.flush()
+
+    try:
+        serve(address, cfg, lockstep=lockstep, faults=parsed, events=events,
+              reset_on_connect=reset_on_connect, on_ready=ready)
+    except KeyboardInterrupt:
+        pass

@@ -23,15 +23,19 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..errors import RigError
-from ..models import DiscreteModel, LogWriter
-from ..synthesis import CountsController, LinearFeedback
 from ._loop import LOG_COLUMNS, LoopResult, SampleLoop, TimingStats
 from ._rig import Rig
+
+if TYPE_CHECKING:
+    from ..models import DiscreteModel
+
+# The models and synthesis layers are imported where they are used, so that the rig
+# drivers and the emulator start without loading them (scipy.signal, sympy, casadi).
 
 __all__ = [
     "MoveInterrupted",
@@ -159,6 +163,9 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     >>> run.rows, identify(path).model.states
     (41, ('motor', 'load', 'motor_diff', 'load_diff'))
     """
+    from ..models import LogWriter
+    from ..synthesis import CountsController, LinearFeedback
+
     info = rig.info()
     if samples < 2:
         raise RigError(f"a test run needs at least 2 samples, got {samples}")
@@ -330,6 +337,8 @@ def detect_limit_cycle(counts: np.ndarray, target: Sequence[float], *, tol: floa
 def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_kind, target,
                 dt):
     """The error-state controller and, for ``shaped``, the reference schedule."""
+    from ..synthesis import LinearFeedback
+
     if kind == "pd":
         return LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), None, {"gains": [
             [gains[0], 0.0, gains[1], 0.0]]}
@@ -425,6 +434,9 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     >>> bool(res.overshoot[1] > 0), res.peak_command   # the load overshoots
     (True, 1500)
     """
+    from ..models import LogWriter
+    from ..synthesis import CountsController
+
     info = rig.info()
     dt = info.dt
     if controller not in CONTROLLERS:
