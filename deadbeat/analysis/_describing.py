@@ -278,6 +278,12 @@ class LoopTransfer:
 def loop_transfer(model: DiscreteModel, G, *, channel: int = 0) -> LoopTransfer:
     """The linear part ``L(z)`` of the saturated loop ``u = sat(G x)`` seen by one channel.
 
+    The two evaluations (``method="direct"``, ``"faddeev-leverrier"``) agree to
+    about ``1e-10`` relative on the unit circle away from poles; near a pole on
+    the circle (a rigid-body mode at ``z = 1``) both lose relative accuracy like
+    ``eps / |z - p|^2``, which is the conditioning of ``L`` there, not a defect
+    of either.
+
     Parameters
     ----------
     model : DiscreteModel
@@ -385,7 +391,14 @@ def real_crossings(
     F = loop.F(wn)
     roots: list[float] = []
 
-    def refine(a: float, b: float) -> float:
+    def refine(a: float, b: float) -> float | None:
+        fa, fb = float(loop.F(a)), float(loop.F(b))
+        if fa == 0.0:
+            return a
+        if fb == 0.0:
+            return b
+        if fa * fb > 0:  # a sign change at rounding level only; verified (and dropped) below
+            return a if abs(fa) < abs(fb) else b
         return scipy.optimize.brentq(loop.F, a, b, xtol=1e-300, rtol=4 * np.finfo(float).eps)
 
     for i in range(grid - 1):

@@ -436,7 +436,9 @@ def saturated_deadbeat(
     states, requested = simulate_batch(p.A, p.B, G, x[None], lim_row[None], K)
     states, requested = states[0], requested[0]
     applied = np.clip(requested, -lim_row, lim_row)
-    saturated = (np.sign(requested) * (np.abs(requested) > lim_row)).astype(np.int8)
+    with np.errstate(invalid="ignore"):  # NaN after an overflow counts as not saturated
+        saturated = np.where(np.abs(requested) > lim_row, np.sign(requested), 0.0)
+    saturated = np.nan_to_num(saturated).astype(np.int8)
     return _make_run(
         states, applied, requested, saturated, ("ok",) * K, t, model.dt, lim
     )

@@ -281,3 +281,21 @@ def test_poles_on_the_unit_circle_are_not_crossings():
     for c in cs:
         assert abs(c.omega * m.dt - th) > 1e-6
         assert np.isfinite(c.re_L)
+
+
+@pytest.mark.parametrize("name", ["belt-drive", "two-link-belt", "flexible-arm"])
+def test_library_models_crossings_are_verified(name):
+    # Regression: rounding-level sign changes of F (rigid-body double pole at z = 1) must
+    # neither crash the refinement nor produce unverified crossings.
+    m = load_model(name)
+    G = deadbeat_gain(m.A, m.B).G
+    for ch in range(m.m):
+        L = loop_transfer(m, G, channel=ch)
+        for c in real_crossings(L):
+            z = -1.0 if c.nyquist else (1 + 1j * c.omega_N) / (1 - 1j * c.omega_N)
+            Lz = L(z)
+            assert abs(Lz.imag) <= 1e-8 * abs(Lz) and Lz.real == pytest.approx(c.re_L)
+        # Away from the double pole at z = 1 the two evaluations agree to 1e-10.
+        z = np.exp(1j * np.linspace(0.05, np.pi, 2000))
+        direct, fl = L(z), L(z, method="faddeev-leverrier")
+        assert np.max(np.abs(direct - fl) / np.abs(direct)) < 1e-10
