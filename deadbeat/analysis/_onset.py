@@ -179,21 +179,28 @@ def find_onset(
     lower, upper = float(lower), float(upper)
     if not (0 < lower < upper) or not math.isfinite(upper):
         raise ModelError(f"the bracket must satisfy 0 < lower < upper, got [{lower}, {upper}]")
-    ends = np.array([lower, upper]) if upper_ok is None else np.array([lower])
-    ok = settle(ends)
-    evaluations += ends.size
-    if upper_ok is None and not ok[-1]:
-        return OnsetResult(None, None, upper, rtol, evaluations, 0,
-                           note=f"the loop does not settle even at the upper level {upper:g}")
-    if ok[0]:
-        return OnsetResult(None, None, lower, rtol, evaluations, 0,
-                           note=f"the loop settles at every level down to {lower:g}")
     rounds = 0
     monotone = True
-    while (upper - lower) > rtol * upper:
-        levels = np.geomspace(lower, upper, levels_per_round + 2)[1:-1]
+    while rounds == 0 or (upper - lower) > rtol * upper:
+        grid = np.geomspace(lower, upper, levels_per_round + 2)
+        # The first round also checks the bracket's ends (in the same batch).
+        levels = grid if rounds == 0 else grid[1:-1]
+        if rounds == 0 and upper_ok:
+            levels = grid[:-1]
         good = settle(levels)
         evaluations += levels.size
+        if rounds == 0:
+            if good[0]:
+                return OnsetResult(None, None, lower, rtol, evaluations, 0,
+                                   note=f"the loop settles at every level down to {lower:g}")
+            if upper_ok is None:
+                if not good[-1]:
+                    return OnsetResult(
+                        None, None, upper, rtol, evaluations, 0,
+                        note=f"the loop does not settle even at the upper level {upper:g}",
+                    )
+                levels, good = levels[:-1], good[:-1]
+            levels, good = levels[1:], good[1:]
         rounds += 1
         fails = np.nonzero(~good)[0]
         if fails.size and good[: fails[-1]].any():
