@@ -438,24 +438,27 @@ def _robustness(report: Report) -> list[Comparison]:
     for name, x0 in cases:
         m = load_model(name)
         G = deadbeat_gain(m.A, m.B).G
-        for frac in (1e-3, 1e-2, 5e-2):
-            tol = frac * float(np.max(np.abs(x0)))
-            r = robustness_study(m, G, x0, perturb=0.1, draws=400, seed=1, tol=tol)
-            ex = r.extra_steps
-            rows.append([name, f"{frac:g}", r.nominal_settled_step,
-                         f"{np.median(ex):.0f}" if ex.size else "-",
-                         f"{np.percentile(ex, 90):.0f}" if ex.size else "-",
-                         f"{100 * r.failed_fraction:.1f}%"])
+        for design in ("perturbed", "nominal"):
+            for frac in (1e-3, 5e-2):
+                tol = frac * float(np.max(np.abs(x0)))
+                r = robustness_study(m, G, x0, perturb=0.1, draws=400, seed=1, tol=tol,
+                                     design=design)
+                ex = r.extra_steps
+                rows.append([name, design, f"{frac:g}", r.nominal_settled_step,
+                             f"{np.median(ex):.0f}" if ex.size else "-",
+                             f"{np.percentile(ex, 90):.0f}" if ex.size else "-",
+                             f"{100 * r.failed_fraction:.1f}%"])
     report.text("Every entry of A and B scaled by 1 + 0.1 u, u uniform in [-1, 1] (400 seeded "
-                "draws); the nominal deadbeat gain applied to each perturbed plant; extra steps "
-                "to settle against the nominal 4, for three settling tolerances (fractions of "
-                "the largest initial error). The paper reports 'in some cases an extra 6 "
-                "steps'. Element-wise 10% errors are harsher on these models than that: a 10% "
-                "change of a diagonal entry near 0.9 moves an eigenvalue by up to 0.09 per "
-                "step, the loop keeps slow poles, and a few perturbed loops are unstable. See "
-                "the saturation-aware controller's robust mode for a law that tolerates model "
-                "error by design.")
-    report.table(["model", "tolerance (of max |x0|)", "nominal steps", "median extra",
+                "draws). 'perturbed': the paper's reading, the gain computed from the wrong "
+                "matrices drives the true model; 'nominal': the true gain drives the perturbed "
+                "plants. Extra steps to settle (against the nominal 4) for two settling "
+                "tolerances, fractions of the largest initial error. The paper reports 'in some "
+                "cases an extra 6 steps'; on the two-link model with a 5% tolerance the median "
+                "is about that, but the distribution has a long tail and a few percent of the "
+                "perturbed loops never settle: element-wise 10% errors move eigenvalues near 1 "
+                "by up to 0.1 per step. The saturation-aware controller's robust mode is built "
+                "to tolerate model error.")
+    report.table(["model", "design", "tolerance (of max |x0|)", "nominal steps", "median extra",
                   "90th pct extra", "never settle"], rows)
     return []
 
