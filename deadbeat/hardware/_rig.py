@@ -155,9 +155,12 @@ class CounterUnwrapper:
     """Unwrap narrow up/down counters into unbounded counts.
 
     Between two reads the true change is taken as the raw difference folded into
-    ``[-2**(bits-1), 2**(bits-1))``. A fold that lands on either end of that
-    interval means the counter moved half its range or more, and the change is
-    ambiguous: that is a :class:`~deadbeat.errors.RigError`, never a silent wrap.
+    ``[-2**(bits-1), 2**(bits-1))``. A change of half the range or more cannot be
+    told from a wrap, so the folded change is trusted only up to ``max_step``
+    (default 3/8 of the range, 1536 counts for 12 bits): a larger one is a
+    :class:`~deadbeat.errors.RigError`, never a silent wrap. The guard band
+    between 3/8 and 1/2 of the range catches a rig that speeds up towards
+    aliasing before any count is lost.
 
     Parameters
     ----------
@@ -166,8 +169,8 @@ class CounterUnwrapper:
     channels : sequence of str
         Counter names (for messages).
     max_step : int, optional
-        The largest change accepted between two reads; default just under half
-        the counter range.
+        The largest change accepted between two reads; default 3/8 of the counter
+        range. At most half the range minus one.
 
     Examples
     --------
@@ -184,7 +187,7 @@ class CounterUnwrapper:
         self.range = 1 << self.bits
         self.channels = tuple(channels)
         half = self.range // 2
-        self.max_step = half - 1 if max_step is None else int(max_step)
+        self.max_step = (3 * self.range) // 8 if max_step is None else int(max_step)
         if not 0 < self.max_step < half:
             raise RigError(f"max_step must be in 1..{half - 1}, got {self.max_step}")
         self._raw: np.ndarray | None = None
@@ -237,8 +240,9 @@ class CounterUnwrapper:
             raise RigError(
                 f"counter '{self.channels[i]}' jumped from raw {int(self._raw[i])} to "
                 f"{int(arr[i])}: a change of {int(delta[i])} counts or "
-                f"{int(delta[i]) - int(np.sign(delta[i])) * self.range} after a wrap, more than "
-                f"the {self.max_step} a {self.bits}-bit counter can tell apart; read it more often"
+                f"{int(delta[i]) - int(np.sign(delta[i])) * self.range} across a wrap, more than "
+                f"the {self.max_step} a {self.bits}-bit counter is trusted to move between "
+                "reads; read it more often"
             )
         self._raw = arr
         self._counts = self._counts + delta

@@ -1,0 +1,65 @@
+"""Frames, CRC-16 and payloads of the wire protocol."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from deadbeat.errors import RigError
+from deadbeat.hardware import _protocol as P
+
+
+def test_crc16_ccitt_false_check_value():
+    # the catalogue's check value of CRC-16/CCITT-FALSE
+    assert P.crc16(b"123456789") == 0x29B1
+
+
+def test_frame_layout():
+    f = P.encode_frame(P.MsgType.EXCHANGE, 0x12, b"\x01\x02")
+    assert f[:2] == b"\xa5\x5a" and f[2:5] == bytes([0x02, 0x12, 2]) and f[5:7] == b"\x01\x02"
+    assert int.from_bytes(f[7:], "big") == P.crc16(f[2:7])
+
+
+@settings(max_examples=50, deadline=None)
+@given(frames=st.lists(st.tuples(st.integers(0, 255), st.integers(0, 255),
+                                 st.binary(max_size=40)), min_size=1, max_size=5),
+       junk=st.binary(max_size=12), cut=st.integers(0, 400))
+def test_decoder_round_trip_in_any_chunks_after_junk(frames, junk, cut):
+    wire = junk.replace(b"\xa5", b"") + b"".join(P.encode_frame(*f) for f in frames)
+    d = P.FrameDecoder()
+    cut = min(cut, len(wire))
+    got = d.feed(wire[:cut]) + d.feed(wire[cut:])
+    assert [(g.type, g.seq, g.payload) for g in got] == [tuple(f) for f in frames]
+    assert all(g.crc_ok for g in got)
+
+
+def test_decoder_flags_a_bad_checksum():
+    f = bytearray(P.encode_frame(P.MsgType.READ, 3, b"xyz"))
+    f[6] ^= 0x01
+    (g,) = P.FrameDecoder().feed(bytes(f))
+    assert not g.crc_ok and g.crc_expected != g.crc_received
+
+
+def test_payload_round_trips():
+    h = P.Hello(1, 5000, 200)
+    assert P.Hello.unpack(h.pack()) == h
+    r = P.HelloReply(1, 1, 2, 12, 86400, -2048, 2047, 5000, 500, 50000, 2, 2441, "simrig")
+    assert P.HelloReply.unpack(r.pack()) == r
+    c = P.CountsReply.unpack(P.CountsReply.pack_values(7, 2, [4095, 0]), 2)
+    assert c == P.CountsReply(7, 2, (4095, 0))
+    s = P.StatusReply.unpack(P.StatusReply.pack_values(1, 2, 3, 4, [-5]), 1)
+    assert s == P.StatusReply(1, 2, 3, 4, (-5,))
+    assert P.unpack_command(P.pack_command([-2048])) == (-2048,)
+
+
+def test_payload_errors():
+    with pytest.raises(RigError, match=r"HELLO must start with b'DBRG'"):
+        P.Hello.unpack(b"XXXX" + bytes(7))
+    with pytest.raises(RigError, match="HELLO payload must be 11 bytes, got 3"):
+        P.Hello.unpack(b"abc")
+    with pytest.raises(RigError, match="a COUNTS reply for 2 counters must be 9 bytes, got 4"):
+        P.CountsReply.unpack(b"abcd", 2)
+    with pytest.raises(RigError, match="at most 255 bytes"):
+        P.encode_frame(1, 1, bytes(256))
+    assert P.MsgType.name(0x82) == "EXCHANGE reply" and P.MsgType.name(0x7F) == "ERROR"
