@@ -222,6 +222,9 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     return TestRunResult(Path(path), log.rows, loop, meta)
 
 
+test_run.__test__ = False  # a procedure, not a pytest test, despite the name
+
+
 # Moves ------------------------------------------------------------------------------------
 
 

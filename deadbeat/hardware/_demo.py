@@ -1,0 +1,313 @@
+"""``deadbeat demo``: the operator's whole workflow on the built-in simulated rig.
+
+1. the identification test run (the paper's: pre-move, +448 override, PD);
+2. identification in robust mode, with the model-against-data plots (Figs. 4-7);
+3. the deadbeat gain and what saturation at the rig's real limit does to it
+   (onset, describing-function candidates, the certified region);
+4. verification moves: PD, deadbeat, the saturation-aware controller and an
+   input-shaped move, side by side;
+5. the controller exported as C, compiled and checked against Python;
+6. a report (``report.html``, self-contained, and ``report.md``) with the model,
+   gain and logs beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._files import write_atomic
+from ..errors import DeadbeatError
+from ._procedures import (
+    CONTROLLERS,
+    MoveResult,
+    _plot_fit,
+    _plot_move,
+    move,
+    oscillation_period,
+    test_run,
+)
+from ._rig import Rig
+
+__all__ = ["DemoResult", "demo", "DEMO_TARGET", "DEMO_UMAX"]
+
+#: The verification moves' aim, counts (the paper's Figs. 8-9: 3000 motor, 1000 load).
+DEMO_TARGET = (3000.0, 1000.0)
+#: The rig's real command limit, DAC counts (the paper's Fig. 10: no more speed above it).
+DEMO_UMAX = 1300.0
+#: Longest verification move, s.
+DEMO_MOVE_DURATION = 3.0
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """What the demo found and where it wrote it.
+
+    Attributes
+    ----------
+    out_dir : Path
+    report : Path
+        ``report.html``.
+    belt_period : float
+        Period of the identified belt mode, s.
+    gain : (1, 4) ndarray
+        The deadbeat gain of the identified model.
+    onset : float or None
+        Saturation level below which deadbeat no longer settles from the
+        verification move's error (on the identified model).
+    moves : dict of str to MoveResult
+    export_checks : dict of str to str
+        Per exported controller, what the compile-and-compare check found.
+    timings : dict of str to float
+        Seconds per step.
+    """
+
+    out_dir: Path
+    report: Path
+    belt_period: float
+    gain: np.ndarray
+    onset: float | None
+    moves: dict[str, MoveResult]
+    export_checks: dict[str, str]
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """The numbers ``deadbeat demo --json`` prints."""
+        return {
+            "out_dir": str(self.out_dir),
+            "report": str(self.report),
+            "belt_period": self.belt_period,
+            "G": np.asarray(self.gain).tolist(),
+            "onset": self.onset,
+            "moves": {k: v.summary() for k, v in self.moves.items()},
+            "export_checks": dict(self.export_checks),
+            "timings": dict(self.timings),
+        }
+
+
+def _residual_vibration(mv: MoveResult, dt: float, window: float = 0.5) -> float:
+    """Half the peak-to-peak of the load's error over the last ``window`` seconds, counts."""
+    k = max(2, int(round(window / dt)))
+    tail = mv.counts[-k:, 1]
+    return 0.5 * float(tail.max() - tail.min())
+
+
+def _open_rig(port: str | None) -> Rig:
+    if port in (None, "", "sim"):
+        from ._simrig import SimRig
+
+        return SimRig()
+    from ._serial import SerialRig
+
+    return SerialRig(port)
+
+
+def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
+         port: str | None = None, progress: Callable[[str], None] | None = None,
+         export: bool = True) -> DemoResult:
+    """Run the operator's workflow on the simulated rig (or ``port``) and write a report.
+
+    Parameters
+    ----------
+    out_dir : path-like, optional
+        The report folder: a new one (default ``deadbeat-demo`` in the current
+        directory, numbered if taken); an existing non-empty one needs ``force``.
+    force : bool
+        Write into an existing folder.
+    port : str, optional
+        ``None`` or ``"sim"``: the in-process simulated rig; otherwise a pyserial
+        URL (``socket://127.0.0.1:PORT`` for the emulator, ``/dev/ttyUSB0``).
+    progress : callable, optional
+        Called with the name of each step as it starts.
+    export : bool
+        Export, compile and check the C controllers (step 5).
+
+    Returns
+    -------
+    DemoResult
+
+    Raises
+    ------
+    FileExistsError
+        ``out_dir`` is not empty and ``force`` is false.
+    RigError
+        The rig failed (the DAC is left at 0, the logs hold every sample).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+
+    from ..analysis import (
+        Report,
+        certified_region,
+        find_onset,
+        limit_cycle_candidates,
+        loop_transfer,
+        plot_crossing_function,
+        plot_saturation_run,
+        prepare_output_dir,
+        saturated_deadbeat,
+    )
+    from ..models import identify
+    from ..synthesis import deadbeat_gain
+
+    say = progress or (lambda _name: None)
+    out = prepare_output_dir(out_dir, default_stem="deadbeat-demo", force=force)
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[name] = now - clock
+        clock = now
+
+    report = Report(
+        "deadbeat demo: terminal vibration control on the simulated rig",
+        intro=("The paper's operator workflow end to end on the built-in simulated rig (a DC "
+               "gearmotor with backlash and stiction driving a dumbbell through a belt, 12-bit "
+               "counters and DAC): a test run, a model identified from it, the deadbeat gain, "
+               "what actuator saturation does to it, verification moves with four controllers, "
+               "and the controller as C."))
+    with _open_rig(port) as rig:
+        info = rig.info()
+        dt = info.dt
+
+        # 1-2. test run and identification
+        say("test run")
+        run = test_run(rig, out / "test-run.csv", force=True)
+        lap("test run")
+        say("identification")
+        ident = identify(run.path, robust=True, name="rig-identified")
+        model = ident.model
+        model.save(out / "model.json", force=True)
+        period = oscillation_period(model)
+        report.section("1-2. Test run and identification")
+        report.text(f"Test run: {run.rows} samples at {dt * 1e3:g} ms (`test-run.csv`): the "
+                    "paper's pre-move at -448 DAC counts, then +448 for six samples and the PD "
+                    "law. Identified in robust mode (spurious samples skipped: "
+                    f"{list(ident.outliers) or 'none'}); regressor condition "
+                    f"{ident.condition:.3g}. Belt mode period {period:.4f} s (the paper's rig: "
+                    "0.11 s). Model: `model.json`.")
+        report.table(["eigenvalue", "|z|", "period (s)"],
+                     [[f"{z.real:.4f}{z.imag:+.4f}i", f"{abs(z):.4f}",
+                       "-" if abs(z.imag) < 1e-12 else f"{2 * np.pi / abs(np.angle(z)) * dt:.4f}"]
+                      for z in ident.eigenvalues])
+        report.figure(_plot_fit(run.path, model), "fit.png",
+                      caption="Test-run data against the identified model's free run "
+                              "(the paper's Figs. 4-7)")
+        lap("identification")
+
+        # 3. gains and the saturation analysis at the real limit
+        say("gains and saturation analysis")
+        gain = deadbeat_gain(model.A, model.B)
+        G = gain.G
+        write_atomic(out / "gains.json", json.dumps({
+            "G": G.tolist(), "convention": "u = G (x - x_target); python-control K = -G",
+            "states": list(model.states), "index": gain.index,
+            "nilpotency_residual": gain.nilpotency_residual}, indent=2) + "\n", force=True)
+        e0 = np.array([-DEMO_TARGET[0], -DEMO_TARGET[1], 0.0, 0.0])
+        free = saturated_deadbeat(model, G, e0)
+        real = saturated_deadbeat(model, G, e0, limit=DEMO_UMAX)
+        onset = find_onset(model, G, e0)
+        cands = limit_cycle_candidates(model, G)
+        region = certified_region(model, G, e0, limit=DEMO_UMAX)
+        report.section("3. Deadbeat gain and saturation at the real limit")
+        report.text("Gain (u = G e, e = x - x_target): " + ", ".join(f"{g:.6g}" for g in G.ravel())
+                    + f"; nilpotency residual {gain.nilpotency_residual:.2e} (`gains.json`).")
+        report.text(
+            f"On the identified model, from the verification move's error {e0.tolist()}: the "
+            f"unsaturated deadbeat commands peak at {free.peak_command:,.0f} DAC counts, "
+            f"{free.peak_command / DEMO_UMAX:.0f} times the rig's limit of {DEMO_UMAX:.0f}. "
+            + (f"Deadbeat stops settling below a limit of {onset.onset:,.0f}; "
+               if onset.onset is not None else "")
+            + ("at 1300 it falls into a sustained oscillation"
+               + (f" with a period of {real.period_samples:.3g} samples" if real.period_samples
+                  else "") + "." if real.limit_cycle else
+               f"at 1300 the run {'settles' if real.settled else 'does not settle'}.")
+            + f" The Hu-Lin certificate proves convergence at 1300 only for errors up to "
+            f"{region.alpha:.3g} times this one.")
+        report.table(["w (rad/s)", "period (samples)", "Re L", "M/S", "Loeb stable",
+                      "simulation settles into it"],
+                     [[f"{c.omega:.4g}", f"{c.period_samples:.3g}", f"{c.re_L:.4g}",
+                       f"{c.amplitude_ratio:.4g}", "yes" if c.stable else "no",
+                       "-" if c.attracting is None else ("yes" if c.attracting else "no")]
+                      for c in cands], caption="describing-function limit-cycle candidates")
+        report.figure(plot_saturation_run(real, states=list(model.states),
+                                          title=f"deadbeat saturated at {DEMO_UMAX:.0f} "
+                                                "(identified model)"),
+                      "saturated.png", caption="Deadbeat under the real limit, on the model")
+        report.figure(plot_crossing_function(loop_transfer(model, G)), "crossings.png",
+                      caption="F(w_N): the describing-function frequency condition")
+        lap("analysis")
+
+        # 4. verification moves
+        moves: dict[str, MoveResult] = {}
+        notes: list[str] = []
+        for kind in CONTROLLERS:
+            say(f"{kind} move")
+            try:
+                moves[kind] = move(rig, model, target=DEMO_TARGET, controller=kind,
+                                   duration=DEMO_MOVE_DURATION, log=out / f"move-{kind}.csv",
+                                   force=True, umax=DEMO_UMAX)
+            except (ImportError, DeadbeatError) as exc:
+                if kind in ("pd", "deadbeat"):
+                    raise
+                notes.append(f"the {kind} move could not run: {exc}")
+            lap(f"move {kind}")
+        report.section("4. Verification moves")
+        report.text(f"Each move aims at {DEMO_TARGET[0]:.0f} motor and {DEMO_TARGET[1]:.0f} "
+                    f"load counts from rest, for at most {DEMO_MOVE_DURATION:g} s; settled "
+                    "means every position within 25 counts (stiction and backlash allow no "
+                    "closer for a fixed-gain law) and at rest for 0.25 s. Residual vibration: "
+                    "half the peak-to-peak of the load over the last 0.5 s.")
+        report.table(["controller", "time to settle (s)", "peak command", "residual vibration "
+                      "(counts)", "final error (counts)", "limit cycle"],
+                     [[k, "-" if v.settled_step is None else f"{v.settled_step * dt:.3f}",
+                       v.peak_command, f"{_residual_vibration(v, dt):.0f}",
+                       ", ".join(f"{e:+.0f}" for e in v.final_error),
+                       "yes" if v.limit_cycle else "no"] for k, v in moves.items()])
+        report.figure(_plot_move(moves, DEMO_TARGET, dt), "moves.png",
+                      caption="Motor position and command of each move (the paper's Figs. "
+                              "8-9)")
+        for note in notes:
+            report.text(f"Note: {note}.")
+
+    # 5. C export
+    export_checks: dict[str, str] = {}
+    if export:
+        say("C export")
+        export_checks = _export_section(report, model, out)
+        lap("C export")
+
+    report.section("Files")
+    report.text("`model.json` (identified model), `gains.json`, `test-run.csv` and "
+                "`move-*.csv` (every sample as taken), `c-*/` (generated C), the figures as PNG.")
+    path = report.write(out, force=True)
+    return DemoResult(out, path, period, np.asarray(G), onset.onset, moves, export_checks,
+                      timings)
+
+
+def _export_section(report, model, out: Path) -> dict[str, str]:
+    from ..synthesis import check_export, export_c
+
+    report.section("5. The controller as C")
+    checks: dict[str, str] = {}
+    rows = []
+    for controller in ("deadbeat", "saturating"):
+        result = export_c(model, controller=controller, out_dir=out / f"c-{controller}",
+                          umax=DEMO_UMAX, force=True, x0=[-DEMO_TARGET[0], -DEMO_TARGET[1],
+                                                            0.0, 0.0])
+        check = check_export(result)
+        checks[controller] = check.summary
+        rows.append([controller, f"c-{controller}/", ", ".join(result.functions),
+                     check.summary])
+    report.table(["controller", "folder", "C functions", "compiled and checked"], rows)
+    return checks

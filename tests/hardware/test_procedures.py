@@ -1,0 +1,153 @@
+"""The paper's experimental findings on the simulated rig, through the operator's procedures."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from deadbeat.errors import RigError
+from deadbeat.hardware import SimRig, move, oscillation_period, session, test_run
+from deadbeat.models import DiscreteModel, identify, read_log
+
+#: The paper's identified belt period (EXPERIMENTS, eq. 19), s; the issue's tolerance.
+PAPER_BELT_PERIOD = 0.11
+BELT_PERIOD_RTOL = 0.10
+#: The paper's Figs. 8-9 move: 3000 motor and 1000 load counts from rest.
+FIG8_TARGET = (3000, 1000)
+
+
+@pytest.fixture(scope="module")
+def test_run_log(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rig") / "test-run.csv"
+    with SimRig() as rig:
+        run = test_run(rig, path)
+        assert rig.command.tolist() == [0]
+    return run
+
+
+@pytest.fixture(scope="module")
+def identified(test_run_log):
+    return identify(test_run_log.path)
+
+
+def test_test_run_log_is_what_identify_reads(test_run_log):
+    log = read_log(test_run_log.path)
+    assert log.rows == 41 and test_run_log.rows == 41
+    assert log.meta["inputs"] == ["dac"] and log.meta["positions"] == ["motor", "load"]
+    assert log.meta["dt"] == 0.005 and log.meta["target"] == [9000, 3000]
+    assert log.meta["rig"]["counts_per_rev"] == 86400
+    dac = log.column("dac")
+    np.testing.assert_array_equal(dac[:6], 448)  # the override
+    # then the PD law u = 0.5 (x1 - 9000) + 3 (x1(k) - x1(k-1)), rounded, within the DAC range
+    x1 = log.column("motor")
+    v = 0.5 * (x1[6:40] - 9000) + 3 * (x1[6:40] - x1[5:39])
+    pd = np.clip(np.sign(v) * np.floor(np.abs(v) + 0.5), -2048, 2047)  # half away from zero
+    np.testing.assert_array_equal(dac[6:40], pd)
+    assert dac[-1] == 0
+    np.testing.assert_array_equal([log.column("motor")[0], log.column("load")[0]], [0, 0])
+    # the pre-move left it moving: the counters change from the first sample
+    assert x1[1] != 0
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_identification_finds_the_belt_period(test_run_log, robust):
+    res = identify(test_run_log.path, robust=robust)
+    period = oscillation_period(res.model)
+    assert period == pytest.approx(PAPER_BELT_PERIOD, rel=BELT_PERIOD_RTOL)
+    assert res.model.B[0, 0] < 0  # a positive command turns the counters down, as on the paper's
+    assert res.model.states == ("motor", "load", "motor_diff", "load_diff")
+
+
+def _first_within(counts, target, frac=0.1):
+    e = np.abs(counts[:, 0] - target[0])
+    return int(np.argmax(e < frac * abs(target[0])))
+
+
+def test_pd_move_is_underdamped():
+    with SimRig() as rig:
+        fig8 = move(rig, None, target=FIG8_TARGET, controller="pd", duration=3.0)
+    with SimRig() as rig:
+        big = move(rig, None, target=(9000, 3000), controller="pd", duration=3.0)
+    assert fig8.overshoot[1] > 0.02  # the load overshoots its 1000 counts
+    assert big.overshoot[0] > 0.05  # the test run's PD aim: the motor overshoots too
+    assert fig8.peak_command == 1500  # 0.5 x 3000: the PD law's first command
+
+
+def test_deadbeat_move_is_fast_then_oscillates_without_settling(identified):
+    with SimRig() as rig:
+        pd = move(rig, None, target=FIG8_TARGET, controller="pd", duration=3.0)
+    with SimRig() as rig:
+        db = move(rig, identified.model, target=FIG8_TARGET, controller="deadbeat", duration=3.0)
+        assert rig.command.tolist() == [0]
+    # near the target (within 10 % of the move) much sooner than the PD law (Fig. 9 vs Fig. 8)
+    assert _first_within(db.counts, FIG8_TARGET) < 0.6 * _first_within(pd.counts, FIG8_TARGET)
+    assert db.settled_step is None and db.limit_cycle
+    assert db.peak_command == 2048  # bang-bang at the DAC limits
+    # the oscillation does not decay: the last second swings as wide as the one before
+    last, before = db.counts[-200:, 0], db.counts[-400:-200, 0]
+    assert np.ptp(last) > 0.5 * np.ptp(before) > 200
+
+
+def test_move_logs_and_summarises(tmp_path, identified):
+    path = tmp_path / "move.csv"
+    with SimRig() as rig:
+        res = move(rig, identified.model, target=FIG8_TARGET, controller="deadbeat",
+                   duration=0.5, log=path)
+    log = read_log(path)
+    assert log.rows == res.counts.shape[0] == 101
+    assert log.meta["controller"] == "deadbeat" and len(log.meta["gains"][0]) == 4
+    s = res.summary()
+    assert {"settled_step", "final_error", "peak_command", "limit_cycle", "timing"} <= set(s)
+    json.dumps(s)
+    np.testing.assert_array_equal(s["final_error"], res.counts[-1] - np.array(FIG8_TARGET))
+
+
+def test_move_bad_input(tmp_path, identified):
+    path = tmp_path / "exists.csv"
+    path.write_text("keep me")
+    with SimRig() as rig:
+        with pytest.raises(RigError, match="controller must be one of pd, deadbeat, saturating, "
+                           "shaped, got 'lqr'"):
+            move(rig, identified.model, target=FIG8_TARGET, controller="lqr")
+        with pytest.raises(RigError, match="the deadbeat controller needs a model"):
+            move(rig, None, target=FIG8_TARGET, controller="deadbeat")
+        two = DiscreteModel([[1.0, 0.1], [0.0, 1.0]], [[0.0], [0.1]], 0.005)
+        with pytest.raises(RigError, match="need a 4-state, 1-input model"):
+            move(rig, two, target=FIG8_TARGET, controller="deadbeat")
+        slow = DiscreteModel(identified.model.A, identified.model.B, 0.01)
+        with pytest.raises(RigError, match="sample time 0.01 s differs from the rig's 0.005 s"):
+            move(rig, slow, target=FIG8_TARGET, controller="deadbeat")
+        with pytest.raises(RigError, match="target needs 2 finite counts"):
+            move(rig, None, target=[1.0], controller="pd")
+        with pytest.raises(FileExistsError, match="exists"):
+            move(rig, None, target=FIG8_TARGET, log=path)
+        assert rig.plant.time == 0.0  # nothing moved
+    assert path.read_text() == "keep me"
+
+
+def test_test_run_refuses_to_overwrite_before_moving(tmp_path):
+    path = tmp_path / "t.csv"
+    path.write_text("x")
+    with SimRig() as rig:
+        with pytest.raises(FileExistsError):
+            test_run(rig, path)
+        assert rig.plant.time == 0.0
+        with pytest.raises(RigError, match=r"premove must lie in -2048\.\.2047"):
+            test_run(rig, tmp_path / "u.csv", premove=-3000)
+
+
+def test_session_runs_the_whole_procedure(tmp_path):
+    out = tmp_path / "session"
+    with SimRig() as rig:
+        res = session(rig, out, duration=1.5)
+    for name in ("test-run.csv", "model.json", "move-pd.csv", "move-deadbeat.csv", "report.html",
+                 "report.md", "fit.png", "moves.png"):
+        assert (out / name).is_file(), name
+    assert res.belt_period == pytest.approx(PAPER_BELT_PERIOD, rel=BELT_PERIOD_RTOL)
+    assert DiscreteModel.load(out / "model.json").A.shape == (4, 4)
+    assert res.moves["deadbeat"].limit_cycle
+    json.dumps(res.summary())
+    with SimRig() as rig, pytest.raises(FileExistsError, match="not empty"):
+        session(rig, out)
