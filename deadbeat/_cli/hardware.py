@@ -73,6 +73,9 @@ def _interrupted(exc: Exception) -> None:
 
 
 def _timing_line(t: dict) -> str:
+    if not t.get("paced", True):
+        return (f"simulated rig, not paced on the wall clock ({t['mean_period'] * 1e6:.0f} us of "
+                "computing per sample)")
     return (f"period error median {t['median_error'] * 1e3:.3f} ms, p99 "
             f"{t['p99_error'] * 1e3:.3f} ms, max {t['max_error'] * 1e3:.3f} ms; overruns "
             f"{t['overruns']}")

@@ -1,0 +1,129 @@
+"""``deadbeat rig ...`` against the command-line contract (in-process simulated rig)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from deadbeat.cli import app
+from deadbeat.models import read_log
+
+runner = CliRunner()
+MOVE_KEYS = {"settled_step", "final_error", "peak_command", "limit_cycle", "timing"}
+
+
+def run(*args: str):
+    return runner.invoke(app, list(args))
+
+
+@pytest.fixture(scope="module")
+def test_log(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rig") / "test.csv"
+    r = run("rig", "test-run", "--port", "sim", "-o", str(path), "--json")
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    assert data["rows"] == 41 and data["log"] == str(path)
+    return path
+
+
+def test_identify_reads_the_test_run_log_without_column_options(test_log, tmp_path):
+    model = tmp_path / "model.json"
+    r = run("identify", str(test_log), "-o", str(model), "--json")
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    assert data["states"] == ["motor", "load", "motor_diff", "load_diff"]
+    assert data["inputs"] == ["dac"] and data["dt"] == 0.005
+    assert model.is_file()
+
+
+def test_move_json_keys(test_log, tmp_path):
+    model = tmp_path / "model.json"
+    assert run("identify", str(test_log), "-o", str(model)).exit_code == 0
+    log = tmp_path / "move.csv"
+    r = run("rig", "move", "--port", "sim", "--model", str(model), "--controller", "deadbeat",
+            "--target", "3000,1000", "-o", str(log), "--duration", "1", "--json")
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    assert MOVE_KEYS <= set(data)
+    assert data["limit_cycle"] is True and data["settled_step"] is None
+    assert data["peak_command"] == 2048 and len(data["final_error"]) == 2
+    assert {"median_error", "p99_error", "max_error", "overruns"} <= set(data["timing"])
+    assert read_log(log).rows == 201
+
+
+def test_move_summary_and_pd_without_model(tmp_path):
+    r = run("rig", "move", "--target", "3000,1000", "--duration", "0.5")
+    assert r.exit_code == 0, r.output
+    assert "pd move to 3000,1000" in r.stdout and "peak command 1500" in r.stdout
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--target", "3000"], "--target must be two counts 'motor,load'"),
+        (["--target", "1,2", "--controller", "lqr"], "--controller must be one of pd, deadbeat"),
+        (["--target", "1,2", "--controller", "deadbeat"], "--controller deadbeat needs --model"),
+        (["--target", "1,2", "--duration", "-1"], "--duration must be positive"),
+        (["--target", "1,2", "--dt", "0.2"], r"--dt must lie in 0.0005..0.05 s"),
+        (["--target", "1,2", "--port", "socket://127.0.0.1:9", "--config", "x.toml"],
+         "--config applies to the simulated rig"),
+    ],
+)
+def test_move_bad_input_exits_2(args, message):
+    r = run("rig", "move", *args)
+    assert r.exit_code == 2, r.output
+    assert message in r.stderr
+
+
+def test_existing_log_needs_force(tmp_path):
+    path = tmp_path / "log.csv"
+    path.write_text("precious")
+    r = run("rig", "test-run", "-o", str(path))
+    assert r.exit_code == 2 and "pass --force" in r.stderr
+    assert path.read_text() == "precious"
+    r = run("rig", "test-run", "-o", str(path), "--force", "--premove-time", "0")
+    assert r.exit_code == 0, r.output
+    assert read_log(path).rows == 41
+
+
+def test_unreachable_rig_exits_1():
+    r = run("rig", "move", "--port", "socket://127.0.0.1:1", "--target", "1,2", "--timeout",
+            "0.05")
+    assert r.exit_code == 1
+    assert "cannot open the rig at socket://127.0.0.1:1" in r.stderr
+
+
+@pytest.mark.parametrize("address", ["0.0.0.0:0", "8.8.8.8:5555"])
+def test_emulator_refuses_non_loopback(address):
+    r = run("rig", "emulate", "--listen", address)
+    assert r.exit_code == 2
+    assert "loopback only" in r.stderr and "--allow-remote" in r.stderr
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--listen", "localhost"], "--listen must be HOST:PORT"),
+        (["--listen", "127.0.0.1:99999"], "port must be a number in 0..65535"),
+        (["--fault", "explode:3"], "--fault must be KIND:AT[:COUNT]"),
+        (["--fault", "drop:0"], "at least 1"),
+    ],
+)
+def test_emulator_bad_arguments_exit_2(args, message):
+    r = run("rig", "emulate", *args)
+    assert r.exit_code == 2, r.output
+    assert message in r.stderr
+
+
+def test_session(tmp_path):
+    out = tmp_path / "s"
+    r = run("rig", "session", "-o", str(out), "--duration", "1", "--json")
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    assert (out / "report.html").is_file()
+    assert data["belt_period"] == pytest.approx(0.11, rel=0.1)
+    assert set(data["moves"]) >= {"pd", "deadbeat"}
+    assert np.asarray(data["G"]).shape == (1, 4)
