@@ -14,6 +14,56 @@ __all__ = ["register"]
 def register(app: typer.Typer) -> None:
     """Add ``demo`` and ``reproduce`` to the application."""
 
+    @app.command("demo")
+    @cli_errors
+    def demo_cmd(
+        out: Path = typer.Option(None, "-o", "--out",
+                                 help="Report folder (default: a new deadbeat-demo folder in "
+                                      "the current directory; never an existing one without "
+                                      "--force)."),
+        port: str = typer.Option("sim", "--port",
+                                 help="Rig: 'sim' for the built-in simulated rig (in-process), "
+                                      "or a pyserial URL such as socket://127.0.0.1:5555 (the "
+                                      "emulator) or /dev/ttyUSB0."),
+        export: bool = typer.Option(True, "--export/--no-export",
+                                    help="Export, compile and check the C controllers."),
+        force: bool = FORCE_OPTION,
+        as_json: bool = JSON_OPTION,
+    ) -> None:
+        """The whole operator workflow on the simulated rig, with a report.
+
+        Test run, identification (robust), deadbeat gains and the saturation
+        analysis at the rig's real limit, verification moves (PD, deadbeat,
+        saturating, input-shaped), the C controller exported and checked, and
+        report.html / report.md in the output folder.
+        """
+        from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+        from ..hardware import demo
+
+        with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
+                      console=err_console, transient=True, disable=as_json) as bar:
+            task = bar.add_task("demo", total=None)
+            result = demo(out, force=force, port=port, export=export,
+                          progress=lambda name: bar.update(task, description=f"demo: {name}"))
+
+        def human(con):
+            con.print(f"identified belt period {result.belt_period:.4f} s; deadbeat gain "
+                      + ", ".join(f"{g:.5g}" for g in result.gain.ravel()))
+            if result.onset is not None:
+                con.print(f"deadbeat stops settling below a limit of {result.onset:,.0f} DAC "
+                          "counts (the rig's real limit is 1300)")
+            for name, mv in result.moves.items():
+                settled = ("settled in " + f"{mv.settled_step * mv.timing.dt:.3f} s"
+                           if mv.settled_step is not None else
+                           "limit cycle" if mv.limit_cycle else "not settled")
+                con.print(f"  {name:<10} {settled:<22} peak command {mv.peak_command}")
+            for name, check in result.export_checks.items():
+                con.print(f"  C {name}: {check}")
+            con.print(f"report: {result.report}")
+
+        emit(result.summary(), human, as_json)
+
     @app.command("reproduce")
     @cli_errors
     def reproduce_cmd(

@@ -89,7 +89,7 @@ class Report:
     >>> from deadbeat.analysis import Report
     >>> r = Report("Study")
     >>> r.section("Numbers")
-    >>> r.table(["what", "value"], [["peak", 240979.0]])
+    >>> _ = r.table(["what", "value"], [["peak", 240979.0]])
     >>> "| peak | 240979 |" in r.markdown()
     True
     """

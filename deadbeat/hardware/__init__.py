@@ -6,6 +6,7 @@
     procedures: test_run (identification data), move (verification), session
 """
 
+from ._demo import DemoResult, demo
 from ._loop import LOG_COLUMNS, LoopResult, SampleLoop, TimingStats, timing_stats
 from ._procedures import (
     CONTROLLERS,
@@ -25,6 +26,8 @@ from ._serial import SerialRig
 from ._simrig import DEFAULT_SIMRIG_CONFIG, SimPlant, SimRig, SimRigConfig, load_simrig_config
 
 __all__ = [
+    "DemoResult",
+    "demo",
     "CONTROLLERS",
     "CounterUnwrapper",
     "MoveInterrupted",
