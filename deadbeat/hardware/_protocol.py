@@ -134,6 +134,17 @@ class FrameDecoder:
         self._buf = bytearray()
         self.skipped = 0
 
+    def needed(self) -> int:
+        """Bytes still missing for the next frame, as far as the buffer tells (at least 1)."""
+        buf = self._buf
+        i = buf.find(SYNC)
+        if i < 0:
+            return 7 if not buf.endswith(SYNC[:1]) else 6
+        have = len(buf) - i
+        if have < 5:
+            return 7 - have
+        return max(1, 5 + buf[i + 4] + 2 - have)
+
     def feed(self, data: bytes) -> list[Frame]:
         self._buf.extend(data)
         frames: list[Frame] = []

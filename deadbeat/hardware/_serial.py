@@ -87,6 +87,14 @@ class SerialRig:
         except (serial.SerialException, OSError, ValueError) as exc:
             raise RigError(f"cannot open the rig at {url}: {exc}") from None
         self._closed = False
+        sock = getattr(self._port, "_socket", None)  # socket:// : no Nagle delay on small frames
+        if sock is not None:
+            try:
+                import socket
+
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            except OSError:
+                pass
         self._dt = float(dt)
         try:
             self._handshake(dt, watchdog)
@@ -141,8 +149,7 @@ class SerialRig:
                 return None
             self._port.timeout = left
             try:
-                waiting = self._port.in_waiting
-                data = self._port.read(max(1, waiting))
+                data = self._port.read(self._decoder.needed())
             except (serial.SerialException, OSError) as exc:
                 raise RigError(f"lost the rig at {self.url} waiting for the reply to {name} "
                                f"(seq {seq}): the connection closed ({exc})") from None

@@ -63,3 +63,13 @@ def test_payload_errors():
     with pytest.raises(RigError, match="at most 255 bytes"):
         P.encode_frame(1, 1, bytes(256))
     assert P.MsgType.name(0x82) == "EXCHANGE reply" and P.MsgType.name(0x7F) == "ERROR"
+
+
+def test_decoder_says_how_many_bytes_it_still_needs():
+    f = P.encode_frame(P.MsgType.READ, 3, b"abcd")  # 2 + 3 + 4 + 2 = 11 bytes
+    d = P.FrameDecoder()
+    assert d.needed() == 7  # the shortest frame
+    assert d.feed(f[:3]) == [] and d.needed() == 4
+    assert d.feed(f[3:6]) == [] and d.needed() == 5  # the length byte is in: 11 - 6
+    assert d.feed(f[6:10]) == [] and d.needed() == 1
+    assert len(d.feed(f[10:])) == 1 and d.needed() == 7
