@@ -251,3 +251,28 @@ def test_sigint_during_a_move_commands_zero_and_keeps_the_log(emulators, tmp_pat
     assert any(e["event"] == "dac-zero" and e["reason"] == "host SAFE" for e in events)
     with SerialRig(emu.url) as rig:
         assert rig.status().command == (0,)
+
+
+def test_missed_ticks_on_a_clocked_board_stop_the_loop(emulators):
+    def slow(k, x):
+        if k >= 3:
+            time.sleep(0.004)  # four 1 ms board ticks of work per sample
+        return 0
+
+    with SerialRig(emulators["wallclock"].url, dt=0.001) as rig:
+        res = SampleLoop(rig, max_overruns=3).run(slow, steps=200)
+        assert rig.ticks_missed >= 3 * 3
+        assert rig.status().command == (0,)
+    assert res.reason == "overrun" and res.samples < 20
+    assert res.late[-3:].all()
+
+
+def test_listen_address_rules():
+    from deadbeat.hardware._emulator import parse_fault, parse_listen
+
+    assert parse_listen("127.0.0.1:0") == ("127.0.0.1", 0)
+    assert parse_listen("localhost:5555")[1] == 5555
+    assert parse_listen("0.0.0.0:5555", allow_remote=True) == ("0.0.0.0", 5555)
+    with pytest.raises(ValueError, match="loopback only"):
+        parse_listen("0.0.0.0:5555")
+    assert parse_fault("crc:15:3").count == 3 and parse_fault("close:2").kind == "close"
