@@ -176,7 +176,7 @@ class Emulator:
         elapsed = min(now - self._last_wall, MAX_CATCH_UP)
         if elapsed > 0:
             self.plant.advance(elapsed)
-        self._last_wall = now
+            self._last_wall = now
 
     def _command_zero(self, reason: str) -> None:
         if any(self.plant.command):

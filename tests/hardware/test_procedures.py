@@ -151,3 +151,23 @@ def test_session_runs_the_whole_procedure(tmp_path):
     json.dumps(res.summary())
     with SimRig() as rig, pytest.raises(FileExistsError, match="not empty"):
         session(rig, out)
+
+
+def test_a_spurious_counter_read_spoils_plain_identification_and_robust_skips_it(tmp_path):
+    # The paper's complaint: "occasionally there would appear a totally spurious data point".
+    from deadbeat.hardware import load_simrig_config
+
+    cfg = load_simrig_config(spurious_rate=0.03, seed=2)
+    with SimRig(cfg) as rig:
+        test_run(rig, tmp_path / "glitch.csv")
+    with SimRig(load_simrig_config(seed=2)) as rig:
+        test_run(rig, tmp_path / "clean.csv")
+    glitch, clean = read_log(tmp_path / "glitch.csv"), read_log(tmp_path / "clean.csv")
+    diff = np.flatnonzero(np.any(glitch.data[:, 2:4] != clean.data[:, 2:4], axis=1))
+    assert diff.tolist() == [11]  # this seed garbles exactly one read
+    plain = oscillation_period(identify(glitch).model)
+    assert abs(plain / PAPER_BELT_PERIOD - 1) > 0.5  # one bad point ruins the plain fit
+    robust = identify(glitch, robust=True)
+    assert 11 in robust.outliers
+    assert oscillation_period(robust.model) == pytest.approx(PAPER_BELT_PERIOD,
+                                                             rel=BELT_PERIOD_RTOL)
