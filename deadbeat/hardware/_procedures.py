@@ -84,7 +84,7 @@ def _rig_meta(rig: Rig) -> dict[str, Any]:
     return meta
 
 
-def _travel(info, travel: float | Sequence[tuple[float, float]] | None, start: np.ndarray):
+def _travel(travel: float | Sequence[tuple[float, float]] | None, start: np.ndarray):
     if travel is None:
         return None
     if np.isscalar(travel):
@@ -337,8 +337,7 @@ def detect_limit_cycle(counts: np.ndarray, target: Sequence[float], *, tol: floa
     return bool(min(p2p) > 2.0 * tol and flips >= 4)
 
 
-def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_kind, target,
-                dt):
+def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_kind, dt):
     """The error-state controller and, for ``shaped``, the reference schedule."""
     from ..synthesis import LinearFeedback
 
@@ -451,7 +450,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     if not duration > 0:
         raise RigError(f"duration must be positive, got {duration}")
     ctrl, schedule, ctrl_meta = _controller(controller, model, gains=gains, umax=float(umax),
-                                            shaper_kind=shaper, target=target_arr, dt=dt)
+                                            shaper_kind=shaper, dt=dt)
     counts_ctrl = CountsController(ctrl, aim=target_arr, dac_range=(info.dac_min, info.dac_max))
     steps = max(1, math.ceil(duration / dt - 1e-9))
     window = max(2, math.ceil(settle_time / dt))
@@ -495,7 +494,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
             return u
 
         loop = SampleLoop(rig, log=writer, realtime=realtime,
-                          travel_limit=_travel(info, travel, start)).run(policy, steps=steps)
+                          travel_limit=_travel(travel, start)).run(policy, steps=steps)
     finally:
         if writer is not None:
             writer.close()
@@ -610,10 +609,8 @@ def _plot_fit(log_path, model: DiscreteModel):
     u = log.column("dac")
     X = np.column_stack([p[1:], p[1:] - p[:-1]])
     U = u[1:-1].reshape(-1, 1)
+    # from the state at the second sample, as the paper's Figs. 4-7 (absolute coordinates)
     pred = model.simulate(X[0], U)
-    target = np.asarray(model.meta.get("target") or [0, 0, 0, 0], dtype=float)
-    if target.size == 4 and np.any(target):
-        pred = model.simulate(X[0] - target, U) + target
     fig = Figure(figsize=(7.5, 5.0))
     axes = fig.subplots(2, 2, sharex=True).ravel()
     names = ["motor", "load", "motor difference", "load difference"]

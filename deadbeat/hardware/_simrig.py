@@ -391,10 +391,12 @@ class SimPlant:
             counts = self.encoder_counts()
         raw = (counts - self._offset) % self._range
         if c.spurious_rate > 0 and self.rng.random() < c.spurious_rate:
-            # A read caught mid-carry on the 8-bit port: one upper bit comes out wrong.
+            # A read caught mid-carry on the 8-bit port: a bit of the upper byte comes out
+            # wrong (bit 8 or 9 for 12-bit counters: 256 or 512 counts, a jump the
+            # unwrapper accepts, so the glitch reaches the log as the paper's did).
             channel = int(self.rng.integers(0, 2))
-            top = max(c.counter_bits - 2, 1)
-            bit = int(self.rng.integers(min(8, top - 1), top)) if top > 1 else 0
+            low = min(8, c.counter_bits - 3)
+            bit = int(self.rng.integers(max(low, 0), max(c.counter_bits - 2, low + 1)))
             raw[channel] ^= 1 << bit
         return raw
 
