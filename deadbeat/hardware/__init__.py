@@ -20,6 +20,7 @@ from ._procedures import (
     session,
     settling,
     test_run,
+    wait_for_rest,
 )
 from ._rig import CounterUnwrapper, Rig, RigInfo, check_command
 from ._serial import SerialRig
@@ -40,6 +41,7 @@ __all__ = [
     "move",
     "settling",
     "test_run",
+    "wait_for_rest",
     "LOG_COLUMNS",
     "LoopResult",
     "SampleLoop",

@@ -52,6 +52,7 @@ __all__ = [
     "DEFAULT_TOL",
     "DEFAULT_SETTLE_TIME",
     "PAPER_PD_GAINS",
+    "wait_for_rest",
 ]
 
 class MoveInterrupted(RigError):
@@ -72,6 +73,40 @@ DEFAULT_RATE_TOL = 2.0
 DEFAULT_SETTLE_TIME = 0.25
 #: Default soft travel limit: one revolution of either pulley from the start, counts.
 DEFAULT_TRAVEL = 86400
+#: A move starts from rest: the counters unchanged for this long at command 0, s ...
+REST_TIME = 0.1
+#: ... waiting at most this long for it, s.
+REST_TIMEOUT = 5.0
+
+
+def wait_for_rest(rig: Rig, *, rest_time: float = REST_TIME, timeout: float = REST_TIMEOUT,
+                  realtime: bool | None = None) -> int:
+    """Hold 0 until the counters stop changing for ``rest_time``; return the samples waited.
+
+    Raises
+    ------
+    RigError
+        Still moving after ``timeout``.
+    """
+    dt = rig.info().dt
+    need = max(2, math.ceil(rest_time / dt))
+    last = None
+    still = 0
+
+    def policy(k, x):
+        nonlocal last, still
+        still = still + 1 if last is not None and np.array_equal(x, last) else 0
+        last = x.copy()
+        return None if still >= need else 0
+
+    res = SampleLoop(rig, realtime=realtime).run(policy, steps=max(1, math.ceil(timeout / dt)))
+    if res.reason == "interrupted":
+        raise MoveInterrupted("interrupted by Ctrl-C while waiting for the rig to come to rest "
+                              "(DAC at 0)")
+    if res.reason != "stopped":
+        raise RigError(f"the rig did not come to rest within {timeout:g} s at command 0 "
+                       f"({res.message})")
+    return res.samples
 
 
 def _rig_meta(rig: Rig) -> dict[str, Any]:
@@ -380,7 +415,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
          settle_time: float = DEFAULT_SETTLE_TIME, gains: tuple[float, float] = PAPER_PD_GAINS,
          umax: float = 1300.0, shaper: str = "zv", zero: bool = True,
          travel: float | Sequence[tuple[float, float]] | None = DEFAULT_TRAVEL,
-         realtime: bool | None = None, stop_when_settled: bool = True) -> MoveResult:
+         realtime: bool | None = None, stop_when_settled: bool = True,
+         from_rest: bool = True) -> MoveResult:
     """Move to ``target`` under one of :data:`CONTROLLERS` and judge the result.
 
     Parameters
@@ -418,6 +454,9 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         Passed to :class:`SampleLoop`.
     stop_when_settled : bool, optional
         End the run once settled for ``settle_time``.
+    from_rest : bool, optional
+        First hold 0 until the rig is at rest (:func:`wait_for_rest`), so that the
+        move starts from a rest position as the paper's Figs. 8-9 did.
 
     Returns
     -------
@@ -472,6 +511,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         writer = LogWriter(log, LOG_COLUMNS, meta, force=force)
         writer.open()
     try:
+        if from_rest:
+            wait_for_rest(rig, realtime=realtime)
         if zero:
             rig.zero()
         start = rig.read()
