@@ -32,6 +32,9 @@ CONFIG_OPTION = typer.Option(
 RIG_DT_OPTION = typer.Option(0.005, "--dt", help="Sample period in s (0.0005 to 0.05).")
 TIMEOUT_OPTION = typer.Option(0.1, "--timeout", help="Wait for a reply beyond one period, s.")
 RETRIES_OPTION = typer.Option(2, "--retries", help="Retries of a lost or garbled reply.")
+OVERRUNS_OPTION = typer.Option(
+    5, "--max-overruns", help="Stop (command 0) after this many missed deadlines in a row."
+)
 REALTIME_OPTION = typer.Option(
     False, "--realtime", help="Pace the in-process simulated rig on the wall clock."
 )
@@ -41,9 +44,16 @@ INTERRUPTED_EXIT = 130
 
 
 def open_rig(port: str | None, *, config: Path | None, dt: float, timeout: float = 0.1,
-             retries: int = 2):
+             retries: int = 2, max_overruns: int = 5):
     """The rig a command names: the in-process SimRig or a SerialRig on a URL."""
     from ..hardware import SerialRig, SimRig, load_simrig_config
+
+    if max_overruns < 1:
+        raise BadInput(f"--max-overruns must be at least 1, got {max_overruns}")
+    if retries < 0:
+        raise BadInput(f"--retries must be 0 or more, got {retries}")
+    if not timeout > 0:
+        raise BadInput(f"--timeout must be positive, got {timeout}")
 
     if dt is not None and not dt > 0:
         raise BadInput(f"--dt must be a positive number of seconds, got {dt}")
@@ -122,6 +132,7 @@ def test_run_cmd(
     target: str = typer.Option("9000,3000", "--target", help="PD aim point 'motor,load', counts."),
     samples: int = typer.Option(41, "--samples", help="Logged samples."),
     realtime: bool = REALTIME_OPTION,
+    max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,
     force: bool = FORCE,
@@ -133,12 +144,14 @@ def test_run_cmd(
     aim = _parse_target(target)
     if output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
-    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries)
+    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
+                   max_overruns=max_overruns)
     try:
         with rig:
             run = test_run(rig, output, premove=premove, premove_time=premove_time,
                            override=override, override_steps=override_steps, target=aim,
-                           samples=samples, force=force, realtime=realtime or None)
+                           samples=samples, force=force, realtime=realtime or None,
+                           max_overruns=max_overruns)
     except MoveInterrupted as exc:
         _interrupted(exc)
     data = {"log": str(run.path), "rows": run.rows, "dt": run.meta["dt"],
@@ -176,6 +189,7 @@ def move_cmd(
     travel: float = typer.Option(86400.0, "--travel",
                                  help="Soft travel limit, counts either side of the start."),
     realtime: bool = REALTIME_OPTION,
+    max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,
     force: bool = FORCE,
@@ -196,12 +210,13 @@ def move_cmd(
     m = resolve_model(model) if model is not None else None
     if output is not None and output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
-    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries)
+    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
+                   max_overruns=max_overruns)
     try:
         with rig:
             res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
                        force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
-                       realtime=realtime or None)
+                       realtime=realtime or None, max_overruns=max_overruns)
     except MoveInterrupted as exc:
         _interrupted(exc)
     data = res.summary()

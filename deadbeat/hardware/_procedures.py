@@ -155,7 +155,7 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
              premove_time: float = 10.0, override: int = 448, override_steps: int = 6,
              gains: tuple[float, float] = PAPER_PD_GAINS,
              target: Sequence[float] = (9000, 3000), samples: int = 41, force: bool = False,
-             realtime: bool | None = None) -> TestRunResult:
+             realtime: bool | None = None, max_overruns: int = 5) -> TestRunResult:
     """Run the paper's identification test and log it.
 
     Parameters
@@ -180,7 +180,7 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
         Logged samples (the paper: 41 at 5 ms).
     force : bool, optional
         Overwrite ``path``.
-    realtime : bool, optional
+    realtime, max_overruns : optional
         Passed to :class:`SampleLoop`.
 
     Returns
@@ -245,7 +245,8 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
             u = pd.step(x)  # keep the differencing current through the override
             return [int(override)] if k < override_steps else u
 
-        loop = SampleLoop(rig, log=log, realtime=realtime).run(policy, steps=samples - 1)
+        loop = SampleLoop(rig, log=log, realtime=realtime, max_overruns=max_overruns).run(
+            policy, steps=samples - 1)
     finally:
         log.close()
         rig.safe()
@@ -416,7 +417,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
          umax: float = 1300.0, shaper: str = "zv", zero: bool = True,
          travel: float | Sequence[tuple[float, float]] | None = DEFAULT_TRAVEL,
          realtime: bool | None = None, stop_when_settled: bool = True,
-         from_rest: bool = True) -> MoveResult:
+         from_rest: bool = True, max_overruns: int = 5) -> MoveResult:
     """Move to ``target`` under one of :data:`CONTROLLERS` and judge the result.
 
     Parameters
@@ -450,7 +451,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     travel : float or sequence of (low, high), optional
         Soft travel limit: counts either side of the start, or per-counter bounds;
         None for none.
-    realtime : bool, optional
+    realtime, max_overruns : optional
         Passed to :class:`SampleLoop`.
     stop_when_settled : bool, optional
         End the run once settled for ``settle_time``.
@@ -534,7 +535,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
                 return None
             return u
 
-        loop = SampleLoop(rig, log=writer, realtime=realtime,
+        loop = SampleLoop(rig, log=writer, realtime=realtime, max_overruns=max_overruns,
                           travel_limit=_travel(travel, start)).run(policy, steps=steps)
     finally:
         if writer is not None:

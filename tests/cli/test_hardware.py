@@ -68,6 +68,8 @@ def test_move_summary_and_pd_without_model(tmp_path):
         (["--target", "1,2", "--controller", "deadbeat"], "--controller deadbeat needs --model"),
         (["--target", "1,2", "--duration", "-1"], "--duration must be positive"),
         (["--target", "1,2", "--dt", "0.2"], r"--dt must lie in 0.0005..0.05 s"),
+        (["--target", "1,2", "--max-overruns", "0"], "--max-overruns must be at least 1"),
+        (["--target", "1,2", "--timeout", "0"], "--timeout must be positive"),
         (["--target", "1,2", "--port", "socket://127.0.0.1:9", "--config", "x.toml"],
          "--config applies to the simulated rig"),
     ],
