@@ -49,6 +49,11 @@ EXCITATION_TOL = 1e-2
 #: is constant (to rounding): it carries no information about the dynamics.
 CONSTANT_RTOL = 1e-12
 
+#: Up to this condition number of the column-scaled regressor the fit takes the fast
+#: path (Gram matrix, Cholesky, one correction step: error ~ condition^2 eps before the
+#: correction, 1e-8 here, and QR-like after it); above it, Householder QR.
+GRAM_COND_LIMIT = 1e4
+
 #: Above this condition number (of the column-scaled regressor) the estimate is
 #: dominated by noise in some direction; identification warns. 1/sqrt(eps):
 #: half the digits of double precision are gone.
@@ -73,9 +78,10 @@ SPURIOUS_Z = 15.0
 #: data do not turn rounding errors into outliers.
 SCALE_FLOOR = 1e-9
 
-#: The robust iterations stop when no weight changes by more than this.
-IRLS_TOL = 1e-8
-IRLS_MAX_ITER = 100
+#: The robust iterations stop when no coefficient (column-scaled) changes by more than
+#: this fraction of the largest: they only decide which samples to skip.
+IRLS_TOL = 1e-7
+IRLS_MAX_ITER = 50
 #: Rounds of "flag, skip, refit, test the kept samples again" in robust mode.
 ROBUST_MAX_ROUNDS = 20
 
@@ -278,6 +284,9 @@ def _prepare(
     bad_rows: set[int] = set()
     bad_cols: set[str] = set()
     for X, U, rows in blocks:
+        with np.errstate(over="ignore", invalid="ignore"):  # a finite sum: all finite (fast)
+            if np.isfinite(np.sum(X)) and np.isfinite(np.sum(U[:-1])):
+                continue
         bx = ~np.isfinite(X)
         bu = ~np.isfinite(U[:-1]) if U.shape[0] else np.zeros((0, U.shape[1]), bool)
         for b, names, rr in ((bx, xcols, rows), (bu, inputs_n, rows[:-1])):
@@ -343,6 +352,8 @@ class _Regression:
     eq_rows: np.ndarray  # (N,) data-row number of x(k) of each equation
     scale: np.ndarray  # (p,) column scale of Z (RMS)
     yscale: np.ndarray  # (q,)
+    ZtZ: np.ndarray | None = None  # Z^T Z and the column sums of Z (all equations), if known
+    zsum: np.ndarray | None = None
 
 
 def _stack(d: _Data) -> _Regression:
@@ -369,26 +380,38 @@ def _stack(d: _Data) -> _Regression:
     Y = np.concatenate(Ys) if len(Ys) > 1 else Ys[0]
     eq_rows = np.concatenate(rows)
     names = d.states + d.inputs
-    absmax = np.max(np.abs(Z), axis=0)
-    ptp = np.ptp(Z, axis=0)
-    const = np.flatnonzero(ptp <= CONSTANT_RTOL * absmax)
-    if const.size:
+    ZtZ = Z.T @ Z  # reused by the fit
+    zsum = np.ones(N) @ Z
+    with np.errstate(over="ignore", invalid="ignore"):
+        mean = zsum / N
+        spread = np.diag(ZtZ) / N - mean * mean  # variance, up to rounding ~eps mean^2
+        # only columns whose variance is not clearly positive need the exact test
+        unsure = np.flatnonzero(~(spread > 1e-6 * mean * mean))
+    const = [j for j in unsure if np.ptp(Z[:, j]) <= CONSTANT_RTOL * np.max(np.abs(Z[:, j]))]
+    if const:
         which = ", ".join(f"'{names[j]}' (= {Z[0, j]:g})" for j in const)
         raise IdentificationError(
             f"{d.source}: constant column(s) {which} over the {N} samples used: a constant "
             "column says nothing about the dynamics; excite it in the test run or leave it out"
         )
-    scale = _rms(Z)
+    with np.errstate(over="ignore", invalid="ignore"):
+        scale = np.sqrt(np.diag(ZtZ) / N)
+    if not np.all(np.isfinite(scale)):  # squares overflow: rescale first, no Gram reuse
+        scale, ZtZ, zsum = _rms(Z), None, None
     yscale = _rms(Y)
     yscale[yscale == 0] = 1.0
-    return _Regression(Z, Y, eq_rows, scale, yscale)
+    return _Regression(Z, Y, eq_rows, scale, yscale, ZtZ, zsum)
 
 
 def _rms(M: np.ndarray) -> np.ndarray:
-    """Column RMS without overflow (values up to the largest double)."""
-    big = np.max(np.abs(M), axis=0)
-    safe = np.where(big > 0, big, 1.0)
-    return safe * np.sqrt(np.mean((M / safe) ** 2, axis=0)) * (big > 0)
+    """Column RMS (one pass; rescaled first where the squares would overflow)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        rms = np.sqrt(np.einsum("ij,ij->j", M, M) / M.shape[0])
+    if not np.all(np.isfinite(rms)):
+        big = np.max(np.abs(M), axis=0)
+        safe = np.where(big > 0, big, 1.0)
+        rms = safe * np.sqrt(np.mean((M / safe) ** 2, axis=0)) * (big > 0)
+    return rms
 
 
 @dataclass(frozen=True)
@@ -401,28 +424,76 @@ class _Fit:
 
 
 def _qr_fit(reg: _Regression, keep: np.ndarray | None = None) -> tuple[_Fit, np.ndarray]:
-    """One Householder QR of ``[Z/s  1  Y/sy]``; returns the fit and the full R factor."""
+    """Least squares of ``Y`` on ``Z``; returns the fit and the R factor of ``[Z/s  1]``.
+
+    Fast path, when the column-scaled regressor is well conditioned (condition at most
+    ``GRAM_COND_LIMIT``): the Gram matrix of ``[Z/s  1  Y/sy]`` (BLAS, no copy of the
+    data), whose Cholesky factor is the R factor of that matrix; the seminormal equations
+    ``R^T R eta = Z^T Y`` are solved and corrected once with the residual computed from
+    the data (Bjorck's corrected seminormal equations: as accurate as Householder QR
+    while ``condition^2 eps << 1``). Otherwise, and whenever the Cholesky factorization
+    fails (rank deficiency, exact fits), one Householder QR (LAPACK ``dgeqrf``) of the
+    same matrix, in place.
+    """
     Z, Y = reg.Z, reg.Y
     if keep is not None:
         Z, Y = Z[keep], Y[keep]
     N, p = Z.shape
     q = Y.shape[1]
-    M = np.empty((N, p + 1 + q))
-    np.divide(Z, reg.scale, out=M[:, :p])
-    M[:, p] = 1.0
-    np.divide(Y, reg.yscale, out=M[:, p + 1 :])
-    Rfull = np.linalg.qr(M, mode="r")
-    if Rfull.shape[0] < M.shape[1]:  # fewer rows than columns: pad
-        Rfull = np.vstack([Rfull, np.zeros((M.shape[1] - Rfull.shape[0], M.shape[1]))])
-    R = Rfull[:p, :p]
-    qty = Rfull[:p, p + 1 :]
-    # Residual of Y on Z alone: everything below the first p rows (the constant row included).
-    rss = np.sum(Rfull[p:, p + 1 :] ** 2, axis=0) * reg.yscale**2
-    with np.errstate(all="ignore"):
-        eta = scipy.linalg.solve_triangular(R, qty) if np.all(np.diag(R) != 0) else (
-            np.linalg.lstsq(R, qty, rcond=None)[0])
-    theta = eta * reg.yscale / reg.scale[:, None]
-    return _Fit(theta, R, qty, rss, N), Rfull
+    k = p + 1 + q
+    fit = None
+    if N >= k:
+        ds = np.r_[reg.scale, 1.0]
+        G01 = np.empty((p + 1, p + 1))
+        known = keep is None and reg.ZtZ is not None
+        G01[:p, :p] = reg.ZtZ if known else Z.T @ Z
+        G01[:p, p] = G01[p, :p] = reg.zsum if known else Z.sum(axis=0)
+        G01[p, p] = N
+        G01 /= np.outer(ds, ds)
+        try:
+            R01 = scipy.linalg.cholesky(G01, lower=False, check_finite=False)
+            R = R01[:p, :p]
+            sv = np.linalg.svd(R, compute_uv=False)
+            fast = bool(sv[-1] > 0 and sv[0] / sv[-1] <= GRAM_COND_LIMIT)
+        except np.linalg.LinAlgError:
+            fast = False
+        if fast:
+            def solve(rhs: np.ndarray) -> np.ndarray:  # (Zs^T Zs)^-1 rhs
+                return scipy.linalg.cho_solve((R, False), rhs, check_finite=False)
+
+            ZtY = (Z.T @ Y) / np.outer(reg.scale, reg.yscale)
+            eta = solve(ZtY)
+            # (small factors C-contiguous: numpy's matmul leaves BLAS for strided operands)
+            resid = Y - Z @ np.ascontiguousarray(eta * reg.yscale / reg.scale[:, None])
+            ZtR = (Z.T @ resid) / np.outer(reg.scale, reg.yscale)
+            delta = solve(ZtR)  # one correction step
+            eta += delta
+            rss0 = np.einsum("ij,ij->j", resid, resid) / reg.yscale**2
+            # ||r0 - Zs delta||^2 = ||r0||^2 - delta^T Zs^T Zs delta, as Zs^T r0 = Zs^T Zs delta
+            rss = (rss0 - np.einsum("ij,ij->j", delta, R.T @ R @ delta)) * reg.yscale**2
+            fit = _Fit(np.ascontiguousarray(eta * reg.yscale / reg.scale[:, None]), R, R @ eta,
+                       rss, N)
+    if fit is None:
+        M = np.empty((N, k), order="F")  # column-major: LAPACK works in place
+        np.divide(Z, reg.scale, out=M[:, :p])
+        M[:, p] = 1.0
+        np.divide(Y, reg.yscale, out=M[:, p + 1 :])
+        qr, _, _, info = scipy.linalg.lapack.dgeqrf(M, overwrite_a=True)
+        if info != 0:  # pragma: no cover - LAPACK argument errors only
+            raise RuntimeError(f"LAPACK dgeqrf failed (info {info})")
+        Rfull = np.triu(qr[: min(N, k)])
+        if Rfull.shape[0] < k:  # fewer rows than columns: pad
+            Rfull = np.vstack([Rfull, np.zeros((k - Rfull.shape[0], k))])
+        R = Rfull[:p, :p]
+        qty = Rfull[:p, p + 1 :]
+        # Residual of Y on Z alone: everything below the first p rows (constant row included).
+        rss = np.sum(Rfull[p:, p + 1 :] ** 2, axis=0) * reg.yscale**2
+        with np.errstate(all="ignore"):
+            eta = scipy.linalg.solve_triangular(R, qty) if np.all(np.diag(R) != 0) else (
+                np.linalg.lstsq(R, qty, rcond=None)[0])
+        fit = _Fit(np.ascontiguousarray(eta * reg.yscale / reg.scale[:, None]), R, qty, rss, N)
+        R01 = Rfull[: p + 1, : p + 1]
+    return fit, R01
 
 
 def _excitation(Rfull: np.ndarray, n: int, m: int) -> np.ndarray:
@@ -442,48 +513,71 @@ def _excitation(Rfull: np.ndarray, n: int, m: int) -> np.ndarray:
     return out
 
 
-def _weighted_theta(reg: _Regression, w: np.ndarray) -> np.ndarray:
-    """Weighted LS by the normal equations of the scaled regressor (robust iterations only;
-    the reported estimate is always a QR refit)."""
-    Zs = reg.Z / reg.scale
-    Ys = reg.Y / reg.yscale
-    Zw = Zs * w[:, None]
-    G = Zw.T @ Zs
-    eta = scipy.linalg.solve(G, Zw.T @ Ys, assume_a="pos")
-    return eta * reg.yscale / reg.scale[:, None]
+#: Above this many equations the robust iterations run on an evenly strided subsample of
+#: this size (plenty to fix a robust fit and its scale: their relative errors are
+#: ~1/sqrt(size)); every equation is then judged against that fit.
+ROBUST_SAMPLE = 100_000
 
 
-def _robust_scale(R: np.ndarray, base: np.ndarray | None, yscale: np.ndarray) -> np.ndarray:
+def _robust_scale(R: np.ndarray, base: np.ndarray | None, floor: np.ndarray) -> np.ndarray:
     """Per fitted state: 1.4826 MAD of the residuals of the equations in ``base`` (all when
-    None), floored at ``SCALE_FLOOR`` times the state's RMS."""
+    None), floored at ``SCALE_FLOOR * floor``."""
     Rb = R if base is None else R[base]
     s = 1.4826 * np.median(np.abs(Rb - np.median(Rb, axis=0)), axis=0)
-    return np.maximum(s, SCALE_FLOOR * yscale)
+    return np.maximum(s, SCALE_FLOOR * floor)
 
 
-def _robust_fit(reg: _Regression, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tukey-bisquare IRLS on the equations in ``keep``; returns ``theta`` and the robust
-    residual scale (per fitted state)."""
-    w = keep.astype(float)
-    theta = _weighted_theta(reg, w)
+def _robust_fit(
+    reg: _Regression, keep: np.ndarray, w0: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tukey-bisquare IRLS on the equations in ``keep`` (scale re-estimated each step).
+
+    The iterations only decide which samples to skip (the reported estimate is a
+    QR refit), so they use the weighted normal equations of the column-scaled data
+    ``[Z/s  Y/sy]``. Returns ``theta``, the robust residual scale (per fitted state,
+    data units) and the final weights.
+    """
+    p = reg.Z.shape[1]
+    kept = np.flatnonzero(keep)
+    if kept.size > ROBUST_SAMPLE:  # iterate on an even subsample, then judge every sample
+        sub = kept[np.linspace(0, kept.size - 1, ROBUST_SAMPLE).astype(np.intp)]
+        part = _Regression(reg.Z[sub], reg.Y[sub], reg.eq_rows[sub], reg.scale, reg.yscale)
+        theta, scale, _ = _robust_fit(part, np.ones(sub.size, bool))
+        return theta, scale, None
+    M = np.hstack([reg.Z / reg.scale, reg.Y / reg.yscale])
+    Zs, Ys = M[:, :p], M[:, p:]
+    unit = np.ones(Ys.shape[1])
+
+    def solve(w: np.ndarray) -> np.ndarray:
+        W = M * np.sqrt(w)[:, None]
+        G = W.T @ W
+        return np.ascontiguousarray(scipy.linalg.solve(G[:p, :p], G[:p, p:], assume_a="pos"))
+
+    w = keep.astype(float) if w0 is None else np.where(keep, w0, 0.0)
+    eta = solve(w)
     for _ in range(IRLS_MAX_ITER):
-        R = reg.Y - reg.Z @ theta
-        s = _robust_scale(R, keep, reg.yscale)
-        t = np.max(np.abs(R) / s, axis=1)
-        u = np.minimum(t / BISQUARE_C, 1.0)
-        w_new = np.where(keep, (1.0 - u * u) ** 2, 0.0)
-        done = np.max(np.abs(w_new - w)) < IRLS_TOL
-        if np.count_nonzero(w_new) < reg.Z.shape[1]:
+        R = Ys - Zs @ eta
+        s = _robust_scale(R, w > 0, unit)  # scaled units: every RMS is 1
+        np.abs(R, out=R)
+        R /= s
+        u = np.minimum(R.max(axis=1) / BISQUARE_C, 1.0)
+        w_new = (1.0 - u * u) ** 2
+        w_new[~keep] = 0.0
+        if np.count_nonzero(w_new) < p:
             break
         w = w_new
         try:
-            theta = _weighted_theta(reg, w)
+            eta_new = solve(w)
         except (np.linalg.LinAlgError, ValueError):
             break
-        if done:
+        change = np.max(np.abs(eta_new - eta)) / max(np.max(np.abs(eta)), 1e-300)
+        eta = eta_new
+        if change < IRLS_TOL:
             break
-    R = reg.Y - reg.Z @ theta
-    return theta, _robust_scale(R, keep & (w > 0), reg.yscale)
+    theta = np.ascontiguousarray(eta * reg.yscale / reg.scale[:, None])
+    R = Ys - Zs @ eta
+    scale = _robust_scale(R, keep & (w > 0), unit) * reg.yscale
+    return theta, scale, w
 
 
 def _signatures(row: int, theta: np.ndarray, eq_at, n: int, npos: int, m: int):
@@ -906,7 +1000,7 @@ def identify(
                  run_column=run_column, target=target)
     n, m = len(d.states), len(d.inputs)
     reg = _stack(d)
-    fit, Rfull = _qr_fit(reg)
+    fit, R01 = _qr_fit(reg)
 
     sv = np.linalg.svd(fit.R, compute_uv=False)
     N, p = reg.Z.shape
@@ -914,7 +1008,7 @@ def identify(
     rank = int(np.count_nonzero(sv > rank_tol))
     condition = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
 
-    excitation = _excitation(Rfull, n, m)
+    excitation = _excitation(R01, n, m)
     poor = np.flatnonzero(excitation < EXCITATION_TOL)
     if poor.size:
         which = ", ".join(f"'{d.inputs[j]}' ({100 * excitation[j]:.2g}% of its variation left)"
@@ -945,10 +1039,11 @@ def identify(
     details: list[SpuriousSample] = []
     if robust:
         keep = np.ones(N, bool)
+        weights = None
         for _ in range(ROBUST_MAX_ROUNDS):
             if np.count_nonzero(keep) < p:
                 break
-            theta_r, scale_r = _robust_fit(reg, keep)
+            theta_r, scale_r, weights = _robust_fit(reg, keep, weights)
             R = reg.Y - reg.Z @ theta_r
             cells = _attribute(R, scale_r, keep, theta_r, reg, n, d.npos, m)
             new = [c for c in cells if c[0] not in outliers]
