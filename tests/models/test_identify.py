@@ -607,3 +607,51 @@ def test_random_systems_recovered_to_noise_level(system, sigma):
     se = sigma * np.sqrt(np.diag(np.linalg.inv(Z.T @ Z)))
     assert np.all(np.abs(est - true) <= 6 * se[None, :] + 1e-12)
     assert np.all(res.residual_rms < 1.5 * sigma)
+
+
+# ---------------------------------------------------------------- numerics and large logs
+@pytest.mark.parametrize("kappa", [1e1, 1e3, 1e5, 1e7])
+def test_least_squares_matches_lstsq_on_either_path(kappa):
+    from deadbeat.models._identify import GRAM_COND_LIMIT
+
+    """Below GRAM_COND_LIMIT the Gram/Cholesky path with one correction, above it
+    Householder QR: both as accurate as LAPACK's lstsq on the scaled regressor."""
+    rng = np.random.default_rng(int(np.log10(kappa)))
+    N, n, m = 500, 3, 1
+    Q, _ = np.linalg.qr(rng.normal(size=(N, n + m)))
+    V, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    # the states nearly dependent (condition ~kappa); the input independent of them
+    states = Q[:, :n] @ np.diag(np.logspace(0, -np.log10(kappa), n)) @ V.T
+    Z = np.c_[states, Q[:, n:]] * np.sqrt(N)
+    Z *= [1e4, 1.0, 1e-2, 1e3]  # badly scaled columns, as counts and DAC units are
+    theta = rng.normal(size=(n + m, n))
+    Y = Z @ theta + 1e-9 * rng.normal(size=(N, n))
+    # each equation its own two-sample run: x(0) = Z[k, :n], u(0) = Z[k, n:], x(1) = Y[k]
+    res = identify([(np.vstack([Z[k, :n], Y[k]]), Z[k:k + 1, n:]) for k in range(N)], dt=1.0)
+    s = np.sqrt(np.mean(Z**2, axis=0))
+    cond = np.linalg.cond(Z / s)
+    assert res.condition == pytest.approx(cond, rel=1e-6)
+    assert (cond > GRAM_COND_LIMIT) == (kappa > 1e4)  # both paths are exercised
+    ref = np.linalg.lstsq(Z / s, Y, rcond=None)[0] / s[:, None]
+    err = np.abs((np.c_[res.A, res.B] - ref.T) * s).max() / np.abs(ref.T * s).max()
+    assert err < 1e-15 * cond + 1e-14
+
+
+def test_robust_mode_on_a_large_log():
+    """Above ROBUST_SAMPLE equations the robust iterations run on a subsample; every
+    sample is still judged, and the glitches are found exactly."""
+    from deadbeat.models._identify import ROBUST_SAMPLE
+
+    rng = np.random.default_rng(11)
+    true = DiscreteModel([[0.95, 0.1], [-0.1, 0.9]], [[0.0], [0.3]], 0.01)
+    N = ROBUST_SAMPLE + 30_000
+    U = rng.normal(size=(N, 1))
+    X = np.zeros((N + 1, 2))
+    for k in range(N):
+        X[k + 1] = true.A @ X[k] + true.B @ U[k]
+    X += 1e-3 * rng.normal(size=X.shape)
+    rows = sorted(rng.choice(np.arange(5, N - 5), 5, replace=False).tolist())
+    X[rows, 0] += 0.5  # 500 noise sigmas
+    res = identify((X, U), dt=0.01, robust=True)
+    assert list(res.outliers) == rows
+    np.testing.assert_allclose(res.A, true.A, atol=1e-4)
