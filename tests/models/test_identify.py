@@ -655,3 +655,76 @@ def test_robust_mode_on_a_large_log():
     res = identify((X, U), dt=0.01, robust=True)
     assert list(res.outliers) == rows
     np.testing.assert_allclose(res.A, true.A, atol=1e-4)
+
+
+# ---------------------------------------------------------------- the nonlinear two-link robot
+@pytest.fixture(scope="module")
+def two_link_run():
+    """Fig. 3's manoeuvre on the nonlinear two-link belt robot (casadi simulation).
+
+    A bang-bang torque pair (7 samples up, 7 down, ~0.5 s) moves the links by 0.25 and
+    0.3 rad onto the endpoint, sized on the linear model and run on the nonlinear one,
+    which leaves the belts vibrating; then the terminal-phase test run: 80 samples of a
+    PRBS torque (0.5 and 0.4 N m) over a light PD that keeps the arm at the endpoint.
+    """
+    from deadbeat.models import library_path, load_energy_model
+
+    mech = load_energy_model(library_path("two-link-belt"))
+    dt = mech.default_dt
+    lin = mech.to_discrete(dt)
+    xs, us = mech.equilibrium_state, mech.holding_input
+    delta = np.array([0.25, 0.3])
+
+    def bang(T):
+        return np.r_[np.tile(T, (7, 1)), np.tile(-np.asarray(T), (7, 1))]
+
+    unit = np.array([lin.simulate(np.zeros(8), bang(e))[-1, [2, 6]] for e in np.eye(2)]).T
+    T = np.linalg.solve(unit, delta)
+    assert np.all(np.abs(T) <= mech.limits)  # within the torque limits
+    start = xs.copy()
+    start[[0, 2, 4, 6]] -= [2 * delta[0], delta[0], 2 * delta[1], delta[1]]  # belts unstretched
+    Xm = mech.simulate(start, bang(T) + us, dt)
+    step = mech.step_function(dt)
+    sig = prbs(80, amplitude=[0.5, 0.4], inputs=2, seed=4).values
+    x = Xm[-1].copy()
+    X, U = [x], []
+    for k in range(80):
+        e = x - xs
+        u = us + sig[k] - 20.0 * e[[0, 4]] - 4.0 * e[[1, 5]]
+        U.append(u)
+        x = np.asarray(step(x, u)).ravel()
+        X.append(x)
+    return mech, lin, Xm, np.array(X), np.array(U)
+
+
+def test_two_link_identification_matches_the_linearization(two_link_run):
+    mech, lin, _, X, U = two_link_run
+    xs = mech.equilibrium_state
+    assert np.abs(X - xs)[:, 0::2].max() < 0.05  # the data stay near the endpoint
+    res = identify((X, U - mech.holding_input), dt=mech.default_dt, states=mech.state_names,
+                   target=xs)
+    # one-step prediction residual small against each state's range
+    assert np.all(res.residual_rms < 1e-3 * np.ptp(X, axis=0))
+    # close to the analytic linearization at the endpoint
+    assert rel(res.A, lin.A) < 0.01
+    assert rel(res.B, lin.B) < 0.01
+    for lam in lin.eigenvalues():
+        assert np.min(np.abs(res.eigenvalues - lam)) < 0.01
+
+
+def test_two_link_deadbeat_from_the_fit_kills_the_vibration(two_link_run):
+    """Fig. 3's second simulation: the fit's deadbeat gain switched on after the manoeuvre,
+    on the nonlinear robot (not saturated)."""
+    from deadbeat.synthesis import deadbeat_gain
+
+    mech, _, Xm, X, U = two_link_run
+    xs, us = mech.equilibrium_state, mech.holding_input
+    res = identify((X, U - us), dt=mech.default_dt, states=mech.state_names, target=xs)
+    G = deadbeat_gain(res.A, res.B).G
+    step = mech.step_function(mech.default_dt)
+    x = Xm[-1].copy()
+    errors = [np.abs(x - xs).max()]
+    for _ in range(8):
+        x = np.asarray(step(x, us + G @ (x - xs))).ravel()
+        errors.append(np.abs(x - xs).max())
+    assert errors[-1] < 1e-3 * errors[0]
