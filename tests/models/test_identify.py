@@ -123,10 +123,11 @@ def test_experiment_fit_gain_settles_true_model_without_quantization():
 @pytest.mark.xfail(
     strict=True,
     reason=(
-        "acceptance line not met: 41 whole-count samples do not fix the load-side belt "
-        "coupling (A[1,0] = 0.0018) to the ~1% the deadbeat gain needs (its load gains are "
-        "~1e4); the fit's gain gives the true loop spectral radius 1.41 here, and < 1 in only "
-        "12-17% of random initial states (see the report)"
+        "acceptance line not met (reported): from 41 whole-count samples the load row is "
+        "known only to ~18% (A[1,0] = 0.00184 +/- 0.00032, b2 = -0.00065 +/- 0.00013), while "
+        "the deadbeat gain (load gains ~1e4) needs ~1%; the fit's gain gives the true loop "
+        "spectral radius 1.41 here, < 1 for 12-17% of random initial states and for 6% of "
+        "draws from the estimate's own LS distribution"
     ),
 )
 def test_experiment_fit_gain_settles_true_model(paper_fit):
