@@ -8,6 +8,13 @@ from ._controller import Controller, LinearFeedback, saturate
 from ._counts import CountsController, round_half_away
 from ._deadbeat import DeadbeatGain, Staircase, controllability_staircase, deadbeat_gain
 from ._export import ExportResult, export_c
+from ._saturating import (
+    MODES,
+    STATUSES,
+    SaturatingController,
+    SaturatingQP,
+    minimum_norm_gain,
+)
 from ._sequences import (
     ControlSequence,
     MinimaxProblem,
@@ -64,5 +71,11 @@ __all__ = [
     "CountsController",
     "ExportResult",
     "export_c",
+    # saturation-aware control (issue 6)
+    "MODES",
+    "STATUSES",
+    "SaturatingController",
+    "SaturatingQP",
+    "minimum_norm_gain",
     "round_half_away",
 ]
