@@ -2,11 +2,13 @@
 
 The paper fits ``[A B] = X1 [X0; U]^+`` to the samples of one test run. Here:
 
-* the fit is one Householder QR of the column-scaled stacked data
-  ``[x(k)  u(k)  1  x(k+1)]`` (never a pseudoinverse of the badly scaled
-  regressor: encoder counts, count differences and DAC units differ by orders of
-  magnitude), from any number of runs stacked without pairing samples across a
-  run boundary;
+* the fit works on the column-scaled stacked data ``[x(k)  u(k)  1  x(k+1)]``
+  (never a pseudoinverse of the badly scaled regressor: encoder counts, count
+  differences and DAC units differ by orders of magnitude): when the scaled
+  regressor is well conditioned, its R factor from the Cholesky factor of the
+  Gram matrix and the corrected seminormal equations (one pass over the data,
+  as accurate as QR there); otherwise one Householder QR, in place. Any number
+  of runs are stacked without pairing samples across a run boundary;
 * states are the measured positions plus their differences
   ``p(k) - p(k-1)`` (the experiment's ``x3 = x1(k) - x1(k-1)``), or every state
   as a column; the difference rows of ``[A B]`` are then exact by construction
@@ -793,7 +795,12 @@ class IdentificationResult:
     spurious : tuple of SpuriousSample
         The same, per sample: row, column and estimated error.
     eigenvalues : (n,) complex ndarray
-        Eigenvalues of ``A``.
+        Eigenvalues of ``A``, largest modulus first (with ``unit_eigenvalue``
+        the imposed 1 is deflated exactly).
+    fit : (n,) ndarray
+        Per state, the free run's normalized RMS error against the data (0
+        is perfect), as in the paper's Figs. 4-7; computed on first use
+        (:meth:`free_run` gives the trajectories).
     samples : int
         Number of equations (transitions ``k -> k+1``) the fit used.
     runs : int
@@ -958,12 +965,15 @@ def identify(
         in practice; they differ by ``(A - I) x_target`` unless ``A`` has the
         eigenvalue 1 in the target's direction.
     robust : bool, optional
-        Find spurious samples (Tukey-bisquare iteratively reweighted least
-        squares on the one-step residuals, MAD scale), attribute the rejected
-        equations to the fewest data rows, skip every equation that uses those
-        rows and refit by QR; repeat until the kept data have no outlier.
-        Their row numbers are in ``outliers``. Clean data give exactly the
-        plain fit.
+        Find spurious samples: a Tukey-bisquare iteratively reweighted fit
+        of the one-step residuals (MAD scale); the residuals beyond
+        ``SPURIOUS_Z`` robust standard deviations are explained by the
+        samples whose error pattern matches them (a wrong position spoils the
+        three equations that use it in a known way, a wrong input one), those
+        samples' rows are skipped with every equation that uses them, and the
+        fit is redone; repeated until the kept data have no outlier. Rows in
+        ``outliers``, the samples and their errors in ``spurious``. Clean
+        data give exactly the plain fit.
     unit_eigenvalue : bool or array_like, optional
         Impose ``A v = v`` exactly: ``True`` derives ``v`` from the plain fit
         (the direction that ``A - I`` shrinks most; with differenced states
