@@ -299,15 +299,28 @@ def _export_section(report, model, out: Path) -> dict[str, str]:
     from ..synthesis import check_export, export_c
 
     report.section("5. The controller as C")
+    e0 = [-DEMO_TARGET[0], -DEMO_TARGET[1], 0.0, 0.0]
     checks: dict[str, str] = {}
     rows = []
     for controller in ("deadbeat", "saturating"):
-        result = export_c(model, controller=controller, out_dir=out / f"c-{controller}",
-                          umax=DEMO_UMAX, force=True, x0=[-DEMO_TARGET[0], -DEMO_TARGET[1],
-                                                            0.0, 0.0])
-        check = check_export(result)
+        try:
+            result = export_c(model, controller=controller, out_dir=out / f"c-{controller}",
+                              umax=DEMO_UMAX, force=True, x0=e0)
+            reference = None
+            if controller == "saturating":
+                from ..synthesis import SaturatingController
+
+                reference = SaturatingController(model, umax=DEMO_UMAX, mode="robust")
+            check = check_export(result, model, reference=reference, x0=e0)
+        except (ImportError, DeadbeatError) as exc:
+            checks[controller] = f"not exported: {exc}"
+            rows.append([controller, "-", "-", checks[controller]])
+            continue
         checks[controller] = check.summary
-        rows.append([controller, f"c-{controller}/", ", ".join(result.functions),
-                     check.summary])
+        rows.append([controller, f"c-{controller}/", ", ".join(result.functions), check.summary])
+    report.text("Each folder holds NAME.c, NAME.h, a Makefile, example_main.c and a README "
+                "(sample time, state definition, units, sign convention). The check builds the "
+                "example with the folder's Makefile and the system C compiler and compares "
+                "every command of a closed-loop run on the identified model with Python.")
     report.table(["controller", "folder", "C functions", "compiled and checked"], rows)
     return checks

@@ -8,6 +8,7 @@ from ._controller import Controller, LinearFeedback, saturate
 from ._counts import CountsController, round_half_away
 from ._deadbeat import DeadbeatGain, Staircase, controllability_staircase, deadbeat_gain
 from ._export import ExportResult, export_c
+from ._export_check import ExportCheck, check_export, find_c_compiler
 from ._saturating import (
     MODES,
     STATUSES,
@@ -70,6 +71,9 @@ __all__ = [
     # C export (issue 7)
     "CountsController",
     "ExportResult",
+    "ExportCheck",
+    "check_export",
+    "find_c_compiler",
     "export_c",
     # saturation-aware control (issue 6)
     "MODES",

@@ -1,0 +1,189 @@
+"""Compile an exported controller folder and check its closed loop against Python.
+
+``check_export`` copies the folder to a scratch directory, builds the example
+with the folder's own ``Makefile`` and the system C compiler, runs
+``example_main`` from an initial error, and compares every command with the
+Python controller driving the same model. It answers with a verdict a report
+can print, and says so plainly where no compiler (or ``make``) exists.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ExportError
+from ._controller import Controller, LinearFeedback
+
+__all__ = ["ExportCheck", "check_export", "find_c_compiler"]
+
+#: Commands must agree to this fraction of the command scale (the largest Python command,
+#: or ``umax`` when that is smaller). The deadbeat law agrees to rounding (1e-12 and
+#: better); the saturating controller's solver stops at its own tolerance, 1e-6 of umax.
+COMMAND_RTOL = 1e-6
+
+
+@dataclass(frozen=True)
+class ExportCheck:
+    """What compiling and running an exported controller showed.
+
+    Attributes
+    ----------
+    compiled : bool
+        Whether the example was built (False: no compiler, see ``reason``).
+    ok : bool
+        Compiled, ran, and every command within ``COMMAND_RTOL`` of Python's.
+    steps : int
+        Samples compared.
+    max_command_error : float or None
+        Largest ``|u_C - u_Python|`` over the run, relative to the command scale.
+    compiler : str or None
+    reason : str
+        Empty when ``ok``; otherwise what went wrong or why nothing was checked.
+    """
+
+    compiled: bool
+    ok: bool
+    steps: int
+    max_command_error: float | None
+    compiler: str | None
+    reason: str = ""
+
+    @property
+    def summary(self) -> str:
+        """One line for a report."""
+        if not self.compiled:
+            return f"not compiled: {self.reason}"
+        if self.ok:
+            return (f"compiled with {Path(self.compiler).name}; {self.steps} closed-loop "
+                    f"samples match Python to {self.max_command_error:.1e} of the command scale")
+        return f"MISMATCH: {self.reason}"
+
+
+def find_c_compiler() -> str | None:
+    """The system C compiler: ``$CC``, then ``cc``, ``gcc``, ``clang`` (None if none)."""
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _python_run(model, controller: Controller, x0: np.ndarray, steps: int):
+    controller.reset()
+    X = [x0]
+    U = []
+    x = x0
+    for _ in range(steps):
+        u = np.asarray(controller.make_step(x), dtype=float).reshape(-1)
+        U.append(u)
+        x = model.A @ x + model.B @ u
+        X.append(x)
+    return np.array(X), np.array(U)
+
+
+def check_export(result, model, *, reference: Controller | None = None, steps: int = 60,
+                 x0=None, cc: str | None = None, timeout: float = 120.0) -> ExportCheck:
+    """Build ``result``'s example with its Makefile, run it, and compare with Python.
+
+    Parameters
+    ----------
+    result : ExportResult
+        What :func:`export_c` wrote (its linear plant step, not a nonlinear one).
+    model : DiscreteModel
+        The model it was exported from.
+    reference : Controller, optional
+        The Python controller the C must match. Default: the exported deadbeat law
+        ``LinearFeedback(result.gain, result.umax)``; pass the
+        :class:`SaturatingController` for a saturating export.
+    steps : int
+        Closed-loop samples to compare.
+    x0 : array_like, optional
+        Initial error (default: the export's example ``x0``).
+    cc : str, optional
+        C compiler (default :func:`find_c_compiler`).
+    timeout : float
+        Seconds allowed for the build and for the run.
+
+    Returns
+    -------
+    ExportCheck
+
+    Raises
+    ------
+    ExportError
+        A sequence export (open loop: compare its table instead), a nonlinear
+        plant step, or no reference for a saturating export.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from deadbeat.models import load_model
+    >>> from deadbeat.synthesis import check_export, export_c
+    >>> m = load_model("experiment")
+    >>> r = export_c(m, controller="deadbeat", umax=1300, out_dir=tempfile.mkdtemp())
+    >>> check = check_export(r, m, x0=[-30, -10, 0, 0])
+    >>> check.ok or not check.compiled
+    True
+    """
+    if result.controller == "sequence":
+        raise ExportError("a sequence export is open loop: compare its table, not a feedback run")
+    if result.plant != "linear":
+        raise ExportError("check_export compares on the linear model; export with the linear "
+                          "plant step")
+    if reference is None:
+        if result.controller != "deadbeat" or result.gain is None:
+            raise ExportError(f"a {result.controller} export needs its Python controller as "
+                              "reference")
+        reference = LinearFeedback(result.gain, result.umax)
+    x0 = np.asarray(result.x0 if x0 is None else x0, dtype=float).reshape(-1)
+    cc = cc or find_c_compiler()
+    if cc is None:
+        return ExportCheck(False, False, 0, None, None,
+                           "no C compiler on this machine (looked for $CC, cc, gcc, clang)")
+    make = shutil.which("make")
+    if make is None:
+        return ExportCheck(False, False, 0, None, cc, "no make on this machine")
+    with tempfile.TemporaryDirectory(prefix="deadbeat-check-") as tmp:
+        work = Path(tmp) / "build"
+        shutil.copytree(result.out_dir, work)
+        proc = subprocess.run([make, "-s", f"CC={cc}", "example_main"], cwd=work,
+                              capture_output=True, text=True, timeout=timeout)
+        if proc.returncode != 0:
+            return ExportCheck(False, False, 0, None, cc,
+                               "the build failed: " + (proc.stderr or proc.stdout).strip()[-400:])
+        run = subprocess.run([str(work / "example_main"), str(steps),
+                              *[repr(float(v)) for v in x0]],
+                             capture_output=True, text=True, timeout=timeout)
+    if run.returncode != 0:
+        return ExportCheck(True, False, 0, None, cc,
+                           f"example_main exited {run.returncode}: {run.stderr.strip()[-200:]}")
+    rows = [line.split() for line in run.stdout.splitlines()
+            if line.strip() and not line.startswith("#")]
+    n = x0.size
+    try:
+        U_c = np.array([[float(v) for v in r[1 + n:-1]] for r in rows[:steps]])
+        codes = np.array([int(r[-1]) for r in rows[:steps]])
+    except (ValueError, IndexError):
+        return ExportCheck(True, False, 0, None, cc, "example_main printed rows it should not")
+    _, U_py = _python_run(model, reference, x0, min(steps, len(U_c)))
+    if U_c.shape != U_py.shape:
+        return ExportCheck(True, False, len(U_c), None, cc,
+                           f"C ran {U_c.shape} commands, Python {U_py.shape}")
+    umax = getattr(reference, "umax", None)
+    peak = float(np.abs(U_py).max()) if U_py.size else 0.0
+    scale = max(1e-300, peak if umax is None else min(float(np.max(umax)), peak))
+    err = float(np.abs(U_c - U_py).max() / scale) if U_c.size else 0.0
+    if np.any(codes != 0):
+        return ExportCheck(True, False, len(U_c), err, cc,
+                           f"the step returned {sorted(set(codes.tolist()) - {0})}")
+    if err > COMMAND_RTOL:
+        return ExportCheck(True, False, len(U_c), err, cc,
+                           f"commands differ by {err:.2e} of the command scale (allowed "
+                           f"{COMMAND_RTOL:g})")
+    return ExportCheck(True, True, len(U_c), err, cc)
