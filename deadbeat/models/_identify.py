@@ -852,7 +852,8 @@ class IdentificationResult:
         for run in self._data.runs if self._data is not None else ():
             if run.X.shape[0] < 1:
                 continue
-            sim = self.model.simulate(run.X[0], run.U[:-1])
+            with np.errstate(over="ignore", invalid="ignore"):  # an unstable model diverges
+                sim = _free_run(self.model, run.X[0], run.U[:-1])
             out.append((run.X, sim))
         return out
 
@@ -860,14 +861,16 @@ class IdentificationResult:
     def fit(self) -> np.ndarray:
         """Per state: normalized RMS error of the free run against the data,
         ``rms(sim - data) / rms(data - mean(data))`` over all runs (0 is a perfect free
-        run, 1 is no better than the mean). Computed on first use."""
+        run, 1 is no better than the mean; inf where the free run diverges, as an
+        unstable model's does over a long log). Computed on first use."""
         pairs = self.free_run()
         data = np.concatenate([d for d, _ in pairs])
         sim = np.concatenate([s for _, s in pairs])
-        err = np.sqrt(np.mean((sim - data) ** 2, axis=0))
-        spread = np.sqrt(np.mean((data - data.mean(axis=0)) ** 2, axis=0))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(spread > 0, err / np.where(spread > 0, spread, 1), np.inf)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            err = np.sqrt(np.mean((sim - data) ** 2, axis=0))
+            spread = np.sqrt(np.mean((data - data.mean(axis=0)) ** 2, axis=0))
+            fit = err / np.where(spread > 0, spread, 1.0)
+        return np.where(np.isfinite(fit) & (spread > 0), fit, np.inf)
 
     def summary(self) -> dict[str, Any]:
         """The numbers a report shows (JSON-ready apart from numpy arrays)."""
@@ -902,6 +905,30 @@ class IdentificationResult:
                 "eigenvalues": self.unconstrained.eigenvalues(),
             }
         return out
+
+
+#: The modal free run (below) is used while the eigenvector matrix is this well
+#: conditioned (its rounding then stays below ~1e-10 relative); else the plain loop.
+MODAL_COND_LIMIT = 1e6
+
+
+def _free_run(model: DiscreteModel, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """``model.simulate(x0, U)``, fast for long runs: in modal coordinates each mode is a
+    first-order recursion that ``scipy.signal.lfilter`` runs in C. Near-defective
+    ``A`` (a rigid-body Jordan block) takes the plain loop."""
+    N = U.shape[0]
+    if N < 1000:
+        return model.simulate(x0, U)
+    lam, V = np.linalg.eig(model.A)
+    if np.linalg.cond(V) > MODAL_COND_LIMIT:
+        return model.simulate(x0, U)
+    import scipy.signal
+
+    drive = np.linalg.solve(V, np.c_[x0.astype(complex), (model.B @ U.T)])  # (n, N+1)
+    Zm = np.empty_like(drive)
+    for i, li in enumerate(lam):  # z(0) = z0, z(k+1) = lam z(k) + b(k)
+        Zm[i] = scipy.signal.lfilter([1.0], [1.0, -li], drive[i])
+    return np.real(V @ Zm).T
 
 
 def _sorted_eigs(A: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:

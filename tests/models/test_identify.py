@@ -729,3 +729,19 @@ def test_two_link_deadbeat_from_the_fit_kills_the_vibration(two_link_run):
         x = np.asarray(step(x, us + G @ (x - xs))).ravel()
         errors.append(np.abs(x - xs).max())
     assert errors[-1] < 1e-3 * errors[0]
+
+
+def test_free_run_of_long_logs():
+    from deadbeat.models._identify import _free_run
+
+    rng = np.random.default_rng(8)
+    stable = DiscreteModel(EXPERIMENT.A * 0.97, EXPERIMENT.B, 0.005)
+    U = 100 * rng.normal(size=(3000, 1))
+    for model in (stable, EXPERIMENT):  # modal recursion (fast path) vs the plain loop
+        ref = model.simulate(np.ones(4), U)
+        np.testing.assert_allclose(_free_run(model, np.ones(4), U), ref, rtol=0,
+                                   atol=1e-10 * np.abs(ref).max())
+    # the fit of a long log uses it: free-run error of the stable model on its own data
+    X = stable.simulate(np.zeros(4), U)
+    res = identify((X + 0.3 * rng.normal(size=X.shape), U), dt=0.005)
+    assert np.all(res.fit < 0.01)
