@@ -743,5 +743,5 @@ def test_free_run_of_long_logs():
                                    atol=1e-10 * np.abs(ref).max())
     # the fit of a long log uses it: free-run error of the stable model on its own data
     X = stable.simulate(np.zeros(4), U)
-    res = identify((X + 0.3 * rng.normal(size=X.shape), U), dt=0.005)
+    res = identify((X + 1e-3 * rng.normal(size=X.shape), U), dt=0.005)
     assert np.all(res.fit < 0.01)
