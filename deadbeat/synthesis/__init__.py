@@ -27,6 +27,17 @@ from ._sequences import (
     minimax_sequence,
     reachability_matrix,
 )
+from ._shaping import (
+    SHAPER_KINDS,
+    ShapedMove,
+    Shaper,
+    VibrationMode,
+    input_shaper,
+    lightly_damped_modes,
+    residual_vibration,
+    rigid_body_part,
+    shaped_move,
+)
 from ._sweeps import (
     BangBang,
     DtSweep,
@@ -81,5 +92,15 @@ __all__ = [
     "SaturatingController",
     "SaturatingQP",
     "minimum_norm_gain",
+    # input shaping (issue 6)
+    "SHAPER_KINDS",
+    "ShapedMove",
+    "Shaper",
+    "VibrationMode",
+    "input_shaper",
+    "lightly_damped_modes",
+    "residual_vibration",
+    "rigid_body_part",
+    "shaped_move",
     "round_half_away",
 ]

@@ -1,0 +1,104 @@
+"""``deadbeat shaper``: the input-shaping baseline (ZV, ZVD, EI) for a model's vibration modes."""
+
+from __future__ import annotations
+
+from enum import Enum
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from ..synthesis import input_shaper, shaped_move
+from .common import DT_OPTION, JSON_OPTION, BadInput, cli_errors, emit, parse_vector, resolve_model
+
+__all__ = ["register"]
+
+#: Residual-vibration level of the reported insensitivity band (the usual 5%).
+BAND_LEVEL = 0.05
+
+
+class ShaperKind(str, Enum):
+    zv = "zv"
+    zvd = "zvd"
+    ei = "ei"
+
+
+@cli_errors
+def shaper(
+    model: str = typer.Argument(
+        ..., help="Model: a discrete-model JSON file, an energy model (.toml) or a built-in name."
+    ),
+    kind: ShaperKind = typer.Option(ShaperKind.zvd, "--type", help="Shaper: zv, zvd or ei."),
+    tolerance: float = typer.Option(
+        0.05, "--tolerance", help="EI only: residual vibration allowed at the design frequency."
+    ),
+    x0: str = typer.Option(
+        None, "--x0", help="Also run a shaped rigid-body move from this error (comma-separated)."
+    ),
+    umax: str = typer.Option(
+        None, "--umax", help="Command limit of the move (default: the model's recorded limit)."
+    ),
+    dt: float = DT_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """Impulse times and amplitudes of a ZV, ZVD or EI shaper for the model's vibration modes."""
+    m = resolve_model(model, dt)
+    s = input_shaper(m, kind=kind.value, tolerance=tolerance)
+    at_design = float(s.residual_vibration(s.modes[0].frequency))
+    band = s.insensitivity(BAND_LEVEL) if at_design <= BAND_LEVEL + 1e-9 else None
+    data = {
+        "kind": s.kind,
+        "times": s.times,
+        "amplitudes": s.amplitudes,
+        "duration": s.duration,
+        "modes": [
+            {"frequency": md.frequency, "damping": md.damping, "period": md.period}
+            for md in s.modes
+        ],
+        "insensitivity_5pct": None if band is None else list(band),
+    }
+    move = None
+    if x0 is not None:
+        e0 = parse_vector(x0, "--x0", m.n)
+        if umax is not None:
+            limit = parse_vector(umax, "--umax")
+            if np.any(limit <= 0):
+                raise BadInput(f"--umax must be positive, got '{umax}'")
+        else:
+            limit = m.meta.get("umax", m.meta.get("dac_limit"))
+            if limit is None:
+                raise BadInput("--umax is required with --x0: the model records no input limit")
+        move = shaped_move(m, e0, umax=limit, kind=kind.value)
+        data["move"] = {
+            "settled_step": move.settled_step,
+            "settle_time": move.settle_time,
+            "peak_command": move.peak_command,
+            "residual": move.residual,
+            "unshaped_steps": move.unshaped.shape[0],
+            "commands": move.commands,
+            "tol": move.tol,
+        }
+
+    def human(console: Console) -> None:
+        console.print(f"{s.kind.upper()} shaper for {m.name}: duration {s.duration:.6g} s")
+        for md in s.modes:
+            console.print(f"  mode {md.frequency:.6g} rad/s, damping {md.damping:.4g}, "
+                          f"period {md.period:.6g} s")
+        table = Table("impulse", "time (s)", "amplitude")
+        for i, (t, a) in enumerate(zip(s.times, s.amplitudes, strict=True)):
+            table.add_row(str(i), f"{t:.6g}", f"{a:.6g}")
+        console.print(table)
+        if band is not None:
+            console.print(f"  5% insensitivity: {band[0]:.4f} to {band[1]:.4f} of the frequency")
+        if move is not None:
+            st = "never" if move.settled_step is None else f"step {move.settled_step}"
+            console.print(f"  shaped move: settles at {st} (tol {move.tol:.3g}), peak command "
+                          f"{move.peak_command:.6g}, residual {move.residual:.3g}")
+
+    emit(data, human, as_json)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``shaper`` to the ``deadbeat`` command."""
+    app.command("shaper")(shaper)
