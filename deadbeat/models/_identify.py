@@ -1120,14 +1120,14 @@ def identify(
             v = np.asarray(unit_eigenvalue, dtype=float).reshape(-1)
             if v.size != n or not np.all(np.isfinite(v)) or not np.any(v):
                 raise IdentificationError(
-                    f"unit_eigenvalue: expected a nonzero finite eigenvector of {n} numbers, "
-                    f"got {v.tolist()}"
+                    f"eigenvector v of A v = v (unit_eigenvalue, --eigenvector): expected "
+                    f"{n} finite numbers, not all 0, got {v.tolist()}"
                 )
             if d.npos and np.any(v[d.npos:] != 0):
                 raise IdentificationError(
-                    "unit_eigenvalue: with differenced states an eigenvector of eigenvalue 1 "
-                    "has constant positions, so its difference entries must be 0, got "
-                    f"{v.tolist()}"
+                    "eigenvector v of A v = v (unit_eigenvalue, --eigenvector): with "
+                    "differenced states an eigenvector of eigenvalue 1 has constant positions, "
+                    f"so its difference entries must be 0, got {v.tolist()}"
                 )
             v = v / np.linalg.norm(v)
         unconstrained = DiscreteModel(A, B, d.dt, d.states, d.inputs,

@@ -275,7 +275,7 @@ def test_unit_eigenvalue_finds_the_belt_drive_rigid_body():
 def test_unit_eigenvalue_errors(paper_run):
     with pytest.raises(IdentificationError, match="difference entries must be 0"):
         identify(paper_run, unit_eigenvalue=[1, 0.3, 1, 0])
-    with pytest.raises(IdentificationError, match="nonzero finite eigenvector of 4 numbers"):
+    with pytest.raises(IdentificationError, match="expected 4 finite numbers, not all 0"):
         identify(paper_run, unit_eigenvalue=[1, 0.3])
 
 
