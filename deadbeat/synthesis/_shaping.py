@@ -55,6 +55,9 @@ MAX_DAMPING = 0.5
 #: rounding gives it a tiny imaginary part (a double eigenvalue at 1 splits by ~sqrt(eps)).
 RIGID_TOL = 1e-6
 
+#: A damping ratio this close below zero is rounding of an undamped mode.
+UNDAMPED_TOL = 1e-9
+
 #: EI tolerance: the residual vibration allowed at the design frequency (Singhose et al. 5%).
 EI_TOLERANCE = 0.05
 
@@ -114,7 +117,8 @@ def lightly_damped_modes(model, *, max_damping: float = MAX_DAMPING) -> tuple[Vi
         s = np.log(complex(lam)) / model.dt
         w = abs(s)
         z = -s.real / w
-        if 0 <= z < max_damping:
+        if -UNDAMPED_TOL < z < max_damping:  # unstable modes are not shaped
+            z = max(z, 0.0)
             modes.append(VibrationMode(float(w), float(z)))
     return tuple(sorted(modes, key=lambda m: m.frequency))
 
