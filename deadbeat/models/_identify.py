@@ -621,17 +621,20 @@ def _signatures(row: int, theta: np.ndarray, eq_at, n: int, npos: int, m: int):
 
 def _attribute(
     R: np.ndarray, s: np.ndarray, usable: np.ndarray, theta: np.ndarray, reg: _Regression,
-    n: int, npos: int, m: int,
-) -> list[tuple[int, str, int, float]]:
+    n: int, npos: int, m: int, *, inputs: bool = True, weight: np.ndarray | None = None,
+) -> tuple[list[tuple[int, str, int, float]], bool]:
     """The spurious samples that explain the flagged equations: ``(row, kind, column, size)``.
 
     A wrong sample spoils the one-step residuals of the equations that use it with
     a known pattern (a state sample: the equation it ends and the ones it starts;
     a position with differenced states: three equations; an input: one equation,
-    along its column of ``B``). Matching pursuit on the standardized residuals:
-    take the sample whose pattern explains the most, estimate its error, take it
-    out of the residuals, repeat until no usable equation exceeds the bisquare
-    limit.
+    along its column of ``B``). Orthogonal least squares on the standardized
+    residuals: add the sample whose pattern, fitted jointly with those already
+    taken, explains the most, until no usable equation exceeds ``SPURIOUS_Z``;
+    then drop any sample the others explain without it.
+    ``inputs=False`` considers state samples only; ``weight`` scales each equation
+    (studentization). Returns the samples and whether they explain every flagged
+    equation.
     """
     eq_rows = reg.eq_rows
     N = eq_rows.size
@@ -642,47 +645,95 @@ def _attribute(
             return i
         return None
 
-    R0 = np.where(usable[:, None], R, 0.0) / s
-    R = R0.copy()
-    t = np.max(np.abs(R), axis=1)
-    chosen: dict[tuple[int, str, int], list] = {}
-    deltas = np.zeros(0)
-    for _ in range(4 * int(np.count_nonzero(t > SPURIOUS_Z)) + 8):
-        active = np.flatnonzero(t > SPURIOUS_Z)
+    cw = np.ones(N) if weight is None else weight
+    R0 = np.where(usable[:, None], R, 0.0) / s * cw[:, None]
+
+    def joint(cells: list) -> tuple[np.ndarray, list[int], np.ndarray]:
+        """Errors of ``cells`` fitted jointly; the equations they touch and the residual
+        left there (adjacent samples share equations)."""
+        eqs = sorted({e for _, parts in cells for e, _ in parts})
+        where = {e: i for i, e in enumerate(eqs)}
+        S = np.zeros((len(eqs), R0.shape[1], len(cells)))
+        for j, (_, parts) in enumerate(cells):
+            for e, v in parts:
+                S[where[e], :, j] += cw[e] * v / s
+        S2 = S.reshape(-1, len(cells))
+        target = R0[eqs].reshape(-1)
+        deltas = np.linalg.lstsq(S2, target, rcond=None)[0]
+        return deltas, eqs, (target - S2 @ deltas).reshape(len(eqs), -1)
+
+    def residual(cells: list) -> np.ndarray:
+        out = R0.copy()
+        if cells:
+            _, eqs, left = joint(cells)
+            out[eqs] = left
+        return out
+
+    chosen: list = []  # [((row, kind, col), parts)]
+    Rn = R0
+    for _ in range(4 * int(np.count_nonzero(np.max(np.abs(R0), axis=1) > SPURIOUS_Z)) + 8):
+        active = np.flatnonzero(np.max(np.abs(Rn), axis=1) > SPURIOUS_Z)
         if active.size == 0:
             break
         rows = set()
         for e in active:
             k = int(eq_rows[e])
             rows.update(range(k - 1, k + 2) if npos else (k, k + 1))
+        have = {key for key, _ in chosen}
         best = None
         for row in sorted(rows):
             for kind, col, parts in _signatures(row, theta, eq_at, n, npos, m):
-                if (row, kind, col) in chosen:
+                key = (row, kind, col)
+                if key in have or (kind == "input" and not inputs):
                     continue
-                num = sum(float(v / s @ R[e]) for e, v in parts)
-                den = sum(float((v / s) @ (v / s)) for e, v in parts)
-                if den <= 0:
-                    continue
-                score = num * num / den
-                if best is None or score > best[0]:
-                    best = (score, (row, kind, col), parts)
+                # orthogonal least squares: the sample whose joint refit with the chosen
+                # ones leaves the least standardized residual
+                _, eqs, left = joint(chosen + [(key, parts)])
+                gain = float(np.sum(R0[eqs] ** 2) - np.sum(left**2))
+                if best is None or gain > best[0]:
+                    best = (gain, (key, parts))
         if best is None:
             break
-        chosen[best[1]] = best[2]
-        # all chosen errors again, jointly (adjacent samples share equations)
-        eqs = sorted({e for parts in chosen.values() for e, _ in parts})
-        where = {e: i for i, e in enumerate(eqs)}
-        S = np.zeros((len(eqs), R.shape[1], len(chosen)))
-        for c, parts in enumerate(chosen.values()):
-            for e, v in parts:
-                S[where[e], :, c] += v / s
-        S2 = S.reshape(-1, len(chosen))
-        deltas = np.linalg.lstsq(S2, R0[eqs].reshape(-1), rcond=None)[0]
-        R[eqs] = R0[eqs] - (S2 @ deltas).reshape(len(eqs), -1)
-        t[eqs] = np.max(np.abs(R[eqs]), axis=1)
-    return [(row, kind, col, float(dv)) for (row, kind, col), dv in zip(chosen, deltas,
-                                                                        strict=True)]
+        chosen.append(best[1])
+        Rn = residual(chosen)
+    # prune: drop any sample the others explain without it
+    pruned = True
+    while pruned and len(chosen) > 1:
+        pruned = False
+        for i in range(len(chosen)):
+            rest = chosen[:i] + chosen[i + 1 :]
+            if not np.any(np.max(np.abs(residual(rest)), axis=1) > SPURIOUS_Z):
+                chosen = rest
+                pruned = True
+                break
+    Rn = residual(chosen)
+    deltas = joint(chosen)[0] if chosen else np.zeros(0)
+    found = [(row, kind, col, float(dv))
+             for ((row, kind, col), _), dv in zip(chosen, deltas, strict=True)]
+    return found, not bool(np.any(np.max(np.abs(Rn), axis=1) > SPURIOUS_Z))
+
+
+def _explain(
+    R: np.ndarray, s: np.ndarray, theta: np.ndarray, reg: _Regression, n: int, npos: int,
+    m: int, weight: np.ndarray | None = None,
+) -> list[tuple[int, str, int, float]]:
+    """The fewest spurious samples that explain the residuals beyond ``SPURIOUS_Z``.
+
+    Two pursuits: state (sensor) samples only, and all samples; the first wins when it
+    explains everything with no more samples than the second. Encoders glitch, the
+    logged command is what the program computed, and near the ends of a run or with a
+    small ``A`` a wrong state and a wrong input can leave the same pattern.
+    """
+    usable = np.ones(reg.eq_rows.size, bool)
+    w = np.ones(reg.eq_rows.size) if weight is None else weight
+    if not np.any(np.max(np.abs(R) / s, axis=1) * w > SPURIOUS_Z):
+        return []
+    states, ok_states = _attribute(R, s, usable, theta, reg, n, npos, m, inputs=False,
+                                   weight=w)
+    both, ok_both = _attribute(R, s, usable, theta, reg, n, npos, m, weight=w)
+    if ok_states and (not ok_both or len(states) <= len(both)):
+        return states
+    return both
 
 
 def _touched_rows(eq_rows: np.ndarray, differenced: bool) -> np.ndarray:
@@ -1075,24 +1126,36 @@ def identify(
     outliers: list[int] = []
     details: list[SpuriousSample] = []
     if robust:
-        keep = np.ones(N, bool)
-        weights = None
+        # Start from a Tukey-bisquare fit; then the residual test with refit: skip the rows
+        # the spurious samples are in, refit by least squares on the rest, test every
+        # equation against that fit, until the set of rows no longer changes.
+        theta_r, scale_r, _ = _robust_fit(reg, np.ones(N, bool))
+        cells = _explain(reg.Y - reg.Z @ theta_r, scale_r, theta_r, reg, n, d.npos, m)
+        seen: set[tuple[int, ...]] = set()
         for _ in range(ROBUST_MAX_ROUNDS):
+            rows = tuple(sorted({c[0] for c in cells}))
+            if not rows or rows in seen:
+                break
+            seen.add(rows)
+            keep = ~_equations_using(rows, reg, d.npos > 0)
             if np.count_nonzero(keep) < p:
                 break
-            theta_r, scale_r, weights = _robust_fit(reg, keep, weights)
-            R = reg.Y - reg.Z @ theta_r
-            cells = _attribute(R, scale_r, keep, theta_r, reg, n, d.npos, m)
-            new = [c for c in cells if c[0] not in outliers]
-            if not new:
-                break
-            for row, kind, col, delta in new:
-                names = d.states[: d.npos] if d.npos else d.states
-                column = names[col] if kind == "state" else d.inputs[col]
-                details.append(SpuriousSample(int(row), column, float(delta)))
-            outliers = sorted(set(outliers) | {c[0] for c in new})
-            keep = ~_equations_using(outliers, reg, d.npos > 0)
+            refit, _ = _qr_fit(reg, keep)
+            R = reg.Y - reg.Z @ refit.theta
+            # studentize: a kept equation's residual by sqrt(1 - h), a skipped one's
+            # (a prediction) by sqrt(1 + h), h its leverage under the refit
+            Wl = scipy.linalg.solve_triangular(refit.R, (reg.Z / reg.scale).T, trans="T")
+            h = np.einsum("ij,ij->j", Wl, Wl)
+            weight = np.where(keep, 1 / np.sqrt(np.maximum(1 - h, 1e-12)), 1 / np.sqrt(1 + h))
+            cells = _explain(R, _robust_scale(R, keep, reg.yscale), refit.theta, reg, n,
+                             d.npos, m, weight)
+        outliers = sorted({c[0] for c in cells})
+        names = d.states[: d.npos] if d.npos else d.states
+        for row, kind, col, delta in cells:
+            column = names[col] if kind == "state" else d.inputs[col]
+            details.append(SpuriousSample(int(row), column, float(delta)))
         if outliers:
+            keep = ~_equations_using(outliers, reg, d.npos > 0)
             if np.count_nonzero(keep) < p:
                 raise IdentificationError(
                     f"{d.source}: robust mode rejected data rows {_row_list(outliers)}, which "
