@@ -92,9 +92,16 @@ OSQP_SETTINGS = {
     "verbose": False,
 }
 
+#: OSQP iterations between two tries of an infeasibility certificate (the solve continues,
+#: warm, up to ``max_iter`` in all). Feasible warm-started steps need about 25.
+PROBE_ITERATIONS = 200
+
 #: The terminal law's predicted path is followed until its scaled error is below this
 #: fraction of the starting one (a stable linear law converges geometrically).
 PATH_DECAY = 1e-6
+
+#: Relative margin of an infeasibility certificate over rounding of the sums it compares.
+CERTIFICATE_RTOL = 1e-9
 
 #: Relative slack on ``|K x| <= umax`` in the terminal-law admission test (rounding only).
 BOUND_RTOL = 1e-9
@@ -280,6 +287,37 @@ class SaturatingQP:
         hi = np.concatenate([dyn, vb, upper_free, np.full(H * n, np.inf), [np.inf]])
         return lo, hi
 
+    def infeasibility_certificate(self, y: np.ndarray, e: np.ndarray, steps: int) -> bool:
+        """Whether the duals ``y`` prove that no bounded sequence reaches 0 from ``e`` in ``steps``.
+
+        The terminal rows' multipliers give a direction ``c``; the target is
+        unreachable when ``|c' As^N w0| > sum_j |c' As^j Bs|_1`` (``w0 = e /
+        x_scale``): the support function of the ``N``-step reachable set in
+        direction ``c`` is smaller than the free response. Exact arithmetic on
+        the model, not the solver's tolerance, decides.
+        """
+        H, n, m = self.horizon, self.n, self.m
+        rows = slice((steps - 1) * n, steps * n)
+        o = H * n + H * m
+        c = y[o: o + H * n][rows] + y[o + H * n: o + 2 * H * n][rows]
+        if not np.any(c):
+            return False
+        g = np.einsum("i,kij->kj", c, self._powers[: steps + 1])  # c' As^k, k = 0..N
+        free = abs(float(g[steps] @ (np.asarray(e, dtype=float) / self.x_scale)))
+        reach = float(np.abs(g[:steps] @ self.Bs).sum())
+        return free > reach * (1 + CERTIFICATE_RTOL) + CERTIFICATE_RTOL * free
+
+    @property
+    def _powers(self) -> np.ndarray:
+        cache = self.__dict__.get("_powers_cache")
+        if cache is None:
+            cache = np.empty((self.horizon + 1, self.n, self.n))
+            cache[0] = np.eye(self.n)
+            for k in range(self.horizon):
+                cache[k + 1] = cache[k] @ self.As
+            object.__setattr__(self, "_powers_cache", cache)
+        return cache
+
     def shift(self, z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Primal and dual solutions moved one sample ahead (the receding warm start)."""
         H, n, m = self.horizon, self.n, self.m
@@ -435,7 +473,9 @@ class SaturatingController:
         self.qp = _build_qp(A, B, self.umax, self.max_horizon, self.index)
         self._solver = osqp.OSQP()
         lo, hi = self.qp.bounds(np.zeros(self.n), self.max_horizon)
-        self._solver.setup(self.qp.P, self.qp.q, self.qp.Acon, lo, hi, **self.qp.settings)
+        settings = dict(self.qp.settings)
+        settings["max_iter"] = PROBE_ITERATIONS
+        self._solver.setup(self.qp.P, self.qp.q, self.qp.Acon, lo, hi, **settings)
         self._solved = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
         self._max_iter = osqp.SolverStatus.OSQP_MAX_ITER_REACHED
         self.reset()
@@ -515,20 +555,36 @@ class SaturatingController:
 
     # ------------------------------------------------------------ the QP
     def _solve(self, e: np.ndarray, steps: int):
+        """One horizon: ``(result, ok, feasible)``; OSQP in chunks, stopped by a certificate.
+
+        Strongly infeasible horizons converge slowly (the slack's exact penalty makes the
+        optimum a degenerate vertex), yet the search only needs "no". Every
+        ``PROBE_ITERATIONS`` iterations the terminal rows' multipliers are tried as a
+        separating direction (:meth:`SaturatingQP.infeasibility_certificate`): when one
+        proves the target unreachable in ``steps`` steps, the solve stops there.
+        """
         lo, hi = self.qp.bounds(e, steps)
         self._solver.update(l=lo, u=hi)
         self.solves += 1
-        res = self._solver.solve(raise_error=False)
-        finite = bool(np.all(np.isfinite(res.x)))
-        ok = finite and res.info.status_val in self._solved
-        if finite and res.info.status_val == self._max_iter and res.x[-1] > FEASIBILITY_TOL:
-            # an unconverged iterate still far from zero slack: strongly infeasible horizons
-            # converge slowly, and the search only needs the answer "no"
-            ok = True
-        return res, ok
-
-    def _feasible(self, res) -> bool:
-        return float(res.x[-1]) <= FEASIBILITY_TOL
+        total = 0
+        budget = int(self.qp.settings["max_iter"])
+        while True:
+            res = self._solver.solve(raise_error=False)
+            total += int(res.info.iter)
+            finite = bool(np.all(np.isfinite(res.x))) and bool(np.all(np.isfinite(res.y)))
+            if not finite:
+                return res, False, False
+            if res.info.status_val in self._solved:
+                return res, True, float(res.x[-1]) <= FEASIBILITY_TOL
+            if self.qp.infeasibility_certificate(res.y, e, steps):
+                return res, True, False
+            if res.info.status_val != self._max_iter or total >= budget:
+                break
+        if res.info.status_val == self._max_iter and res.x[-1] > FEASIBILITY_TOL:
+            # an unconverged iterate still far from zero slack: treat as "no" (the search then
+            # takes a longer horizon, never an unreachable one)
+            return res, True, False
+        return res, False, False
 
     def _min_time_step(self, e: np.ndarray, u_lin: np.ndarray) -> np.ndarray:
         H = self.max_horizon
@@ -539,11 +595,11 @@ class SaturatingController:
 
         def attempt(steps: int) -> bool:
             nonlocal best, failed
-            res, ok = self._solve(e, steps)
+            res, ok, feasible = self._solve(e, steps)
             if not ok:
                 failed = True
                 return False
-            if self._feasible(res):
+            if feasible:
                 if best is None or steps < best[0]:
                     best = (steps, res)
                 return True
@@ -586,7 +642,7 @@ class SaturatingController:
     def _fallback(self, e: np.ndarray, u_lin: np.ndarray, failed: bool) -> np.ndarray:
         if not failed:
             # the horizon-H solution: bounded, smallest error left at H (best reduction)
-            res, ok = self._solve(e, self.max_horizon)
+            res, ok, _ = self._solve(e, self.max_horizon)
             if ok:
                 self.horizon = self.max_horizon
                 self._store(res)
