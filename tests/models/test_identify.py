@@ -745,3 +745,58 @@ def test_free_run_of_long_logs():
     X = stable.simulate(np.zeros(4), U)
     res = identify((X + 1e-3 * rng.normal(size=X.shape), U), dt=0.005)
     assert np.all(res.fit < 0.01)
+
+
+@settings(max_examples=25, deadline=None)
+@given(systems(), st.integers(1, 4))
+def test_robust_mode_finds_random_glitches(system, k):
+    """Random systems, rich input, small noise, k state glitches of a few signal sizes at
+    random interior rows (adjacent ones included): exactly those rows."""
+    A, B, rng = system
+    n, m = B.shape
+    N = 60 * (n + m)
+    U = rng.normal(size=(N, m))
+    X = np.zeros((N + 1, n))
+    X[0] = rng.normal(size=n)
+    for i in range(N):
+        X[i + 1] = A @ X[i] + B @ U[i] + 1e-3 * rng.normal(size=n)
+    rows = np.sort(rng.choice(np.arange(3, N - 3), k, replace=False))
+    size = 2 * np.std(X, axis=0).max() + 1
+    for r in rows:
+        X[r, rng.integers(0, n)] += size * rng.choice([-1, 1])
+    res = identify((X, U), dt=1.0, robust=True)
+    assert list(res.outliers) == rows.tolist()
+    clean = np.delete(np.arange(N), [e for r in rows for e in (r - 1, r)])
+    assert res.samples == clean.size
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 2), st.integers(1, 2), st.integers(0, 2**32 - 1), st.integers(1, 4))
+def test_robust_mode_finds_random_position_glitches(npos, m, seed, k):
+    """The same with measured positions and differenced states (a glitch spoils three
+    equations)."""
+    rng = np.random.default_rng(seed)
+    n = 2 * npos
+    while True:  # a random stable model with the structure of differenced states
+        Ap = np.c_[np.eye(npos) + 0.1 * rng.normal(size=(npos, npos)),
+                   0.9 * np.eye(npos) + 0.1 * rng.normal(size=(npos, npos))]
+        A = np.r_[Ap, Ap - np.c_[np.eye(npos), np.zeros((npos, npos))]]
+        if max(abs(np.linalg.eigvals(A))) < 0.98:
+            break
+    bp = rng.normal(size=(npos, m))
+    B = np.r_[bp, bp]
+    N = 80 * (n + m)
+    U = rng.normal(size=(N, m))
+    x = np.zeros(n)
+    P = [x[:npos].copy()]
+    for i in range(N):
+        x = A @ x + B @ U[i]
+        P.append(x[:npos].copy())
+    P = np.array(P) + 1e-3 * rng.normal(size=(N + 1, npos))
+    rows = np.sort(rng.choice(np.arange(3, N - 3), k, replace=False))
+    size = 2 * np.std(P, axis=0).max() + 1
+    for r in rows:
+        P[r, rng.integers(0, npos)] += size * rng.choice([-1, 1])
+    res = identify((P, U), dt=1.0, positions=[f"p{i}" for i in range(npos)], robust=True)
+    assert list(res.outliers) == rows.tolist()
+    np.testing.assert_allclose(res.A, A, atol=0.05)
