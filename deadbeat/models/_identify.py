@@ -84,7 +84,8 @@ SCALE_FLOOR = 1e-9
 #: this fraction of the largest: they only decide which samples to skip.
 IRLS_TOL = 1e-7
 IRLS_MAX_ITER = 50
-#: Rounds of "flag, skip, refit, test the kept samples again" in robust mode.
+#: Rounds of the robust mode's residual test with refit (skip the spurious rows, refit,
+#: test every equation again) before it settles for the last set.
 ROBUST_MAX_ROUNDS = 20
 
 _REMEDY = (
@@ -529,23 +530,20 @@ def _robust_scale(R: np.ndarray, base: np.ndarray | None, floor: np.ndarray) -> 
     return np.maximum(s, SCALE_FLOOR * floor)
 
 
-def _robust_fit(
-    reg: _Regression, keep: np.ndarray, w0: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _robust_fit(reg: _Regression, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Tukey-bisquare IRLS on the equations in ``keep`` (scale re-estimated each step).
 
     The iterations only decide which samples to skip (the reported estimate is a
     QR refit), so they use the weighted normal equations of the column-scaled data
-    ``[Z/s  Y/sy]``. Returns ``theta``, the robust residual scale (per fitted state,
-    data units) and the final weights.
+    ``[Z/s  Y/sy]``. Returns ``theta`` and the robust residual scale (per fitted
+    state, data units).
     """
     p = reg.Z.shape[1]
     kept = np.flatnonzero(keep)
     if kept.size > ROBUST_SAMPLE:  # iterate on an even subsample, then judge every sample
         sub = kept[np.linspace(0, kept.size - 1, ROBUST_SAMPLE).astype(np.intp)]
         part = _Regression(reg.Z[sub], reg.Y[sub], reg.eq_rows[sub], reg.scale, reg.yscale)
-        theta, scale, _ = _robust_fit(part, np.ones(sub.size, bool))
-        return theta, scale, None
+        return _robust_fit(part, np.ones(sub.size, bool))
     M = np.hstack([reg.Z / reg.scale, reg.Y / reg.yscale])
     Zs, Ys = M[:, :p], M[:, p:]
     unit = np.ones(Ys.shape[1])
@@ -555,7 +553,7 @@ def _robust_fit(
         G = W.T @ W
         return np.ascontiguousarray(scipy.linalg.solve(G[:p, :p], G[:p, p:], assume_a="pos"))
 
-    w = keep.astype(float) if w0 is None else np.where(keep, w0, 0.0)
+    w = keep.astype(float)
     eta = solve(w)
     for _ in range(IRLS_MAX_ITER):
         R = Ys - Zs @ eta
@@ -578,8 +576,7 @@ def _robust_fit(
             break
     theta = np.ascontiguousarray(eta * reg.yscale / reg.scale[:, None])
     R = Ys - Zs @ eta
-    scale = _robust_scale(R, keep & (w > 0), unit) * reg.yscale
-    return theta, scale, w
+    return theta, _robust_scale(R, keep & (w > 0), unit) * reg.yscale
 
 
 def _signatures(row: int, theta: np.ndarray, eq_at, n: int, npos: int, m: int):
@@ -1129,7 +1126,7 @@ def identify(
         # Start from a Tukey-bisquare fit; then the residual test with refit: skip the rows
         # the spurious samples are in, refit by least squares on the rest, test every
         # equation against that fit, until the set of rows no longer changes.
-        theta_r, scale_r, _ = _robust_fit(reg, np.ones(N, bool))
+        theta_r, scale_r = _robust_fit(reg, np.ones(N, bool))
         cells = _explain(reg.Y - reg.Z @ theta_r, scale_r, theta_r, reg, n, d.npos, m)
         seen: set[tuple[int, ...]] = set()
         for _ in range(ROBUST_MAX_ROUNDS):
