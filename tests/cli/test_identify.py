@@ -89,10 +89,13 @@ def test_output_file_needs_force(paper_log, tmp_path):
     assert out.read_text() == before
     res = run("identify", str(paper_log), "-o", str(out), "--force", "--robust")
     assert res.exit_code == 0, res.output
-    # the written model goes straight into the next command
+    # the written model goes straight into the next command, with the fit's deadbeat gain
     res = run("gains", str(out), "--json")
-    if res.exit_code == 0:  # engineer C's command, where present
-        assert "G" in json.loads(res.stdout)
+    assert res.exit_code == 0, res.output
+    from deadbeat.synthesis import deadbeat_gain
+
+    np.testing.assert_allclose(json.loads(res.stdout)["G"],
+                               deadbeat_gain(model.A, model.B).G, rtol=1e-6)
 
 
 def test_columns_named_on_the_command_line(tmp_path):
