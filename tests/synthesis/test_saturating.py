@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.linalg
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from deadbeat.analysis import simulate_closed_loop
 from deadbeat.errors import ModelError
@@ -255,3 +257,35 @@ def test_no_limits_recorded():
     c = SaturatingController(m, umax=1.0, mode="time-optimal")
     with pytest.raises(ModelError, match="e must have 2 entries"):
         c.make_step([1.0, 2.0, 3.0])
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    n=st.integers(2, 4),
+    m=st.integers(1, 2),
+    seed=st.integers(0, 2**31 - 1),
+    scale=st.floats(0.1, 100.0),
+    mode=st.sampled_from(["robust", "time-optimal"]),
+)
+def test_random_systems_stay_bounded_and_never_raise(n, m, seed, scale, mode):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, n)) / np.sqrt(n) * 1.1
+    B = rng.normal(size=(n, m))
+    model = DiscreteModel(A, B, 0.01)
+    assume(np.linalg.matrix_rank(np.hstack([np.linalg.matrix_power(A, k) @ B
+                                            for k in range(n)])) == n)
+    assume(np.linalg.cond(np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(n)])) < 1e6)
+    umax = rng.uniform(0.5, 2.0, size=m)
+    c = SaturatingController(model, umax=umax, mode=mode, max_horizon=24)
+    e = rng.normal(size=n) * scale
+    statuses = []
+    for _ in range(40):
+        u = c.make_step(e)
+        assert u.shape == (m,) and np.all(np.isfinite(u))
+        assert np.all(np.abs(u) <= umax * (1 + 1e-12))
+        assert c.status in STATUSES
+        statuses.append(c.status)
+        e = A @ e + B @ u
+    if mode == "time-optimal" and statuses[-n:] == ["terminal"] * n:
+        # n steps of the (nilpotent) deadbeat law: the exact model is at the endpoint
+        assert np.abs(e).max() <= 1e-6 * scale
