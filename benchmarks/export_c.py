@@ -145,8 +145,9 @@ def bench_deadbeat(model, work: Path, calls: int) -> None:
             law.make_step(x)
         best = min(best, (time.perf_counter() - t0) / n_py * 1e9)
     print("deadbeat step, experiment (4 states, 1 input), umax 1300")
+    verdict = "met" if c_ns < DEADBEAT_TARGET_NS else "MISSED"
     print(f"  compiled C   : {c_ns:8.2f} ns/call  (best of 3 loops of {calls:.0e} calls; "
-          f"target < {DEADBEAT_TARGET_NS:g} ns: {'met' if c_ns < DEADBEAT_TARGET_NS else 'MISSED'})")
+          f"target < {DEADBEAT_TARGET_NS:g} ns: {verdict})")
     print(f"  Python law   : {best:8.1f} ns/call  (LinearFeedback.make_step, best of 3 x {n_py})")
     print(f"  ratio        : Python / C = {best / c_ns:,.0f}")
 

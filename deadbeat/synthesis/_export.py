@@ -565,7 +565,7 @@ def export_c(
     if controller == "sequence":
         functions.append(f"{P}_index")
     if controller == "saturating":
-        functions.append(f"{P}_status")
+        functions += [f"{P}_status", f"{P}_horizon", f"{P}_solves"]
     if rig:
         functions += [f"{P}_rig_step", f"{P}_rig_set_aim", f"{P}_rig_reset"]
     build = (

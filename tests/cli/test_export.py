@@ -83,3 +83,16 @@ def test_export_nonlinear_plant_for_hardware_in_the_loop(tmp_path):
     data = json.loads(res.stdout)
     assert data["plant"] == "nonlinear" and data["umax"] == [20.0] and data["rig"] is False
     assert "RK4" not in res.stdout and (tmp_path / "h" / "deadbeat_controller_plant.c").exists()
+
+
+def test_export_saturating_json(tmp_path):
+    res = run("export-c", "experiment", "--controller", "saturating", "--mode", "time-optimal",
+              "-o", str(tmp_path / "s"), "--json")
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout)
+    assert data["umax"] == [1300.0] and data["details"]["mode"] == "time-optimal"
+    assert "deadbeat_controller_status" in data["functions"]
+    assert any(f.endswith("osqp/deadbeat_controller_qp_workspace.c") for f in data["files"])
+    bad = run("export-c", "experiment", "--controller", "saturating", "--umax", "none",
+              "-o", str(tmp_path / "t"))
+    assert bad.exit_code == 2 and "needs umax" in bad.stderr

@@ -79,11 +79,12 @@ int main(void) {
 #endif
 #ifdef ${P}_HAS_STATUS
         } else if (tok[0][0] == 'T') {
-            printf("%d\n", ${P}_status());
+            printf("%d %d %d\n", ${P}_status(), ${P}_horizon(), ${P}_solves());
 #endif
         } else {
             printf("?\n");
         }
+        fflush(stdout);
     }
     return 0;
 }
@@ -571,3 +572,145 @@ def test_identified_models_get_the_rig_step_from_their_differences(experiment, t
     assert not export_c(shuffled, out_dir=tmp_path / "b").rig
     with pytest.raises(ExportError, match="positions then their one-sample differences in"):
         export_c(shuffled, out_dir=tmp_path / "c", rig=True)
+
+
+# ----------------------------------------------------------------------------- saturating
+STATUS_NAMES = {0: "ok", 1: "min-time", 2: "terminal", 3: "infeasible", 4: "solver-failed"}
+
+
+class CController:
+    """The compiled ``NAME_step`` as a :class:`deadbeat.synthesis.Controller` (through a pipe)."""
+
+    def __init__(self, exe: Path, umax):
+        self.proc = subprocess.Popen([str(exe)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     text=True)
+        self.umax = np.atleast_1d(np.asarray(umax, dtype=float))
+        self.status = "ok"
+        self.horizon = None
+
+    def _ask(self, line: str) -> list[str]:
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+        return self.proc.stdout.readline().split()
+
+    def reset(self) -> None:
+        self._ask("Z")
+        self.status = "ok"
+
+    def make_step(self, e) -> np.ndarray:
+        out = self._ask("S " + " ".join(repr(float(v)) for v in e))
+        assert out[0] == "0"
+        status, horizon, _ = (int(v) for v in self._ask("T"))
+        self.status, self.horizon = STATUS_NAMES[status], horizon or None
+        return np.array([float(v) for v in out[1:]])
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def saturating_builds(tmp_path_factory, cc):
+    """One export and harness per (mode, precision), shared by the saturating tests."""
+    from deadbeat.synthesis import SaturatingController
+
+    model = load_model("experiment")
+    cache = {}
+
+    def get(mode: str, use_float: bool = False):
+        if (mode, use_float) not in cache:
+            work = tmp_path_factory.mktemp(f"sat-{mode}-{'f' if use_float else 'd'}")
+            r = export_c(model, controller="saturating", mode=mode, umax=1300,
+                         use_float=use_float, out_dir=work / "out", x0=MOVES[1])
+            cache[mode, use_float] = (r, build_harness(r, cc, work), work)
+        return cache[mode, use_float]
+
+    get.python = lambda mode: SaturatingController(model, umax=1300, mode=mode)
+    get.model = model
+    return get
+
+
+@pytest.mark.parametrize("mode", ["time-optimal", "robust"])
+@pytest.mark.parametrize("x0", MOVES, ids=["30-10", "3000-1000"])
+def test_saturating_step_matches_python_controller(saturating_builds, mode, x0):
+    from deadbeat.analysis import simulate_closed_loop
+
+    model = saturating_builds.model
+    r, exe, _ = saturating_builds(mode)
+    assert r.details["mode"] == mode and r.umax.tolist() == [1300.0]
+    py = simulate_closed_loop(model, saturating_builds.python(mode), x0, steps=150, tol=0.5)
+    # step by step on the Python run's states: same commands to 1e-6 of umax, same statuses
+    c = CController(exe, 1300)
+    try:
+        c.reset()
+        for k in range(py.states.shape[0] - 1):
+            u = c.make_step(py.states[k])
+            assert abs(u[0] - py.commands[k, 0]) <= 1e-6 * 1300, (k, u, py.commands[k])
+            assert c.status == py.statuses[k], (k, c.status, py.statuses[k])
+        # and in closed loop on the model: the same settle step, no limit cycle
+        run = simulate_closed_loop(model, c, x0, steps=150, tol=0.5)
+    finally:
+        c.close()
+    assert run.settled_step == py.settled_step and not run.limit_cycle
+    assert np.max(np.abs(run.commands)) <= 1300
+    if mode == "time-optimal":  # the minimum time (13 and 55 steps) + 1
+        assert run.settled_step <= {-30.0: 13, -3000.0: 55}[x0[0]] + 1
+
+
+@pytest.mark.parametrize("x0", MOVES, ids=["30-10", "3000-1000"])
+def test_saturating_float_variant_settles_within_bounds(saturating_builds, x0):
+    # Single precision cannot certify the minimum horizon at the edge of reachability on
+    # every step (the 55-step sequence's terminal condition is resolved to ~1e-5 in float),
+    # so commands are not float-exact copies of the double controller's. What holds is the
+    # robust mode's own promise (issue 6): it settles, within 1.7 times the minimum time for
+    # the 3000/1000 move and 3 times for the 30/10 move, never above umax.
+    from deadbeat.analysis import simulate_closed_loop
+
+    model = saturating_builds.model
+    r, exe, _ = saturating_builds("robust", True)
+    assert "double" not in r.header.read_text()
+    py = simulate_closed_loop(model, saturating_builds.python("robust"), x0, steps=150, tol=0.5)
+    c = CController(exe, 1300)
+    try:
+        run = simulate_closed_loop(model, c, x0, steps=150, tol=0.5)
+    finally:
+        c.close()
+    assert run.settled_step is not None and not run.limit_cycle
+    assert np.max(np.abs(run.commands)) <= 1300
+    minimum = {-30.0: 13, -3000.0: 55}[x0[0]]
+    assert run.settled_step <= {-30.0: 3.0, -3000.0: 1.7}[x0[0]] * minimum
+    assert py.settled_step <= run.settled_step
+
+
+def test_saturating_status_api_and_nonfinite(saturating_builds):
+    r, exe, _ = saturating_builds("time-optimal")
+    P = r.prefix
+    header = r.header.read_text()
+    for name in (f"int {P}_status(void);", f"int {P}_horizon(void);",
+                 f"#define {P}_STATUS_MIN_TIME 1", f"#define {P}_MAX_HORIZON 64"):
+        assert name in header
+    assert {f"{P}_status", f"{P}_horizon", f"{P}_solves"} <= set(r.functions)
+    out = drive(exe, ["Z", "T", "S -30 -10 0 0", "T", "S nan 0 0 0", "T", "Z", "T"])
+    assert out[1] == ["0", "0", "0"]                        # after reset: ok, no horizon
+    assert out[3][:2] == ["1", "13"] and int(out[3][2]) >= 1  # min-time, 13 steps
+    assert out[4] == ["1", "0"] and out[5][0] == "4"        # non-finite: u = 0, solver-failed
+    assert out[7] == ["0", "0", "0"]
+    assert r.details["n_variables"] == 321 and r.details["n_constraints"] == 833
+    assert all((r.out_dir / "osqp" / d).is_dir() for d in ("src", "inc"))
+
+
+def test_saturating_folder_builds_with_its_makefile(saturating_builds, cc, tmp_path):
+    if shutil.which("make") is None:
+        pytest.skip("no make on this machine")
+    r, _, _ = saturating_builds("time-optimal")
+    work = tmp_path / "copy"
+    shutil.copytree(r.out_dir, work)
+    proc = subprocess.run(["make", "-s", f"CC={cc}", "run"], cwd=work, capture_output=True,
+                          text=True)
+    assert proc.returncode == 0, proc.stderr
+    rows = [ln.split() for ln in proc.stdout.splitlines() if ln and not ln.startswith("#")]
+    X = np.array([[float(v) for v in row[1:5]] for row in rows])
+    assert X[0].tolist() == MOVES[1] and np.max(np.abs(X[57])) < 0.5  # settled by step 56
+    # deadbeat's files are strict-clean: any warning comes from OSQP's sources only
+    warned = {ln.split(":")[0] for ln in proc.stderr.splitlines() if "warning" in ln}
+    assert all(w.startswith("osqp/") for w in warned), warned
