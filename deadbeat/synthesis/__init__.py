@@ -15,6 +15,7 @@ from ._saturating import (
     SaturatingController,
     SaturatingQP,
     minimum_norm_gain,
+    robust_terminal_gain,
 )
 from ._sequences import (
     ControlSequence,
@@ -92,6 +93,7 @@ __all__ = [
     "SaturatingController",
     "SaturatingQP",
     "minimum_norm_gain",
+    "robust_terminal_gain",
     # input shaping (issue 6)
     "SHAPER_KINDS",
     "ShapedMove",

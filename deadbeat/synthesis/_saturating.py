@@ -38,6 +38,7 @@ __all__ = [
     "MODES",
     "STATUSES",
     "minimum_norm_gain",
+    "robust_terminal_gain",
 ]
 
 #: The presets between time-optimal and robust.
@@ -62,6 +63,14 @@ STATUSES = {
 #: deadbeat gain's while its closed loop still settles within a few belt periods; it was the
 #: best of 1-5 indices over the frequency and damping perturbations of the acceptance tests.
 ROBUST_HORIZON_FACTOR = 2
+
+#: Default relative uncertainty (frequency, decay rate) of the lightly damped modes that the
+#: robust preset's terminal gain is designed for (:func:`robust_terminal_gain`): what an
+#: identified belt mode is typically known to (10% in frequency, 20% in decay rate).
+DEFAULT_UNCERTAINTY = (0.10, 0.20)
+
+#: Nelder-Mead iterations of the robust terminal-gain design (it converges in ~1000 on 4 x 1).
+ROBUST_GAIN_ITERATIONS = 3000
 
 #: Default largest horizon when ``max_horizon`` is not given: this many controllability
 #: indices, at least ``MIN_MAX_HORIZON``. 64 covers the 55-step 3000/1000-count move on
@@ -201,6 +210,115 @@ def minimum_norm_gain(A, B, horizon: int, *, umax=None) -> np.ndarray:
         )
     K = -(np.linalg.pinv(C) @ P)[:m]
     return K * scale[:, None]
+
+
+def _mode_family(model, frequency: float, decay: float) -> np.ndarray:
+    """``A`` with every lightly damped pair's frequency and decay rate scaled, on a 3 x 3 grid.
+
+    ``s = log(lambda) / dt`` of each lightly damped eigenvalue pair gets ``Im s`` times
+    ``1 + {-frequency, 0, +frequency}`` and ``Re s`` times ``1 + {-decay, 0, +decay}``; the
+    pair's eigenvectors and every other eigenvalue stay (ordered real Schur form and a
+    Sylvester equation split the pair off, which also works for a defective rigid body).
+    Returns ``(k, n, n)``; ``k = 1`` (the model) when there is no lightly damped mode.
+    """
+    import scipy.linalg
+
+    from ._shaping import MAX_DAMPING, RIGID_TOL
+
+    A, dt = model.A, model.dt
+
+    def light(re, im):
+        lam = complex(re, im)
+        if abs(im) < RIGID_TOL or abs(lam - 1) < RIGID_TOL or lam == 0:
+            return False
+        s = np.log(lam) / dt
+        return -s.real / abs(s) < MAX_DAMPING
+
+    T, Z, r = scipy.linalg.schur(A, output="real", sort=lambda re, im: not light(re, im))
+    n = A.shape[0]
+    if r == n:
+        return A[None].copy()
+    X = scipy.linalg.solve_sylvester(T[:r, :r], -T[r:, r:], -T[:r, r:])
+    S = np.eye(n)
+    S[:r, r:] = X
+    left = Z @ S
+    right = np.linalg.solve(S, Z.T)
+    lam, W = np.linalg.eig(T[r:, r:])
+    s0 = np.log(lam.astype(complex)) / dt
+    family = []
+    for f in (-frequency, 0.0, frequency):
+        for d in (-decay, 0.0, decay):
+            s = s0.real * (1 + d) + 1j * s0.imag * (1 + f)
+            D = np.zeros((n, n))
+            D[:r, :r] = T[:r, :r]
+            D[r:, r:] = (W @ np.diag(np.exp(s * dt)) @ np.linalg.inv(W)).real
+            family.append(left @ D @ right)
+    return np.array(family)
+
+
+def robust_terminal_gain(model, *, horizon: int, uncertainty=(0.10, 0.20), umax=None
+                         ) -> np.ndarray:
+    """A terminal gain for the robust preset: fastest worst-case decay over a mode uncertainty.
+
+    Starts from the receding minimum-norm gain over ``horizon``
+    (:func:`minimum_norm_gain`) and minimizes, by Nelder-Mead over a
+    per-entry scaling of it, the largest closed-loop spectral radius over the
+    design model with its lightly damped modes' frequency off by
+    ``-+uncertainty[0]`` and decay rate by ``-+uncertainty[1]`` (a 3 x 3 grid,
+    nominal included). Never worse than the starting gain on that grid; a
+    model without lightly damped modes keeps the minimum-norm gain.
+
+    Parameters
+    ----------
+    model : DiscreteModel
+    horizon : int
+        Horizon of the starting minimum-norm law.
+    uncertainty : (float, float)
+        Relative frequency and decay-rate uncertainty of the lightly damped modes.
+    umax : float or (m,) array_like, optional
+        Input scaling of the minimum-norm start.
+
+    Returns
+    -------
+    (m, n) ndarray
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from deadbeat.models import load_model
+    >>> from deadbeat.synthesis import minimum_norm_gain, robust_terminal_gain
+    >>> m = load_model("experiment")
+    >>> K = robust_terminal_gain(m, horizon=8)
+    >>> bool(np.abs(np.linalg.eigvals(m.A + m.B @ K)).max() < 1)
+    True
+    """
+    import scipy.optimize
+
+    try:
+        frequency, decay = (float(v) for v in uncertainty)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"uncertainty must be (frequency, decay) fractions, got {uncertainty!r}"
+        ) from None
+    if not (0 <= frequency < 1 and 0 <= decay < 1):
+        raise ValueError(f"uncertainty fractions must be in [0, 1), got {uncertainty!r}")
+    K0 = minimum_norm_gain(model.A, model.B, horizon, umax=umax)
+    family = _mode_family(model, frequency, decay)
+    if family.shape[0] == 1 or (frequency == 0 and decay == 0):
+        return K0
+    B = model.B
+
+    def worst(p: np.ndarray) -> float:
+        closed = family + (B @ (p.reshape(K0.shape) * K0))[None]
+        return float(np.abs(np.linalg.eigvals(closed)).max())
+
+    start = np.ones(K0.size)
+    res = scipy.optimize.minimize(worst, start, method="Nelder-Mead",
+                                  options={"maxiter": ROBUST_GAIN_ITERATIONS, "xatol": 1e-6,
+                                           "fatol": 1e-9})
+    if not np.all(np.isfinite(res.x)) or worst(res.x) >= worst(start):
+        return K0
+    return res.x.reshape(K0.shape) * K0
 
 
 @dataclass(frozen=True, eq=False)
@@ -390,9 +508,11 @@ class SaturatingController:
         (``meta["umax"]`` or ``meta["dac_limit"]``).
     mode : {"robust", "time-optimal"}
         ``"time-optimal"``: the deadbeat gain as terminal law, the minimum time
-        on an exact model. ``"robust"`` (default): the receding minimum-norm
-        law over ``terminal_horizon`` steps, which tolerates model error at the
-        cost of a few extra steps.
+        on an exact model. ``"robust"`` (default): a linear law that tolerates
+        model error at the cost of a few extra steps: the receding
+        minimum-norm law over ``terminal_horizon`` steps, tuned for the
+        fastest worst-case decay over ``uncertainty``
+        (:func:`robust_terminal_gain`).
     terminal_horizon : int, optional
         Horizon ``H`` of the terminal minimum-norm law. Default: the deadbeat
         gain in ``"time-optimal"`` mode, ``ROBUST_HORIZON_FACTOR`` times the
@@ -401,6 +521,11 @@ class SaturatingController:
     max_horizon : int, optional
         Largest horizon of the minimum-time search (the QP's size). Default:
         ``max(MIN_MAX_HORIZON, 4 * terminal horizon)``.
+    uncertainty : (float, float) or None
+        Robust mode: relative frequency and decay-rate uncertainty of the
+        lightly damped modes the terminal gain is designed for (default
+        ``DEFAULT_UNCERTAINTY``); ``None``: the plain minimum-norm law.
+        Ignored in ``"time-optimal"`` mode.
 
     Attributes
     ----------
@@ -438,7 +563,8 @@ class SaturatingController:
     """
 
     def __init__(self, model, *, umax=None, mode: str = "robust",
-                 terminal_horizon: int | None = None, max_horizon: int | None = None):
+                 terminal_horizon: int | None = None, max_horizon: int | None = None,
+                 uncertainty=DEFAULT_UNCERTAINTY):
         import osqp
 
         if mode not in MODES:
@@ -451,17 +577,24 @@ class SaturatingController:
 
         dbg = deadbeat_gain(A, B)  # raises NotControllableError
         self.index = int(dbg.index)
-        if terminal_horizon is None:
-            if mode == "time-optimal":
-                self.terminal_horizon = self.index
-                self.terminal_gain = np.array(dbg.G, dtype=float)
-            else:
+        self.uncertainty = None if mode == "time-optimal" or uncertainty is None else tuple(
+            float(v) for v in uncertainty)
+        if terminal_horizon is None and mode == "time-optimal":
+            self.terminal_horizon = self.index
+            self.terminal_gain = np.array(dbg.G, dtype=float)
+        else:
+            if terminal_horizon is None:
                 self.terminal_horizon = ROBUST_HORIZON_FACTOR * self.index
+            else:
+                self.terminal_horizon = _horizon(terminal_horizon, "terminal_horizon",
+                                                 self.index)
+            if self.uncertainty is None:
                 self.terminal_gain = minimum_norm_gain(A, B, self.terminal_horizon,
                                                        umax=self.umax)
-        else:
-            self.terminal_horizon = _horizon(terminal_horizon, "terminal_horizon", self.index)
-            self.terminal_gain = minimum_norm_gain(A, B, self.terminal_horizon, umax=self.umax)
+            else:
+                self.terminal_gain = robust_terminal_gain(
+                    model, horizon=self.terminal_horizon, uncertainty=self.uncertainty,
+                    umax=self.umax)
         if max_horizon is None:
             max_horizon = max(MIN_MAX_HORIZON, 4 * self.terminal_horizon)
         self.max_horizon = _horizon(max_horizon, "max_horizon", self.index)

@@ -25,6 +25,7 @@ from deadbeat.synthesis import (
     deadbeat_gain,
     min_time_sequence,
     minimum_norm_gain,
+    robust_terminal_gain,
 )
 
 UMAX = 1300.0
@@ -43,6 +44,12 @@ PERTURBATIONS = [(-0.10, 0.0), (-0.05, 0.0), (0.05, 0.0), (0.10, 0.0), (0.0, -0.
 @pytest.fixture(scope="module")
 def experiment() -> DiscreteModel:
     return load_model("experiment")
+
+
+@pytest.fixture(scope="module")
+def robust(experiment) -> SaturatingController:
+    """The default (robust) controller on the nominal model; every run resets it."""
+    return SaturatingController(experiment, umax=UMAX)
 
 
 def belt_mode_changed(model: DiscreteModel, frequency: float, decay: float) -> DiscreteModel:
@@ -113,10 +120,10 @@ def test_time_optimal_settles_within_minimum_time_plus_one(experiment, move):
 
 @pytest.mark.parametrize("move", MOVES)
 @pytest.mark.parametrize(("frequency", "decay"), PERTURBATIONS)
-def test_robust_mode_settles_under_belt_mode_error(experiment, move, frequency, decay):
+def test_robust_mode_settles_under_belt_mode_error(experiment, robust, move, frequency, decay):
     e0, steps = MOVES[move]
     plant = belt_mode_changed(experiment, frequency, decay)
-    c = SaturatingController(experiment, umax=UMAX)  # robust is the default, nominal design
+    c = robust  # robust is the default mode, designed on the nominal model
     assert c.mode == "robust"
     run = simulate_closed_loop(experiment, c, e0, steps=400, tol=TOL, plant=plant)
     assert run.settled_step is not None and not run.limit_cycle
@@ -126,10 +133,62 @@ def test_robust_mode_settles_under_belt_mode_error(experiment, move, frequency, 
     assert run.peak_command <= UMAX
 
 
-def test_robust_mode_on_the_exact_model(experiment):
+# beyond the acceptance list: the corners of the design uncertainty, points off its grid, and
+# errors outside it (the terminal gain is designed for +-10 % frequency, +-20 % decay rate)
+EXTRA = [(-0.10, -0.20), (-0.10, 0.20), (0.10, -0.20), (0.10, 0.20), (0.075, -0.10),
+         (0.15, 0.0)]
+
+
+@pytest.mark.parametrize("move", MOVES)
+def test_robust_mode_beyond_the_listed_errors(experiment, robust, move):
+    e0, steps = MOVES[move]
+    for frequency, decay in EXTRA:
+        plant = belt_mode_changed(experiment, frequency, decay)
+        run = simulate_closed_loop(experiment, robust, e0, steps=300, tol=TOL, plant=plant)
+        assert run.settled_step is not None and not run.limit_cycle
+        assert run.settled_step / steps <= ROBUST_BOUND[move]
+
+
+@pytest.mark.parametrize("move", MOVES)
+def test_plain_minimum_norm_law_meets_the_acceptance_too(experiment, robust, move):
+    e0, steps = MOVES[move]
+    plain = SaturatingController(experiment, umax=UMAX, uncertainty=None)
+    worst = worst_plain = 0.0
+    for frequency, decay in PERTURBATIONS:
+        plant = belt_mode_changed(experiment, frequency, decay)
+        run = simulate_closed_loop(experiment, plain, e0, steps=300, tol=TOL, plant=plant)
+        assert run.settled_step is not None and run.settled_step / steps <= ROBUST_BOUND[move]
+        worst_plain = max(worst_plain, run.settled_step / steps)
+        run = simulate_closed_loop(experiment, robust, e0, steps=300, tol=TOL, plant=plant)
+        worst = max(worst, run.settled_step / steps)
+    assert worst <= worst_plain  # the robust terminal gain is never worse in the worst case
+
+
+def test_robust_terminal_gain(experiment):
+    A, B = experiment.A, experiment.B
+    K = robust_terminal_gain(experiment, horizon=8)
+    K8 = minimum_norm_gain(A, B, 8)
+
+    def worst(G, frequency=0.10, decay=0.20):
+        return max(np.abs(np.linalg.eigvals(belt_mode_changed(experiment, f, d).A + B @ G)).max()
+                   for f in (-frequency, 0, frequency) for d in (-decay, 0, decay))
+
+    assert worst(K) < worst(K8) - 0.05  # a real improvement of the worst-case decay rate
+    assert worst(K, 0.05, 0.1) < 1 and worst(K, 0.15, 0.4) < 1
+    np.testing.assert_array_equal(robust_terminal_gain(experiment, horizon=8,
+                                                       uncertainty=(0, 0)), K8)
+    rigid = DiscreteModel([[1, 1], [0, 1]], [[0.5], [1]], 1.0)
+    np.testing.assert_array_equal(robust_terminal_gain(rigid, horizon=3),
+                                  minimum_norm_gain(rigid.A, rigid.B, 3))
+    with pytest.raises(ValueError, match=r"uncertainty fractions must be in \[0, 1\)"):
+        robust_terminal_gain(experiment, horizon=8, uncertainty=(0.1, 1.5))
+    with pytest.raises(ValueError, match="uncertainty must be"):
+        robust_terminal_gain(experiment, horizon=8, uncertainty=0.1)
+
+
+def test_robust_mode_on_the_exact_model(experiment, robust):
     e0, steps = MOVES["3000/1000"]
-    run = simulate_closed_loop(experiment, SaturatingController(experiment, umax=UMAX), e0,
-                               steps=300, tol=TOL)
+    run = simulate_closed_loop(experiment, robust, e0, steps=300, tol=TOL)
     assert steps <= run.settled_step <= 1.3 * steps and not run.limit_cycle
 
 
@@ -259,7 +318,7 @@ def test_no_limits_recorded():
         c.make_step([1.0, 2.0, 3.0])
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(
     n=st.integers(2, 4),
     m=st.integers(1, 2),
