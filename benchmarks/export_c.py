@@ -84,9 +84,9 @@ int main(int argc, char **argv) {
         clock_gettime(CLOCK_MONOTONIC, &t0);
         int rc = %(P)s_step(x, u);
         clock_gettime(CLOCK_MONOTONIC, &t1);
-        printf("%%.1f %%d %%d %%.17g\n",
+        printf("%%.1f %%d %%d %%.17g %%d\n",
                (double)(t1.tv_sec - t0.tv_sec) * 1e9 + (double)(t1.tv_nsec - t0.tv_nsec),
-               rc, %(P)s_status(), u[0]);
+               rc, %(P)s_status(), u[0], %(P)s_solves());
         %(P)s_plant_step(x, u, xn);
         for (i = 0; i < %(P)s_NX; ++i) x[i] = xn[i];
     }
@@ -168,6 +168,8 @@ def bench_saturating(model, work: Path) -> None:
         out = subprocess.run([str(exe), str(steps)], capture_output=True, text=True,
                              check=True).stdout.splitlines()
         runs.append([float(line.split()[0]) / 1e3 for line in out])
+        c_status = np.array([int(line.split()[2]) for line in out])
+        c_solves = np.array([int(line.split()[4]) for line in out])
     c_us = np.min(np.array(runs), axis=0)  # per step, the best of three runs (timer noise)
 
     ctl = SaturatingController(model, umax=1300, **r.details.get("controller_kwargs", {}))
@@ -187,16 +189,44 @@ def bench_saturating(model, work: Path) -> None:
     def stats(v):
         return statistics.median(v), float(np.percentile(v, 99)), float(np.max(v))
 
-    cm, cp, cx = stats(c_us)
-    pm, pp, px = stats(py)
-    print(f"saturating step, 3000/1000 move, umax 1300, {steps} closed-loop steps "
-          f"({r.details.get('solver', 'OSQP')})")
-    print(f"  compiled C   : median {cm:8.2f} us, p99 {cp:8.2f} us, max {cx:8.2f} us  "
-          f"(targets: median < {SATURATING_MEDIAN_TARGET_US:g}: "
-          f"{'met' if cm < SATURATING_MEDIAN_TARGET_US else 'MISSED'}, max < "
-          f"{SATURATING_MAX_TARGET_US:g}: {'met' if cx < SATURATING_MAX_TARGET_US else 'MISSED'})")
-    print(f"  Python       : median {pm:8.1f} us, p99 {pp:8.1f} us, max {px:8.1f} us")
-    print(f"  ratio        : Python / C = {pm / cm:,.0f} (median), {px / cx:,.0f} (max)")
+    # the move: from the first step to the one where the error has settled (0.5 count)
+    settle = _settle_step(model, ctl, MOVE)
+    move = slice(0, settle + 1)
+    warm = slice(1, settle + 1)
+    print(f"saturating step, 3000/1000 move, umax 1300, {r.details.get('solver', 'OSQP')}; "
+          f"the move settles (0.5 count) at step {settle}")
+    for label, sl in (("whole move", move), ("after step 0", warm)):
+        cm, cp, cx = stats(c_us[sl])
+        pm, pp, px = stats(py[sl])
+        print(f"  {label:13s} C     : median {cm:8.2f} us, p99 {cp:8.2f} us, max {cx:9.2f} us")
+        print(f"  {label:13s} Python: median {pm:8.2f} us, p99 {pp:8.2f} us, max {px:9.2f} us"
+              f"   (Python / C: median {pm / cm:,.1f}, max {px / cx:,.1f})")
+    print(f"  step 0 (cold search, {int(c_solves[0])} QP solves): C {c_us[0]:,.0f} us, "
+          f"Python {py[0]:,.0f} us")
+    cm, _, cx = stats(c_us[move])
+
+    def verdict(ok: bool) -> str:
+        return "met" if ok else "MISSED"
+
+    print(f"  targets: median < {SATURATING_MEDIAN_TARGET_US:g} us: "
+          f"{verdict(cm < SATURATING_MEDIAN_TARGET_US)}; max < {SATURATING_MAX_TARGET_US:g} us: "
+          f"{verdict(cx < SATURATING_MAX_TARGET_US)} (after step 0: "
+          f"{verdict(np.max(c_us[warm]) < SATURATING_MAX_TARGET_US)})")
+    print(f"  statuses, C: {sorted(set(int(v) for v in c_status[move]))} "
+          "(1 min-time, 2 terminal)")
+
+
+def _settle_step(model, controller, x0, tol=0.5) -> int:
+    controller.reset()
+    x = np.array(x0, dtype=float)
+    settled = None
+    for k in range(400):
+        if np.max(np.abs(x)) <= tol:
+            settled = k if settled is None else settled
+        else:
+            settled = None
+        x = model.A @ x + model.B @ controller.make_step(x)
+    return settled
 
 
 def main() -> None:

@@ -747,6 +747,9 @@ static void ${P}_min_time(const $REAL e[${P}_NX], const $REAL u_lin[${P}_NU], $R
     if (${P}_have_warm) {
         osqp_warm_start(${P}_SOLVER, ${P}_warm_x, ${P}_warm_y);
     }
+    /* a warm-started step stops at the first converged iteration; a cold search checks
+     * at the Python solver's interval (checking costs about one iteration) */
+    ${P}_SOLVER->settings->check_termination = ${P}_have_warm ? 1 : $CHECK_COLD;
     ${P}_have_best = 0;
     ${P}_failed = 0;
     if (${P}_horizon_v != 0) {
@@ -869,6 +872,7 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
         CERT=c_number(sat.CERTIFICATE_RTOL),
         PROBE=int(sat.PROBE_ITERATIONS),
         BUDGET=int(qp.settings["max_iter"]),
+        CHECK_COLD=int(qp.settings.get("check_termination", 25)),
         LIMIT=limit,
         NIL=int(nil),
         UMAX=c_array(qp.umax, use_float=use_float),
@@ -922,6 +926,13 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
         f"`{P}_STATUS_INFEASIBLE` (target beyond {qp.horizon} steps: the bounded command that "
         f"leaves the smallest error) or `{P}_STATUS_SOLVER_FAILED` (the previous plan shifted, "
         f"or the saturated terminal law); `{P}_horizon()` is the horizon N of the last QP step.",
+        "",
+        "Timing: every step after the first is warm-started from the previous plan and needs "
+        "one QP solve (tens of ADMM iterations, well under a millisecond on a PC). The first "
+        f"step after `{P}_reset()` searches the horizon cold (a bisection over up to "
+        f"{qp.horizon} steps, several QP solves, tens of milliseconds on a PC): call "
+        f"`{P}_step` once when the move is armed, outside the sample interrupt, with the "
+        "error the move starts from, then reset nothing and run the loop.",
         "",
         f"The QP ({qp.n_variables} variables, {qp.n_constraints} constraints) is OSQP's "
         "generated embedded code (mode 2, in `osqp/`: OSQP's sources and the workspace "
