@@ -78,6 +78,7 @@ def shaper(
             "unshaped_steps": move.unshaped.shape[0],
             "commands": move.commands,
             "tol": move.tol,
+            "holds_start": move.holds_start,
         }
 
     def human(console: Console) -> None:
@@ -92,9 +93,13 @@ def shaper(
         if band is not None:
             console.print(f"  5% insensitivity: {band[0]:.4f} to {band[1]:.4f} of the frequency")
         if move is not None:
-            st = "never" if move.settled_step is None else f"step {move.settled_step}"
-            console.print(f"  shaped move: settles at {st} (tol {move.tol:.3g}), peak command "
+            st = ("never settles" if move.settled_step is None
+                  else f"settles at step {move.settled_step}")
+            console.print(f"  shaped move: {st} (tol {move.tol:.3g}), peak command "
                           f"{move.peak_command:.6g}, residual {move.residual:.3g}")
+            if not move.holds_start:
+                console.print("  (open loop: the model without its vibration modes does not "
+                              "hold the start state, so the move drifts)")
 
     emit(data, human, as_json)
 

@@ -58,6 +58,9 @@ RIGID_TOL = 1e-6
 #: A damping ratio this close below zero is rounding of an undamped mode.
 UNDAMPED_TOL = 1e-9
 
+#: Relative test that the non-vibrating part of a model holds a start state (``A_r x = x``).
+HOLD_RTOL = 1e-9
+
 #: EI tolerance: the residual vibration allowed at the design frequency (Singhose et al. 5%).
 EI_TOLERANCE = 0.05
 
@@ -429,6 +432,11 @@ class ShapedMove:
     shaper : Shaper
     tol : float
     dt : float
+    holds_start : bool
+        Whether the model without its vibration modes holds ``x0`` (an
+        equilibrium there). Only then can an open-loop shaped move end at rest:
+        on a model with an unstable or decaying non-vibrating mode (the
+        identified ``experiment`` has 1.018 and 0.967) it drifts.
     """
 
     unshaped: np.ndarray
@@ -440,6 +448,7 @@ class ShapedMove:
     shaper: Shaper
     tol: float
     dt: float
+    holds_start: bool = True
 
     @property
     def settle_time(self) -> float | None:
@@ -501,5 +510,7 @@ def shaped_move(model, x0, *, umax, kind: str = "zvd", tol: float | None = None,
     settled = 0 if big.size == 0 else int(big[-1]) + 1
     settled_step = settled if settled < X.shape[0] else None
     residual = float(np.abs(X[U.shape[0]:]).max())
+    xr = Tr @ x0
+    holds = bool(np.abs(reduced.A @ xr - xr).max() <= HOLD_RTOL * max(np.abs(xr).max(), 1e-300))
     return ShapedMove(unshaped, U, X, settled_step, float(np.abs(U).max()), residual, shaper,
-                      tol, model.dt)
+                      tol, model.dt, holds)

@@ -156,12 +156,19 @@ def test_shaped_move_on_the_belt_drive():
     unshaped_residual = np.abs(X[bang.shape[0]:]).max()
     for kind in ("zv", "zvd", "ei"):
         mv = shaped_move(model, e0, umax=20, kind=kind)
+        assert mv.holds_start
         assert mv.peak_command <= 20
         assert mv.settled_step is not None
         assert mv.residual < unshaped_residual / 3  # the shaper removes most of the vibration
         # the shaped move is longer than the rigid-body bang-bang by about the shaper
         assert mv.commands.shape[0] == pytest.approx(
             bang.shape[0] + mv.shaper.duration / model.dt, abs=2)
+
+
+def test_shaped_move_drifts_where_the_model_does_not_hold_the_start():
+    # the identified experiment has non-vibrating eigenvalues 1.018 and 0.967, not a rigid body
+    mv = shaped_move(load_model("experiment"), [-30.0, -10.0, 0.0, 0.0], umax=1300, kind="zv")
+    assert not mv.holds_start and mv.settled_step is None and mv.peak_command <= 1300
 
 
 def test_residual_vibration_normalization():
