@@ -39,6 +39,10 @@ def shaper(
     umax: str = typer.Option(
         None, "--umax", help="Command limit of the move (default: the model's recorded limit)."
     ),
+    curve: bool = typer.Option(
+        False, "--curve", help="Also give the sensitivity curve: residual vibration against "
+        "frequency ratio 0.5 to 1.5 (JSON keys sensitivity.ratios, sensitivity.vibration)."
+    ),
     dt: float = DT_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -58,6 +62,9 @@ def shaper(
         ],
         "insensitivity_5pct": None if band is None else list(band),
     }
+    if curve:
+        ratios, vibration = s.sensitivity(np.linspace(0.5, 1.5, 101))
+        data["sensitivity"] = {"ratios": ratios, "vibration": vibration}
     move = None
     if x0 is not None:
         e0 = parse_vector(x0, "--x0", m.n)
@@ -90,6 +97,11 @@ def shaper(
         for i, (t, a) in enumerate(zip(s.times, s.amplitudes, strict=True)):
             table.add_row(str(i), f"{t:.6g}", f"{a:.6g}")
         console.print(table)
+        if curve:
+            sens = Table("w / w_design", "residual vibration")
+            for r, v in zip(ratios[::10], vibration[::10], strict=True):
+                sens.add_row(f"{r:.2f}", f"{v:.4f}")
+            console.print(sens)
         if band is not None:
             console.print(f"  5% insensitivity: {band[0]:.4f} to {band[1]:.4f} of the frequency")
         if move is not None:

@@ -35,6 +35,17 @@ def test_shaper_json(kind):
     assert lo < 1 < hi
 
 
+def test_shaper_sensitivity_curve():
+    res = run("shaper", "experiment", "--type", "zv", "--curve", "--json")
+    curve = json.loads(res.stdout)["sensitivity"]
+    ref = input_shaper(load_model("experiment"), kind="zv")
+    np.testing.assert_allclose(curve["vibration"],
+                               ref.residual_vibration(np.array(curve["ratios"])
+                                                      * ref.modes[0].frequency), rtol=1e-12)
+    assert min(curve["vibration"]) < 1e-9  # zero at the design frequency (ratio 1)
+    assert "residual vibration" in run("shaper", "experiment", "--curve").stdout
+
+
 def test_shaper_summary_and_move():
     res = run("shaper", "belt-drive", "--type", "zvd", "--x0", "-1,0,-0.5,0")
     assert res.exit_code == 0, res.output
