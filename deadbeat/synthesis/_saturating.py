@@ -20,6 +20,11 @@ Every step solves one quadratic program with a **fixed structure** (OSQP,
 warm-started): the horizon ``N`` and the error enter only through the bound
 vectors, so the same problem can be generated as C (OSQP code generation) for
 the robot's controller board. :class:`SaturatingQP` documents the layout.
+A horizon is feasible when the QP's terminal slack is zero; an infeasible one
+is recognized early by an exact separating-direction certificate built from
+the solver's multipliers (:meth:`SaturatingQP.infeasibility_certificate`).
+Failures never raise mid-run: the step falls back and says so in ``status``
+(:data:`STATUSES`).
 """
 
 from __future__ import annotations
@@ -59,9 +64,10 @@ STATUSES = {
 }
 
 #: Default terminal horizon of the robust preset, in multiples of the controllability index.
-#: Two indices (8 steps on ``experiment``) keep the law's peak command near a quarter of the
-#: deadbeat gain's while its closed loop still settles within a few belt periods; it was the
-#: best of 1-5 indices over the frequency and damping perturbations of the acceptance tests.
+#: Two indices (8 steps on ``experiment``) keep the plain law's peak gain near a quarter of the
+#: deadbeat gain's while its closed loop still settles within a few belt periods; of 1-5
+#: indices it had the smallest worst-case closed-loop spectral radius over belt-mode errors
+#: (one index, the deadbeat gain itself, is unstable under a 5% frequency error).
 ROBUST_HORIZON_FACTOR = 2
 
 #: Default relative uncertainty (frequency, decay rate) of the lightly damped modes that the
