@@ -186,6 +186,11 @@ def move_cmd(
                                help="Saturating controller's command limit, DAC counts."),
     shaper: str = typer.Option("zv", "--shaper", help="Shaper of --controller shaped: zv, zvd, "
                                "ei."),
+    horizon: int = typer.Option(None, "--horizon",
+                                help="Saturating controller's terminal horizon, samples "
+                                "(default: 1.1 belt periods of the model)."),
+    mode: str = typer.Option("robust", "--mode",
+                             help="Saturating controller's mode: robust or time-optimal."),
     travel: float = typer.Option(86400.0, "--travel",
                                  help="Soft travel limit, counts either side of the start."),
     realtime: bool = REALTIME_OPTION,
@@ -204,6 +209,12 @@ def move_cmd(
                        f"'{controller}'")
     if not duration > 0:
         raise BadInput(f"--duration must be positive, got {duration}")
+    if mode not in ("robust", "time-optimal"):
+        raise BadInput(f"--mode must be robust or time-optimal, got '{mode}'")
+    if shaper not in ("zv", "zvd", "ei"):
+        raise BadInput(f"--shaper must be zv, zvd or ei, got '{shaper}'")
+    if horizon is not None and horizon < 1:
+        raise BadInput(f"--horizon must be a positive number of samples, got {horizon}")
     if controller != "pd" and model is None:
         raise BadInput(f"--controller {controller} needs --model (identify one from a test "
                        "run: deadbeat rig test-run, then deadbeat identify)")
@@ -216,6 +227,7 @@ def move_cmd(
         with rig:
             res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
                        force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
+                       horizon=horizon, mode=mode,
                        realtime=realtime or None, max_overruns=max_overruns)
     except MoveInterrupted as exc:
         _interrupted(exc)

@@ -53,6 +53,8 @@ __all__ = [
     "DEFAULT_SETTLE_TIME",
     "PAPER_PD_GAINS",
     "wait_for_rest",
+    "rig_terminal_horizon",
+    "TERMINAL_BELT_PERIODS",
 ]
 
 class MoveInterrupted(RigError):
@@ -73,6 +75,17 @@ DEFAULT_RATE_TOL = 2.0
 DEFAULT_SETTLE_TIME = 0.25
 #: Default soft travel limit: one revolution of either pulley from the start, counts.
 DEFAULT_TRAVEL = 86400
+#: The saturating controller's terminal horizon on a rig, in belt periods of the model. The
+#: minimum-norm terminal law over one belt period and a tenth is gentle enough that the
+#: gearhead backlash (120 counts) and stiction (350 DAC counts) do not turn it into a limit
+#: cycle, and stiff enough that stiction stops the rig within a few tens of motor counts of
+#: the target. Tuned on the simulated rig (plain minimum-norm law, 3000/1000-count moves from
+#: six different backlash and belt states): the synthesis default (a few samples, or the
+#: robust preset's detuned gain) chatters at +-1300 around the target; 1.0 period leaves
+#: errors up to 65 motor counts and a sustained 40-count swing; 1.1 settles within 24 motor
+#: (9 load) counts from every state; 1.3 periods stops 100 to 250 counts short (stiction
+#: holds the rig before the target).
+TERMINAL_BELT_PERIODS = 1.1
 #: A move starts from rest: the counters unchanged for this long at command 0, s ...
 REST_TIME = 0.1
 #: ... waiting at most this long for it, s.
@@ -358,8 +371,9 @@ def detect_limit_cycle(counts: np.ndarray, target: Sequence[float], *, tol: floa
     """A sustained oscillation over the last ``window`` samples.
 
     The motor error must swing more than ``2 tol`` peak to peak in both halves of
-    the window (it is not decaying), and its difference must change sign at
-    least 4 times in the window (at least two cycles).
+    the window and not decay (the second half swings at least half as wide as
+    the first), and its difference must change sign at least 4 times in the
+    window (at least two cycles).
     """
     c = np.asarray(counts, dtype=float)
     if len(c) < max(window, 8):
@@ -370,10 +384,23 @@ def detect_limit_cycle(counts: np.ndarray, target: Sequence[float], *, tol: floa
     d = np.diff(e)
     d = d[np.abs(d) >= 1.0]
     flips = int(np.count_nonzero(np.diff(np.sign(d)) != 0)) if d.size > 1 else 0
-    return bool(min(p2p) > 2.0 * tol and flips >= 4)
+    return bool(min(p2p) > 2.0 * tol and p2p[1] >= 0.5 * p2p[0] and flips >= 4)
 
 
-def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_kind, dt):
+def rig_terminal_horizon(model: DiscreteModel) -> int:
+    """The saturating controller's terminal horizon for a rig model, samples.
+
+    :data:`TERMINAL_BELT_PERIODS` periods of the model's oscillatory (belt) mode,
+    rounded up; at least the model's order.
+    """
+    period = oscillation_period(model)
+    if not math.isfinite(period):
+        return 4 * model.A.shape[0]
+    return max(model.A.shape[0], math.ceil(TERMINAL_BELT_PERIODS * period / model.dt - 1e-9))
+
+
+def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_kind, dt,
+                horizon=None, mode="robust"):
     """The error-state controller and, for ``shaped``, the reference schedule."""
     from ..synthesis import LinearFeedback
 
@@ -396,7 +423,15 @@ def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_k
     if kind == "saturating":
         from ..synthesis import SaturatingController
 
-        return SaturatingController(model, umax=umax), None, {"umax": umax}
+        if horizon is None:
+            horizon = rig_terminal_horizon(model)
+        # The plain minimum-norm terminal law (uncertainty=None): on the rig the dominant
+        # model error is the gearhead's backlash and stiction, not the belt mode's
+        # frequency, and the plain law over TERMINAL_BELT_PERIODS is what settles there.
+        ctrl = SaturatingController(model, umax=umax, mode=mode, terminal_horizon=horizon,
+                                    uncertainty=None)
+        return ctrl, None, {"umax": umax, "mode": mode, "terminal_horizon": horizon,
+                            "terminal_gain": np.asarray(ctrl.terminal_gain).tolist()}
     if kind == "shaped":
         from ..synthesis import input_shaper
 
@@ -417,7 +452,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
          umax: float = 1300.0, shaper: str = "zv", zero: bool = True,
          travel: float | Sequence[tuple[float, float]] | None = DEFAULT_TRAVEL,
          realtime: bool | None = None, stop_when_settled: bool = True,
-         from_rest: bool = True, max_overruns: int = 5) -> MoveResult:
+         from_rest: bool = True, max_overruns: int = 5, horizon: int | None = None,
+         mode: str = "robust") -> MoveResult:
     """Move to ``target`` under one of :data:`CONTROLLERS` and judge the result.
 
     Parameters
@@ -445,6 +481,12 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     umax : float, optional
         Command limit of the saturating controller (the rig's torque saturation,
         1300 DAC counts on the paper's rig).
+    horizon : int, optional
+        The saturating controller's terminal horizon, samples (default
+        :func:`rig_terminal_horizon`: 1.1 belt periods, gentle enough for the
+        gearhead's backlash and stiction).
+    mode : {"robust", "time-optimal"}, optional
+        The saturating controller's mode.
     shaper : {"zv", "zvd", "ei"}, optional
     zero : bool, optional
         Zero the counters first (the target is then relative to the start).
@@ -490,7 +532,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     if not duration > 0:
         raise RigError(f"duration must be positive, got {duration}")
     ctrl, schedule, ctrl_meta = _controller(controller, model, gains=gains, umax=float(umax),
-                                            shaper_kind=shaper, dt=dt)
+                                            shaper_kind=shaper, dt=dt, horizon=horizon,
+                                            mode=mode)
     counts_ctrl = CountsController(ctrl, aim=target_arr, dac_range=(info.dac_min, info.dac_max))
     steps = max(1, math.ceil(duration / dt - 1e-9))
     window = max(2, math.ceil(settle_time / dt))
@@ -581,7 +624,7 @@ class SessionResult:
     gain : (1, 4) ndarray
         Deadbeat gain on the identified model.
     moves : dict of str to MoveResult
-        ``pd``, ``deadbeat`` and (when available) ``saturating``.
+        ``pd``, ``deadbeat``, ``saturating`` and ``shaped``.
     report : Path
         ``report.html`` in ``out_dir``.
     notes : tuple of str
@@ -705,13 +748,7 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     period = oscillation_period(model)
     gain = deadbeat_gain(model.A, model.B)
     moves: dict[str, MoveResult] = {}
-    for kind in ("pd", "deadbeat", "saturating"):
-        if kind == "saturating":
-            try:
-                from ..synthesis import SaturatingController  # noqa: F401
-            except ImportError:
-                notes.append("the saturating controller is not available in this installation")
-                continue
+    for kind in ("pd", "deadbeat", "saturating", "shaped"):
         moves[kind] = move(rig, model, target=target, controller=kind, duration=duration,
                            log=out / f"move-{kind}.csv", force=force, umax=umax,
                            realtime=realtime)

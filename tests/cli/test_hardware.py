@@ -122,10 +122,30 @@ def test_emulator_bad_arguments_exit_2(args, message):
 
 def test_session(tmp_path):
     out = tmp_path / "s"
-    r = run("rig", "session", "-o", str(out), "--duration", "1", "--json")
+    r = run("rig", "session", "-o", str(out), "--json")  # 3 s moves: time to settle
     assert r.exit_code == 0, r.output
     data = json.loads(r.stdout)
     assert (out / "report.html").is_file()
     assert data["belt_period"] == pytest.approx(0.11, rel=0.1)
-    assert set(data["moves"]) >= {"pd", "deadbeat"}
+    assert set(data["moves"]) == {"pd", "deadbeat", "saturating", "shaped"}
+    assert data["moves"]["saturating"]["limit_cycle"] is False
     assert np.asarray(data["G"]).shape == (1, 4)
+
+
+def test_saturating_and_shaped_moves(test_log, tmp_path):
+    model = tmp_path / "model.json"
+    assert run("identify", str(test_log), "-o", str(model)).exit_code == 0
+    r = run("rig", "move", "--model", str(model), "--controller", "saturating", "--target",
+            "3000,1000", "--duration", "3", "--json")
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    assert data["settled_step"] is not None and data["limit_cycle"] is False
+    assert data["peak_command"] <= 1300
+    r = run("rig", "move", "--model", str(model), "--controller", "shaped", "--shaper", "zvd",
+            "--target", "3000,1000", "--duration", "1", "--json")
+    assert r.exit_code == 0, r.output
+    for bad, msg in ((["--mode", "fast"], "--mode must be robust or time-optimal"),
+                     (["--shaper", "xx"], "--shaper must be zv, zvd or ei"),
+                     (["--horizon", "0"], "--horizon must be a positive number")):
+        r = run("rig", "move", "--model", str(model), "--target", "1,2", *bad)
+        assert r.exit_code == 2 and msg in r.stderr

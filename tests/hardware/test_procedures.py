@@ -90,6 +90,54 @@ def test_deadbeat_move_is_fast_then_oscillates_without_settling(identified):
     assert np.ptp(last) > 0.5 * np.ptp(before) > 200
 
 
+def test_saturating_move_settles_without_a_limit_cycle(identified):
+    from deadbeat.hardware import rig_terminal_horizon
+    from deadbeat.hardware._procedures import DEFAULT_TOL
+
+    with SimRig() as rig:
+        sat = move(rig, identified.model, target=FIG8_TARGET, controller="saturating",
+                   duration=3.0)
+        assert rig.command.tolist() == [0]
+    with SimRig() as rig:
+        db = move(rig, identified.model, target=FIG8_TARGET, controller="deadbeat", duration=3.0)
+    assert sat.settled_step is not None and not sat.limit_cycle
+    assert sat.reason == "stopped"  # settled for the settle time, then the move ended
+    # within a few counts: what stiction (350 DAC counts) and backlash (120 counts) allow
+    assert np.all(np.abs(sat.final_error) <= DEFAULT_TOL)
+    assert sat.peak_command <= 1300  # the rig's real limit, never more
+    assert db.limit_cycle and db.peak_command == 2048
+    # the load is in the tolerance band within twice the bounded minimum time of the model
+    # (35 steps at |u| <= 1300; the rig adds friction, backlash and torque saturation)
+    from deadbeat.synthesis import min_time_sequence
+
+    x0 = [-FIG8_TARGET[0], -FIG8_TARGET[1], 0.0, 0.0]
+    fastest = min_time_sequence(identified.model, x0, umax=1300.0, max_steps=200).steps
+    in_band = int(np.argmax(np.abs(sat.counts[:, 1] - FIG8_TARGET[1]) <= DEFAULT_TOL))
+    assert 0 < in_band <= 2 * fastest
+    assert sat.meta["terminal_horizon"] == rig_terminal_horizon(identified.model) == 26
+
+
+def test_synthesis_default_horizon_chatters_on_the_rig(identified):
+    # why the rig picks a longer terminal horizon: the default law is too stiff for the
+    # gearhead's backlash and stiction, and chatters between the limits around the target
+    with SimRig() as rig:
+        stiff = move(rig, identified.model, target=FIG8_TARGET, controller="saturating",
+                     duration=1.5, horizon=8)
+    assert stiff.settled_step is None and stiff.limit_cycle
+    assert np.abs(stiff.commands[-100:]).max() == 1300
+
+
+def test_shaped_move_excites_the_belt_less_than_pd(identified):
+    with SimRig() as rig:
+        pd = move(rig, None, target=FIG8_TARGET, controller="pd", duration=2.0)
+    with SimRig() as rig:
+        shaped = move(rig, identified.model, target=FIG8_TARGET, controller="shaped",
+                      duration=2.0)
+    assert shaped.overshoot[1] < 0.5 * pd.overshoot[1]  # the load swings past much less
+    assert shaped.peak_command < pd.peak_command
+    assert shaped.meta["shaper"] == "zv" and len(shaped.meta["shaper_times"]) == 2
+
+
 def test_move_logs_and_summarises(tmp_path, identified):
     path = tmp_path / "move.csv"
     with SimRig() as rig:
@@ -148,6 +196,7 @@ def test_session_runs_the_whole_procedure(tmp_path):
     assert res.belt_period == pytest.approx(PAPER_BELT_PERIOD, rel=BELT_PERIOD_RTOL)
     assert DiscreteModel.load(out / "model.json").A.shape == (4, 4)
     assert res.moves["deadbeat"].limit_cycle
+    assert set(res.moves) == {"pd", "deadbeat", "saturating", "shaped"}
     json.dumps(res.summary())
     with SimRig() as rig, pytest.raises(FileExistsError, match="not empty"):
         session(rig, out)
