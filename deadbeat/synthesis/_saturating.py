@@ -262,6 +262,18 @@ def _mode_family(model, frequency: float, decay: float) -> np.ndarray:
     return np.array(family)
 
 
+def _uncertainty(value) -> tuple[float, float]:
+    try:
+        frequency, decay = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"uncertainty must be (frequency, decay) fractions, got {value!r}"
+        ) from None
+    if not (0 <= frequency < 1 and 0 <= decay < 1):
+        raise ValueError(f"uncertainty fractions must be in [0, 1), got {value!r}")
+    return frequency, decay
+
+
 def robust_terminal_gain(model, *, horizon: int, uncertainty=(0.10, 0.20), umax=None
                          ) -> np.ndarray:
     """A terminal gain for the robust preset: fastest worst-case decay over a mode uncertainty.
@@ -300,14 +312,7 @@ def robust_terminal_gain(model, *, horizon: int, uncertainty=(0.10, 0.20), umax=
     """
     import scipy.optimize
 
-    try:
-        frequency, decay = (float(v) for v in uncertainty)
-    except (TypeError, ValueError):
-        raise ValueError(
-            f"uncertainty must be (frequency, decay) fractions, got {uncertainty!r}"
-        ) from None
-    if not (0 <= frequency < 1 and 0 <= decay < 1):
-        raise ValueError(f"uncertainty fractions must be in [0, 1), got {uncertainty!r}")
+    frequency, decay = _uncertainty(uncertainty)
     K0 = minimum_norm_gain(model.A, model.B, horizon, umax=umax)
     family = _mode_family(model, frequency, decay)
     if family.shape[0] == 1 or (frequency == 0 and decay == 0):
@@ -583,8 +588,8 @@ class SaturatingController:
 
         dbg = deadbeat_gain(A, B)  # raises NotControllableError
         self.index = int(dbg.index)
-        self.uncertainty = None if mode == "time-optimal" or uncertainty is None else tuple(
-            float(v) for v in uncertainty)
+        self.uncertainty = (None if mode == "time-optimal" or uncertainty is None
+                            else _uncertainty(uncertainty))
         if terminal_horizon is None and mode == "time-optimal":
             self.terminal_horizon = self.index
             self.terminal_gain = np.array(dbg.G, dtype=float)

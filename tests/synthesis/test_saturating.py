@@ -302,6 +302,7 @@ def test_default_umax_from_the_model(experiment):
         ({"umax": UMAX, "max_horizon": 3}, ValueError, "max_horizon must be at least 4"),
         ({"umax": -1.0}, ModelError, "umax must be positive"),
         ({"umax": [1.0, 2.0]}, ModelError, "umax must be one number or 1"),
+        ({"umax": UMAX, "uncertainty": 0.1}, ValueError, "uncertainty must be"),
     ],
 )
 def test_bad_arguments(experiment, kwargs, error, match):
