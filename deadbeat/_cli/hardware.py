@@ -77,6 +77,14 @@ def _parse_target(text: str) -> list[float]:
     return v.tolist()
 
 
+def _parse_gains(text: str) -> tuple[float, float]:
+    v = parse_vector(text, "--gains")
+    if v is None or v.size != 2:
+        raise BadInput(f"--gains must be two numbers 'position,difference' (the paper's 0.5,3), "
+                       f"got '{text}'")
+    return float(v[0]), float(v[1])
+
+
 def _interrupted(exc: Exception) -> None:
     err_console.print(f"interrupted: {exc}", markup=False, highlight=False, soft_wrap=True)
     raise typer.Exit(INTERRUPTED_EXIT)
@@ -130,6 +138,8 @@ def test_run_cmd(
     override: int = typer.Option(448, "--override", help="Command of the first logged steps."),
     override_steps: int = typer.Option(6, "--override-steps", help="How many steps."),
     target: str = typer.Option("9000,3000", "--target", help="PD aim point 'motor,load', counts."),
+    gains: str = typer.Option("0.5,3", "--gains",
+                              help="PD gains on motor position error and motor difference."),
     samples: int = typer.Option(41, "--samples", help="Logged samples."),
     realtime: bool = REALTIME_OPTION,
     max_overruns: int = OVERRUNS_OPTION,
@@ -142,6 +152,7 @@ def test_run_cmd(
     from ..hardware import MoveInterrupted, test_run
 
     aim = _parse_target(target)
+    pd_gains = _parse_gains(gains)
     if output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
     rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
@@ -150,6 +161,7 @@ def test_run_cmd(
         with rig:
             run = test_run(rig, output, premove=premove, premove_time=premove_time,
                            override=override, override_steps=override_steps, target=aim,
+                           gains=pd_gains,
                            samples=samples, force=force, realtime=realtime or None,
                            max_overruns=max_overruns)
     except MoveInterrupted as exc:
@@ -186,6 +198,8 @@ def move_cmd(
                                help="Saturating controller's command limit, DAC counts."),
     shaper: str = typer.Option("zv", "--shaper", help="Shaper of --controller shaped: zv, zvd, "
                                "ei."),
+    gains: str = typer.Option("0.5,3", "--gains",
+                              help="PD gains (pd, shaped) on motor position error and difference."),
     horizon: int = typer.Option(None, "--horizon",
                                 help="Saturating controller's terminal horizon, samples "
                                 "(default: 1.1 belt periods of the model)."),
@@ -204,6 +218,7 @@ def move_cmd(
     from ..hardware import CONTROLLERS, MoveInterrupted, move
 
     aim = _parse_target(target)
+    pd_gains = _parse_gains(gains)
     if controller not in CONTROLLERS:
         raise BadInput(f"--controller must be one of {', '.join(CONTROLLERS)}, got "
                        f"'{controller}'")
@@ -227,7 +242,7 @@ def move_cmd(
         with rig:
             res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
                        force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
-                       horizon=horizon, mode=mode,
+                       horizon=horizon, mode=mode, gains=pd_gains,
                        realtime=realtime or None, max_overruns=max_overruns)
     except MoveInterrupted as exc:
         _interrupted(exc)

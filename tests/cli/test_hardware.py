@@ -70,6 +70,7 @@ def test_move_summary_and_pd_without_model(tmp_path):
         (["--target", "1,2", "--dt", "0.2"], r"--dt must lie in 0.0005..0.05 s"),
         (["--target", "1,2", "--max-overruns", "0"], "--max-overruns must be at least 1"),
         (["--target", "1,2", "--timeout", "0"], "--timeout must be positive"),
+        (["--target", "1,2", "--gains", "1"], "--gains must be two numbers"),
         (["--target", "1,2", "--port", "socket://127.0.0.1:9", "--config", "x.toml"],
          "--config applies to the simulated rig"),
     ],
@@ -86,9 +87,11 @@ def test_existing_log_needs_force(tmp_path):
     r = run("rig", "test-run", "-o", str(path))
     assert r.exit_code == 2 and "pass --force" in r.stderr
     assert path.read_text() == "precious"
-    r = run("rig", "test-run", "-o", str(path), "--force", "--premove-time", "0")
+    r = run("rig", "test-run", "-o", str(path), "--force", "--premove-time", "0", "--gains",
+            "0.4,2", "--samples", "31")
     assert r.exit_code == 0, r.output
-    assert read_log(path).rows == 41
+    log = read_log(path)
+    assert log.rows == 31 and log.meta["gains"] == [[0.4, 0.0, 2.0, 0.0]]
 
 
 def test_unreachable_rig_exits_1():
