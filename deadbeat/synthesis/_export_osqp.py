@@ -49,11 +49,13 @@ OSQP_WARNING_FLAGS = (
 #: double precision, so that both run the same iterations to the same feasibility decisions;
 #: in single precision ADMM cannot resolve residuals much below a few float epsilons.
 C_EPS_FLOAT = 3e-2
-#: Settings of the generated solver that differ from the Python controller's: OSQP checks
-#: termination every iteration instead of every 25, so a warm-started step stops as soon as
-#: ADMM has converged (about 4x faster on the board); where ADMM stops does not change the
-#: answer, which the exact polish computes from the converged active set.
-C_OSQP_OVERRIDES: dict = {"check_termination": 1}
+#: Settings of the generated solver that differ from the Python controller's (none: the C
+#: changes only when termination is checked, see :data:`WARM_CHECKED_ITERATIONS`).
+C_OSQP_OVERRIDES: dict = {}
+#: A warm-started solve checks termination at each of its first this many iterations (a
+#: warm step converges in a few), then at the Python solver's interval: about 4x faster
+#: steps on the board, while a long solve does not pay a check per iteration.
+WARM_CHECKED_ITERATIONS = 25
 #: Newton iterations of the exact polish at most (each fixes the active set further; the
 #: ADMM solution's active set is usually right, so one or two are the rule).
 POLISH_ITERS = 20
@@ -170,6 +172,8 @@ _BODY = """
 #define ${P}_CERT_RTOL $CERT     /* margin of an infeasibility certificate */
 #define ${P}_PROBE $PROBE         /* OSQP iterations between two certificate tries */
 #define ${P}_BUDGET $BUDGET      /* OSQP iterations per horizon at most */
+#define ${P}_CHECK $CHECK_COLD          /* OSQP termination check interval (the Python solver's) */
+#define ${P}_WARM_ITERS $WARM     /* first iterations of a warm solve, checked every iteration */
 #define ${P}_PATH_LIMIT $LIMIT   /* samples of the terminal path checked at most */
 #define ${P}_NILPOTENT $NIL      /* the terminal law reaches zero in NX samples */
 #define ${P}_SOLVER (&${P}_qp_solver)
@@ -586,6 +590,17 @@ static int ${P}_solve(int steps, int *feasible) {
         return 0;
     }
     for (;;) {
+        /* A warm-started solve usually converges within a few iterations: its first
+         * ${P}_WARM_ITERS iterations check termination every iteration; after that (and for a
+         * cold search) the Python solver's interval, since a check costs about an iteration.
+         * Where ADMM stops does not change the polished answer. */
+        if (${P}_have_warm && total == 0) {
+            ${P}_SOLVER->settings->check_termination = 1;
+            ${P}_SOLVER->settings->max_iter = ${P}_WARM_ITERS;
+        } else {
+            ${P}_SOLVER->settings->check_termination = ${P}_CHECK;
+            ${P}_SOLVER->settings->max_iter = ${P}_PROBE;
+        }
         osqp_solve(${P}_SOLVER);
         total += (long)${P}_SOLVER->info->iter;
         st = ${P}_SOLVER->info->status_val;
@@ -747,9 +762,7 @@ static void ${P}_min_time(const $REAL e[${P}_NX], const $REAL u_lin[${P}_NU], $R
     if (${P}_have_warm) {
         osqp_warm_start(${P}_SOLVER, ${P}_warm_x, ${P}_warm_y);
     }
-    /* a warm-started step stops at the first converged iteration; a cold search checks
-     * at the Python solver's interval (checking costs about one iteration) */
-    ${P}_SOLVER->settings->check_termination = ${P}_have_warm ? 1 : $CHECK_COLD;
+
     ${P}_have_best = 0;
     ${P}_failed = 0;
     if (${P}_horizon_v != 0) {
@@ -873,6 +886,7 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
         PROBE=int(sat.PROBE_ITERATIONS),
         BUDGET=int(qp.settings["max_iter"]),
         CHECK_COLD=int(qp.settings.get("check_termination", 25)),
+        WARM=WARM_CHECKED_ITERATIONS,
         LIMIT=limit,
         NIL=int(nil),
         UMAX=c_array(qp.umax, use_float=use_float),

@@ -307,7 +307,7 @@ def test_sequence_exceeding_umax_is_refused(experiment, tmp_path):
 
 
 # ----------------------------------------------------------------------------- rig step
-def _logged_move(tmp_path, model, controller):
+def _logged_move(tmp_path, model, controller, duration=1.0):
     """A verification move on the simulated rig (backlash, stiction, saturation) by the
     hardware layer's procedure, logged as it runs: its DAC column is the Python rig
     controller's output, sample by sample."""
@@ -316,10 +316,11 @@ def _logged_move(tmp_path, model, controller):
 
     path = tmp_path / f"{controller}.csv"
     with SimRig(seed=3) as rig:
-        res = move(rig, model, target=[3000, 1000], controller=controller, duration=1.0,
+        res = move(rig, model, target=[3000, 1000], controller=controller, duration=duration,
                    log=path, stop_when_settled=False)
     log = read_log(path)
-    assert res.reason == "done" and log.rows == 201  # 200 controller samples, then the stop row
+    samples = round(duration / model.dt)
+    assert res.reason == "done" and log.rows == samples + 1  # the samples, then the stop row
     return log, res
 
 
@@ -341,6 +342,7 @@ def test_rig_step_reproduces_python_rig_controller_on_a_logged_run(experiment, t
         assert {-2048, 2047} <= set(logged.tolist())
     r = export_c(experiment, gain=G, umax=np.inf, out_dir=tmp_path / "out", use_float=use_float)
     assert r.rig and r.umax is None and r.aim.tolist() == [0.0, 0.0]
+    assert np.array_equal(r.gain, G)
     if law == "deadbeat":
         np.testing.assert_array_equal(G, deadbeat_gain(experiment.A, experiment.B).G)
     exe = build_harness(r, cc, tmp_path)
@@ -357,6 +359,29 @@ def test_rig_step_reproduces_python_rig_controller_on_a_logged_run(experiment, t
         states = np.array([(ref.step(c), ref.state)[1] for c in counts[:-1]])
         slack = dot_bound(G, states, F32)[:, 0]
         assert np.all(np.abs(dac - logged) <= np.ceil(slack))
+
+
+def test_rig_step_of_the_saturating_controller_on_a_logged_run(experiment, tmp_path, cc):
+    # the hardware layer's saturating move (its own terminal horizon, plain minimum-norm
+    # terminal law, umax 1300) on SimRig: backlash and stiction make the model wrong, so the
+    # controller gallops and bisects its horizon and takes its fallbacks; the C must follow
+    from deadbeat.synthesis import SaturatingController
+
+    log, res = _logged_move(tmp_path, experiment, "saturating", duration=0.5)
+    meta = res.meta
+    ctrl = SaturatingController(experiment, umax=meta["umax"], mode=meta["mode"],
+                                terminal_horizon=meta["terminal_horizon"], uncertainty=None)
+    np.testing.assert_array_equal(ctrl.terminal_gain, meta["terminal_gain"])
+    counts = log.select(["motor", "load"]).astype(np.int64)
+    logged = log.column("dac").astype(np.int64)[:-1]
+    assert np.sum(np.abs(logged) < 1300) > 20 and np.max(np.abs(logged)) == 1300
+    assert len(logged) == 100
+    r = export_c(experiment, controller="saturating", umax=1300, saturating=ctrl,
+                 out_dir=tmp_path / "out")
+    exe = build_harness(r, cc, tmp_path)
+    out = drive(exe, ["A 3000 1000", "Q"] + [f"R {c[0]} {c[1]}" for c in counts[:-1]])[2:]
+    assert all(o[0] == "0" for o in out)
+    np.testing.assert_array_equal([int(o[1]) for o in out], logged)
 
 
 def test_rig_step_rounds_half_away_and_clamps(experiment, tmp_path, cc):
