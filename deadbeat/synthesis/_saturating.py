@@ -559,6 +559,14 @@ class SaturatingController:
     NotControllableError
         The model is not controllable.
 
+    Notes
+    -----
+    The robust preset is designed for *linear* model error in the lightly
+    damped modes (the belt mode's frequency and decay). Against nonlinear
+    error (gearhead backlash, stiction) a gentler terminal law settles better:
+    a longer ``terminal_horizon`` (about one belt period) with
+    ``uncertainty=None``, which is what the hardware layer's rig procedures use.
+
     Examples
     --------
     >>> import numpy as np
