@@ -15,10 +15,14 @@ This is a transcription of ``SaturatingController.make_step``, not a second
 design: every number comes from the Python controller object, and the tests
 compare the two step by step.
 
-OSQP's embedded code has no solution polishing (a reduced KKT solve after ADMM);
-the C stops at the ADMM solution, so the export asks OSQP for tighter tolerances
-than the Python controller's (:data:`C_EPS`) to land within 1e-6 of ``umax`` of
-the exact QP solution.
+OSQP's embedded code has no solution polishing (a reduced KKT solve after ADMM).
+In its place the C polishes exactly for this QP's structure: for a horizon ``N``
+whose ADMM solve converged, the minimum-norm bounded sequence reaching the target
+is ``v = clip(M' mu)`` with ``n`` terminal multipliers ``mu``; Newton steps on
+``mu`` from the ADMM active set give it to rounding (each an ``n x n`` Cholesky
+solve). Both the command and the feasibility test read the polished sequence, as
+the Python controller reads OSQP's polished one, so the C agrees with the exact QP
+solution to rounding and with the Python controller to the Python solver's accuracy.
 """
 
 from __future__ import annotations
@@ -950,12 +954,12 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
         "",
         f"The QP ({qp.n_variables} variables, {qp.n_constraints} constraints) is OSQP's "
         "generated embedded code (mode 2, in `osqp/`: OSQP's sources and the workspace "
-        "with the problem data, scaled and factored at generation). The embedded solver cannot "
-        f"polish, so it runs ADMM to eps_abs = eps_rel = {eps:g} (the Python controller: "
-        f"{qp.settings.get('eps_abs', 'default')}, polished), in chunks of "
+        "with the problem data, scaled and factored at generation). It runs ADMM with the "
+        f"Python controller's tolerances (eps_abs = eps_rel = {eps:g}) in chunks of "
         f"{sat.PROBE_ITERATIONS} iterations with the controller's infeasibility certificate "
-        f"between chunks, at most {qp.settings['max_iter']} per horizon; then an exact "
-        "polish (Newton on the n terminal multipliers) replaces the ADMM sequence. No memory "
+        f"between chunks, at most {qp.settings['max_iter']} per horizon. OSQP's embedded code "
+        "has no polish step, so an exact polish for this QP (Newton on the n terminal "
+        "multipliers from the ADMM active set) replaces the ADMM sequence. No memory "
         "is allocated at run time. OSQP's sources compile with "
         "`OSQP_CFLAGS` in the Makefile: the strict flags minus `-Wno-unused-function "
         "-Wno-unused-parameter -Wno-missing-field-initializers -Wno-parentheses "
