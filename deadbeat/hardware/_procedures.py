@@ -628,7 +628,8 @@ class SessionResult:
     report : Path
         ``report.html`` in ``out_dir``.
     notes : tuple of str
-        What the operator should know (a controller that was not available, outliers).
+        What the operator should know: spurious test-run rows skipped, a verification
+        move that failed (say, a controller too slow for the sample period) and why.
     """
 
     out_dir: Path
@@ -707,6 +708,15 @@ def _plot_fit(log_path, model: DiscreteModel):
     return fig
 
 
+def _link_alive(rig: Rig) -> bool:
+    """Whether the rig still answers (a move that failed for its own reasons, not the link)."""
+    try:
+        rig.read()
+    except RigError:
+        return False
+    return True
+
+
 def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (3000, 1000),
             duration: float = 3.0, umax: float = 1300.0, force: bool = False,
             realtime: bool | None = None, test_run_options: dict | None = None) -> SessionResult:
@@ -749,9 +759,19 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     gain = deadbeat_gain(model.A, model.B)
     moves: dict[str, MoveResult] = {}
     for kind in ("pd", "deadbeat", "saturating", "shaped"):
-        moves[kind] = move(rig, model, target=target, controller=kind, duration=duration,
-                           log=out / f"move-{kind}.csv", force=force, umax=umax,
-                           realtime=realtime)
+        try:
+            moves[kind] = move(rig, model, target=target, controller=kind, duration=duration,
+                               log=out / f"move-{kind}.csv", force=force, umax=umax,
+                               realtime=realtime)
+        except MoveInterrupted:
+            raise
+        except RigError as exc:
+            # The DAC is at 0 and the log kept; the operator learns why in the summary.
+            if not _link_alive(rig):
+                raise
+            notes.append(f"the {kind} move failed: {exc}")
+    if not moves:
+        raise RigError(f"every verification move failed: {'; '.join(notes)}")
     dt = rig.info().dt
     rep = Report("Rig session", intro=(
         "The paper's operator workflow on this rig: an identification test run, a model by "

@@ -220,3 +220,23 @@ def test_a_spurious_counter_read_spoils_plain_identification_and_robust_skips_it
     assert 11 in robust.outliers
     assert oscillation_period(robust.model) == pytest.approx(PAPER_BELT_PERIOD,
                                                              rel=BELT_PERIOD_RTOL)
+
+
+def test_session_reports_a_failed_move_and_carries_on(tmp_path, monkeypatch):
+    from deadbeat.hardware import _procedures
+
+    real_move = _procedures.move
+
+    def flaky_move(rig, model, *, controller, **kw):
+        if controller == "saturating":
+            raise RigError("the saturating move ended early: 5 overruns in a row (test)")
+        return real_move(rig, model, controller=controller, **kw)
+
+    monkeypatch.setattr(_procedures, "move", flaky_move)
+    with SimRig() as rig:
+        res = session(rig, tmp_path / "s", duration=0.5)
+        assert rig.command.tolist() == [0]
+    assert set(res.moves) == {"pd", "deadbeat", "shaped"}
+    assert any("the saturating move failed: the saturating move ended early" in n
+               for n in res.notes)
+    assert "saturating move failed" in (tmp_path / "s" / "report.md").read_text()
