@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import RigError
-from ._rig import Rig
+from ._rig import Rig, check_command
 
 __all__ = ["SampleLoop", "LoopResult", "TimingStats", "LOG_COLUMNS", "timing_stats"]
 
@@ -297,7 +297,7 @@ class SampleLoop:
                         self._log(k, start - t0, x, np.zeros(n_dac, dtype=np.int64), period,
                                   is_late)
                         break
-                    u = np.atleast_1d(np.asarray(u)).astype(np.int64)
+                    u = check_command(u, info)  # whole DAC counts in range, or RigError
                     self._log(k, start - t0, x, u, period, is_late)
                     commands.append(u)
                     x = rig.exchange(u)

@@ -133,3 +133,12 @@ def test_timing_stats():
     assert s.median_error == pytest.approx(0.00055)
     u = timing_stats(p, np.zeros(5, bool), 0.005, paced=False)
     assert not u.paced and np.isnan(u.median_error)
+
+
+def test_a_policy_command_that_is_not_whole_counts_is_an_error():
+    with SimRig() as rig:
+        with pytest.raises(RigError, match=r"whole DAC counts, got \[12\.7\]"):
+            SampleLoop(rig).run(lambda k, x: 12.7, steps=5)
+        with pytest.raises(RigError, match=r"must lie in -2048\.\.2047"):
+            SampleLoop(rig).run(lambda k, x: 5000, steps=5)
+        assert rig.command.tolist() == [0]
