@@ -97,7 +97,10 @@ def _controller(model, umax, mode, controller):
     from ._saturating import SaturatingController
 
     if controller is None:
-        return SaturatingController(model, umax=umax, mode=mode)
+        try:
+            return SaturatingController(model, umax=umax, mode=mode)
+        except ValueError as exc:  # a bad mode, a model that is not controllable
+            raise ExportError(f"no saturating controller for this model: {exc}") from exc
     if not isinstance(controller, SaturatingController):
         raise ExportError(
             f"saturating must be a SaturatingController, got {type(controller).__name__}"

@@ -485,6 +485,10 @@ def test_huge_dimensions_nonfinite_and_bad_limits_are_refused(experiment, tmp_pa
         export_c(experiment, x0=[1, 2], out_dir=tmp_path / "o")
     with pytest.raises(ExportError, match="controller must be one of deadbeat, saturating"):
         export_c(experiment, controller="pid", out_dir=tmp_path / "o")
+    with pytest.raises(ExportError, match="mode must be one of"):
+        export_c(experiment, controller="saturating", mode="fast", out_dir=tmp_path / "o")
+    with pytest.raises(ExportError, match="saturating controller needs umax"):
+        export_c(experiment, controller="saturating", umax=np.inf, out_dir=tmp_path / "o")
     with pytest.raises(ExportError, match="model must be a DiscreteModel"):
         export_c("experiment", out_dir=tmp_path / "o")
     assert not (tmp_path / "o").exists()
