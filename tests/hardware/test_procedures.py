@@ -189,7 +189,7 @@ def test_test_run_refuses_to_overwrite_before_moving(tmp_path):
 def test_session_runs_the_whole_procedure(tmp_path):
     out = tmp_path / "session"
     with SimRig() as rig:
-        res = session(rig, out, duration=1.5)
+        res = session(rig, out, duration=3.0)
     for name in ("test-run.csv", "model.json", "move-pd.csv", "move-deadbeat.csv", "report.html",
                  "report.md", "fit.png", "moves.png"):
         assert (out / name).is_file(), name
@@ -197,6 +197,9 @@ def test_session_runs_the_whole_procedure(tmp_path):
     assert DiscreteModel.load(out / "model.json").A.shape == (4, 4)
     assert res.moves["deadbeat"].limit_cycle
     assert set(res.moves) == {"pd", "deadbeat", "saturating", "shaped"}
+    # after the test run and two other moves (backlash and belt wherever they were left)
+    sat = res.moves["saturating"]
+    assert sat.settled_step is not None and not sat.limit_cycle
     json.dumps(res.summary())
     with SimRig() as rig, pytest.raises(FileExistsError, match="not empty"):
         session(rig, out)
