@@ -32,6 +32,7 @@ from ._procedures import (
     _plot_move,
     move,
     oscillation_period,
+    rig_terminal_horizon,
     test_run,
 )
 from ._rig import Rig
@@ -295,6 +296,13 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
                       timings)
 
 
+def _rig_saturating(model):
+    from ..synthesis import SaturatingController
+
+    return SaturatingController(model, umax=DEMO_UMAX, mode="robust", uncertainty=None,
+                                terminal_horizon=rig_terminal_horizon(model))
+
+
 def _export_section(report, model, out: Path) -> dict[str, str]:
     from ..synthesis import check_export, export_c
 
@@ -304,13 +312,12 @@ def _export_section(report, model, out: Path) -> dict[str, str]:
     rows = []
     for controller in ("deadbeat", "saturating"):
         try:
-            result = export_c(model, controller=controller, out_dir=out / f"c-{controller}",
-                              umax=DEMO_UMAX, force=True, x0=e0)
-            reference = None
+            reference = exported = None
             if controller == "saturating":
-                from ..synthesis import SaturatingController
-
-                reference = SaturatingController(model, umax=DEMO_UMAX, mode="robust")
+                # the controller the rig's saturating move ran (see rig_terminal_horizon)
+                exported, reference = (_rig_saturating(model) for _ in range(2))
+            result = export_c(model, controller=controller, out_dir=out / f"c-{controller}",
+                              umax=DEMO_UMAX, force=True, x0=e0, saturating=exported)
             check = check_export(result, model, reference=reference, x0=e0)
         except (ImportError, DeadbeatError) as exc:
             checks[controller] = f"not exported: {exc}"

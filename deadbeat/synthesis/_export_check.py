@@ -27,6 +27,11 @@ __all__ = ["ExportCheck", "check_export", "find_c_compiler"]
 #: or ``umax`` when that is smaller). The deadbeat law agrees to rounding (1e-12 and
 #: better); the saturating controller's solver stops at its own tolerance, 1e-6 of umax.
 COMMAND_RTOL = 1e-6
+#: With ``--float`` the C computes in single precision: commands agree to float precision.
+COMMAND_RTOL_FLOAT = 1e-4
+#: The closed loops settle when every error stays within this fraction of the largest
+#: initial error; C and Python must settle on the same step.
+SETTLE_TOL = 1e-3
 
 
 @dataclass(frozen=True)
@@ -38,7 +43,8 @@ class ExportCheck:
     compiled : bool
         Whether the example was built (False: no compiler, see ``reason``).
     ok : bool
-        Compiled, ran, and every command within ``COMMAND_RTOL`` of Python's.
+        Compiled, ran, every command within ``COMMAND_RTOL`` of Python's, and the C
+        closed loop settled on Python's step.
     steps : int
         Samples compared.
     max_command_error : float or None
@@ -46,6 +52,10 @@ class ExportCheck:
     compiler : str or None
     reason : str
         Empty when ``ok``; otherwise what went wrong or why nothing was checked.
+    settled_step : int or None
+        The step both closed loops settled on (None: not settled within the run).
+    max_abs_difference : float or None
+        Largest ``|u_C - u_Python|`` in command units.
     """
 
     compiled: bool
@@ -54,6 +64,8 @@ class ExportCheck:
     max_command_error: float | None
     compiler: str | None
     reason: str = ""
+    settled_step: int | None = None
+    max_abs_difference: float | None = None
 
     @property
     def summary(self) -> str:
@@ -61,9 +73,11 @@ class ExportCheck:
         if not self.compiled:
             return f"not compiled: {self.reason}"
         if self.ok:
-            return (f"compiled with {Path(self.compiler).name}; {self.steps} closed-loop "
-                    f"samples match Python to {self.max_command_error:.1e} of the command scale")
-        return f"MISMATCH: {self.reason}"
+            settled = ("" if self.settled_step is None
+                       else f"; both closed loops settle at step {self.settled_step}")
+            return (f"compiled with {Path(self.compiler).name}; {self.steps} steps match "
+                    f"Python to {self.max_command_error:.1e} of the command scale{settled}")
+        return f"outside tolerance: {self.reason}"
 
 
 def find_c_compiler() -> str | None:
@@ -87,9 +101,44 @@ def _python_run(model, controller: Controller, x0: np.ndarray, steps: int):
     return np.array(X), np.array(U)
 
 
-def check_export(result, model, *, reference: Controller | None = None, steps: int = 60,
+_HARNESS = r"""
+#include <stdio.h>
+#include "@P@.h"
+/* Reads one error vector per line, prints the step's return code and command. */
+int main(void) {
+    @REAL@ x[@P@_NX];
+    @REAL@ u[@P@_NU];
+    int i;
+    for (;;) {
+        for (i = 0; i < @P@_NX; ++i) {
+            double v;
+            if (scanf("%lf", &v) != 1) return 0;
+            x[i] = (@REAL@)v;
+        }
+        printf("%d", @P@_step(x, u));
+        for (i = 0; i < @P@_NU; ++i) printf(" %.17g", (double)u[i]);
+        printf("\n");
+        fflush(stdout);
+    }
+}
+"""
+
+
+def _settled_step(X: np.ndarray, tol: float) -> int | None:
+    bad = np.nonzero(np.max(np.abs(X), axis=1) > tol)[0]
+    if bad.size == 0:
+        return 0
+    return None if bad[-1] == X.shape[0] - 1 else int(bad[-1] + 1)
+
+
+def check_export(result, model, *, reference: Controller | None = None, steps: int = 80,
                  x0=None, cc: str | None = None, timeout: float = 120.0) -> ExportCheck:
-    """Build ``result``'s example with its Makefile, run it, and compare with Python.
+    """Build ``result`` with its Makefile and check its step and its closed loop against Python.
+
+    Two checks: the C step, fed the states of the Python closed-loop run one
+    after the other (so that warm starts see the same history), returns the
+    same commands to ``COMMAND_RTOL`` of the command scale; and the example's own
+    closed loop in C settles on the same step as Python's.
 
     Parameters
     ----------
@@ -108,7 +157,7 @@ def check_export(result, model, *, reference: Controller | None = None, steps: i
     cc : str, optional
         C compiler (default :func:`find_c_compiler`).
     timeout : float
-        Seconds allowed for the build and for the run.
+        Seconds allowed for the build and for each run.
 
     Returns
     -------
@@ -149,41 +198,64 @@ def check_export(result, model, *, reference: Controller | None = None, steps: i
     make = shutil.which("make")
     if make is None:
         return ExportCheck(False, False, 0, None, cc, "no make on this machine")
+    X_py, U_py = _python_run(model, reference, x0, steps)
+    P = result.prefix
     with tempfile.TemporaryDirectory(prefix="deadbeat-check-") as tmp:
         work = Path(tmp) / "build"
         shutil.copytree(result.out_dir, work)
-        proc = subprocess.run([make, "-s", f"CC={cc}", "example_main"], cwd=work,
+        proc = subprocess.run([make, "-s", f"CC={cc}", "example_main", f"lib{P}.a"], cwd=work,
                               capture_output=True, text=True, timeout=timeout)
         if proc.returncode != 0:
             return ExportCheck(False, False, 0, None, cc,
                                "the build failed: " + (proc.stderr or proc.stdout).strip()[-400:])
-        run = subprocess.run([str(work / "example_main"), str(steps),
-                              *[repr(float(v)) for v in x0]],
-                             capture_output=True, text=True, timeout=timeout)
-    if run.returncode != 0:
-        return ExportCheck(True, False, 0, None, cc,
-                           f"example_main exited {run.returncode}: {run.stderr.strip()[-200:]}")
-    rows = [line.split() for line in run.stdout.splitlines()
-            if line.strip() and not line.startswith("#")]
-    n = x0.size
+        real = "float" if result.use_float else "double"
+        (work / "check_harness.c").write_text(_HARNESS.replace("@P@", P).replace("@REAL@", real))
+        proc = subprocess.run([cc, "-std=c99", "-O2", "-I.", "check_harness.c", f"lib{P}.a",
+                               "-lm", "-o", "check_harness"], cwd=work, capture_output=True,
+                              text=True, timeout=timeout)
+        if proc.returncode != 0:
+            return ExportCheck(False, False, 0, None, cc, "the check harness did not build: "
+                               + proc.stderr.strip()[-400:])
+        feed = "\n".join(" ".join(repr(float(v)) for v in x) for x in X_py[:-1]) + "\n"
+        stepped = subprocess.run([str(work / "check_harness")], input=feed, capture_output=True,
+                                 text=True, timeout=timeout)
+        loop = subprocess.run([str(work / "example_main"), str(steps),
+                               *[repr(float(v)) for v in x0]],
+                              capture_output=True, text=True, timeout=timeout)
+    for name, run in (("the step harness", stepped), ("example_main", loop)):
+        if run.returncode != 0:
+            return ExportCheck(True, False, 0, None, cc,
+                               f"{name} exited {run.returncode}: {run.stderr.strip()[-200:]}")
     try:
-        U_c = np.array([[float(v) for v in r[1 + n:-1]] for r in rows[:steps]])
-        codes = np.array([int(r[-1]) for r in rows[:steps]])
+        rows = [line.split() for line in stepped.stdout.splitlines() if line.strip()]
+        codes = np.array([int(r[0]) for r in rows])
+        U_c = np.array([[float(v) for v in r[1:]] for r in rows])
+        n = x0.size
+        X_c = np.array([[float(v) for v in line.split()[1:1 + n]]
+                        for line in loop.stdout.splitlines()
+                        if line.strip() and not line.startswith("#")])
     except (ValueError, IndexError):
-        return ExportCheck(True, False, 0, None, cc, "example_main printed rows it should not")
-    _, U_py = _python_run(model, reference, x0, min(steps, len(U_c)))
+        return ExportCheck(True, False, 0, None, cc, "the C printed rows it should not")
     if U_c.shape != U_py.shape:
         return ExportCheck(True, False, len(U_c), None, cc,
-                           f"C ran {U_c.shape} commands, Python {U_py.shape}")
+                           f"C gave {U_c.shape} commands, Python {U_py.shape}")
     umax = getattr(reference, "umax", None)
     peak = float(np.abs(U_py).max()) if U_py.size else 0.0
     scale = max(1e-300, peak if umax is None else min(float(np.max(umax)), peak))
     err = float(np.abs(U_c - U_py).max() / scale) if U_c.size else 0.0
+    rtol = COMMAND_RTOL_FLOAT if result.use_float else COMMAND_RTOL
     if np.any(codes != 0):
         return ExportCheck(True, False, len(U_c), err, cc,
                            f"the step returned {sorted(set(codes.tolist()) - {0})}")
-    if err > COMMAND_RTOL:
+    diff = float(np.abs(U_c - U_py).max()) if U_c.size else 0.0
+    if err > rtol:
         return ExportCheck(True, False, len(U_c), err, cc,
-                           f"commands differ by {err:.2e} of the command scale (allowed "
-                           f"{COMMAND_RTOL:g})")
-    return ExportCheck(True, True, len(U_c), err, cc)
+                           f"commands differ by {err:.2e} of the command scale ({diff:.3g} "
+                           f"in command units; allowed {rtol:g})", max_abs_difference=diff)
+    tol = SETTLE_TOL * float(np.max(np.abs(x0)))
+    k_py, k_c = _settled_step(X_py, tol), _settled_step(X_c[:steps + 1], tol)
+    if k_py != k_c:
+        return ExportCheck(True, False, len(U_c), err, cc,
+                           f"the C closed loop settles at step {k_c}, Python's at {k_py}",
+                           max_abs_difference=diff)
+    return ExportCheck(True, True, len(U_c), err, cc, settled_step=k_c, max_abs_difference=diff)

@@ -19,10 +19,11 @@ def model():
 
 
 def test_deadbeat_export_matches_python(model, tmp_path):
-    r = export_c(model, controller="deadbeat", umax=1300, out_dir=tmp_path / "c")
+    r = export_c(model, controller="deadbeat", umax=1e9, out_dir=tmp_path / "c")
     check = check_export(r, model, x0=[-30, -10, 0, 0])
     assert check.compiled and check.ok, check.reason
-    assert check.steps == 60 and check.max_command_error < 1e-12
+    assert check.steps == 80 and check.max_command_error < 1e-12
+    assert check.settled_step == 4
     assert "match Python" in check.summary
     assert not (tmp_path / "c" / "example_main").exists()  # built in a scratch copy
 
@@ -56,3 +57,16 @@ def test_open_loop_and_missing_reference_are_refused(model, tmp_path):
     with pytest.raises(ExportError, match="needs its Python controller"):
         check_export(r, model)
     np.testing.assert_array_equal(r.x0.shape, (4,))
+
+
+def test_saturating_export_matches_python_on_the_experiment(model, tmp_path):
+    from deadbeat.synthesis import SaturatingController
+
+    x0 = [-3000, -1000, 0, 0]
+    r = export_c(model, controller="saturating", mode="time-optimal", umax=1300, x0=x0,
+                 out_dir=tmp_path / "c")
+    check = check_export(r, model, x0=x0,
+                         reference=SaturatingController(model, umax=1300, mode="time-optimal"))
+    assert check.ok, check.reason
+    assert check.settled_step == 55  # the minimum time, in C as in Python
+    assert check.max_command_error <= 1e-6

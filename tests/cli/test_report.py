@@ -1,0 +1,75 @@
+"""`deadbeat demo` and `deadbeat reproduce` end to end through the command line."""
+
+import base64
+import json
+import re
+
+import pytest
+from typer.testing import CliRunner
+
+from deadbeat.cli import app
+
+runner = CliRunner()
+
+DEMO_SECTIONS = ["1-2. Test run and identification", "3. Deadbeat gain and saturation",
+                 "4. Verification moves", "5. The controller as C", "Files"]
+
+
+def _pngs_ok(out):
+    page = (out / "report.html").read_text()
+    images = re.findall(r"src='data:image/png;base64,([^']+)'", page)
+    assert images
+    for data in images:
+        assert base64.b64decode(data)[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (out / "report.md").read_text()
+    for name in re.findall(r"\]\(([^)]+\.png)\)", md):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    return md
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "report"
+    result = runner.invoke(app, ["demo", "-o", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    return out, json.loads(result.stdout)
+
+
+def test_demo_writes_every_section_and_file(demo_run):
+    out, data = demo_run
+    md = _pngs_ok(out)
+    for section in DEMO_SECTIONS:
+        assert f"## {section}" in md, section
+    for name in ("model.json", "gains.json", "test-run.csv", "move-pd.csv", "move-deadbeat.csv",
+                 "move-saturating.csv", "move-shaped.csv", "c-deadbeat/Makefile",
+                 "c-saturating/Makefile"):
+        assert (out / name).exists(), name
+    assert set(data["moves"]) == {"pd", "deadbeat", "saturating", "shaped"}
+
+
+def test_demo_shows_the_papers_findings_on_the_rig(demo_run):
+    _, data = demo_run
+    assert abs(data["belt_period"] - 0.11) / 0.11 < 0.10
+    moves = data["moves"]
+    assert moves["deadbeat"]["limit_cycle"] and moves["deadbeat"]["settled_step"] is None
+    assert moves["saturating"]["settled_step"] is not None
+    assert not moves["saturating"]["limit_cycle"]
+    assert moves["saturating"]["peak_command"] <= 1300
+    for name, check in data["export_checks"].items():
+        assert check.startswith("compiled with") or check.startswith("not compiled: no C"), name
+
+
+def test_demo_never_overwrites_without_force(demo_run):
+    out, _ = demo_run
+    result = runner.invoke(app, ["demo", "-o", str(out), "--no-export"])
+    assert result.exit_code == 2
+    assert "not empty" in result.output and "--force" in result.output
+
+
+def test_reproduce_command(tmp_path):
+    out = tmp_path / "repro"
+    result = runner.invoke(app, ["reproduce", "-o", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    assert data["all_ok"] and len(data["comparisons"]) > 30
+    _pngs_ok(out)
