@@ -15,7 +15,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.signal
 
 from ..errors import IdentificationError
 
@@ -245,6 +244,8 @@ def prbs(
     shift = period // inputs
     total = bits_needed + shift * (inputs - 1)
     reps = -(-total // period)
+    import scipy.signal  # here, not at import: it costs every command ~0.5 s to start
+
     seq, _ = scipy.signal.max_len_seq(nbits, state=state, length=period)
     seq = np.tile(seq, reps)
     values = np.zeros((steps, inputs))
