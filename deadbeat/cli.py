@@ -24,8 +24,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-# Command modules, in the order of the pipeline. A module that is not there yet is skipped,
-# so that a layer under construction does not break the others.
+# Command modules, in the order of the pipeline.
 _COMMAND_MODULES = (
     "models",  # derive, library
     "identify",  # identify
@@ -38,13 +37,7 @@ _COMMAND_MODULES = (
 )
 
 for _name in _COMMAND_MODULES:
-    try:
-        _module = importlib.import_module(f"deadbeat._cli.{_name}")
-    except ModuleNotFoundError as _exc:
-        if _exc.name != f"deadbeat._cli.{_name}":
-            raise
-        continue
-    _module.register(app)
+    importlib.import_module(f"deadbeat._cli.{_name}").register(app)
 
 
 def main() -> None:
