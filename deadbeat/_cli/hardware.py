@@ -120,7 +120,7 @@ def emulate(
         help="Give every connection a fresh rig (at rest, counters 0); for tests."),
 ) -> None:
     """Serve the simulated rig over TCP with the rig wire protocol (docs/rig-protocol.md)."""
-    from ..hardware._emulator import run_emulator
+    from ..hardware import run_emulator
 
     run_emulator(listen, config=config, lockstep=lockstep, allow_remote=allow_remote,
                  faults=fault, events=events, reset_on_connect=reset_on_connect)

@@ -7,6 +7,7 @@
 """
 
 from ._demo import DemoResult, demo
+from ._emulator import run_emulator
 from ._loop import LOG_COLUMNS, LoopResult, SampleLoop, TimingStats, timing_stats
 from ._procedures import (
     CONTROLLERS,
@@ -28,6 +29,7 @@ from ._serial import SerialRig
 from ._simrig import DEFAULT_SIMRIG_CONFIG, SimPlant, SimRig, SimRigConfig, load_simrig_config
 
 __all__ = [
+    "run_emulator",
     "DemoResult",
     "demo",
     "CONTROLLERS",
