@@ -23,7 +23,11 @@ DISCRETE_MODEL_FORMAT = "deadbeat.discrete-model/1"
 
 
 def _matrix(name: str, value: Any, rows: int | None = None, cols: int | None = None) -> np.ndarray:
-    arr = np.array(value, dtype=float)
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ModelError(f"{name} must be a matrix of numbers (a list of equal-length rows), "
+                         f"got {value!r:.80}") from None
     if arr.ndim == 1 and cols == 1:
         arr = arr.reshape(-1, 1)
     if arr.ndim != 2:
@@ -290,7 +294,17 @@ class DiscreteModel:
         for key in ("A", "B", "dt"):
             if key not in data:
                 raise ModelFileError("missing", path=source, field=key)
-        meta = dict(data.get("meta") or {})
+        meta = data.get("meta") or {}
+        if not isinstance(meta, Mapping):
+            raise ModelFileError(f"expected a JSON object, got {meta!r:.80}", path=source,
+                                 field="meta")
+        meta = dict(meta)
+        for key in ("states", "inputs"):
+            names = data.get(key)
+            if names is not None and (not isinstance(names, list)
+                                      or not all(isinstance(v, str) for v in names)):
+                raise ModelFileError(f"expected a list of names, got {names!r:.80}",
+                                     path=source, field=key)
         if "name" in data:
             meta.setdefault("name", data["name"])
         try:

@@ -71,6 +71,25 @@ def test_bad_model_files_name_file_and_field(tmp_path, data, field):
     assert info.value.field == field
 
 
+_GOOD = {"format": "deadbeat.discrete-model/1", "A": [[1, 0], [0, 1]], "B": [[1], [1]], "dt": 1}
+
+
+@pytest.mark.parametrize(
+    "change, field, message",
+    [
+        ({"A": [[1, 2], [3]]}, "A", "a matrix of numbers"),
+        ({"B": [["a"], [1]]}, "B", "a matrix of numbers"),
+        ({"meta": 5}, "meta", "expected a JSON object"),
+        ({"states": 5}, "states", "expected a list of names"),
+        ({"inputs": [1]}, "inputs", "expected a list of names"),
+    ],
+)
+def test_malformed_fields_are_model_file_errors(tmp_path, change, field, message):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({**_GOOD, **change}))
+    with pytest.raises(ModelFileError, match=rf"bad\.json, field '{field}': .*{message}"):
+        DiscreteModel.load(path)
+
 def test_not_json_and_unknown_name(tmp_path):
     path = tmp_path / "x.json"
     path.write_text("{nope")
