@@ -153,6 +153,12 @@ def test_run_cmd(
 
     aim = _parse_target(target)
     pd_gains = _parse_gains(gains)
+    if samples < 2:
+        raise BadInput(f"--samples must be at least 2, got {samples}")
+    if override_steps < 0:
+        raise BadInput(f"--override-steps must be 0 or more, got {override_steps}")
+    if not premove_time >= 0:
+        raise BadInput(f"--premove-time must be 0 or more seconds, got {premove_time}")
     if output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
     rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
@@ -224,6 +230,10 @@ def move_cmd(
                        f"'{controller}'")
     if not duration > 0:
         raise BadInput(f"--duration must be positive, got {duration}")
+    if not tol > 0:
+        raise BadInput(f"--tol must be a positive number of counts, got {tol}")
+    if not travel > 0:
+        raise BadInput(f"--travel must be a positive number of counts, got {travel}")
     if mode not in ("robust", "time-optimal"):
         raise BadInput(f"--mode must be robust or time-optimal, got '{mode}'")
     if shaper not in ("zv", "zvd", "ei"):
@@ -286,6 +296,10 @@ def session_cmd(
     from ..hardware import MoveInterrupted, session
 
     aim = _parse_target(target)
+    if not duration > 0:
+        raise BadInput(f"--duration must be positive, got {duration}")
+    if not umax > 0:
+        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
     rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries)
     try:
         with rig:

@@ -81,6 +81,26 @@ def test_move_bad_input_exits_2(args, message):
     assert message in r.stderr
 
 
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["rig", "test-run", "--samples", "1"], "--samples must be at least 2"),
+        (["rig", "test-run", "--override-steps", "-1"], "--override-steps must be 0 or more"),
+        (["rig", "test-run", "--premove-time", "-1"], "--premove-time must be 0 or more"),
+        (["rig", "move", "--target", "1,2", "--tol", "-1"], "--tol must be a positive"),
+        (["rig", "move", "--target", "1,2", "--travel", "-1"], "--travel must be a positive"),
+        (["rig", "session", "--duration", "0"], "--duration must be positive"),
+        (["rig", "session", "--umax", "-5"], "--umax must be a positive"),
+    ],
+)
+def test_rig_bad_numbers_exit_2(tmp_path, args, message):
+    if args[1] != "move":
+        args = [*args, "-o", str(tmp_path / "out")]
+    r = run(*args)
+    assert r.exit_code == 2, r.output
+    assert message in r.stderr
+    assert not (tmp_path / "out").exists()
+
 def test_existing_log_needs_force(tmp_path):
     path = tmp_path / "log.csv"
     path.write_text("precious")
