@@ -663,9 +663,31 @@ def bounded_min_norm_sequence(model, x0, *, steps: int, umax, target=None,
             f"possible peak is {t:.6g} times umax (use more steps or a larger umax)"
         )
     if not status.startswith("solved") or res.x is None:
-        raise SolverError(f"OSQP did not solve the bounded minimum-norm QP: {res.info.status}")
-    v = np.clip(np.asarray(res.x, dtype=float), -1.0, 1.0)
+        # ADMM can stall on badly conditioned reachability matrices; the interior-point
+        # solver Clarabel does not, at a higher cost per problem
+        v = _bounded_min_norm_clarabel(Cs, rs, w / np.max(w), f"OSQP: {res.info.status}")
+    else:
+        v = np.asarray(res.x, dtype=float)
+    v = np.clip(v, -1.0, 1.0)
     return _finish(model, x0, target, v * w, "bounded-min-norm", "ok", umax_v)
+
+
+def _bounded_min_norm_clarabel(Cs: np.ndarray, rs: np.ndarray, weight: np.ndarray,
+                               why: str) -> np.ndarray:
+    """The bounded minimum-norm QP in scaled units, by Clarabel (the fallback of OSQP)."""
+    import cvxpy as cp
+
+    v = cp.Variable(Cs.shape[1])
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(cp.multiply(weight, v))),
+                         [Cs @ v == rs, cp.abs(v) <= 1])
+    try:
+        problem.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError as exc:
+        raise SolverError(f"the bounded minimum-norm QP failed ({why}; Clarabel: {exc})") from None
+    if problem.status not in ("optimal", "optimal_inaccurate") or v.value is None:
+        raise SolverError(f"the bounded minimum-norm QP failed ({why}; Clarabel: "
+                          f"{problem.status})")
+    return np.asarray(v.value, dtype=float)
 
 
 # ----------------------------------------------------------------------------- minimum time

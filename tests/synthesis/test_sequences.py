@@ -318,3 +318,22 @@ def test_bad_arguments(experiment):
         MinimaxProblem(experiment, 13, umax=DAC, backend="glpk")
     with pytest.raises(TypeError):
         min_norm_sequence(experiment, SMALL, 5)  # options are keyword-only
+
+
+@pytest.mark.parametrize("seed", [9, 37, 62])
+def test_bounded_min_norm_where_osqp_stalls(seed):
+    # random 6-state pairs on which OSQP's ADMM reaches its iteration limit (found by the
+    # property test above in a fresh environment): the Clarabel fallback still answers
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(6, 6)) / np.sqrt(6)
+    B = rng.normal(size=(6, 1))
+    x0 = rng.normal(size=6)
+    model = DiscreteModel(A, B, 0.01)
+    mn = min_norm_sequence(model, x0, steps=8)
+    mm = minimax_sequence(model, x0, steps=8)
+    umax = 0.5 * (mm.peak + mn.peak) * 1.01
+    bmn = bounded_min_norm_sequence(model, x0, steps=8, umax=umax)
+    assert bmn.peak <= umax * (1 + 1e-6)
+    assert np.linalg.norm(mn.U) * (1 - 1e-9) <= np.linalg.norm(bmn.U)
+    assert np.linalg.norm(bmn.U) <= np.linalg.norm(mm.U) * (1 + 1e-6)
+    assert bmn.final_error_norm < 1e-6 * max(1.0, np.linalg.norm(x0))
