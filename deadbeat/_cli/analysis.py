@@ -104,7 +104,8 @@ def saturate(
         help="Saturation level S (every input); default: the limits the model file records.",
     ),
     controller: str = typer.Option(
-        "deadbeat", "--controller", help="deadbeat (u = sat(G e)) or saturating (issue 6)."
+        "deadbeat", "--controller",
+        help="deadbeat (u = sat(G e)) or saturating (the saturation-aware controller).",
     ),
     mode: str = typer.Option(
         "robust", "--mode", help="Saturating controller mode: robust or time-optimal."
