@@ -53,13 +53,15 @@ def test_ctrl_c_commands_zero_and_ends_the_run(tmp_path):
             signal.raise_signal(signal.SIGINT)
         return 800
 
+    # whatever handler the process had (a background job inherits SIGINT ignored)
+    before = signal.getsignal(signal.SIGINT)
     with SimRig() as rig, LogWriter(path, LOG_COLUMNS, META) as log:
         res = SampleLoop(rig, log=log).run(policy, steps=100)
         assert rig.command.tolist() == [0]
     assert res.reason == "interrupted" and res.samples == 11
     assert read_log(path).column("dac")[-1] == 0
     # the handler is restored afterwards
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_soft_travel_limit_stops_the_loop():
