@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from .common import FORCE_OPTION, JSON_OPTION, cli_errors, console, emit, err_console
+from .common import FORCE_OPTION, JSON_OPTION, cli_errors, emit, err_console
 
 __all__ = ["register"]
 
@@ -80,7 +80,7 @@ def register(app: typer.Typer) -> None:
         """
         from ..analysis import reproduce
 
-        with console.status("reproducing the paper") as status:
+        with err_console.status("reproducing the paper") as status:
             result = reproduce(out, force=force,
                                progress=lambda name: status.update(f"reproducing: {name}"))
         data = {
