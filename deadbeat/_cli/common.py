@@ -18,6 +18,7 @@ from typing import Any, TypeVar
 import numpy as np
 import typer
 from rich.console import Console
+from rich.table import Table
 
 from ..errors import DeadbeatError
 from ..models import DiscreteModel, load_model
@@ -26,6 +27,7 @@ __all__ = [
     "console",
     "err_console",
     "jsonable",
+    "matrix_table",
     "emit",
     "cli_errors",
     "parse_vector",
@@ -74,6 +76,17 @@ def jsonable(value: Any) -> Any:
     if isinstance(value, Path):
         return str(value)
     return value
+
+
+def matrix_table(title: str, M: np.ndarray, rows, cols) -> Table:
+    """A titled table of ``M`` with named rows and columns, 6 significant digits."""
+    table = Table(title=title, title_justify="left", box=None, pad_edge=False)
+    table.add_column("")
+    for c in cols:
+        table.add_column(c, justify="right")
+    for name, row in zip(rows, M, strict=True):
+        table.add_row(name, *(f"{v:.6g}" for v in row))
+    return table
 
 
 def emit(data: Mapping[str, Any], human: Callable[[Console], None] | None, as_json: bool) -> None:

@@ -11,7 +11,15 @@ from rich.console import Console
 from rich.table import Table
 
 from ..models import IdentificationResult, identify
-from .common import FORCE_OPTION, JSON_OPTION, BadInput, cli_errors, emit, parse_vector
+from .common import (
+    FORCE_OPTION,
+    JSON_OPTION,
+    BadInput,
+    cli_errors,
+    emit,
+    matrix_table,
+    parse_vector,
+)
 
 __all__ = ["register"]
 
@@ -31,16 +39,6 @@ def _target(text: str | None):
     if text.strip() == "log":
         return "log"
     return parse_vector(text, "--target")
-
-
-def _matrix_table(title: str, M: np.ndarray, rows, cols) -> Table:
-    table = Table(title=title, title_justify="left", box=None, pad_edge=False)
-    table.add_column("")
-    for c in cols:
-        table.add_column(c, justify="right")
-    for name, row in zip(rows, M, strict=True):
-        table.add_row(name, *(f"{v:.6g}" for v in row))
-    return table
 
 
 def _eig_text(z: complex, dt: float) -> str:
@@ -64,8 +62,8 @@ def _summary(log: str, res: IdentificationResult, out: Path | None):
         if "state_definition" in model.meta:
             console.print(f"states: {model.meta['state_definition']}", markup=False,
                           highlight=False, soft_wrap=True)
-        console.print(_matrix_table("A", model.A, model.states, model.states))
-        console.print(_matrix_table("B", model.B, model.states, model.inputs))
+        console.print(matrix_table("A", model.A, model.states, model.states))
+        console.print(matrix_table("B", model.B, model.states, model.inputs))
         eig = [_eig_text(complex(z), model.dt) for z in res.eigenvalues if z.imag >= 0]
         console.print("eigenvalues of A: " + ", ".join(eig), highlight=False, soft_wrap=True)
         diag = Table(box=None, pad_edge=False)

@@ -4,14 +4,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from ..errors import ModelFileError
 from ..models import DiscreteModel, MechanicalModel, library_path, list_library, load_energy_model
-from .common import DT_OPTION, FORCE_OPTION, JSON_OPTION, BadInput, cli_errors, emit
+from .common import (
+    DT_OPTION,
+    FORCE_OPTION,
+    JSON_OPTION,
+    BadInput,
+    cli_errors,
+    emit,
+    matrix_table,
+)
 
 __all__ = ["register"]
 
@@ -40,16 +46,6 @@ def _options(items: list[str]) -> dict[str, str]:
     return out
 
 
-def _matrix_table(title: str, M: np.ndarray, rows, cols) -> Table:
-    table = Table(title=title, title_justify="left", box=None, pad_edge=False)
-    table.add_column("")
-    for c in cols:
-        table.add_column(c, justify="right")
-    for name, row in zip(rows, M, strict=True):
-        table.add_row(name, *(f"{v:.6g}" for v in row))
-    return table
-
-
 def _summary(mech: MechanicalModel, model: DiscreteModel, out: Path | None):
     def human(console: Console) -> None:
         console.print(f"[bold]{mech.name}[/bold]: {mech.description}")
@@ -62,8 +58,8 @@ def _summary(mech: MechanicalModel, model: DiscreteModel, out: Path | None):
         console.print(f"endpoint {end}; holding input {hold}")
         if mech.options:
             console.print("options " + ", ".join(f"{k} = {v}" for k, v in mech.options.items()))
-        console.print(_matrix_table("A", model.A, model.states, model.states))
-        console.print(_matrix_table("B", model.B, model.states, model.inputs))
+        console.print(matrix_table("A", model.A, model.states, model.states))
+        console.print(matrix_table("B", model.B, model.states, model.inputs))
         # A double integrator's pair at 1 splits by rounding (1e-8 j): show it as real.
         eig = ", ".join(f"{z.real:.4g}{z.imag:+.4g}j" if abs(z.imag) > 1e-6 * abs(z)
                         else f"{z.real:.4g}" for z in model.eigenvalues())
