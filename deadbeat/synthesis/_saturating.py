@@ -144,9 +144,9 @@ def _umax(model, umax) -> np.ndarray:
 
 def _horizon(value, name: str, low: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer number of steps, got {value!r}")
+        raise ModelError(f"{name} must be an integer number of steps, got {value!r}")
     if value < low:
-        raise ValueError(f"{name} must be at least {low} steps, got {value}")
+        raise ModelError(f"{name} must be at least {low} steps, got {value}")
     return int(value)
 
 
@@ -183,7 +183,7 @@ def minimum_norm_gain(A, B, horizon: int, *, umax=None) -> np.ndarray:
 
     Raises
     ------
-    ValueError
+    ModelError
         ``horizon`` is not a positive integer, or too short to reach zero.
 
     Examples
@@ -210,7 +210,7 @@ def minimum_norm_gain(A, B, horizon: int, *, umax=None) -> np.ndarray:
         P = A @ P
     C = np.hstack(blocks[::-1])
     if np.linalg.matrix_rank(C) < n:
-        raise ValueError(
+        raise ModelError(
             f"horizon {horizon} is too short: {horizon} steps do not reach every state "
             f"(reachability rank {np.linalg.matrix_rank(C)} of {n})"
         )
@@ -266,11 +266,11 @@ def _uncertainty(value) -> tuple[float, float]:
     try:
         frequency, decay = (float(v) for v in value)
     except (TypeError, ValueError):
-        raise ValueError(
+        raise ModelError(
             f"uncertainty must be (frequency, decay) fractions, got {value!r}"
         ) from None
     if not (0 <= frequency < 1 and 0 <= decay < 1):
-        raise ValueError(f"uncertainty fractions must be in [0, 1), got {value!r}")
+        raise ModelError(f"uncertainty fractions must be in [0, 1), got {value!r}")
     return frequency, decay
 
 
@@ -299,6 +299,12 @@ def robust_terminal_gain(model, *, horizon: int, uncertainty=(0.10, 0.20), umax=
     Returns
     -------
     (m, n) ndarray
+
+    Raises
+    ------
+    ModelError
+        ``uncertainty`` is not two fractions in ``[0, 1)``, or ``horizon`` is not
+        a positive integer or too short to reach zero.
 
     Examples
     --------
@@ -554,8 +560,8 @@ class SaturatingController:
 
     Raises
     ------
-    ValueError
-        Unknown ``mode``, bad horizons or ``umax`` (:class:`deadbeat.errors.ModelError`).
+    ModelError
+        Unknown ``mode``, bad horizons, ``uncertainty`` or ``umax``.
     NotControllableError
         The model is not controllable.
 
@@ -587,7 +593,7 @@ class SaturatingController:
         import osqp
 
         if mode not in MODES:
-            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+            raise ModelError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         self.model = model
         self.mode = mode
         self.umax = _umax(model, umax)

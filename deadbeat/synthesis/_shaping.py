@@ -267,7 +267,7 @@ class Shaper:
             return float(self.residual_vibration(r * m.frequency, m.damping)) - level
 
         if excess(1.0) > 1e-12:
-            raise ValueError(
+            raise ModelError(
                 f"residual vibration at the design frequency is {excess(1.0) + level:.4g}, "
                 f"above level {level}"
             )
@@ -334,7 +334,7 @@ def input_shaper(model_or_mode, *, kind: str = "zv", tolerance: float = EI_TOLER
 
     Raises
     ------
-    ValueError
+    ModelError
         Unknown ``kind``, bad mode values, a model without lightly damped modes.
     SolverError
         The damped EI design equations did not converge.
@@ -347,7 +347,7 @@ def input_shaper(model_or_mode, *, kind: str = "zv", tolerance: float = EI_TOLER
     ([0.0, 0.5, 1.0], [0.25, 0.5, 0.25])
     """
     if kind not in SHAPER_KINDS:
-        raise ValueError(f"kind must be one of {', '.join(SHAPER_KINDS)}, got {kind!r}")
+        raise ModelError(f"kind must be one of {', '.join(SHAPER_KINDS)}, got {kind!r}")
     if isinstance(model_or_mode, VibrationMode):
         modes = (_mode(model_or_mode.frequency, model_or_mode.damping),)
     elif isinstance(model_or_mode, (tuple, list)) and len(model_or_mode) == 2:
@@ -366,7 +366,7 @@ def input_shaper(model_or_mode, *, kind: str = "zv", tolerance: float = EI_TOLER
         )
     tol = float(tolerance)
     if kind == "ei" and not (0 < tol < 1):
-        raise ValueError(f"tolerance must be in (0, 1), got {tolerance!r}")
+        raise ModelError(f"tolerance must be in (0, 1), got {tolerance!r}")
     design = {"zv": _zv, "zvd": _zvd, "ei": lambda m: _ei(m, tol)}[kind]
     train = design(modes[0])
     for mode in modes[1:]:

@@ -310,6 +310,21 @@ def test_bad_arguments(experiment, kwargs, error, match):
         SaturatingController(experiment, **kwargs)
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"mode": "fast"}, "mode must be one of"),
+        ({"terminal_horizon": 2}, "terminal_horizon must be at least 4"),
+        ({"uncertainty": (0.1, 1.5)}, r"uncertainty fractions must be in \[0, 1\)"),
+    ],
+)
+def test_bad_arguments_are_deadbeat_errors(experiment, kwargs, match):
+    # ``except DeadbeatError`` (and the CLI's exit 2) catches every bad argument
+    with pytest.raises(ModelError, match=match):
+        SaturatingController(experiment, umax=UMAX, **kwargs)
+    with pytest.raises(ModelError, match="horizon 3 is too short"):
+        minimum_norm_gain(experiment.A, experiment.B, 3)
+
 def test_no_limits_recorded():
     m = DiscreteModel([[1, 1], [0, 1]], [[0.5], [1]], 1.0)
     with pytest.raises(ModelError, match="umax is needed"):

@@ -190,6 +190,15 @@ def test_bad_input(arg, kwargs, error, match):
         input_shaper(arg, **kwargs)
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"kind": "zvdd"}, "kind must be one of"),
+     ({"kind": "ei", "tolerance": 0}, r"tolerance must be in \(0, 1\)")],
+)
+def test_bad_kind_and_tolerance_are_model_errors(kwargs, match):
+    with pytest.raises(ModelError, match=match):
+        input_shaper((W, 0.0), **kwargs)
+
 def test_model_without_modes():
     m = DiscreteModel([[1, 1], [0, 1]], [[0.5], [1]], 1.0, meta={"name": "rigid"})
     with pytest.raises(ModelError, match="model 'rigid' has no lightly damped mode"):
