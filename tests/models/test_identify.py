@@ -784,6 +784,10 @@ def test_robust_mode_finds_random_position_glitches(npos, m, seed, k):
         if max(abs(np.linalg.eigvals(A))) < 0.98:
             break
     bp = rng.normal(size=(npos, m))
+    while np.linalg.svd(bp, compute_uv=False).min() < 0.1:
+        # an input that barely moves the positions leaves them below the 1e-3 measurement
+        # noise, and no method recovers A from that (seed 104 drew b = 5e-4)
+        bp = rng.normal(size=(npos, m))
     B = np.r_[bp, bp]
     N = 80 * (n + m)
     U = rng.normal(size=(N, m))
