@@ -157,6 +157,9 @@ def sequence(
     if not needs_steps and steps is not None:
         raise BadInput(f"--steps does not apply to --method {name} (it finds the number of "
                        "steps itself)")
+    if name in ("deadbeat", "min-norm") and umax is not None:
+        raise BadInput(f"--umax does not apply to --method {name} (it takes no input limit; "
+                       "use minimax, min-time or bounded-min-norm)")
     limit = _model_umax(m, umax, name) if name != "min-norm" and name != "deadbeat" else None
     if name == "deadbeat":
         seq = deadbeat_sequence(m, x, target=tgt)

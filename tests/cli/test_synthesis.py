@@ -121,6 +121,14 @@ def test_sequence_bad_input_exits_2(args, message):
     assert res.stdout == ""
 
 
+@pytest.mark.parametrize(
+    "args", [["--method", "deadbeat"], ["--method", "min-norm", "--steps", "8"]]
+)
+def test_sequence_umax_without_a_bounded_method_exits_2(args):
+    res = run("sequence", "experiment", "--x0", "-30,-10,0,0", "--umax", "1300", *args)
+    assert res.exit_code == 2, res.output
+    assert "--umax does not apply to --method" in res.stderr
+
 def test_sequence_bad_x0():
     res = run("sequence", "experiment", "--x0", "1,2", "--method", "deadbeat")
     assert res.exit_code == 2 and "--x0 must have 4 numbers" in res.stderr
