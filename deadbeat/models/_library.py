@@ -69,6 +69,13 @@ def load_model(spec: str | os.PathLike, *, dt: float | None = None) -> DiscreteM
         ``[discretization] dt``). A discrete model keeps its own ``dt``;
         asking for another is an error.
 
+    Raises
+    ------
+    ModelFileError
+        No such file or built-in name (the message lists the built-in ones), a
+        file that is malformed (the message names the file and the field), or
+        ``dt`` given for a discrete model.
+
     Examples
     --------
     >>> from deadbeat.models import load_model
