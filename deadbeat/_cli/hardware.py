@@ -244,6 +244,12 @@ def move_cmd(
         raise BadInput(f"--controller {controller} needs --model (identify one from a test "
                        "run: deadbeat rig test-run, then deadbeat identify)")
     m = resolve_model(model) if model is not None else None
+    if m is not None and controller != "pd":
+        if (m.n, m.m) != (4, 1):
+            raise BadInput(f"--model must have 4 states [motor, load, motor_diff, load_diff] and "
+                           f"1 input (DAC), got {m.n} states and {m.m} inputs")
+        if abs(m.dt - dt) > 1e-9:
+            raise BadInput(f"--model's sample time {m.dt:g} s differs from --dt {dt:g} s")
     if output is not None and output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
     rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,

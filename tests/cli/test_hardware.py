@@ -91,6 +91,10 @@ def test_move_bad_input_exits_2(args, message):
         (["rig", "move", "--target", "1,2", "--travel", "-1"], "--travel must be a positive"),
         (["rig", "session", "--duration", "0"], "--duration must be positive"),
         (["rig", "session", "--umax", "-5"], "--umax must be a positive"),
+        (["rig", "move", "--target", "1,2", "--controller", "deadbeat", "--model", "belt-drive"],
+         "--model's sample time 0.01471 s differs from --dt 0.005 s"),
+        (["rig", "move", "--target", "1,2", "--controller", "saturating", "--model",
+          "two-link-belt"], "--model must have 4 states"),
     ],
 )
 def test_rig_bad_numbers_exit_2(tmp_path, args, message):
