@@ -150,6 +150,9 @@ def saturate(
         raise BadInput(f"--horizon must be a positive integer, got {horizon}")
     if not (0 < rtol < 1):
         raise BadInput(f"--rtol must be in (0, 1), got {rtol}")
+    if find_onset_ and (limit is not None or certify):
+        raise BadInput("--find-onset searches the level itself; --limit and --certify do not "
+                       "apply to it")
     m = resolve_model(model, dt)
     e0 = parse_vector(x0, "--x0", m.n)
     p = resolve_model(plant, dt) if plant is not None else None

@@ -188,6 +188,12 @@ def test_bad_input_exits_2_with_one_sentence(args, match):
     assert re.search(match, res.stderr), res.stderr
 
 
+@pytest.mark.parametrize("extra", [("--limit", "5"), ("--certify",)])
+def test_find_onset_refuses_options_it_would_ignore(extra):
+    res = run("saturate", "experiment", X0, "--find-onset", *extra)
+    assert res.exit_code == 2, res.output
+    assert "--find-onset searches the level itself" in res.stderr
+
 def test_plant_with_other_shape_is_bad_input(tmp_path):
     from deadbeat.models import DiscreteModel
 
