@@ -14,12 +14,13 @@ import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import scipy.optimize
 
 from ..errors import InfeasibleError, ModelError
-from ..models import ContinuousModel, DiscreteModel, load_model
+from ..models import ContinuousModel, DiscreteModel, load_energy_model, load_model
 from ._sequences import ControlSequence, deadbeat_sequence, min_norm_sequence
 
 __all__ = [
@@ -62,6 +63,9 @@ def continuous_model(model) -> ContinuousModel:
     source = None
     if isinstance(model, (str, os.PathLike)):
         source = str(model)
+        if Path(model).suffix == ".toml" and Path(model).is_file():
+            # an energy model needs no sample time of its own to be swept over them
+            return load_energy_model(model).linearize()
         model = load_model(model)
     if isinstance(model, DiscreteModel):
         cont = model.meta.get("continuous")

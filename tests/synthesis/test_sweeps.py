@@ -147,3 +147,15 @@ def test_bang_bang_errors():
         bang_bang_torque(1.0, 1.0, switch_time=1.5)
     with pytest.raises(ModelError, match="times must be switch-on times"):
         switch_on_sweep(ARM, bang_bang_torque(1.0, 1.0), [-1.0], dt=0.1)
+
+
+def test_energy_file_without_a_sample_time_can_be_swept(tmp_path):
+    # a sweep chooses the sample times itself: the file needs no [discretization] dt
+    path = tmp_path / "mass.toml"
+    path.write_text('name = "mass"\ncoordinates = ["q"]\ninputs = ["u"]\n'
+                    '[energy]\nkinetic = "q_dot**2/2"\n[forces]\nq = "u"\n')
+    cm = continuous_model(str(path))
+    np.testing.assert_array_equal(cm.Ac, [[0.0, 1.0], [0.0, 0.0]])
+    s = dt_sweep(str(path), [1.0, 0.0], [0.1, 0.2])
+    # double integrator, deadbeat from rest at 1: u = -1/dt^2, +1/dt^2
+    np.testing.assert_allclose([r["peak"] for r in s.rows()], [100.0, 25.0], rtol=1e-9)
