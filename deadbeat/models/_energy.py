@@ -807,7 +807,8 @@ class MechanicalModel:
         x0 : (n,) array_like
             Initial state, absolute coordinates (model units).
         U : (N, m) array_like
-            One row of (absolute) inputs per sample; 1-D is N samples of a single input.
+            One row of (absolute) inputs per sample; 1-D is N samples of a single
+            input (m = 1), or one sample (m > 1).
         dt : float, optional
             Sample time; default ``default_dt``.
         rtol, atol : float, optional

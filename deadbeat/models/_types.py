@@ -229,7 +229,8 @@ class DiscreteModel:
         ----------
         x0 : (n,) array_like
         U : (N, m) array_like
-            One row per step; a 1-D array is read as N steps of a single input.
+            One row per step; a 1-D array is N steps of a single input (m = 1),
+            or one step (m > 1).
 
         Returns
         -------
