@@ -43,7 +43,8 @@ err_console = Console(stderr=True)
 
 JSON_OPTION = typer.Option(False, "--json", help="Print one JSON object instead of a summary.")
 DT_OPTION = typer.Option(
-    None, "--dt", help="Sample time in s for an energy model (.toml); default: the file's own."
+    None, "--dt", help="Sample time for an energy model (.toml), in its time unit (s unless the "
+    "file normalizes time, as flexible-arm does); default: the file's own."
 )
 FORCE_OPTION = typer.Option(False, "--force", help="Overwrite existing output files.")
 
