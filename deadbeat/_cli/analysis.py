@@ -214,13 +214,16 @@ def saturate(
     def human(con):
         level = ", ".join(f"{v:,.6g}" for v in np.atleast_1d(limit))
         con.print(f"{controller} control of {m.name} at limit {level} from x0 = {e0.tolist()}")
-        con.print(f"  peak command: {run.peak_command:,.6g}")
+        # saturated_deadbeat reports the command requested before the limit (|G e|)
+        what = "peak requested command |G e|" if controller == "deadbeat" else "peak command"
+        con.print(f"  {what}: {run.peak_command:,.6g}")
         if run.settled:
             con.print(f"  settled at step {run.settled_step} (tol {run.tol:.3g})")
         elif run.limit_cycle:
             con.print(
                 f"  limit cycle: period {run.period_samples:.2f} samples ({run.period_s:.4g} s), "
-                f"command swings to {float(np.max(run.command_amplitude)):,.6g}"
+                f"{'requested ' if controller == 'deadbeat' else ''}command swings to "
+                f"{float(np.max(run.command_amplitude)):,.6g}"
             )
             con.print(f"  state amplitude: {np.round(run.amplitude, 3).tolist()}")
         else:
