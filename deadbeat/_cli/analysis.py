@@ -11,6 +11,7 @@ from .common import (
     DT_OPTION,
     JSON_OPTION,
     BadInput,
+    choice,
     cli_errors,
     emit,
     parse_vector,
@@ -69,12 +70,6 @@ def _positive(value, name: str):
         return None
     if not math.isfinite(value) or value <= 0:
         raise BadInput(f"{name} must be a positive number, got {value!r}")
-    return value
-
-
-def _choice(value: str, name: str, choices) -> str:
-    if value not in choices:
-        raise BadInput(f"{name} must be one of {', '.join(choices)}, got '{value}'")
     return value
 
 
@@ -140,8 +135,8 @@ def saturate(
         simulate_closed_loop,
     )
 
-    _choice(controller, "--controller", _CONTROLLERS)
-    _choice(mode, "--mode", _MODES)
+    choice(controller, "--controller", _CONTROLLERS)
+    choice(mode, "--mode", _MODES)
     _positive(limit, "--limit")
     _positive(tol, "--tol")
     if steps < 1:
@@ -261,7 +256,7 @@ def robustness(
 
     _positive(limit, "--limit")
     _positive(tol, "--tol")
-    _choice(design, "--design", ("nominal", "perturbed"))
+    choice(design, "--design", ("nominal", "perturbed"))
     if not (0 <= perturb < 1):
         raise BadInput(f"--perturb must be a fraction in [0, 1), got {perturb}")
     if draws < 1:

@@ -33,6 +33,7 @@ __all__ = [
     "parse_vector",
     "resolve_model",
     "BadInput",
+    "choice",
     "JSON_OPTION",
     "DT_OPTION",
     "FORCE_OPTION",
@@ -118,6 +119,13 @@ def cli_errors(fn: F) -> F:
             raise typer.Exit(1) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def choice(value: str | None, name: str, choices) -> str | None:
+    """``value`` if it is one of ``choices`` (or None, an option not given); else BadInput."""
+    if value is not None and value not in choices:
+        raise BadInput(f"{name} must be one of {', '.join(choices)}, got '{value}'")
+    return value
 
 
 def parse_vector(text: str | None, name: str, n: int | None = None) -> np.ndarray | None:

@@ -11,6 +11,7 @@ from .common import (
     FORCE_OPTION,
     JSON_OPTION,
     BadInput,
+    choice,
     cli_errors,
     emit,
     parse_vector,
@@ -23,12 +24,6 @@ _CONTROLLERS = ("deadbeat", "saturating", "sequence")
 _METHODS = ("deadbeat", "min-norm", "minimax", "min-time")
 _MODES = ("robust", "time-optimal")
 _PLANTS = ("linear", "nonlinear")
-
-
-def _choice(value: str | None, name: str, choices) -> str | None:
-    if value is not None and value not in choices:
-        raise BadInput(f"{name} must be one of {', '.join(choices)}, got '{value}'")
-    return value
 
 
 def _umax(text: str | None, m: int):
@@ -121,10 +116,10 @@ def export_c_command(
     """Write the controller as a self-contained folder of C99 (NAME.c, NAME.h, Makefile, ...)."""
     from ..synthesis import export_c
 
-    _choice(controller, "--controller", _CONTROLLERS)
-    _choice(method, "--method", _METHODS)
-    _choice(mode, "--mode", _MODES)
-    _choice(plant, "--plant", _PLANTS)
+    choice(controller, "--controller", _CONTROLLERS)
+    choice(method, "--method", _METHODS)
+    choice(mode, "--mode", _MODES)
+    choice(plant, "--plant", _PLANTS)
     if steps is not None and steps < 1:
         raise BadInput(f"--steps must be a positive integer, got {steps}")
     if method is not None and controller != "sequence":
