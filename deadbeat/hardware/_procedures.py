@@ -200,6 +200,17 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     -------
     TestRunResult
 
+    Raises
+    ------
+    RigError
+        Fewer than 2 ``samples``, a negative ``override_steps`` or ``premove_time``,
+        a command outside the DAC range, a ``target`` of the wrong length; or the
+        rig failed (DAC at 0, the log keeps every sample taken).
+    MoveInterrupted
+        Ctrl-C (DAC at 0, the log intact).
+    FileExistsError
+        ``path`` exists and ``force`` is false (checked before the rig moves).
+
     Examples
     --------
     >>> import tempfile, os
@@ -741,6 +752,14 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     Returns
     -------
     SessionResult
+
+    Raises
+    ------
+    FileExistsError
+        ``out_dir`` is not empty and ``force`` is false.
+    RigError
+        The test run failed, the link to the rig was lost, or every verification
+        move failed (a single failed move is recorded in ``notes`` instead).
     """
     from ..analysis import Report, prepare_output_dir
     from ..models import identify
