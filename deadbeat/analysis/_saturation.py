@@ -199,6 +199,9 @@ def _plant(model: DiscreteModel, plant: DiscreteModel | None) -> DiscreteModel:
             f"plant must have {model.n} states and {model.m} inputs like the model, "
             f"got {plant.n} and {plant.m}"
         )
+    if abs(plant.dt - model.dt) > 1e-9 * model.dt:
+        raise ModelError(f"plant must have the model's sample time {model.dt:g} s, "
+                         f"got {plant.dt:g} s")
     return plant
 
 
@@ -412,7 +415,8 @@ def saturated_deadbeat(
     Raises
     ------
     ModelError
-        Shapes, non-finite values, a non-positive ``limit``, ``tol`` or ``steps``.
+        Shapes, non-finite values, a non-positive ``limit``, ``tol`` or ``steps``;
+        a ``plant`` of other size or sample time.
 
     Examples
     --------
@@ -482,8 +486,8 @@ def simulate_closed_loop(
     Raises
     ------
     ModelError
-        Bad shapes or values, a controller that returns the wrong number of
-        commands or non-finite ones.
+        Bad shapes or values (a ``plant`` of other size or sample time), a
+        controller that returns the wrong number of commands or non-finite ones.
 
     Examples
     --------

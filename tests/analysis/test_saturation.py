@@ -180,6 +180,15 @@ def test_bad_input_raises(experiment, kwargs, match):
         saturated_deadbeat(m, G_, x0, **args)
 
 
+def test_plant_with_another_sample_time_is_refused(experiment):
+    m, G = experiment
+    plant = m.replace(dt=0.01)
+    with pytest.raises(ModelError, match=r"plant must have the model's sample time 0\.005 s, "
+                       r"got 0\.01 s"):
+        saturated_deadbeat(m, G, E0, plant=plant)
+    with pytest.raises(ModelError, match="plant must have the model's sample time"):
+        simulate_closed_loop(m, LinearFeedback(G), E0, plant=plant)
+
 def test_controller_must_be_a_controller(experiment):
     m, _ = experiment
     with pytest.raises(ModelError, match="controller must have a reset"):
