@@ -47,6 +47,8 @@ def shaper(
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Impulse times and amplitudes of a ZV, ZVD or EI shaper for the model's vibration modes."""
+    if umax is not None and x0 is None:
+        raise BadInput("--umax is the command limit of the shaped move: it needs --x0")
     m = resolve_model(model, dt)
     s = input_shaper(m, kind=kind.value, tolerance=tolerance)
     at_design = float(s.residual_vibration(s.modes[0].frequency))

@@ -70,3 +70,9 @@ def test_shaper_bad_input(args, match):
     res = run("shaper", *args)
     assert res.exit_code == 2
     assert re.search(match, " ".join(res.output.split()))
+
+
+def test_shaper_umax_without_x0_exits_2():
+    res = run("shaper", "experiment", "--umax", "1300")
+    assert res.exit_code == 2
+    assert "--umax is the command limit of the shaped move: it needs --x0" in res.stderr
