@@ -11,7 +11,16 @@ from pathlib import Path
 
 import typer
 
-from .common import BadInput, cli_errors, emit, err_console, parse_vector, resolve_model
+from .common import (
+    FORCE_OPTION,
+    JSON_OPTION,
+    BadInput,
+    cli_errors,
+    emit,
+    err_console,
+    parse_vector,
+    resolve_model,
+)
 
 __all__ = ["register", "rig_app", "open_rig"]
 
@@ -38,8 +47,6 @@ OVERRUNS_OPTION = typer.Option(
 REALTIME_OPTION = typer.Option(
     False, "--realtime", help="Pace the in-process simulated rig on the wall clock."
 )
-FORCE = typer.Option(False, "--force", help="Overwrite existing output files.")
-JSON = typer.Option(False, "--json", help="Print one JSON object instead of a summary.")
 INTERRUPTED_EXIT = 130
 
 
@@ -145,8 +152,8 @@ def test_run_cmd(
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,
-    force: bool = FORCE,
-    as_json: bool = JSON,
+    force: bool = FORCE_OPTION,
+    as_json: bool = JSON_OPTION,
 ) -> None:
     """The identification test run as the paper ran it; the log feeds 'deadbeat identify'."""
     from ..hardware import MoveInterrupted, test_run
@@ -217,8 +224,8 @@ def move_cmd(
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,
-    force: bool = FORCE,
-    as_json: bool = JSON,
+    force: bool = FORCE_OPTION,
+    as_json: bool = JSON_OPTION,
 ) -> None:
     """A verification move: runs until the error settles or --duration runs out."""
     from ..hardware import CONTROLLERS, MoveInterrupted, move
@@ -295,8 +302,8 @@ def session_cmd(
     realtime: bool = REALTIME_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,
-    force: bool = FORCE,
-    as_json: bool = JSON,
+    force: bool = FORCE_OPTION,
+    as_json: bool = JSON_OPTION,
 ) -> None:
     """The whole procedure: test run, identification, gains, verification moves, report."""
     from ..hardware import MoveInterrupted, session
