@@ -65,7 +65,7 @@ class LinearFeedback:
     [1.0]
     """
 
-    def __init__(self, G, umax=None):
+    def __init__(self, G, *, umax=None):
         G = np.atleast_2d(np.asarray(G, dtype=float))
         if not np.all(np.isfinite(G)):
             raise ModelError("G must be finite")

@@ -148,7 +148,7 @@ def check_export(result, model, *, reference: Controller | None = None, steps: i
         The model it was exported from.
     reference : Controller, optional
         The Python controller the C must match. Default: the exported deadbeat law
-        ``LinearFeedback(result.gain, result.umax)``; pass the
+        ``LinearFeedback(result.gain, umax=result.umax)``; pass the
         :class:`SaturatingController` for a saturating export.
     steps : int
         Closed-loop samples to compare.
@@ -189,7 +189,7 @@ def check_export(result, model, *, reference: Controller | None = None, steps: i
         if result.controller != "deadbeat" or result.gain is None:
             raise ExportError(f"a {result.controller} export needs its Python controller as "
                               "reference")
-        reference = LinearFeedback(result.gain, result.umax)
+        reference = LinearFeedback(result.gain, umax=result.umax)
     x0 = np.asarray(result.x0 if x0 is None else x0, dtype=float).reshape(-1)
     cc = cc or find_c_compiler()
     if cc is None:

@@ -364,3 +364,11 @@ def test_random_systems_stay_bounded_and_never_raise(n, m, seed, scale, mode):
     if mode == "time-optimal" and statuses[-n:] == ["terminal"] * n:
         # n steps of the (nilpotent) deadbeat law: the exact model is at the endpoint
         assert np.abs(e).max() <= 1e-6 * scale
+
+
+def test_linear_feedback_limit_is_keyword_only():
+    with pytest.raises(TypeError):
+        LinearFeedback([[2.0, 0.0]], 1.0)
+    assert LinearFeedback([[2.0, 0.0]], umax=1.0).make_step([3.0, 0.0]).tolist() == [1.0]
+    with pytest.raises(ModelError, match="umax must be positive"):
+        LinearFeedback([[2.0, 0.0]], umax=0.0)
