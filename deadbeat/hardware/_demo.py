@@ -232,7 +232,8 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
             + ("at 1300 it falls into a sustained oscillation"
                + (f" with a period of {real.period_samples:.3g} samples" if real.period_samples
                   else "") + "." if real.limit_cycle else
-               f"at 1300 the run {'settles' if real.settled else 'does not settle'}.")
+               f"at 1300 the run {'settles' if real.settled else 'does not settle'} "
+               f"(outcome on the model: {real.outcome}).")
             + f" The Hu-Lin certificate proves convergence at 1300 only for errors up to "
             f"{region.alpha:.3g} times this one.")
         report.table(["w (rad/s)", "period (samples)", "Re L", "M/S", "Loeb stable",
