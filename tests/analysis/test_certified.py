@@ -9,17 +9,10 @@ from hypothesis import strategies as st
 
 from deadbeat.analysis import certified_region, find_onset, saturated_deadbeat
 from deadbeat.errors import ModelError
-from deadbeat.models import DiscreteModel, load_model
-from deadbeat.synthesis import deadbeat_gain
+from deadbeat.models import DiscreteModel
 
 E0 = np.array([-30.0, -10.0, 0.0, 0.0])
 LEVEL = 150_000.0
-
-
-@pytest.fixture(scope="module")
-def experiment():
-    m = load_model("experiment")
-    return m, deadbeat_gain(m.A, m.B).G
 
 
 @pytest.fixture(scope="module")

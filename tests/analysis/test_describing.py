@@ -27,12 +27,6 @@ E0 = np.array([-30.0, -10.0, 0.0, 0.0])
 
 
 @pytest.fixture(scope="module")
-def experiment():
-    m = load_model("experiment")
-    return m, deadbeat_gain(m.A, m.B).G
-
-
-@pytest.fixture(scope="module")
 def candidates(experiment):
     m, G = experiment
     return limit_cycle_candidates(m, G)

@@ -14,16 +14,8 @@ from deadbeat.analysis import (
     real_crossings,
     saturated_deadbeat,
 )
-from deadbeat.models import load_model
-from deadbeat.synthesis import deadbeat_gain
 
 E0 = np.array([-30.0, -10.0, 0.0, 0.0])
-
-
-@pytest.fixture(scope="module")
-def experiment():
-    m = load_model("experiment")
-    return m, deadbeat_gain(m.A, m.B).G
 
 
 def test_fig15_is_the_describing_function(tmp_path):

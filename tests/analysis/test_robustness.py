@@ -18,12 +18,6 @@ from deadbeat.synthesis import LinearFeedback, deadbeat_gain
 E0 = np.array([-30.0, -10.0, 0.0, 0.0])
 
 
-@pytest.fixture(scope="module")
-def experiment():
-    m = load_model("experiment")
-    return m, deadbeat_gain(m.A, m.B).G
-
-
 def test_perturbations_are_seeded_relative_and_bounded(experiment):
     m, _ = experiment
     A1, B1 = perturbed_models(m, perturb=0.1, draws=50, seed=5)

@@ -11,16 +11,10 @@ from deadbeat.analysis import (
     simulate_closed_loop,
 )
 from deadbeat.errors import ModelError
-from deadbeat.models import DiscreteModel, load_model
-from deadbeat.synthesis import LinearFeedback, deadbeat_gain
+from deadbeat.models import DiscreteModel
+from deadbeat.synthesis import LinearFeedback
 
 E0 = np.array([-30.0, -10.0, 0.0, 0.0])
-
-
-@pytest.fixture(scope="module")
-def experiment():
-    m = load_model("experiment")
-    return m, deadbeat_gain(m.A, m.B).G
 
 
 # ------------------------------------------------------------------ the paper's study
