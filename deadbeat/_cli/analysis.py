@@ -52,16 +52,12 @@ def _gain(model):
 
 def _model_limit(model):
     """The input limits the model records (``meta['umax']``, or the rig's ``dac_limit``)."""
-    value = model.meta.get("umax", model.meta.get("dac_limit"))
-    if value is None:
+    arr = model.recorded_limits()
+    if arr is None:
         raise BadInput(
             f"--limit is required: model '{model.name}' records no input limit "
             "(meta 'umax' or 'dac_limit')"
         )
-    arr = np.broadcast_to(np.asarray(value, dtype=float), (model.m,))
-    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise BadInput(f"model '{model.name}' records input limits {arr.tolist()}: "
-                       "expected positive numbers, one per input")
     return arr if model.m > 1 else float(arr[0])
 
 

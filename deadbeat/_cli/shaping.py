@@ -75,7 +75,7 @@ def shaper(
             if np.any(limit <= 0):
                 raise BadInput(f"--umax must be positive, got '{umax}'")
         else:
-            limit = m.meta.get("umax", m.meta.get("dac_limit"))
+            limit = m.recorded_limits()
             if limit is None:
                 raise BadInput("--umax is required with --x0: the model records no input limit")
         move = shaped_move(m, e0, umax=limit, kind=kind.value)

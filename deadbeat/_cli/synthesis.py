@@ -67,11 +67,9 @@ def _model_umax(model, text: str | None, method: str) -> np.ndarray | None:
         if np.any(umax <= 0):
             raise BadInput(f"--umax must be positive, got '{text}'")
         return umax
-    meta = model.meta
-    if meta.get("umax") is not None:
-        return np.asarray(meta["umax"], dtype=float)
-    if meta.get("dac_limit") is not None:
-        return np.asarray([meta["dac_limit"]], dtype=float)
+    recorded = model.recorded_limits()
+    if recorded is not None:
+        return recorded
     if method in ("min-time", "bounded-min-norm"):
         raise BadInput(f"--umax is required for --method {method} (the model records no "
                        "input limit)")

@@ -213,6 +213,38 @@ class DiscreteModel:
         """Eigenvalues of ``A``."""
         return np.linalg.eigvals(self.A)
 
+    def recorded_limits(self) -> np.ndarray | None:
+        """The input limits the model records, one per input, or None.
+
+        ``meta['umax']`` (an energy model's ``[limits]``: one number or one per
+        input), else ``meta['dac_limit']`` (a rig's command limit, as in
+        ``experiment``).
+
+        Raises
+        ------
+        ModelError
+            The recorded value is not one positive number or one per input.
+
+        Examples
+        --------
+        >>> from deadbeat.models import load_model
+        >>> load_model("experiment").recorded_limits().tolist()
+        [1300.0]
+        """
+        for key in ("umax", "dac_limit"):
+            value = self.meta.get(key)
+            if value is None:
+                continue
+            try:
+                arr = np.broadcast_to(np.asarray(value, dtype=float), (self.m,)).copy()
+            except (TypeError, ValueError):
+                arr = None
+            if arr is None or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+                raise ModelError(f"model '{self.name}': meta['{key}'] must be positive and "
+                                 f"finite, one number or {self.m} (one per input), got {value!r}")
+            return arr
+        return None
+
     def replace(self, **changes: Any) -> DiscreteModel:
         """A copy with some fields changed (``A``, ``B``, ``dt``, ``meta``, ...)."""
         fields = {k: getattr(self, k) for k in ("A", "B", "dt", "states", "inputs", "meta")}

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from .._files import write_atomic
-from ..errors import DeadbeatError, ExportError
+from ..errors import DeadbeatError, ExportError, ModelError
 from . import _export_casadi as cgen
 from . import _export_templates as tpl
 from ._controller import saturate
@@ -168,27 +168,23 @@ def _vector(value, size: int, name: str, what: str) -> np.ndarray:
 
 
 def _resolve_umax(model, umax) -> np.ndarray | None:
-    """``umax`` as given, else the model's recorded limits (``meta['umax']``, ``dac_limit``)."""
-    source = "umax"
+    """``umax`` as given, else the model's recorded limits (``DiscreteModel.recorded_limits``)."""
     if umax is None:
-        meta = model.meta
-        if meta.get("umax") is not None:
-            umax, source = meta["umax"], "the model's meta['umax']"
-        elif meta.get("dac_limit") is not None:
-            umax, source = meta["dac_limit"], "the model's meta['dac_limit']"
-        else:
-            return None
+        try:
+            return model.recorded_limits()
+        except ModelError as exc:
+            raise ExportError(str(exc)) from None
     try:
         arr = np.broadcast_to(np.asarray(umax, dtype=float), (model.m,)).copy()
     except (TypeError, ValueError):
         raise ExportError(
-            f"{source} must be one number or {model.m} (one per input), got {umax!r}"
+            f"umax must be one number or {model.m} (one per input), got {umax!r}"
         ) from None
-    if source == "umax" and np.all(np.isposinf(arr)):
+    if np.all(np.isposinf(arr)):
         return None  # asked for explicitly: no limit (the rig step still clamps to the DAC)
     if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        hint = " (or inf for every input: no limit)" if source == "umax" else ""
-        raise ExportError(f"{source} must be positive and finite{hint}, got {arr.tolist()}")
+        raise ExportError(f"umax must be positive and finite (or inf for every input: no "
+                          f"limit), got {arr.tolist()}")
     return arr
 
 

@@ -124,8 +124,7 @@ BOUND_RTOL = 1e-9
 
 def _umax(model, umax) -> np.ndarray:
     if umax is None:
-        meta = model.meta
-        umax = meta.get("umax", meta.get("dac_limit"))
+        umax = model.recorded_limits()
         if umax is None:
             raise ModelError(
                 f"umax is needed: model '{model.name}' records no input limits "

@@ -107,3 +107,16 @@ def test_dt_on_discrete_model_is_refused():
 def test_shapes_validated():
     with pytest.raises(ModelError, match="B must have 2 rows, got 3"):
         DiscreteModel(np.eye(2), np.ones((3, 1)), 0.1)
+
+
+def test_recorded_limits():
+    assert load_model("experiment").recorded_limits().tolist() == [1300.0]
+    assert load_model("belt-drive").recorded_limits().tolist() == [20.0]
+    assert load_model("two-link-belt").recorded_limits().tolist() == [20.0, 16.0]
+    plain = DiscreteModel(np.eye(2), np.ones((2, 2)), 0.1)
+    assert plain.recorded_limits() is None
+    assert plain.replace(meta={"umax": 3}).recorded_limits().tolist() == [3.0, 3.0]
+    for bad in ("fast", [1, 2, 3], -1, [1, float("inf")]):
+        with pytest.raises(ModelError,
+                           match=r"meta\['umax'\] must be positive and finite, one number or 2"):
+            plain.replace(meta={"umax": bad}).recorded_limits()
