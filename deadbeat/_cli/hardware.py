@@ -7,6 +7,9 @@ is a pyserial URL: ``socket://127.0.0.1:PORT`` reaches ``deadbeat rig emulate``,
 
 from __future__ import annotations
 
+import signal
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
@@ -92,9 +95,54 @@ def _parse_gains(text: str) -> tuple[float, float]:
     return float(v[0]), float(v[1])
 
 
-def _interrupted(exc: Exception) -> None:
-    err_console.print(f"interrupted: {exc}", markup=False, highlight=False, soft_wrap=True)
+def _interrupted(message: str) -> None:
+    """Say why the command stopped and exit 130; a further Ctrl-C cannot cut the message."""
+    try:
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not the main thread
+        previous = None
+    try:
+        err_console.print(f"interrupted: {message}", markup=False, highlight=False,
+                          soft_wrap=True)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
     raise typer.Exit(INTERRUPTED_EXIT)
+
+
+def _first_interruption(exc: BaseException):
+    """The MoveInterrupted a later Ctrl-C cut short, if any (the chain of exceptions)."""
+    from ..hardware import MoveInterrupted
+
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, MoveInterrupted):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
+@contextmanager
+def _on_rig(opener: Callable[[], object]) -> Iterator:
+    """Open the rig, run a procedure on it, close it; Ctrl-C exits 130 with one sentence.
+
+    The first Ctrl-C stops the procedure at the next sample (DAC at 0, the log
+    kept) and its message is printed; a second one while it shuts down, or while
+    the rig closes, still exits 130 with the first one's message.
+    """
+    from ..hardware import MoveInterrupted
+
+    try:
+        with opener() as rig:
+            yield rig
+    except MoveInterrupted as exc:
+        _interrupted(str(exc))
+    except KeyboardInterrupt as exc:
+        first = _first_interruption(exc)
+        _interrupted(str(first) if first is not None else
+                     "interrupted by Ctrl-C (the rig was told to command 0 as it closed)")
 
 
 def _timing_line(t: dict) -> str:
@@ -125,12 +173,17 @@ def emulate(
     reset_on_connect: bool = typer.Option(
         False, "--reset-on-connect",
         help="Give every connection a fresh rig (at rest, counters 0); for tests."),
+    protocol: int = typer.Option(
+        2, "--protocol",
+        help="Newest protocol version spoken: 2 (32-bit counts) or 1 (an older board: raw "
+        "12-bit counters on the wire)."),
 ) -> None:
     """Serve the simulated rig over TCP with the rig wire protocol (docs/rig-protocol.md)."""
     from ..hardware import run_emulator
 
     run_emulator(listen, config=config, lockstep=lockstep, allow_remote=allow_remote,
-                 faults=fault, events=events, reset_on_connect=reset_on_connect)
+                 faults=fault, events=events, reset_on_connect=reset_on_connect,
+                 protocol=protocol)
 
 
 @rig_app.command("test-run")
@@ -156,7 +209,7 @@ def test_run_cmd(
     as_json: bool = JSON_OPTION,
 ) -> None:
     """The identification test run as the paper ran it; the log feeds 'deadbeat identify'."""
-    from ..hardware import MoveInterrupted, test_run
+    from ..hardware import test_run
 
     aim = _parse_target(target)
     pd_gains = _parse_gains(gains)
@@ -168,17 +221,13 @@ def test_run_cmd(
         raise BadInput(f"--premove-time must be 0 or more seconds, got {premove_time}")
     if output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
-    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
-                   max_overruns=max_overruns)
-    try:
-        with rig:
-            run = test_run(rig, output, premove=premove, premove_time=premove_time,
-                           override=override, override_steps=override_steps, target=aim,
-                           gains=pd_gains,
-                           samples=samples, force=force, realtime=realtime or None,
-                           max_overruns=max_overruns)
-    except MoveInterrupted as exc:
-        _interrupted(exc)
+    with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
+                                  max_overruns=max_overruns)) as rig:
+        run = test_run(rig, output, premove=premove, premove_time=premove_time,
+                       override=override, override_steps=override_steps, target=aim,
+                       gains=pd_gains,
+                       samples=samples, force=force, realtime=realtime or None,
+                       max_overruns=max_overruns)
     data = {"log": str(run.path), "rows": run.rows, "dt": run.meta["dt"],
             "peak_command": int(abs(run.loop.commands).max()) if run.loop.samples else 0,
             "timing": run.loop.timing.as_dict()}
@@ -227,8 +276,12 @@ def move_cmd(
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """A verification move: runs until the error settles or --duration runs out."""
-    from ..hardware import CONTROLLERS, MoveInterrupted, move
+    """A verification move: runs until the error settles or --duration runs out.
+
+    A move that aborts (a lost link, a safety stop, a trip of the board's watchdog)
+    exits 1 with one sentence: the cause first, what the shutdown did, the log.
+    """
+    from ..hardware import CONTROLLERS, move
 
     aim = _parse_target(target)
     pd_gains = _parse_gains(gains)
@@ -259,16 +312,12 @@ def move_cmd(
             raise BadInput(f"--model's sample time {m.dt:g} s differs from --dt {dt:g} s")
     if output is not None and output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
-    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
-                   max_overruns=max_overruns)
-    try:
-        with rig:
-            res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
-                       force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
-                       horizon=horizon, mode=mode, gains=pd_gains,
-                       realtime=realtime or None, max_overruns=max_overruns)
-    except MoveInterrupted as exc:
-        _interrupted(exc)
+    with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
+                                  max_overruns=max_overruns)) as rig:
+        res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
+                   force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
+                   horizon=horizon, mode=mode, gains=pd_gains,
+                   realtime=realtime or None, max_overruns=max_overruns)
     data = res.summary()
 
     def human(con):
@@ -305,22 +354,31 @@ def session_cmd(
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """The whole procedure: test run, identification, gains, verification moves, report."""
-    from ..hardware import MoveInterrupted, session
+    """The whole procedure: test run, identification, gains, verification moves, report.
+
+    A verification move that aborts makes it exit 1 with one sentence naming the move
+    and the cause, after the summary and the report (its partial log is kept).
+    """
+    from ..hardware import MoveAborted, session
 
     aim = _parse_target(target)
     if not duration > 0:
         raise BadInput(f"--duration must be positive, got {duration}")
     if not umax > 0:
         raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
-    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries)
-    try:
-        with rig:
+    aborted = None
+    with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout,
+                                  retries=retries)) as rig:
+        try:
             res = session(rig, output, target=aim, duration=duration, umax=umax, force=force,
                           realtime=realtime or None)
-    except MoveInterrupted as exc:
-        _interrupted(exc)
+        except MoveAborted as exc:
+            if exc.result is None:
+                raise
+            aborted, res = exc, exc.result
     data = res.summary()
+    if aborted is not None:
+        data["aborted"] = aborted.moves
 
     def human(con):
         con.print(f"session in {res.out_dir}: belt period {res.belt_period:.3f} s identified "
@@ -335,6 +393,9 @@ def session_cmd(
         con.print(f"report: {res.report}")
 
     emit(data, human, as_json)
+    if aborted is not None:  # the summary and report are out; the session still failed
+        err_console.print(f"failed: {aborted}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:

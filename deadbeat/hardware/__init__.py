@@ -11,6 +11,7 @@ from ._emulator import run_emulator
 from ._loop import LOG_COLUMNS, LoopResult, SampleLoop, TimingStats, timing_stats
 from ._procedures import (
     CONTROLLERS,
+    MoveAborted,
     MoveInterrupted,
     MoveResult,
     SessionResult,
@@ -34,6 +35,7 @@ __all__ = [
     "demo",
     "CONTROLLERS",
     "CounterUnwrapper",
+    "MoveAborted",
     "MoveInterrupted",
     "MoveResult",
     "SessionResult",

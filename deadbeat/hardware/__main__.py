@@ -11,6 +11,7 @@ import sys
 
 from ..errors import DeadbeatError
 from ._emulator import run_emulator
+from ._protocol import PROTOCOL_VERSION
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -26,11 +27,14 @@ def main(argv: list[str] | None = None) -> int:
     emu.add_argument("--events", help="Append one JSON line per event to this file.")
     emu.add_argument("--reset-on-connect", action="store_true",
                      help="A fresh rig for every connection (tests).")
+    emu.add_argument("--protocol", type=int, default=PROTOCOL_VERSION,
+                     help="Newest protocol version spoken (1: an older board, raw 12-bit "
+                     "counters on the wire).")
     args = parser.parse_args(argv)
     try:
         run_emulator(args.listen, config=args.config, lockstep=args.lockstep,
                      allow_remote=args.allow_remote, faults=args.fault, events=args.events,
-                     reset_on_connect=args.reset_on_connect)
+                     reset_on_connect=args.reset_on_connect, protocol=args.protocol)
     except (ValueError, FileNotFoundError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2

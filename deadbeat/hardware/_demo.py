@@ -24,10 +24,13 @@ from typing import Any
 import numpy as np
 
 from .._files import write_atomic
-from ..errors import DeadbeatError
+from ..errors import DeadbeatError, RigError
 from ._procedures import (
     CONTROLLERS,
+    MoveAborted,
+    MoveInterrupted,
     MoveResult,
+    _link_alive,
     _plot_fit,
     _plot_move,
     move,
@@ -138,8 +141,13 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
     ------
     FileExistsError
         ``out_dir`` is not empty and ``force`` is false.
+    MoveAborted
+        A verification move aborted (DAC at 0, its partial log kept): the rest of
+        the demo ran and the report is written (the exception's ``result``); the
+        message names each aborted move and its cause.
     RigError
-        The rig failed (the DAC is left at 0, the logs hold every sample).
+        The rig failed otherwise, or the link was lost (the DAC is left at 0, the
+        logs hold every sample).
     """
     import matplotlib
 
@@ -253,13 +261,21 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
         # 4. verification moves
         moves: dict[str, MoveResult] = {}
         notes: list[str] = []
+        aborted: dict[str, str] = {}
         for kind in CONTROLLERS:
             say(f"{kind} move")
             try:
                 moves[kind] = move(rig, model, target=DEMO_TARGET, controller=kind,
                                    duration=DEMO_MOVE_DURATION, log=out / f"move-{kind}.csv",
                                    force=True, umax=DEMO_UMAX)
-            except (ImportError, DeadbeatError) as exc:
+            except MoveInterrupted:
+                raise
+            except RigError as exc:  # aborted: DAC at 0, partial log kept; go on if the link does
+                if not _link_alive(rig):
+                    raise
+                aborted[kind] = str(exc)
+                notes.append(str(exc))
+            except (ImportError, DeadbeatError) as exc:  # the controller could not be built
                 if kind in ("pd", "deadbeat"):
                     raise
                 notes.append(f"the {kind} move could not run: {exc}")
@@ -293,8 +309,12 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
     report.text("`model.json` (identified model), `gains.json`, `test-run.csv` and "
                 "`move-*.csv` (every sample as taken), `c-*/` (generated C), the figures as PNG.")
     path = report.write(out, force=True)
-    return DemoResult(out, path, period, np.asarray(G), onset.onset, moves, export_checks,
-                      timings)
+    result = DemoResult(out, path, period, np.asarray(G), onset.onset, moves, export_checks,
+                        timings)
+    if aborted:
+        raise MoveAborted(f"{'; '.join(aborted.values())}; the rest of the demo and its report "
+                          f"are in {out}", moves=aborted, result=result)
+    return result
 
 
 def _rig_saturating(model):

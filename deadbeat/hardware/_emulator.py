@@ -10,10 +10,17 @@ board on ``/dev/ttyUSB0``. Two modes:
   EXCHANGE's command takes effect when it arrives and the reply carries the
   counters latched at the next tick.
 
-One host is served at a time (others wait in the listen queue). The watchdog
-commands 0 when the host is silent for longer than it asked for in HELLO, and
-losing the connection commands 0. Faults can be injected for tests: drop an
-EXCHANGE, garble a reply's checksum, close the connection mid-move.
+One host holds the board at a time: the first to complete HELLO. Other
+connections are served side by side in the same loop, but may only say HELLO:
+while the holder is active they are answered ERROR 6 (busy); a holder silent
+for :data:`IDLE_TIMEOUT` loses the board to a host that asks for it, and a
+connection that sends no HELLO within :data:`HELLO_TIMEOUT` is closed, so an
+idle client never blocks the others. The watchdog commands 0 when the holder
+is silent for longer than it asked for in HELLO, and losing its connection
+commands 0. Protocol versions 1 (raw 12-bit counters) and 2 (32-bit counts
+extended at every tick) are both spoken, or only 1 with ``protocol=1`` (an
+older board, for tests). Faults can be injected for tests: drop an EXCHANGE,
+garble a reply's checksum, close the connection mid-move.
 """
 
 from __future__ import annotations
@@ -42,6 +49,15 @@ MAX_CATCH_UP = 5.0
 #: In wall-clock mode, the last stretch before a tick is waited for by polling, since
 #: ``select`` oversleeps by tens of microseconds.
 SPIN_BEFORE_TICK = 3e-4
+#: A connection must say HELLO within this long, s (a host does at once); one that sends
+#: nothing, or is refused and then stays silent, is closed after it.
+HELLO_TIMEOUT = 2.0
+#: A host that holds the board and has sent nothing for this long loses it to another host
+#: that asks for it, s. Ten times the default watchdog: by then the watchdog has commanded 0,
+#: and a working host (which exchanges every sample) is never that silent mid-move.
+IDLE_TIMEOUT = 1.0
+#: Connections served at once (the holder and hosts asking for the board); more are closed.
+MAX_CONNECTIONS = 8
 
 
 @dataclass(frozen=True)
@@ -137,7 +153,7 @@ class _Closed(Exception):
 
 
 class Emulator:
-    """The board: a :class:`SimPlant` behind the wire protocol.
+    """The board: a :class:`SimPlant` behind the wire protocol, serving several connections.
 
     Parameters
     ----------
@@ -150,24 +166,34 @@ class Emulator:
         Append one JSON line per event (connections, handshakes, commands of 0 and
         why, faults) to this file.
     reset_on_connect : bool, optional
-        Every connection finds a fresh plant (at rest, counters 0): a power-cycled
-        rig, for deterministic tests. Default: the rig keeps its state.
+        Every host that takes the board finds a fresh plant (at rest, counters 0): a
+        power-cycled rig, for deterministic tests. Default: the rig keeps its state.
+    protocol : int, optional
+        The newest protocol version spoken (default :data:`PROTOCOL_VERSION`; 1: an
+        older board that sends raw 12-bit counters).
     """
 
     def __init__(self, config: SimRigConfig, *, lockstep: bool = False,
                  faults: Sequence[Fault] = (), events: str | os.PathLike | None = None,
-                 reset_on_connect: bool = False):
+                 reset_on_connect: bool = False, protocol: int = P.PROTOCOL_VERSION):
+        if protocol not in P.PROTOCOL_VERSIONS:
+            raise ValueError(f"--protocol must be one of "
+                             f"{', '.join(map(str, sorted(P.PROTOCOL_VERSIONS)))}, got {protocol}")
         self.config = config
         self.reset_on_connect = reset_on_connect
         self.plant = SimPlant(config)
         self.lockstep = lockstep
         self.faults = tuple(faults)
         self.event = _EventLog(events)
+        self.versions = tuple(sorted(v for v in P.PROTOCOL_VERSIONS if v <= protocol))
         self.watchdog_trips = 0
         self.exchanges_total = 0
+        self.owner: _Session | None = None
+        self.sessions: list[_Session] = []
+        self._origin = self.plant.encoder_counts()  # the encoder counts at the last ZERO
         self._last_wall = time.monotonic()
 
-    # Plant time ---------------------------------------------------------------------------
+    # Plant time and counters --------------------------------------------------------------
 
     def _catch_up(self, now: float) -> None:
         """Wall-clock mode: run the plant up to wall time ``now`` under the held command."""
@@ -184,40 +210,131 @@ class Emulator:
             self.plant.apply([0])
         self.event("dac-zero", reason=reason)
 
-    # One connection ----------------------------------------------------------------------
+    def reset_plant(self) -> None:
+        self.plant.reset()
+        self._origin = self.plant.encoder_counts()
 
-    def handle(self, conn: socket.socket, peer: Any = None) -> None:
-        """Serve one host until it leaves; the command is 0 afterwards."""
+    def zero(self) -> None:
+        self.plant.zero()
+        self._origin = self.plant.encoder_counts()
+
+    def counters(self, version: int) -> list[int]:
+        """Latch the counters as a COUNTS reply of ``version`` carries them.
+
+        Version 1: the raw hardware counters. Version 2: the counts since the last ZERO
+        modulo 2**32, with the same read noise and glitches, as a board that extends
+        its hardware counters at every tick sends them (the plant's exact counts stand
+        for that extension, so a descheduled emulator never loses a wrap either).
+        """
+        raw = self.plant.raw()
+        if version < 2:
+            return raw.tolist()
+        span = 1 << self.config.counter_bits
+        exact = self.plant.encoder_counts() - self._origin
+        noise = (raw - exact + span // 2) % span - span // 2
+        return ((exact + noise) % (1 << P.WIDE_COUNTER_BITS)).tolist()
+
+    # Connections --------------------------------------------------------------------------
+
+    def serve_forever(self, srv: socket.socket,
+                      should_stop: Callable[[], bool] | None = None) -> None:
+        """Serve every connection to the listening socket ``srv`` until ``should_stop()``."""
+        while not (should_stop and should_stop()):
+            now = time.monotonic()
+            timeout = min([0.2, *(s.timeout(now) for s in self.sessions)])
+            readable, _, _ = select.select([srv, *(s.conn for s in self.sessions)], [], [],
+                                           max(0.0, timeout))
+            owner = self.owner
+            if owner is not None and owner.ready and not self.lockstep:
+                now = time.monotonic()
+                while now >= owner.next_tick:
+                    self._guard(owner, owner.on_tick)
+                    now = time.monotonic()
+            for sock in readable:
+                if sock is srv:
+                    self._accept(srv)
+                    continue
+                session = next((s for s in self.sessions if s.conn is sock), None)
+                if session is not None:
+                    self._guard(session, session.on_readable)
+            self._housekeeping(time.monotonic())
+
+    def _guard(self, session: _Session, action: Callable[[], None]) -> None:
+        try:
+            action()
+        except _Closed as exc:
+            self.drop(session, str(exc))
+        except OSError as exc:
+            self.drop(session, f"socket error: {exc}")
+
+    def _accept(self, srv: socket.socket) -> None:
+        conn, peer = srv.accept()
+        if len(self.sessions) >= MAX_CONNECTIONS:
+            self.event("refused", peer=str(peer), why=f"{MAX_CONNECTIONS} connections open")
+            conn.close()
+            return
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         conn.setblocking(False)
-        self._catch_up(time.monotonic())
-        if self.reset_on_connect:
-            self.plant.reset()
-        s = _Session(self, conn)
+        self.sessions.append(_Session(self, conn, peer))
         self.event("connect", peer=str(peer))
-        try:
-            s.run()
-        except _Closed as exc:
-            self.event("disconnect", why=str(exc))
-        except OSError as exc:
-            self.event("disconnect", why=f"socket error: {exc}")
-        finally:
+
+    def drop(self, session: _Session, why: str) -> None:
+        """Close one connection; if it held the board, the command is 0 afterwards."""
+        if session not in self.sessions:
+            return
+        self.sessions.remove(session)
+        self.event("disconnect", peer=str(session.peer), why=why)
+        if session is self.owner:
+            self.owner = None
             self._command_zero("connection closed")
-            try:
-                conn.close()
-            except OSError:
-                pass
+        try:
+            session.conn.close()
+        except OSError:
+            pass
+
+    def _housekeeping(self, now: float) -> None:
+        owner = self.owner
+        if owner is not None:
+            owner.check_watchdog(now)
+        for s in list(self.sessions):
+            if s is not owner and now - s.last_heard > HELLO_TIMEOUT:
+                self.drop(s, f"no HELLO within {HELLO_TIMEOUT:g} s" if not s.said_hello
+                          else f"silent for {HELLO_TIMEOUT:g} s without holding the board")
+
+    def claim(self, session: _Session, f: P.Frame) -> bool:
+        """Whether ``session`` may take the board with this HELLO (else it was told why)."""
+        owner = self.owner
+        if owner is None or owner is session:
+            return True
+        now = time.monotonic()
+        silent = now - owner.last_heard
+        if silent > IDLE_TIMEOUT:
+            self.drop(owner, f"silent for {silent:.1f} s while another host asked for the board")
+            return True
+        session.error(f, P.ErrorCode.BUSY,
+                      f"another host holds the board (connected {now - owner.connected:.1f} s "
+                      f"ago, last heard {silent * 1e3:.0f} ms ago); try again when it leaves")
+        return False
+
+    def close(self) -> None:
+        for s in list(self.sessions):
+            self.drop(s, "emulator stopped")
+        self._command_zero("emulator stopped")
+        self.event.close()
 
 
 class _Session:
-    def __init__(self, emu: Emulator, conn: socket.socket):
+    def __init__(self, emu: Emulator, conn: socket.socket, peer: Any = None):
         self.emu = emu
         self.conn = conn
+        self.peer = peer
         self.decoder = P.FrameDecoder()
         self.ready = False
+        self.said_hello = False
+        self.version = P.PROTOCOL_VERSION
         self.dt = emu.config.dt
         self.watchdog = 0.1
-        self.last_frame = time.monotonic()
+        self.connected = self.last_heard = self.last_frame = time.monotonic()
         self.tick = 0
         self.next_tick = 0.0
         self.status = 0
@@ -252,43 +369,40 @@ class _Session:
         self.emu.event("error", code=P.ErrorCode.NAMES.get(code, code), message=message)
         self.reply(req, P.MsgType.ERROR, P.pack_error(code, message))
 
-    # Main loop ----------------------------------------------------------------------------
+    # Timing -------------------------------------------------------------------------------
 
-    def run(self) -> None:
+    def holds_board(self) -> bool:
+        return self.emu.owner is self
+
+    def timeout(self, now: float) -> float:
+        """How long the server may sleep before this connection needs attention, s."""
+        if not (self.ready and self.holds_board()):
+            return self.last_heard + HELLO_TIMEOUT - now
+        wait = self.last_frame + self.watchdog - now
+        if not self.emu.lockstep:
+            tick = self.next_tick - now
+            wait = min(wait, 0.0 if tick < SPIN_BEFORE_TICK else tick - SPIN_BEFORE_TICK)
+        return wait
+
+    def check_watchdog(self, now: float) -> None:
         emu = self.emu
-        while True:
-            now = time.monotonic()
-            timeout = 0.5
-            if self.ready:
-                timeout = min(timeout, max(0.0, self.last_frame + self.watchdog - now))
-                if not emu.lockstep:
-                    wait = self.next_tick - now
-                    timeout = min(timeout, 0.0 if wait < SPIN_BEFORE_TICK else
-                                  wait - SPIN_BEFORE_TICK)
-            readable, _, _ = select.select([self.conn], [], [], timeout)
-            now = time.monotonic()
-            if self.ready and not emu.lockstep:
-                while now >= self.next_tick:
-                    self.on_tick()
-                    now = time.monotonic()
-            if readable:
-                try:
-                    data = self.conn.recv(4096)
-                except BlockingIOError:
-                    data = None
-                except ConnectionError as exc:
-                    raise _Closed(f"connection error: {exc}") from None
-                if data == b"":
-                    raise _Closed("host closed the connection")
-                if data:
-                    for frame in self.decoder.feed(data):
-                        self.on_frame(frame)
-            now = time.monotonic()
-            if self.ready and now - self.last_frame > self.watchdog and any(emu.plant.command):
-                emu.watchdog_trips += 1
-                self.status |= P.Status.WATCHDOG | P.Status.SAFE
-                self.running = False
-                emu._command_zero(f"watchdog: host silent for more than {self.watchdog:g} s")
+        if self.ready and now - self.last_frame > self.watchdog and any(emu.plant.command):
+            emu.watchdog_trips += 1
+            self.status |= P.Status.WATCHDOG | P.Status.SAFE
+            self.running = False
+            emu._command_zero(f"watchdog: host silent for more than {self.watchdog:g} s")
+
+    def on_readable(self) -> None:
+        try:
+            data = self.conn.recv(4096)
+        except BlockingIOError:
+            return
+        except ConnectionError as exc:
+            raise _Closed(f"connection error: {exc}") from None
+        if data == b"":
+            raise _Closed("host closed the connection")
+        for frame in self.decoder.feed(data):
+            self.on_frame(frame)
 
     def on_tick(self) -> None:
         emu = self.emu
@@ -299,19 +413,35 @@ class _Session:
             seq, garble = self.pending
             self.pending = None
             req = P.Frame(P.MsgType.EXCHANGE, seq, b"")
-            payload = P.CountsReply.pack_values(self.tick, self.status, emu.plant.raw())
+            payload = P.CountsReply.pack_values(self.tick, self.status,
+                                                emu.counters(self.version),
+                                                P.counts_width(self.version))
             self.status = 0
             self.reply(req, P.MsgType.EXCHANGE | P.MsgType.REPLY, payload, garble=garble)
         elif self.running:
             self.status |= P.Status.LATE
+
+    # Requests -----------------------------------------------------------------------------
 
     def on_frame(self, f: P.Frame) -> None:
         emu = self.emu
         if not f.crc_ok:
             emu.event("bad-crc-request", type=P.MsgType.name(f.type), seq=f.seq)
             return
-        self.last_frame = time.monotonic()
+        self.last_heard = time.monotonic()
         T = P.MsgType
+        if f.type == T.HELLO:
+            self.said_hello = True
+            if emu.claim(self, f):
+                self.on_hello(f)
+            return
+        if not self.holds_board():
+            if emu.owner is not None:
+                self.error(f, P.ErrorCode.BUSY, "another host holds the board")
+            else:
+                self.error(f, P.ErrorCode.NOT_READY, "send HELLO first")
+            return
+        self.last_frame = self.last_heard
         if f.type == T.EXCHANGE:
             self.exchanges += 1
             for fault in emu.faults:
@@ -322,9 +452,7 @@ class _Session:
                     emu.event("fault", kind="close", seq=f.seq, exchange=self.exchanges)
                     raise _Closed("fault injection: closed mid-move")
         # A retry of the last request: answer again, do not execute again.
-        if self.cache is not None and self.cache[0] == f.type and self.cache[1] == f.seq and (
-            f.type != T.HELLO
-        ):
+        if self.cache is not None and self.cache[0] == f.type and self.cache[1] == f.seq:
             garble = f.type == T.EXCHANGE and any(
                 x.kind == "crc" and x.hits(self.exchanges) for x in emu.faults
             )
@@ -336,12 +464,6 @@ class _Session:
             return
         if self.pending is not None and f.type == T.EXCHANGE and f.seq == self.pending[0]:
             return  # already applied, the reply goes out at the tick
-        if f.type == T.HELLO:
-            self.on_hello(f)
-            return
-        if not self.ready:
-            self.error(f, P.ErrorCode.NOT_READY, "send HELLO first")
-            return
         handler = {
             T.EXCHANGE: self.on_exchange, T.READ: self.on_read, T.ZERO: self.on_zero,
             T.SAFE: self.on_safe, T.STATUS: self.on_status, T.BYE: self.on_bye,
@@ -358,10 +480,11 @@ class _Session:
         except RigError as exc:
             self.error(f, P.ErrorCode.FRAME, str(exc))
             return
-        if hello.version != P.PROTOCOL_VERSION:
+        if hello.version not in emu.versions:
+            spoken = (f"version {emu.versions[0]}" if len(emu.versions) == 1 else
+                      "versions " + " and ".join(map(str, emu.versions)))
             self.error(f, P.ErrorCode.VERSION,
-                       f"the board speaks protocol version {P.PROTOCOL_VERSION}, "
-                       f"the host asked for {hello.version}")
+                       f"the board speaks protocol {spoken}, the host asked for {hello.version}")
             return
         dt = hello.dt_us * 1e-6 if hello.dt_us else cfg.dt
         if not cfg.dt_min - 1e-12 <= dt <= cfg.dt_max + 1e-12:
@@ -369,25 +492,39 @@ class _Session:
                        f"sample period {dt * 1e3:g} ms is outside the board's "
                        f"{cfg.dt_min * 1e3:g}..{cfg.dt_max * 1e3:g} ms")
             return
+        if emu.owner is not self:
+            emu._catch_up(time.monotonic())
+            emu.owner = self
+            if emu.reset_on_connect:
+                emu.reset_plant()
+        self.version = hello.version
         self.dt = dt
         self.watchdog = (hello.watchdog_ms * 1e-3 if hello.watchdog_ms
                          else max(0.1, DEFAULT_WATCHDOG_PERIODS * dt))
         emu._command_zero("hello")
         self.ready = True
+        self.last_frame = time.monotonic()
         self.tick = 0
         self.status = 0
         self.running = False
         self.pending = None
+        self.cache = None
         self.next_tick = time.monotonic() + dt
         flags = P.HelloReply.LOCKSTEP if emu.lockstep else P.HelloReply.CLOCKED
         reply = P.HelloReply(
-            P.PROTOCOL_VERSION, 1, 2, cfg.counter_bits, cfg.counts_per_rev, cfg.dac_min,
+            hello.version, 1, 2, cfg.counter_bits, cfg.counts_per_rev, cfg.dac_min,
             cfg.dac_max, round(dt * 1e6), round(cfg.dt_min * 1e6), round(cfg.dt_max * 1e6), flags,
             round(2.0 * cfg.dac_volts / (1 << cfg.dac_bits) * 1e6), cfg.name,
+            round(self.watchdog * 1e3),
         )
-        emu.event("hello", dt=dt, watchdog=self.watchdog,
+        emu.event("hello", dt=dt, watchdog=self.watchdog, version=hello.version,
                   mode="lockstep" if emu.lockstep else "wall-clock")
         self.reply(f, P.MsgType.HELLO | P.MsgType.REPLY, reply.pack())
+
+    def _counts(self) -> bytes:
+        return P.CountsReply.pack_values(self.tick, self.status,
+                                         self.emu.counters(self.version),
+                                         P.counts_width(self.version))
 
     def on_exchange(self, f: P.Frame) -> None:
         emu, cfg = self.emu, self.emu.config
@@ -410,7 +547,7 @@ class _Session:
             emu.plant.apply(command)
             emu.plant.advance(self.dt)
             self.tick += 1
-            payload = P.CountsReply.pack_values(self.tick, self.status, emu.plant.raw())
+            payload = self._counts()
             self.status = 0
             self.reply(f, P.MsgType.EXCHANGE | P.MsgType.REPLY, payload, garble=garble)
         else:
@@ -419,14 +556,12 @@ class _Session:
             self.pending = (f.seq, garble)
 
     def on_read(self, f: P.Frame) -> None:
-        emu = self.emu
-        emu._catch_up(time.monotonic())
-        payload = P.CountsReply.pack_values(self.tick, self.status, emu.plant.raw())
-        self.reply(f, P.MsgType.READ | P.MsgType.REPLY, payload)
+        self.emu._catch_up(time.monotonic())
+        self.reply(f, P.MsgType.READ | P.MsgType.REPLY, self._counts())
 
     def on_zero(self, f: P.Frame) -> None:
         self.emu._catch_up(time.monotonic())
-        self.emu.plant.zero()
+        self.emu.zero()
         self.emu.event("zero")
         self.reply(f, P.MsgType.ZERO | P.MsgType.REPLY)
 
@@ -452,49 +587,44 @@ class _Session:
 def serve(address: tuple[str, int], config: SimRigConfig, *, lockstep: bool = False,
           faults: Sequence[Fault] = (), events: str | os.PathLike | None = None,
           reset_on_connect: bool = False, on_ready: Callable[[tuple[str, int]], None] | None = None,
-          should_stop: Callable[[], bool] | None = None) -> None:
-    """Listen on ``address`` and serve hosts one after another until stopped.
+          should_stop: Callable[[], bool] | None = None,
+          protocol: int = P.PROTOCOL_VERSION) -> None:
+    """Listen on ``address`` and serve hosts until stopped.
 
     Parameters
     ----------
     address : (host, port)
         Port 0 picks a free port; ``on_ready`` gets the bound address.
-    config, lockstep, faults, events, reset_on_connect
+    config, lockstep, faults, events, reset_on_connect, protocol
         See :class:`Emulator`.
     on_ready : callable, optional
         Called once with the bound ``(host, port)``, when connections are accepted.
     should_stop : callable, optional
-        Polled between connections; true ends the server.
+        Polled at least every 0.2 s; true ends the server.
     """
     host, port = address
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     emu = Emulator(config, lockstep=lockstep, faults=faults, events=events,
-                   reset_on_connect=reset_on_connect)
+                   reset_on_connect=reset_on_connect, protocol=protocol)
     with socket.socket(family, socket.SOCK_STREAM) as srv:
         srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         srv.bind((host, port))
-        srv.listen(4)
+        srv.listen(MAX_CONNECTIONS)
         bound = srv.getsockname()[:2]
         emu.event("listen", host=bound[0], port=bound[1],
-                  mode="lockstep" if lockstep else "wall-clock")
+                  mode="lockstep" if lockstep else "wall-clock", protocol=max(emu.versions))
         if on_ready is not None:
             on_ready((bound[0], bound[1]))
         try:
-            while not (should_stop and should_stop()):
-                readable, _, _ = select.select([srv], [], [], 0.2)
-                if not readable:
-                    continue
-                conn, peer = srv.accept()
-                emu.handle(conn, peer)
+            emu.serve_forever(srv, should_stop)
         finally:
-            emu._command_zero("emulator stopped")
-            emu.event.close()
+            emu.close()
 
 
 def run_emulator(listen: str, *, config: str | os.PathLike | None = None, lockstep: bool = False,
                  allow_remote: bool = False, faults: Sequence[str] = (),
                  events: str | os.PathLike | None = None, reset_on_connect: bool = False,
-                 out=None) -> None:
+                 protocol: int = P.PROTOCOL_VERSION, out=None) -> None:
     """What ``deadbeat rig emulate`` does: check the arguments, announce, serve until stopped.
 
     Prints ``listening on HOST:PORT (...)`` (one line, flushed) once connections are
@@ -503,8 +633,8 @@ def run_emulator(listen: str, *, config: str | os.PathLike | None = None, lockst
     Raises
     ------
     ValueError
-        A bad ``--listen`` (or one that is not loopback without ``allow_remote``) or
-        ``--fault``; a bad rig configuration file.
+        A bad ``--listen`` (or one that is not loopback without ``allow_remote``),
+        ``--fault`` or ``--protocol``; a bad rig configuration file.
     """
     import signal
     import sys
@@ -513,6 +643,9 @@ def run_emulator(listen: str, *, config: str | os.PathLike | None = None, lockst
 
     address = parse_listen(listen, allow_remote=allow_remote)
     parsed = [parse_fault(f) for f in faults]
+    if protocol not in P.PROTOCOL_VERSIONS:
+        raise ValueError(f"--protocol must be one of "
+                         f"{', '.join(map(str, sorted(P.PROTOCOL_VERSIONS)))}, got {protocol}")
     cfg = load_simrig_config(config)
     out = sys.stdout if out is None else out
 
@@ -523,11 +656,12 @@ def run_emulator(listen: str, *, config: str | os.PathLike | None = None, lockst
 
     def ready(bound):
         mode = "lock-step" if lockstep else "wall-clock"
-        out.write(f"listening on {bound[0]}:{bound[1]} ({mode}, dt {cfg.dt * 1e3:g} ms)\n")
+        out.write(f"listening on {bound[0]}:{bound[1]} ({mode}, dt {cfg.dt * 1e3:g} ms, "
+                  f"protocol {protocol})\n")
         out.flush()
 
     try:
         serve(address, cfg, lockstep=lockstep, faults=parsed, events=events,
-              reset_on_connect=reset_on_connect, on_ready=ready)
+              reset_on_connect=reset_on_connect, on_ready=ready, protocol=protocol)
     except KeyboardInterrupt:
         pass

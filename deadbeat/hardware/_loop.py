@@ -4,8 +4,11 @@ Each sample ``k``: read ``x(k)`` (the counters the previous exchange returned),
 ask the policy for ``u(k)``, append the row ``(k, t, x(k), u(k), period, late)``
 to the log and flush it, then exchange ``u(k)`` for ``x(k+1)``. When the loop
 ends for any reason (done, the policy stops, a soft travel limit, too many
-overruns in a row, Ctrl-C, an exception, a lost rig) the rig is commanded 0;
-the log holds every sample taken.
+overruns in a row, a trip of the board's watchdog, Ctrl-C, an exception, a
+lost rig) the rig is commanded 0; the log holds every sample taken. A fault is
+reported first and what the shutdown did after it: "DAC at 0", or, when the
+link itself is gone, that commanding 0 failed too and the board's watchdog
+stops the motor. Ctrl-C during the shutdown waits for it to finish.
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ import numpy as np
 from ..errors import RigError
 from ._rig import Rig, check_command
 
-__all__ = ["SampleLoop", "LoopResult", "TimingStats", "LOG_COLUMNS", "timing_stats"]
+__all__ = ["SampleLoop", "LoopResult", "TimingStats", "LOG_COLUMNS", "timing_stats",
+           "with_shutdown", "end_safely", "who_stops"]
 
 #: Columns of a rig log, in order. ``identify`` reads ``motor``, ``load`` (positions) and
 #: ``dac`` (input) from the header metadata; the rest are timing.
@@ -104,7 +108,9 @@ class LoopResult:
     ----------
     reason : str
         ``"done"`` (ran its samples), ``"stopped"`` (the policy said so),
-        ``"travel-limit"``, ``"overrun"``, ``"interrupted"`` (Ctrl-C).
+        ``"travel-limit"``, ``"overrun"``, ``"watchdog"`` (the board reported that its
+        watchdog commanded 0: the host was silent too long, the run is not the
+        experiment asked for), ``"interrupted"`` (Ctrl-C).
     counts : (N+1, channels) int ndarray
         ``x(0) .. x(N)``.
     commands : (N, dac channels) int ndarray
@@ -134,12 +140,20 @@ class LoopResult:
 
 
 class _SigintGuard:
-    """Turn Ctrl-C into a flag the loop polls, so a frame is never cut in half."""
+    """Turn Ctrl-C into a count the loop polls, so that a frame or a shutdown is never cut short.
 
-    def __init__(self, enabled: bool):
+    ``hits`` counts the Ctrl-Cs while the guard is on; the process's own handler is
+    back in place afterwards.
+    """
+
+    def __init__(self, enabled: bool = True):
         self.enabled = enabled and threading.current_thread() is threading.main_thread()
-        self.hit = False
+        self.hits = 0
         self._previous = None
+
+    @property
+    def hit(self) -> bool:
+        return self.hits > 0
 
     def __enter__(self):
         if self.enabled:
@@ -148,11 +162,68 @@ class _SigintGuard:
         return self
 
     def _handler(self, signum, frame):  # noqa: ARG002
-        self.hit = True
+        self.hits += 1
 
     def __exit__(self, *exc):
         if self.enabled:
             signal.signal(signal.SIGINT, self._previous)
+
+
+def who_stops(rig: Rig) -> str:
+    """Who stops the motor when the host cannot: the board's watchdog, and after how long."""
+    watchdog = getattr(rig.info(), "watchdog", None)
+    if watchdog:
+        return (f"the board's watchdog stops the motor (it commands 0 after {watchdog:g} s "
+                "without a frame from the host)")
+    return "the board's watchdog stops the motor (it commands 0 when the host goes silent)"
+
+
+def _try_safe(rig: Rig) -> Exception | None:
+    try:
+        rig.safe()
+    except Exception as exc:  # the link may be gone: the board's watchdog takes over
+        return exc
+    return None
+
+
+def with_shutdown(fault: BaseException, rig: Rig) -> BaseException:
+    """Command 0 after ``fault``; the exception to raise, the fault first, the shutdown after.
+
+    A :class:`~deadbeat.errors.RigError` comes back as a new ``RigError`` whose message
+    is the fault's, then ``"; "`` and what commanding 0 did: ``"DAC at 0"``, or that
+    it failed too and who stops the motor instead (:func:`who_stops`); any other
+    exception gets that as a note. Either carries it as ``shutdown``, and an
+    exception that already does comes back unchanged (one shutdown per fault).
+    """
+    if getattr(fault, "shutdown", None) is not None:
+        return fault
+    failed = _try_safe(rig)
+    account = "DAC at 0" if failed is None else (
+        f"commanding 0 failed too ({failed}), so {who_stops(rig)}")
+    if isinstance(fault, RigError):
+        out: BaseException = RigError(f"{fault}; {account}")
+        out.__cause__ = fault
+    else:
+        out = fault
+        out.add_note(account)
+    out.shutdown = account
+    return out
+
+
+def end_safely(rig: Rig) -> None:
+    """Command 0 at the end of a run.
+
+    Raises
+    ------
+    RigError
+        The rig could not be reached: the message says so and who stops the motor.
+    """
+    failed = _try_safe(rig)
+    if failed is not None:
+        err = RigError(f"commanding 0 at the end of the run failed ({failed}), so "
+                       f"{who_stops(rig)}")
+        err.shutdown = err.args[0]
+        raise err from failed
 
 
 class SampleLoop:
@@ -224,8 +295,9 @@ class SampleLoop:
         Raises
         ------
         RigError
-            From the rig (lost, faulty), after commanding 0; the log keeps every
-            sample up to the failure.
+            From the rig (lost, faulty, counters that cannot be unwrapped), after
+            commanding 0: the message says at which sample, what failed, and then
+            what the shutdown did; the log keeps every sample up to the failure.
         """
         if steps < 0:
             raise RigError(f"steps must be 0 or more, got {steps}")
@@ -242,12 +314,14 @@ class SampleLoop:
         consecutive = 0
         guard = _SigintGuard(self.handle_sigint)
         clock = time.perf_counter
-        try:
-            with guard:
+        k = 0
+        with guard:  # on through the shutdown: a second Ctrl-C does not cut SAFE short
+            try:
                 t0 = clock()
                 x = rig.read()
                 prev_start = None
                 missed_before = getattr(rig, "ticks_missed", 0)
+                trips_before = getattr(rig, "watchdog_trips", 0)
                 for k in range(steps + 1):
                     if host_paced:
                         target = t0 + k * dt
@@ -278,8 +352,11 @@ class SampleLoop:
                     periods.append(period)
                     late.append(is_late)
                     stop_reason = None
+                    trips = getattr(rig, "watchdog_trips", 0)
                     if guard.hit:
                         stop_reason = ("interrupted", "interrupted by Ctrl-C")
+                    elif trips > trips_before:
+                        stop_reason = ("watchdog", self._watchdog_message(k, periods))
                     elif (violation := self._travel_violation(x)) is not None:
                         stop_reason = ("travel-limit", violation)
                     elif consecutive >= self.max_overruns:
@@ -301,10 +378,12 @@ class SampleLoop:
                     self._log(k, start - t0, x, u, period, is_late)
                     commands.append(u)
                     x = rig.exchange(u)
-        except BaseException as exc:
-            self._make_safe(exc)
-            raise
-        self._make_safe(None)
+            except RigError as exc:
+                raise with_shutdown(RigError(f"at sample {k}: {exc}"), rig) from exc
+            except BaseException as exc:
+                with_shutdown(exc, rig)  # not a rig fault: the shutdown is noted on it
+                raise
+            end_safely(rig)
         c = np.array(counts, dtype=np.int64).reshape(len(counts), -1)
         u = np.array(commands, dtype=np.int64).reshape(len(commands), n_dac)
         p = np.array(periods)
@@ -312,18 +391,17 @@ class SampleLoop:
         return LoopResult(reason, c, u, np.array(times), p, lt,
                           timing_stats(p, lt, dt, paced=paced), message)
 
+    def _watchdog_message(self, k: int, periods: list[float]) -> str:
+        recent = [p for p in periods[-3:] if math.isfinite(p)]
+        watchdog = self.info.watchdog
+        silent = f" for up to {max(recent):.3g} s" if recent else ""
+        limit = f", longer than its {watchdog:g} s watchdog" if watchdog else ""
+        return (f"the board's watchdog commanded 0 before sample {k}: the host was silent"
+                f"{silent}{limit} (a paused process or an overloaded machine), so the rig "
+                "coasted and the run is not the one asked for")
+
     def _log(self, k, t, x, u, period, is_late) -> None:
         if self.log is None:
             return
         self.log.append([k, round(t, 6), *[int(v) for v in x], *[int(v) for v in u],
                          period if math.isnan(period) else round(period, 6), int(is_late)])
-
-    def _make_safe(self, exc: BaseException | None) -> None:
-        try:
-            self.rig.safe()
-        except Exception as safe_exc:  # the link may be gone: the board's watchdog takes over
-            if exc is not None:
-                exc.add_note(f"commanding 0 also failed ({safe_exc}); the rig's watchdog "
-                             "commands 0 when the host goes silent")
-            else:
-                raise

@@ -27,8 +27,16 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..errors import RigError
-from ._loop import LOG_COLUMNS, LoopResult, SampleLoop, TimingStats
+from ..errors import DeadbeatError, RigError
+from ._loop import (
+    LOG_COLUMNS,
+    LoopResult,
+    SampleLoop,
+    TimingStats,
+    _SigintGuard,
+    end_safely,
+    with_shutdown,
+)
 from ._rig import Rig
 
 if TYPE_CHECKING:
@@ -38,6 +46,7 @@ if TYPE_CHECKING:
 # drivers and the emulator start without loading them (scipy.signal, sympy, casadi).
 
 __all__ = [
+    "MoveAborted",
     "MoveInterrupted",
     "SessionResult",
     "TestRunResult",
@@ -59,6 +68,71 @@ __all__ = [
 
 class MoveInterrupted(RigError):
     """A procedure was stopped by Ctrl-C; the DAC is at 0 and the log is intact."""
+
+
+class MoveAborted(RigError):
+    """Verification moves of a session (or the demo) aborted; the rest ran, the report is written.
+
+    The message is one sentence per aborted move, each naming the move, the cause,
+    what the shutdown did and the move's partial log.
+
+    Attributes
+    ----------
+    moves : dict of str to str
+        Each aborted move's controller and its sentence.
+    result : SessionResult or DemoResult or None
+        What did run (None when nothing was written).
+    """
+
+    def __init__(self, message: str, *, moves: dict[str, str], result: Any = None):
+        super().__init__(message)
+        self.moves = dict(moves)
+        self.result = result
+
+
+def _failed(exc: BaseException, rig: Rig, writer, what: str, log) -> BaseException:
+    """The exception a procedure raises when its run fails, after the log is closed and 0 sent.
+
+    A rig fault or any other deadbeat error becomes a :class:`RigError` saying
+    ``"{what} aborted ..."``, then the fault, what commanding 0 did, and the log
+    kept; Ctrl-C (:class:`MoveInterrupted`) and other exceptions pass unchanged.
+    A Ctrl-C meanwhile waits for the log and the command.
+    """
+    with _SigintGuard():
+        if writer is not None:
+            writer.close()
+        if isinstance(exc, MoveInterrupted):  # its loop commanded 0 already; once more
+            try:
+                rig.safe()
+            except Exception:  # noqa: S110 (its loop's shutdown is what its message reports)
+                pass
+            return exc
+        fault = with_shutdown(exc, rig)
+    if not isinstance(fault, DeadbeatError):
+        return fault  # a bug, not a rig fault: its traceback, with the shutdown noted
+    text = str(fault) if isinstance(fault, RigError) else (
+        f"{type(fault).__name__}: {fault}; {fault.shutdown}")
+    sep = " " if text.startswith("at sample ") else ": "
+    out = RigError(f"{what} aborted{sep}{text}" + ("" if log is None else f"; log: {log}"))
+    out.shutdown = fault.shutdown
+    return out
+
+
+def _close_out(rig: Rig, writer, what: str, log) -> bool:
+    """Close the log and command 0 once a run is over; whether Ctrl-C came meanwhile.
+
+    Ctrl-C waits for both. A rig that cannot be reached any more is a RigError
+    naming ``what`` and who stops the motor.
+    """
+    with _SigintGuard() as guard:
+        if writer is not None:
+            writer.close()
+        try:
+            end_safely(rig)
+        except RigError as exc:
+            raise RigError(f"{what} ran, but {exc}" + ("" if log is None else f"; log: {log}")
+                           ) from exc
+    return guard.hit
 
 
 #: The paper's PD gains: 0.5 on motor position error, 3 on the motor difference x3.
@@ -205,7 +279,9 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     RigError
         Fewer than 2 ``samples``, a negative ``override_steps`` or ``premove_time``,
         a command outside the DAC range, a ``target`` of the wrong length; or the
-        rig failed (DAC at 0, the log keeps every sample taken).
+        run aborted: "the test run aborted at sample K: " the cause (the rig's
+        fault first), what commanding 0 did, and the log, which keeps every sample
+        taken.
     MoveInterrupted
         Ctrl-C (DAC at 0, the log intact).
     FileExistsError
@@ -253,6 +329,7 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     }
     log = LogWriter(path, LOG_COLUMNS, meta, force=force)
     log.open()  # fails now, before the rig moves, if the file exists
+    stage = "the test run's pre-move"
     try:
         if premove_time > 0:
             n = max(1, round(premove_time / info.dt))
@@ -261,7 +338,8 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
                 raise MoveInterrupted("the test run was interrupted by Ctrl-C during the "
                                       "pre-move (DAC at 0; nothing logged)")
             if pre.reason != "done":
-                raise RigError(f"the test run's pre-move ended early: {pre.message} (DAC at 0)")
+                raise RigError(f"at sample {pre.samples}: {pre.message}")
+        stage = "the test run"
         rig.zero()
         pd.reset()
 
@@ -271,14 +349,17 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
 
         loop = SampleLoop(rig, log=log, realtime=realtime, max_overruns=max_overruns).run(
             policy, steps=samples - 1)
-    finally:
-        log.close()
-        rig.safe()
-    if loop.reason == "interrupted":
+    except BaseException as exc:
+        fault = _failed(exc, rig, log, stage, path)
+        if fault is exc:
+            raise
+        raise fault from exc
+    if _close_out(rig, log, "the test run", path) or loop.reason == "interrupted":
         raise MoveInterrupted(f"the test run was interrupted by Ctrl-C after {loop.samples} "
                               f"samples (DAC at 0; log: {path})")
     if loop.reason != "done":
-        raise RigError(f"the test run ended early: {loop.message} (DAC at 0; log: {path})")
+        raise RigError(f"the test run aborted at sample {loop.samples}: {loop.message}; DAC at 0; "
+                       f"log: {path}")
     return TestRunResult(Path(path), log.rows, loop, meta)
 
 
@@ -519,7 +600,15 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     Raises
     ------
     RigError
-        From the rig (after commanding 0), or a model that does not fit the rig.
+        A model that does not fit the rig; or the move aborted: "the CONTROLLER
+        move aborted at sample K: " the cause (a rig fault first, or a safety stop:
+        the travel limit, overruns in a row, a trip of the board's watchdog), what
+        commanding 0 did, and the log, which keeps every sample taken. A move that
+        aborts is never judged settled.
+    MoveInterrupted
+        Ctrl-C, once or twice (DAC at 0, the log intact).
+    FileExistsError
+        ``log`` exists and ``force`` is false (checked before the rig moves).
 
     Examples
     --------
@@ -565,9 +654,13 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     if log is not None:
         writer = LogWriter(log, LOG_COLUMNS, meta, force=force)
         writer.open()
+    what = f"the {controller} move"
+    stage = what
     try:
         if from_rest:
+            stage = f"the {controller} move's wait for the rig to come to rest"
             wait_for_rest(rig, realtime=realtime)
+            stage = what
         if zero:
             rig.zero()
         start = rig.read()
@@ -591,17 +684,19 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
 
         loop = SampleLoop(rig, log=writer, realtime=realtime, max_overruns=max_overruns,
                           travel_limit=_travel(travel, start)).run(policy, steps=steps)
-    finally:
-        if writer is not None:
-            writer.close()
-        rig.safe()
-    if loop.reason == "interrupted":
+    except BaseException as exc:
+        fault = _failed(exc, rig, writer, stage, log)
+        if fault is exc:
+            raise
+        raise fault from exc
+    tail = "" if log is None else f"; log: {log}"
+    if _close_out(rig, writer, what, log) or loop.reason == "interrupted":
         raise MoveInterrupted(f"the {controller} move was interrupted by Ctrl-C after "
                               f"{loop.samples} samples (DAC at 0"
                               + (f"; log: {log})" if log is not None else ")"))
     if loop.reason not in ("done", "stopped"):
-        raise RigError(f"the {controller} move ended early: {loop.message} (DAC at 0"
-                       + (f"; log: {log})" if log is not None else ")"))
+        # a stop for safety (travel limit, overruns, a watchdog trip): never judged settled
+        raise RigError(f"{what} aborted at sample {loop.samples}: {loop.message}; DAC at 0{tail}")
     settled_step = settling(loop.counts, target_arr, tol=tol, rate_tol=rate_tol)
     if settled_step is not None and loop.counts.shape[0] - settled_step < window and (
         loop.reason != "stopped"
@@ -640,7 +735,7 @@ class SessionResult:
         ``report.html`` in ``out_dir``.
     notes : tuple of str
         What the operator should know: spurious test-run rows skipped, a verification
-        move that failed (say, a controller too slow for the sample period) and why.
+        move that aborted (say, a controller too slow for the sample period) and why.
     """
 
     out_dir: Path
@@ -757,9 +852,16 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     ------
     FileExistsError
         ``out_dir`` is not empty and ``force`` is false.
+    MoveAborted
+        A verification move aborted (a safety stop, a controller too slow for the
+        sample period, a rig fault): the other moves ran, the report is written
+        and the exception's ``result`` holds the session; its message names each
+        aborted move, its cause and its partial log.
+    MoveInterrupted
+        Ctrl-C (DAC at 0, the logs intact).
     RigError
-        The test run failed, the link to the rig was lost, or every verification
-        move failed (a single failed move is recorded in ``notes`` instead).
+        The test run failed, or the link to the rig was lost (the message names the
+        move, the cause and what the shutdown did).
     """
     from ..analysis import Report, prepare_output_dir
     from ..models import identify
@@ -777,6 +879,7 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     period = oscillation_period(model)
     gain = deadbeat_gain(model.A, model.B)
     moves: dict[str, MoveResult] = {}
+    aborted: dict[str, str] = {}
     for kind in ("pd", "deadbeat", "saturating", "shaped"):
         try:
             moves[kind] = move(rig, model, target=target, controller=kind, duration=duration,
@@ -785,12 +888,13 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
         except MoveInterrupted:
             raise
         except RigError as exc:
-            # The DAC is at 0 and the log kept; the operator learns why in the summary.
+            # The DAC is at 0 and the partial log kept; the others run while the link answers.
             if not _link_alive(rig):
                 raise
-            notes.append(f"the {kind} move failed: {exc}")
+            aborted[kind] = str(exc)
+            notes.append(str(exc))
     if not moves:
-        raise RigError(f"every verification move failed: {'; '.join(notes)}")
+        raise MoveAborted(f"every verification move aborted: {'; '.join(notes)}", moves=aborted)
     dt = rig.info().dt
     rep = Report("Rig session", intro=(
         "The paper's operator workflow on this rig: an identification test run, a model by "
@@ -816,5 +920,9 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     for note in notes:
         rep.text(f"Note: {note}.")
     report = rep.write(out, force=True)
-    return SessionResult(out, run, ident, model_path, period, np.asarray(gain.G), moves, report,
-                         tuple(notes))
+    result = SessionResult(out, run, ident, model_path, period, np.asarray(gain.G), moves, report,
+                           tuple(notes))
+    if aborted:
+        raise MoveAborted(f"{'; '.join(aborted.values())}; the other moves and the report are in "
+                          f"{out}", moves=aborted, result=result)
+    return result

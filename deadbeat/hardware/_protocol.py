@@ -10,6 +10,12 @@ from ``type`` to the end of the payload. All numbers are big-endian. A reply
 carries the request's sequence number; a request that repeats the sequence
 number and type of the previous one is a retry, and the board answers it with
 the reply it already sent, without executing it again.
+
+Two versions: 1 carries the board's raw 12-bit counters, 2 (the present one)
+carries 32-bit counts that the board extends at every sample tick, so that a
+host that reads late never loses a wrap, and says in HELLO which watchdog
+time it armed. A board answers a HELLO in the version the host asked for, or
+ERROR 1 when it does not speak it; the host then tries the older version.
 """
 
 from __future__ import annotations
@@ -22,6 +28,9 @@ from ..errors import RigError
 
 __all__ = [
     "PROTOCOL_VERSION",
+    "PROTOCOL_VERSIONS",
+    "WIDE_COUNTER_BITS",
+    "MIN_FRAME",
     "MAGIC",
     "SYNC",
     "Frame",
@@ -35,17 +44,25 @@ __all__ = [
     "HelloReply",
     "CountsReply",
     "StatusReply",
+    "counts_width",
     "MAX_PAYLOAD",
 ]
 
-#: The protocol version this implementation speaks.
-PROTOCOL_VERSION = 1
+#: The newest protocol version this implementation speaks (host and emulator).
+PROTOCOL_VERSION = 2
+#: Every version it speaks, newest first: a host offers them in this order.
+PROTOCOL_VERSIONS = (2, 1)
+#: Width of the counts in a version-2 COUNTS reply: the board extends its hardware counters
+#: at every tick, so 2**31 counts (24,855 revolutions at 86,400 counts) pass before a wrap.
+WIDE_COUNTER_BITS = 32
 #: First bytes of a HELLO payload.
 MAGIC = b"DBRG"
 #: Start of every frame.
 SYNC = b"\xa5\x5a"
 #: Largest payload a frame can carry (``len`` is one byte).
 MAX_PAYLOAD = 255
+#: The shortest frame: sync, type, seq, len and CRC with no payload.
+MIN_FRAME = 7
 _HEADER = struct.Struct(">BBB")  # type, seq, len
 
 
@@ -87,8 +104,10 @@ class ErrorCode:
     COMMAND = 3  # command outside the DAC range
     NOT_READY = 4  # a request before HELLO
     SAMPLE_TIME = 5  # sample period outside the board's range
+    BUSY = 6  # another host holds the board (the emulator on TCP); try again later
 
-    NAMES = {1: "version", 2: "frame", 3: "command", 4: "not-ready", 5: "sample-time"}
+    NAMES = {1: "version", 2: "frame", 3: "command", 4: "not-ready", 5: "sample-time",
+             6: "busy"}
 
 
 def crc16(data: bytes) -> int:
@@ -127,23 +146,57 @@ class FrameDecoder:
 
     Bytes before a sync pattern are skipped (``skipped`` counts them). A frame
     whose checksum fails is returned with ``crc_ok=False``, so that the caller
-    can say so.
+    can say so, and the decoder resynchronizes at the next byte after that
+    frame's sync: a false header (an ``A5 5A`` in line noise) swallows none of
+    the frames behind it. While a header waits for more bytes than have come,
+    a complete frame with a valid checksum that starts after it marks it as
+    false (``false_headers`` counts them) and decoding goes on from there, so
+    that a false header claiming 255 payload bytes does not hold back the
+    frames that follow it.
+
+    Examples
+    --------
+    >>> d = FrameDecoder()
+    >>> noise = b"\\xa5\\x5a\\x02\\x09\\xff"  # a false header claiming 255 bytes
+    >>> frames = d.feed(noise + encode_frame(MsgType.READ, 7) + encode_frame(MsgType.READ, 8))
+    >>> [(f.seq, f.crc_ok) for f in frames], d.false_headers
+    ([(7, True), (8, True)], 1)
     """
 
     def __init__(self) -> None:
         self._buf = bytearray()
         self.skipped = 0
+        self.false_headers = 0
 
     def needed(self) -> int:
-        """Bytes still missing for the next frame, as far as the buffer tells (at least 1)."""
+        """Bytes to read next so as not to wait past the end of any frame that may be coming.
+
+        The fewest bytes that complete a header or a frame at any sync pattern in the
+        buffer, or that make up the shortest frame; at least 1.
+        """
         buf = self._buf
+        best = MIN_FRAME - 1 if buf.endswith(SYNC[:1]) else MIN_FRAME
         i = buf.find(SYNC)
-        if i < 0:
-            return 7 if not buf.endswith(SYNC[:1]) else 6
-        have = len(buf) - i
-        if have < 5:
-            return 7 - have
-        return max(1, 5 + buf[i + 4] + 2 - have)
+        while i >= 0:
+            have = len(buf) - i
+            missing = MIN_FRAME - have if have < 5 else 5 + buf[i + 4] + 2 - have
+            if missing > 0:
+                best = min(best, missing)
+            i = buf.find(SYNC, i + 1)
+        return max(1, best)
+
+    def _valid_frame_after(self, start: int) -> int | None:
+        """Where the first complete frame with a valid checksum after ``start`` begins."""
+        buf = self._buf
+        j = buf.find(SYNC, start + 1)
+        while j >= 0 and len(buf) - j >= MIN_FRAME:
+            end = j + 5 + buf[j + 4] + 2
+            if end <= len(buf) and crc16(bytes(buf[j + 2 : end - 2])) == int.from_bytes(
+                buf[end - 2 : end], "big"
+            ):
+                return j
+            j = buf.find(SYNC, j + 1)
+        return None
 
     def feed(self, data: bytes) -> list[Frame]:
         self._buf.extend(data)
@@ -164,12 +217,22 @@ class FrameDecoder:
             length = buf[4]
             end = 5 + length + 2
             if len(buf) < end:
-                break
+                later = self._valid_frame_after(0)
+                if later is None:
+                    break  # wait for the rest of this frame
+                self.false_headers += 1
+                self.skipped += later
+                del buf[:later]
+                continue
             body = bytes(buf[2 : 5 + length])
             got = int.from_bytes(buf[5 + length : end], "big")
             want = crc16(body)
             frames.append(Frame(body[0], body[1], body[3:], got == want, want, got))
-            del buf[:end]
+            if got == want:
+                del buf[:end]
+            else:  # resynchronize at the next byte: this header may be line noise
+                self.skipped += 1
+                del buf[:1]
         return frames
 
 
@@ -178,7 +241,7 @@ class FrameDecoder:
 
 @dataclass(frozen=True)
 class Hello:
-    """HELLO: ``magic[4] version:u8 dt_us:u32 watchdog_ms:u16``."""
+    """HELLO: ``magic[4] version:u8 dt_us:u32 watchdog_ms:u16`` (the same in versions 1 and 2)."""
 
     version: int
     dt_us: int
@@ -205,7 +268,10 @@ class HelloReply:
 
     ``version:u8 n_dac:u8 n_counters:u8 counter_bits:u8 counts_per_rev:u32
     dac_min:i16 dac_max:i16 dt_us:u32 dt_min_us:u32 dt_max_us:u32 flags:u8
-    volts_per_count_uV:u32 name:utf-8`` (flags: bit 0 clocked, bit 1 lock-step).
+    volts_per_count_uV:u32``, in version 2 then ``watchdog_ms:u16`` (the watchdog
+    time the board armed), then ``name:utf-8`` (flags: bit 0 clocked, bit 1
+    lock-step). ``counter_bits`` is the width of the board's hardware counters in
+    both versions; version 2 sends them extended to :data:`WIDE_COUNTER_BITS`.
     """
 
     version: int
@@ -221,48 +287,59 @@ class HelloReply:
     flags: int
     volts_per_count_uv: int
     name: str
+    watchdog_ms: int = 0  # version 2 only; 0: not said (version 1)
 
     _S = struct.Struct(">BBBBIhhIIIBI")
+    _S2 = struct.Struct(">H")  # version 2: watchdog_ms
     CLOCKED = 0x01
     LOCKSTEP = 0x02
 
     def pack(self) -> bytes:
-        return self._S.pack(
+        head = self._S.pack(
             self.version, self.n_dac, self.n_counters, self.counter_bits, self.counts_per_rev,
             self.dac_min, self.dac_max, self.dt_us, self.dt_min_us, self.dt_max_us, self.flags,
             self.volts_per_count_uv,
-        ) + self.name.encode("utf-8")[: MAX_PAYLOAD - self._S.size]
+        )
+        if self.version >= 2:
+            head += self._S2.pack(min(self.watchdog_ms, 0xFFFF))
+        return head + self.name.encode("utf-8")[: MAX_PAYLOAD - len(head)]
 
     @classmethod
     def unpack(cls, payload: bytes) -> HelloReply:
-        if len(payload) < cls._S.size:
-            raise RigError(
-                f"HELLO reply must be at least {cls._S.size} bytes, got {len(payload)}"
-            )
+        size = cls._S.size + (cls._S2.size if payload[:1] and payload[0] >= 2 else 0)
+        if len(payload) < size:
+            raise RigError(f"HELLO reply must be at least {size} bytes, got {len(payload)}")
         fields = cls._S.unpack(payload[: cls._S.size])
-        name = payload[cls._S.size :].decode("utf-8", errors="replace")
-        return cls(*fields, name)
+        watchdog = cls._S2.unpack(payload[cls._S.size : size])[0] if size > cls._S.size else 0
+        name = payload[size:].decode("utf-8", errors="replace")
+        return cls(*fields, name, watchdog)
 
 
 @dataclass(frozen=True)
 class CountsReply:
-    """EXCHANGE and READ reply: ``tick:u32 status:u8 counters:u16 * n``."""
+    """EXCHANGE and READ reply: ``tick:u32 status:u8`` then one counter per channel.
+
+    The counters are ``u16`` raw hardware values in version 1 and ``u32`` counts
+    extended by the board (modulo 2**32) in version 2: ``width`` is 16 or 32.
+    """
 
     tick: int
     status: int
     raw: tuple[int, ...]
 
     @staticmethod
-    def pack_values(tick: int, status: int, raw) -> bytes:
-        return struct.pack(f">IB{len(raw)}H", tick & 0xFFFFFFFF, status, *raw)
+    def pack_values(tick: int, status: int, raw, width: int = 16) -> bytes:
+        code = "H" if width == 16 else "I"
+        return struct.pack(f">IB{len(raw)}{code}", tick & 0xFFFFFFFF, status, *raw)
 
     @classmethod
-    def unpack(cls, payload: bytes, n: int) -> CountsReply:
-        size = 5 + 2 * n
+    def unpack(cls, payload: bytes, n: int, width: int = 16) -> CountsReply:
+        size = 5 + width // 8 * n
         if len(payload) != size:
             raise RigError(f"a COUNTS reply for {n} counters must be {size} bytes, "
                            f"got {len(payload)}")
-        tick, status, *raw = struct.unpack(f">IB{n}H", payload)
+        code = "H" if width == 16 else "I"
+        tick, status, *raw = struct.unpack(f">IB{n}{code}", payload)
         return cls(tick, status, tuple(raw))
 
 
@@ -289,6 +366,11 @@ class StatusReply:
                            f"got {len(payload)}")
         tick, exchanges, trips, status, *cmd = struct.unpack(f">IIHB{n}h", payload)
         return cls(tick, exchanges, trips, status, tuple(cmd))
+
+
+def counts_width(version: int) -> int:
+    """Bits per counter in the COUNTS replies of a protocol version (16 in 1, 32 from 2)."""
+    return 16 if version < 2 else WIDE_COUNTER_BITS
 
 
 def pack_command(dac) -> bytes:

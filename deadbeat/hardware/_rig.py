@@ -5,11 +5,15 @@ encoders. The host writes a command and reads the counters in one round trip
 (:meth:`Rig.exchange`). The counters are narrow (12 bits on the paper's rig),
 so the host unwraps them into unbounded counts; a jump between two reads of more
 than half the counter range cannot be told from a wrap and is an error, which
-is why the paper's rig was read at least every 50 ms.
+is why the paper's rig was read at least every 50 ms. The unwrapper is told how
+many sample periods passed since the last read (a late sample), and bounds the
+change by the rig's top speed over that time: it takes the one change within
+the bound, and refuses when none or several are.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -49,6 +53,9 @@ class RigInfo:
         True when the rig keeps the sample clock itself (a board, or the emulator in
         wall-clock mode): :meth:`Rig.exchange` then blocks until the next tick.
         False for a simulated rig that advances one sample per exchange.
+    watchdog : float or None
+        The silence after which the board commands 0 itself, s (None: no watchdog,
+        or the board did not say).
     """
 
     name: str
@@ -63,6 +70,7 @@ class RigInfo:
     dt_min: float
     dt_max: float
     clocked: bool = False
+    watchdog: float | None = None
 
     @property
     def counter_range(self) -> int:
@@ -92,6 +100,7 @@ class RigInfo:
             "dt_min": self.dt_min,
             "dt_max": self.dt_max,
             "clocked": self.clocked,
+            "watchdog": self.watchdog,
         }
 
 
@@ -154,13 +163,19 @@ def check_command(dac, info: RigInfo) -> np.ndarray:
 class CounterUnwrapper:
     """Unwrap narrow up/down counters into unbounded counts.
 
-    Between two reads the true change is taken as the raw difference folded into
-    ``[-2**(bits-1), 2**(bits-1))``. A change of half the range or more cannot be
-    told from a wrap, so the folded change is trusted only up to ``max_step``
-    (default 3/8 of the range, 1536 counts for 12 bits): a larger one is a
-    :class:`~deadbeat.errors.RigError`, never a silent wrap. The guard band
-    between 3/8 and 1/2 of the range catches a rig that speeds up towards
-    aliasing before any count is lost.
+    Between two reads the true change is one of the raw difference plus a whole
+    number of counter ranges. The counter is trusted to move at most
+    ``max_step`` counts per sample period (default 3/8 of the range, 1536 counts
+    for 12 bits: the rig's top speed, or the old contract that it is read every
+    period), so over ``periods`` sample periods the change lies within
+    ``max_step * periods``. The one change within that bound is taken; when there
+    is none (the counter moved faster than it can) or more than one (a late read:
+    a wrap cannot be told apart) the reading is a
+    :class:`~deadbeat.errors.RigError`, never a silent wrap. At one period the
+    rule is the plain one: the difference folded into ``[-2**(bits-1),
+    2**(bits-1))``, refused beyond ``max_step``; the guard band between 3/8 and
+    1/2 of the range catches a rig that speeds up towards aliasing before any
+    count is lost.
 
     Parameters
     ----------
@@ -169,15 +184,21 @@ class CounterUnwrapper:
     channels : sequence of str
         Counter names (for messages).
     max_step : int, optional
-        The largest change accepted between two reads; default 3/8 of the counter
+        The largest change accepted per sample period; default 3/8 of the counter
         range. At most half the range minus one.
 
     Examples
     --------
     >>> from deadbeat.hardware import CounterUnwrapper
-    >>> u = CounterUnwrapper(12, ["motor"])
+    >>> u = CounterUnwrapper(12, ["motor"], max_step=700)
     >>> u.update([0]).tolist(), u.update([4000]).tolist(), u.update([100]).tolist()
     ([0], [-96], [100])
+
+    Read three periods late at up to 700 counts per period, a raw change of +1900
+    is +1900 (-2196 would need 732 a period):
+
+    >>> u.update([2000], periods=3).tolist()
+    [2000]
     """
 
     def __init__(self, bits: int, channels: Sequence[str], *, max_step: int | None = None):
@@ -216,34 +237,70 @@ class CounterUnwrapper:
             )
         return arr
 
-    def update(self, raw) -> np.ndarray:
+    def update(self, raw, *, periods: float = 1.0) -> np.ndarray:
         """Take one reading of the raw counters; return the unwrapped counts.
+
+        Parameters
+        ----------
+        raw : sequence of int
+            The counters as read, ``0 .. 2**bits - 1``.
+        periods : float, optional
+            Sample periods since the last reading (at least 1 is assumed): a late
+            reading widens the bound on the change to ``max_step * periods``.
 
         Raises
         ------
         RigError
-            A counter moved more than ``max_step`` counts since the last read.
+            No change, or more than one, lies within the bound (a counter moved
+            faster than ``max_step`` a period, or was read too late to tell a wrap).
         """
         arr = self._check_raw(raw)
+        half = self.range // 2
         if self._raw is None:
             # The first reading defines the origin of the raw counter; the unwrapped count
             # is that raw value read as a signed number.
-            half = self.range // 2
             self._counts = np.where(arr >= half, arr - self.range, arr).astype(np.int64)
             self._raw = arr
             return self._counts.copy()
-        half = self.range // 2
         delta = (arr - self._raw + half) % self.range - half
-        bad = np.abs(delta) > self.max_step
-        if np.any(bad):
-            i = int(np.argmax(bad))
-            raise RigError(
-                f"counter '{self.channels[i]}' jumped from raw {int(self._raw[i])} to "
-                f"{int(arr[i])}: a change of {int(delta[i])} counts or "
-                f"{int(delta[i]) - int(np.sign(delta[i])) * self.range} across a wrap, more than "
-                f"the {self.max_step} a {self.bits}-bit counter is trusted to move between "
-                "reads; read it more often"
-            )
+        periods = max(1.0, float(periods))
+        if periods == 1.0:
+            bad = np.abs(delta) > self.max_step
+            if np.any(bad):
+                i = int(np.argmax(bad))
+                raise RigError(
+                    f"counter '{self.channels[i]}' jumped from raw {int(self._raw[i])} to "
+                    f"{int(arr[i])}: a change of {int(delta[i])} counts or "
+                    f"{int(delta[i]) - int(np.sign(delta[i])) * self.range} across a wrap, more "
+                    f"than the {self.max_step} a {self.bits}-bit counter is trusted to move "
+                    "between reads; read it more often"
+                )
+        else:
+            bound = int(math.floor(self.max_step * periods))
+            lowest = -((bound + delta) // self.range)  # the fewest ranges to add ...
+            highest = (bound - delta) // self.range  # ... and the most, staying within bound
+            ok = lowest == highest
+            if not np.all(ok):
+                i = int(np.argmax(~ok))
+                self._refuse_late(i, int(arr[i]), int(delta[i]), bound, periods,
+                                  int(highest[i] - lowest[i] + 1))
+            delta = delta + lowest * self.range
         self._raw = arr
         self._counts = self._counts + delta
         return self._counts.copy()
+
+    def _refuse_late(self, i: int, raw: int, delta: int, bound: int, periods: float,
+                     candidates: int) -> None:
+        where = (f"counter '{self.channels[i]}' jumped from raw {int(self._raw[i])} to {raw} "
+                 f"in {periods:g} sample periods")
+        if candidates <= 0:
+            raise RigError(f"{where}: a change of {delta} counts or "
+                           f"{delta - int(np.sign(delta)) * self.range} across a wrap, more than "
+                           f"the {bound} it can move in that time at {self.max_step} counts a "
+                           "period; read it more often")
+        others = sorted((delta + j * self.range for j in range(-2, 3)
+                         if abs(delta + j * self.range) <= bound), key=abs)
+        raise RigError(f"{where}: at up to {self.max_step} counts a period it may have moved "
+                       f"{' or '.join(str(c) for c in others[:3])} counts, which a "
+                       f"{self.bits}-bit counter cannot tell apart, so its position is lost; "
+                       "read it more often")

@@ -8,10 +8,16 @@ the board answers from its cache without executing the request twice, so a
 retry never applies a command twice or advances the plant twice. When the
 retries run out, or the connection is lost, or the board reports an error, the
 driver raises :class:`~deadbeat.errors.RigError` saying what happened.
+
+The driver offers protocol version 2 first (32-bit counts extended by the board
+at every tick) and falls back to version 1 for an older board (raw 12-bit
+counters, unwrapped here with the tick numbers the board sends and the rig's
+top speed, so that a late sample is never a wrong count).
 """
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -27,6 +33,20 @@ __all__ = ["SerialRig"]
 DEFAULT_TIMEOUT = 0.1
 #: Default number of retries of a request whose reply is lost or garbled.
 DEFAULT_RETRIES = 2
+#: How long the handshake keeps asking a board that answers BUSY (the emulator serving
+#: another host), s. Longer than the emulator's idle timeout (1 s), so that a host that
+#: connected and went silent is displaced rather than waited for.
+DEFAULT_BUSY_WAIT = 3.0
+#: Pause between two HELLOs to a busy board, s.
+BUSY_RETRY_INTERVAL = 0.1
+
+
+class _Refused(RigError):
+    """The board answered a request with ERROR (``code`` says which)."""
+
+    def __init__(self, message: str, code: int):
+        super().__init__(message)
+        self.code = code
 
 
 class SerialRig:
@@ -48,12 +68,34 @@ class SerialRig:
         20 sample periods and at least 100 ms).
     baudrate : int, optional
         For a real serial port.
+    protocol : int, optional
+        Speak only this protocol version (1 or 2); default: the newest the board
+        speaks.
+    top_speed : float, optional
+        The fastest the rig's counters can change, counts/s, for a version-1 board
+        (raw narrow counters): a reply that comes several sample periods after the
+        last is unwrapped within ``top_speed`` times the time between them.
+        Default: the old contract, 3/8 of the counter range per sample period.
+    busy_wait : float, optional
+        How long the handshake keeps asking a board that says another host holds
+        it, s.
+
+    Attributes
+    ----------
+    protocol : int
+        The version spoken.
+    ticks_missed : int
+        Board ticks that passed without an exchange (the host was late).
+    watchdog_trips : int
+        Replies in which the board reported that its watchdog commanded 0.
+    retried : int
+        Requests that needed a retry.
 
     Raises
     ------
     RigError
-        The port cannot be opened, the board does not answer the handshake or
-        speaks another protocol version.
+        The port cannot be opened, the board does not answer the handshake,
+        speaks none of this host's protocol versions, or is held by another host.
 
     Examples
     --------
@@ -66,11 +108,18 @@ class SerialRig:
 
     def __init__(self, url: str, *, dt: float = 0.005, timeout: float = DEFAULT_TIMEOUT,
                  retries: int = DEFAULT_RETRIES, watchdog: float | None = None,
-                 baudrate: int = 115200):
+                 baudrate: int = 115200, protocol: int | None = None,
+                 top_speed: float | None = None, busy_wait: float = DEFAULT_BUSY_WAIT):
         if retries < 0:
             raise RigError(f"retries must be 0 or more, got {retries}")
         if not timeout > 0:
             raise RigError(f"timeout must be positive, got {timeout}")
+        if protocol is not None and protocol not in P.PROTOCOL_VERSIONS:
+            raise RigError(f"protocol must be one of {', '.join(map(str, P.PROTOCOL_VERSIONS))}, "
+                           f"got {protocol}")
+        if top_speed is not None and not (top_speed > 0 and math.isfinite(top_speed)):
+            raise RigError(f"top_speed must be a positive number of counts per second, got "
+                           f"{top_speed}")
         self.url = url
         self.timeout = float(timeout)
         self.retries = int(retries)
@@ -78,6 +127,11 @@ class SerialRig:
         self.last_tick = 0
         self.last_status = 0
         self.ticks_missed = 0
+        self.watchdog_trips = 0
+        self.protocol = P.PROTOCOL_VERSION
+        self._top_speed = top_speed
+        self._busy_wait = float(busy_wait)
+        self._latched_tick: int | None = None
         self._seq = 0
         self._closed = True
         self._decoder = P.FrameDecoder()
@@ -97,7 +151,7 @@ class SerialRig:
                 pass
         self._dt = float(dt)
         try:
-            self._handshake(dt, watchdog)
+            self._handshake(dt, watchdog, (protocol,) if protocol else P.PROTOCOL_VERSIONS)
         except BaseException:
             self._port.close()
             self._closed = True
@@ -130,8 +184,8 @@ class SerialRig:
             if reply is not None:
                 if reply.type == P.MsgType.ERROR:
                     code, message = P.unpack_error(reply.payload)
-                    raise RigError(f"the rig refused {name} (seq {seq}): "
-                                   f"{P.ErrorCode.NAMES.get(code, code)} error: {message}")
+                    raise _Refused(f"the rig refused {name} (seq {seq}): "
+                                   f"{P.ErrorCode.NAMES.get(code, code)} error: {message}", code)
                 if reply.type != msg_type | P.MsgType.REPLY:
                     raise RigError(f"the rig answered {name} (seq {seq}) with "
                                    f"{P.MsgType.name(reply.type)}")
@@ -155,45 +209,119 @@ class SerialRig:
                                f"(seq {seq}): the connection closed ({exc})") from None
             if not data:
                 continue
+            garbled = False
             for f in self._decoder.feed(data):
                 if not f.crc_ok:
+                    garbled = True
                     problems.append(f"bad CRC on the reply (computed 0x{f.crc_expected:04x}, "
                                     f"frame says 0x{f.crc_received:04x})")
-                    return None
-                if f.seq != seq:
-                    continue  # a late reply to an earlier attempt: skip it
-                return f
+                elif f.seq == seq:
+                    return f  # (frames with another seq: late replies to earlier attempts)
+            if garbled:
+                return None  # retry now: the board answers a retry from its cache
 
-    def _handshake(self, dt: float, watchdog: float | None) -> None:
-        hello = P.Hello(P.PROTOCOL_VERSION, round(dt * 1e6),
-                        0 if watchdog is None else max(1, round(watchdog * 1e3)))
-        reply = self._request(P.MsgType.HELLO, hello.pack(), wait=0.5)
+    def _handshake(self, dt: float, watchdog: float | None, versions) -> None:
+        refusals: list[str] = []
+        for version in versions:
+            try:
+                reply = self._hello(version, dt, watchdog)
+            except _Refused as exc:
+                if exc.code != P.ErrorCode.VERSION:
+                    raise
+                refusals.append(str(exc))
+                continue
+            break
+        else:
+            spoken = " or ".join(map(str, versions))
+            raise RigError(f"the rig at {self.url} speaks none of this host's protocol versions "
+                           f"({spoken}): {'; '.join(refusals)}")
         info = P.HelloReply.unpack(reply.payload)
-        if info.version != P.PROTOCOL_VERSION:
-            raise RigError(f"the rig at {self.url} speaks protocol version {info.version}, "
-                           f"this host {P.PROTOCOL_VERSION}")
+        if info.version != version:
+            raise RigError(f"the rig at {self.url} answered a HELLO for protocol version "
+                           f"{version} in version {info.version}")
+        self.protocol = version
         channels = ("motor", "load") if info.n_counters == 2 else tuple(
             f"counter{i + 1}" for i in range(info.n_counters))
         dacs = ("dac",) if info.n_dac == 1 else tuple(f"dac{i + 1}" for i in range(info.n_dac))
+        board_watchdog = info.watchdog_ms / 1e3 if info.watchdog_ms else (
+            None if watchdog is None else max(1, round(watchdog * 1e3)) / 1e3)
         self._info = RigInfo(
             name=info.name, dac_channels=dacs, counter_channels=channels,
             counter_bits=info.counter_bits, counts_per_rev=info.counts_per_rev,
             dac_min=info.dac_min, dac_max=info.dac_max,
             volts_per_count=info.volts_per_count_uv / 1e6, dt=info.dt_us / 1e6,
             dt_min=info.dt_min_us / 1e6, dt_max=info.dt_max_us / 1e6,
-            clocked=bool(info.flags & P.HelloReply.CLOCKED),
+            clocked=bool(info.flags & P.HelloReply.CLOCKED), watchdog=board_watchdog,
         )
         self._dt = self._info.dt
-        self._unwrap = CounterUnwrapper(info.counter_bits, channels)
-        self._unwrap.update(self._counts_reply(self._request(P.MsgType.READ, wait=0.0)).raw)
+        self._width = P.counts_width(version)
+        if version >= 2:
+            self._unwrap = CounterUnwrapper(P.WIDE_COUNTER_BITS, channels)
+        else:
+            self._unwrap = CounterUnwrapper(info.counter_bits, channels,
+                                            max_step=self._narrow_step(info.counter_bits))
+        self._unwrap.update(self._counts_reply(self._request(P.MsgType.READ, wait=0.0),
+                                               read=True)[0])
 
-    def _counts_reply(self, reply: P.Frame) -> P.CountsReply:
-        counts = P.CountsReply.unpack(reply.payload, len(self._info.counter_channels))
+    def _hello(self, version: int, dt: float, watchdog: float | None) -> P.Frame:
+        """HELLO in ``version``; a board that says another host holds it is asked again."""
+        hello = P.Hello(version, round(dt * 1e6),
+                        0 if watchdog is None else max(1, round(watchdog * 1e3)))
+        deadline = time.monotonic() + self._busy_wait
+        while True:
+            try:
+                return self._request(P.MsgType.HELLO, hello.pack(), wait=0.5)
+            except _Refused as exc:
+                if exc.code != P.ErrorCode.BUSY or time.monotonic() >= deadline:
+                    raise
+            time.sleep(BUSY_RETRY_INTERVAL)
+
+    def _narrow_step(self, bits: int) -> int | None:
+        """The change a raw counter is trusted to make per sample period (version 1)."""
+        if self._top_speed is None:
+            return None  # the old contract: 3/8 of the range per period
+        step = math.ceil(self._top_speed * self._dt)
+        half = 1 << (bits - 1)
+        if step >= half:
+            raise RigError(
+                f"at a top speed of {self._top_speed:g} counts/s the rig's {bits}-bit counters "
+                f"move {step} counts in a {self._dt * 1e3:g} ms period, half their range or "
+                "more: they cannot be unwrapped at this sample period (use a shorter one, or a "
+                "board that speaks protocol version 2)")
+        return step
+
+    def _counts_reply(self, reply: P.Frame, *, read: bool = False) -> tuple[tuple, float]:
+        """The raw counters of a COUNTS reply and the sample periods since the last reading.
+
+        An EXCHANGE reply is latched at its tick; a READ between the tick it names and
+        the next, so a READ adds one period to the bound.
+        """
+        counts = P.CountsReply.unpack(reply.payload, len(self._info.counter_channels),
+                                      self._width)
         if self.last_tick and counts.tick > self.last_tick + 1:
             self.ticks_missed += counts.tick - self.last_tick - 1
         self.last_tick = counts.tick
         self.last_status = counts.status
-        return counts
+        if not read and counts.status & P.Status.WATCHDOG:
+            self.watchdog_trips += 1  # (READ reports the bit without clearing it)
+        previous, self._latched_tick = self._latched_tick, counts.tick
+        periods = 1.0 if previous is None else float(
+            ((counts.tick - previous) & 0xFFFFFFFF) + (1 if read else 0))
+        return counts.raw, max(1.0, periods)
+
+    def _unwrapped(self, reply: P.Frame, *, read: bool = False) -> np.ndarray:
+        raw, periods = self._counts_reply(reply, read=read)
+        if self.protocol >= 2:
+            # The board extended its counters at every tick: whatever the host's delay, the
+            # 32-bit difference is the change (3/8 of 2**32 is hours of motion at any speed).
+            periods = 1.0
+        try:
+            return self._unwrap.update(raw, periods=periods)
+        except RigError as exc:
+            if self.last_status & P.Status.WATCHDOG:
+                raise RigError(f"{exc} (the board reports that its watchdog commanded 0 since "
+                               "the last reply: the host was silent too long)") from None
+            raise
 
     def _check_open(self) -> None:
         if self._closed:
@@ -206,19 +334,18 @@ class SerialRig:
 
     def read(self) -> np.ndarray:
         self._check_open()
-        reply = self._request(P.MsgType.READ, wait=0.0)
-        return self._unwrap.update(self._counts_reply(reply).raw)
+        return self._unwrapped(self._request(P.MsgType.READ, wait=0.0), read=True)
 
     def exchange(self, dac) -> np.ndarray:
         self._check_open()
         command = check_command(dac, self._info)
-        reply = self._request(P.MsgType.EXCHANGE, P.pack_command(command))
-        return self._unwrap.update(self._counts_reply(reply).raw)
+        return self._unwrapped(self._request(P.MsgType.EXCHANGE, P.pack_command(command)))
 
     def zero(self) -> None:
         self._check_open()
         self._request(P.MsgType.ZERO, wait=0.0)
-        self._unwrap.reset(self._counts_reply(self._request(P.MsgType.READ, wait=0.0)).raw)
+        raw, _ = self._counts_reply(self._request(P.MsgType.READ, wait=0.0), read=True)
+        self._unwrap.reset(raw)
 
     def safe(self) -> None:
         """Command 0 (retried like any request)."""

@@ -28,6 +28,11 @@ EMULATORS = {
     "drop": ["--lockstep", "--reset-on-connect", "--fault", "drop:30:3"],
     "crc": ["--lockstep", "--reset-on-connect", "--fault", "crc:30:3"],
     "close": ["--lockstep", "--reset-on-connect", "--fault", "close:30"],
+    # an older board: protocol version 1 only (raw 12-bit counters on the wire)
+    "v1": ["--lockstep", "--reset-on-connect", "--protocol", "1"],
+    "v1wall": ["--protocol", "1"],
+    # for the idle-client tests, which hold connections open
+    "idle": ["--lockstep", "--reset-on-connect"],
 }
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import signal
 import socket
 import subprocess
@@ -76,11 +77,18 @@ def test_watchdog_commands_zero_when_the_host_goes_silent(emulators):
     emu.wait_event(lambda e: e["event"] == "dac-zero" and e["reason"].startswith("watchdog"))
 
 
-def test_version_mismatch_is_refused(emulators, monkeypatch):
-    monkeypatch.setattr(P, "PROTOCOL_VERSION", 2)
-    with pytest.raises(RigError, match="version error: the board speaks protocol version 1, "
-                       "the host asked for 2"):
-        SerialRig(emulators["lockstep"].url)
+def test_version_mismatch_is_refused(emulators):
+    # a host that speaks only version 2, and an older board that speaks only version 1
+    with pytest.raises(RigError, match=r"speaks none of this host's protocol versions \(2\): "
+                       r"the rig refused HELLO \(seq \d+\): version error: the board speaks "
+                       "protocol version 1, the host asked for 2"):
+        SerialRig(emulators["v1"].url, protocol=2)
+    with SerialRig(emulators["v1"].url) as rig:  # the host falls back to version 1
+        assert rig.protocol == 1 and rig.exchange(0).tolist() == [0, 0]
+    with SerialRig(emulators["lockstep"].url, protocol=1) as rig:  # an older host is served
+        assert rig.protocol == 1 and rig.info().watchdog is None
+    with SerialRig(emulators["lockstep"].url) as rig:
+        assert rig.protocol == 2 and rig.info().watchdog == pytest.approx(0.1)
 
 
 def _raw(port):
@@ -200,8 +208,12 @@ def test_connection_closed_mid_move(emulators, tmp_path):
         with pytest.raises(RigError, match=r"lost the rig at socket://127\.0\.0\.1:\d+ waiting "
                            r"for the reply to EXCHANGE \(seq \d+\): the connection closed") as err:
             _logged_run(rig, path)
-    # commanding 0 over the dead link failed, and the error says who commands 0 instead
-    assert any("watchdog" in note for note in getattr(err.value, "__notes__", []))
+    # the fault first; then that commanding 0 over the dead link failed, and who stops the motor
+    message = str(err.value)
+    assert message.startswith("at sample 29: lost the rig")
+    assert message.index("the connection closed") < message.index("commanding 0 failed too")
+    assert re.search(r"so the board's watchdog stops the motor \(it commands 0 after 0\.1 s "
+                     r"without a frame from the host\)$", message)
     events = emu.read_events()
     kinds = [(e["event"], e.get("kind"), e.get("reason")) for e in events]
     i = kinds.index(("fault", "close", None))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from deadbeat.errors import RigError
-from deadbeat.hardware import SimRig, move, oscillation_period, session, test_run
+from deadbeat.hardware import MoveAborted, SimRig, move, oscillation_period, session, test_run
 from deadbeat.models import DiscreteModel, identify, read_log
 
 #: The paper's identified belt period (EXPERIMENTS, eq. 19), s; the issue's tolerance.
@@ -237,9 +237,13 @@ def test_session_reports_a_failed_move_and_carries_on(tmp_path, monkeypatch):
 
     monkeypatch.setattr(_procedures, "move", flaky_move)
     with SimRig() as rig:
-        res = session(rig, tmp_path / "s", duration=0.5)
+        # the other moves run and the report is written, but the session fails, naming the move
+        with pytest.raises(MoveAborted, match=r"^the saturating move ended early: 5 overruns in "
+                           r"a row \(test\); the other moves and the report are in ") as err:
+            session(rig, tmp_path / "s", duration=0.5)
         assert rig.command.tolist() == [0]
+    assert set(err.value.moves) == {"saturating"}
+    res = err.value.result
     assert set(res.moves) == {"pd", "deadbeat", "shaped"}
-    assert any("the saturating move failed: the saturating move ended early" in n
-               for n in res.notes)
-    assert "saturating move failed" in (tmp_path / "s" / "report.md").read_text()
+    assert any(n.startswith("the saturating move ended early") for n in res.notes)
+    assert "Note: the saturating move ended early" in (tmp_path / "s" / "report.md").read_text()
