@@ -47,6 +47,18 @@ RETRIES_OPTION = typer.Option(2, "--retries", help="Retries of a lost or garbled
 OVERRUNS_OPTION = typer.Option(
     5, "--max-overruns", help="Stop (command 0) after this many missed deadlines in a row."
 )
+WATCHDOG_OPTION = typer.Option(
+    None, "--watchdog",
+    help="Ask the board to command 0 after this many s without a frame (default: the "
+    "board's, 0.1 s on the emulator); longer on a host that is not real-time.",
+)
+TOP_SPEED_OPTION = typer.Option(
+    None, "--top-speed",
+    help="The fastest the rig's counters change, counts/s: with an older board (protocol 1, "
+    "raw 12-bit counters) a late sample is unwrapped within it instead of refused.",
+)
+#: The longest watchdog HELLO can ask for: watchdog_ms is a u16.
+MAX_WATCHDOG = 65.535
 REALTIME_OPTION = typer.Option(
     False, "--realtime", help="Pace the in-process simulated rig on the wall clock."
 )
@@ -54,9 +66,18 @@ INTERRUPTED_EXIT = 130
 
 
 def open_rig(port: str | None, *, config: Path | None, dt: float, timeout: float = 0.1,
-             retries: int = 2, max_overruns: int = 5):
+             retries: int = 2, max_overruns: int = 5, watchdog: float | None = None,
+             top_speed: float | None = None):
     """The rig a command names: the in-process SimRig or a SerialRig on a URL."""
     from ..hardware import SerialRig, SimRig, load_simrig_config
+
+    if top_speed is not None and not (0 < top_speed < float("inf")):
+        raise BadInput(f"--top-speed must be a positive number of counts per second, got "
+                       f"{top_speed}")
+
+    if watchdog is not None and not 0.001 <= watchdog <= MAX_WATCHDOG:
+        raise BadInput(f"--watchdog must be a number of seconds in 0.001..{MAX_WATCHDOG:g}, got "
+                       f"{watchdog}")
 
     if max_overruns < 1:
         raise BadInput(f"--max-overruns must be at least 1, got {max_overruns}")
@@ -65,6 +86,11 @@ def open_rig(port: str | None, *, config: Path | None, dt: float, timeout: float
     if not timeout > 0:
         raise BadInput(f"--timeout must be positive, got {timeout}")
 
+    if watchdog is not None and port in (None, "", "sim"):
+        raise BadInput("--watchdog applies to a board or the emulator (--port URL); the "
+                       "in-process simulated rig has none")
+    if top_speed is not None and port in (None, "", "sim"):
+        raise BadInput("--top-speed applies to a board or the emulator (--port URL)")
     if dt is not None and not dt > 0:
         raise BadInput(f"--dt must be a positive number of seconds, got {dt}")
     if port in (None, "", "sim"):
@@ -76,7 +102,8 @@ def open_rig(port: str | None, *, config: Path | None, dt: float, timeout: float
     if config is not None:
         raise BadInput("--config applies to the simulated rig (--port sim) only; give it to "
                        "'deadbeat rig emulate' instead")
-    return SerialRig(port, dt=dt, timeout=timeout, retries=retries)
+    return SerialRig(port, dt=dt, timeout=timeout, retries=retries, watchdog=watchdog,
+                     top_speed=top_speed)
 
 
 def _parse_target(text: str) -> list[float]:
@@ -205,6 +232,8 @@ def test_run_cmd(
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,
+    watchdog: float = WATCHDOG_OPTION,
+    top_speed: float = TOP_SPEED_OPTION,
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -222,7 +251,8 @@ def test_run_cmd(
     if output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
-                                  max_overruns=max_overruns)) as rig:
+                                  max_overruns=max_overruns, watchdog=watchdog,
+                                  top_speed=top_speed)) as rig:
         run = test_run(rig, output, premove=premove, premove_time=premove_time,
                        override=override, override_steps=override_steps, target=aim,
                        gains=pd_gains,
@@ -273,6 +303,8 @@ def move_cmd(
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,
+    watchdog: float = WATCHDOG_OPTION,
+    top_speed: float = TOP_SPEED_OPTION,
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -313,7 +345,8 @@ def move_cmd(
     if output is not None and output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
-                                  max_overruns=max_overruns)) as rig:
+                                  max_overruns=max_overruns, watchdog=watchdog,
+                                  top_speed=top_speed)) as rig:
         res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
                    force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
                    horizon=horizon, mode=mode, gains=pd_gains,
@@ -351,6 +384,8 @@ def session_cmd(
     realtime: bool = REALTIME_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,
+    watchdog: float = WATCHDOG_OPTION,
+    top_speed: float = TOP_SPEED_OPTION,
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -368,7 +403,8 @@ def session_cmd(
         raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
     aborted = None
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout,
-                                  retries=retries)) as rig:
+                                  retries=retries, watchdog=watchdog,
+                                  top_speed=top_speed)) as rig:
         try:
             res = session(rig, output, target=aim, duration=duration, umax=umax, force=force,
                           realtime=realtime or None)

@@ -168,15 +168,20 @@ class FrameDecoder:
         self.skipped = 0
         self.false_headers = 0
 
-    def needed(self) -> int:
+    def needed(self, expect: tuple[frozenset, int] | None = None) -> int:
         """Bytes to read next so as not to wait past the end of any frame that may be coming.
 
         The fewest bytes that complete a header or a frame at any sync pattern in the
-        buffer, or that make up the shortest frame; at least 1.
+        buffer, or that make up the shortest frame; at least 1. With ``expect``
+        (the frame types and the sequence number of the reply awaited), a first
+        header that matches them is taken as real and its frame read whole.
         """
         buf = self._buf
-        best = MIN_FRAME - 1 if buf.endswith(SYNC[:1]) else MIN_FRAME
         i = buf.find(SYNC)
+        if expect is not None and i >= 0 and len(buf) - i >= 5 and (
+                buf[i + 2] in expect[0] and buf[i + 3] == expect[1]):
+            return max(1, 5 + buf[i + 4] + 2 - (len(buf) - i))
+        best = MIN_FRAME - 1 if buf.endswith(SYNC[:1]) else MIN_FRAME
         while i >= 0:
             have = len(buf) - i
             missing = MIN_FRAME - have if have < 5 else 5 + buf[i + 4] + 2 - have

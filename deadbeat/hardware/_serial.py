@@ -180,7 +180,8 @@ class SerialRig:
             except (serial.SerialException, OSError) as exc:
                 raise RigError(f"lost the rig at {self.url} sending {name} (seq {seq}): "
                                f"{exc}") from None
-            reply = self._await(seq, name, wait, problems)
+            reply = self._await(seq, name, wait, problems,
+                                (frozenset((msg_type | P.MsgType.REPLY, P.MsgType.ERROR)), seq))
             if reply is not None:
                 if reply.type == P.MsgType.ERROR:
                     code, message = P.unpack_error(reply.payload)
@@ -194,7 +195,8 @@ class SerialRig:
         raise RigError(f"no valid reply from the rig at {self.url} to {name} (seq {seq}) after "
                        f"{tries} attempt{'s' if tries > 1 else ''}: {'; '.join(problems)}")
 
-    def _await(self, seq: int, name: str, wait: float, problems: list[str]) -> P.Frame | None:
+    def _await(self, seq: int, name: str, wait: float, problems: list[str],
+               expect: tuple[frozenset, int]) -> P.Frame | None:
         deadline = time.monotonic() + wait
         while True:
             left = deadline - time.monotonic()
@@ -203,7 +205,7 @@ class SerialRig:
                 return None
             self._port.timeout = left
             try:
-                data = self._port.read(self._decoder.needed())
+                data = self._port.read(self._decoder.needed(expect))
             except (serial.SerialException, OSError) as exc:
                 raise RigError(f"lost the rig at {self.url} waiting for the reply to {name} "
                                f"(seq {seq}): the connection closed ({exc})") from None
@@ -318,10 +320,15 @@ class SerialRig:
         try:
             return self._unwrap.update(raw, periods=periods)
         except RigError as exc:
+            why = []
             if self.last_status & P.Status.WATCHDOG:
-                raise RigError(f"{exc} (the board reports that its watchdog commanded 0 since "
-                               "the last reply: the host was silent too long)") from None
-            raise
+                why.append("the board reports that its watchdog commanded 0 since the last "
+                           "reply: the host was silent too long")
+            if self._top_speed is None:
+                why.append("this board speaks protocol 1 (raw counters): the rig's top speed "
+                           "(top_speed, --top-speed) bounds a late sample's change, or a "
+                           "protocol-2 board sends counts that never wrap")
+            raise RigError(f"{exc} ({'; '.join(why)})" if why else str(exc)) from None
 
     def _check_open(self) -> None:
         if self._closed:

@@ -237,7 +237,8 @@ def test_sigint_during_a_move_commands_zero_and_keeps_the_log(emulators, tmp_pat
     emu = emulators["wallclock"]
     path = tmp_path / "move.csv"
     cmd = [sys.executable, "-m", "deadbeat.cli", "rig", "move", "--port", emu.url, "--target",
-           "3000,1000", "--controller", "pd", "--duration", "60", "-o", str(path)]
+           "3000,1000", "--controller", "pd", "--duration", "60", "-o", str(path),
+           "--watchdog", "2"]  # a shared machine may stall the host past the default 0.1 s
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 90

@@ -243,6 +243,18 @@ def test_a_false_header_claiming_255_bytes_holds_nothing_back():
     assert [f.seq for f in got if f.crc_ok] == list(range(1, 15))
 
 
+def test_a_reader_expecting_a_reply_reads_its_frame_whole():
+    reply = P.encode_frame(0x82, 9, P.CountsReply.pack_values(1, 0, [5, 6], 32))  # 20 bytes
+    expect = (frozenset({0x82, P.MsgType.ERROR}), 9)
+    d = P.FrameDecoder()
+    assert d.needed(expect) == P.MIN_FRAME and d.feed(reply[:7]) == []
+    assert d.needed(expect) == 13  # the rest at once: two reads a reply
+    assert d.needed() == P.MIN_FRAME  # without the hint: no more than a frame that may start
+    assert d.needed((frozenset({0x83}), 9)) == P.MIN_FRAME  # another reply: not trusted
+    (f,) = d.feed(reply[7:])
+    assert f.crc_ok and f.seq == 9
+
+
 @settings(LINK, max_examples=12)
 @given(noise=st.lists(_noise, min_size=16, max_size=16), kinds=st.lists(
     st.sampled_from([P.MsgType.READ, P.MsgType.STATUS, P.MsgType.EXCHANGE]), min_size=15,
@@ -348,12 +360,12 @@ def test_random_late_samples_never_mis_unwrap(emulators, protocol, top_speed, pa
 
 def test_an_old_board_read_too_late_at_speed_stops_with_the_dac_at_0(emulators):
     emu = emulators["v1wall"]
-    with SerialRig(emu.url) as rig, pytest.raises(RigError) as err:
+    with SerialRig(emu.url, top_speed=SIMRIG_TOP_SPEED) as rig, pytest.raises(RigError) as err:
         assert rig.protocol == 1
-        _full_speed_then_rest(rig, {70: 0.05})
+        _full_speed_then_rest(rig, {70: 0.05})  # 10 ticks at ~670 counts a tick
     message = str(err.value)
-    assert re.match(r"at sample \d+: counter 'motor' jumped from raw \d+ to \d+ in 1\d sample "
-                    r"periods: at up to 1536 counts a period it may have moved ", message)
+    assert re.match(r"at sample 70: counter 'motor' jumped from raw \d+ to \d+ in 1\d sample "
+                    r"periods: at up to 1000 counts a period it may have moved ", message)
     assert "which a 12-bit counter cannot tell apart, so its position is lost" in message
     assert message.endswith("; DAC at 0")
     assert _board_command(emu.url) == (0,)
@@ -374,12 +386,15 @@ def _rig_move_process(url, log, *extra):
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _wait_rows(proc, log, rows, timeout=90.0):
+def _wait_rows(proc, log, rows, timeout=90.0, *, may_end=False) -> bool:
+    """Wait until the log has ``rows`` lines; False if the process ended first (``may_end``)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and proc.poll() is None:
         if log.exists() and log.read_text().count("\n") > rows:
-            return
+            return True
         time.sleep(0.01)
+    if may_end and proc.poll() is not None:
+        return False
     out, err = proc.communicate(timeout=10)
     raise AssertionError(f"the move ended before {rows} rows: {err}")
 
@@ -388,7 +403,9 @@ def _wait_rows(proc, log, rows, timeout=90.0):
 def test_a_second_ctrl_c_exits_130_with_the_first_ones_message(emulators, tmp_path, gap):
     emu = emulators["wallclock"]
     log = tmp_path / "move.csv"
-    proc = _rig_move_process(emu.url, log)
+    # a long watchdog: on a shared machine the host may stall past the default 0.1 s, and this
+    # test is about Ctrl-C (a stall past the watchdog is the test further down)
+    proc = _rig_move_process(emu.url, log, "--watchdog", "2")
     try:
         _wait_rows(proc, log, 60)
         proc.send_signal(signal.SIGINT)
@@ -431,6 +448,34 @@ def test_a_ctrl_c_while_the_rig_closes_keeps_the_first_message(monkeypatch):
         signal.signal(signal.SIGINT, before)
     assert r.exit_code == 130
     assert r.stderr.startswith("interrupted: the pd move was interrupted by Ctrl-C after ")
+
+
+def test_an_old_board_without_a_top_speed_says_how_to_read_it_late(emulators):
+    with SerialRig(emulators["v1wall"].url) as rig:
+        rig.read()
+        time.sleep(0.03)  # 6 ticks: the old contract (1536 counts a tick) cannot tell a wrap
+        with pytest.raises(RigError, match=r"position is lost; read it more often \(this board "
+                           r"speaks protocol 1 \(raw counters\): the rig's top speed"):
+            rig.read()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--top-speed", "-5"], "--top-speed must be a positive number of counts per second"),
+    (["--top-speed", "1e5"], "--top-speed applies to a board or the emulator"),
+    (["--watchdog", "0"], "--watchdog must be a number of seconds in 0.001..65.535, got 0"),
+    (["--watchdog", "100"], "--watchdog must be a number of seconds in 0.001..65.535"),
+    (["--watchdog", "1"], "--watchdog applies to a board or the emulator (--port URL)"),
+])
+def test_watchdog_option_bad_input_exits_2(args, message):
+    r = runner.invoke(app, ["rig", "move", "--target", "1,2", *args])
+    assert r.exit_code == 2, r.output
+    assert message in r.stderr
+
+
+def test_the_watchdog_asked_for_is_the_one_armed(emulators):
+    with SerialRig(emulators["lockstep"].url, watchdog=0.75) as rig:
+        assert rig.info().watchdog == 0.75
+    emulators["lockstep"].wait_event(lambda e: e["event"] == "hello" and e["watchdog"] == 0.75)
 
 
 def test_a_ctrl_c_outside_a_sample_loop_exits_130_saying_so(monkeypatch):
@@ -497,10 +542,11 @@ def test_a_client_paused_past_the_watchdog_exits_1_saying_so(emulators, tmp_path
     log = tmp_path / "move.csv"
     proc = _rig_move_process(emu.url, log)
     try:
-        _wait_rows(proc, log, 80)
-        proc.send_signal(signal.SIGSTOP)
-        time.sleep(0.4)  # four times the board's 0.1 s watchdog
-        proc.send_signal(signal.SIGCONT)
+        # (on a loaded machine the host may stall past the watchdog on its own first: the same)
+        if _wait_rows(proc, log, 80, may_end=True):
+            proc.send_signal(signal.SIGSTOP)
+            time.sleep(0.4)  # four times the board's 0.1 s watchdog
+            proc.send_signal(signal.SIGCONT)
         out, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
@@ -510,7 +556,7 @@ def test_a_client_paused_past_the_watchdog_exits_1_saying_so(emulators, tmp_path
     assert err.startswith("failed: the pd move aborted at sample ")
     assert "the board's watchdog commanded 0" in err and "longer than its 0.1 s watchdog" in err
     assert "overruns" not in out  # no summary judging the move
-    log_data = _check_log(log, 60)  # (the file also holds header lines)
+    log_data = _check_log(log, 2)
     assert log_data.column("dac")[-1] == 0
     emu.wait_event(lambda e: e["event"] == "dac-zero" and e["reason"].startswith("watchdog"))
     assert _board_command(emu.url) == (0,)
