@@ -31,6 +31,7 @@ __all__ = [
     "PROTOCOL_VERSIONS",
     "WIDE_COUNTER_BITS",
     "MIN_FRAME",
+    "MAX_WATCHDOG_MS",
     "MAGIC",
     "SYNC",
     "Frame",
@@ -61,6 +62,8 @@ MAGIC = b"DBRG"
 SYNC = b"\xa5\x5a"
 #: Largest payload a frame can carry (``len`` is one byte).
 MAX_PAYLOAD = 255
+#: The longest watchdog a HELLO can ask for, ms (``watchdog_ms`` is a u16).
+MAX_WATCHDOG_MS = 0xFFFF
 #: The shortest frame: sync, type, seq, len and CRC with no payload.
 MIN_FRAME = 7
 _HEADER = struct.Struct(">BBB")  # type, seq, len

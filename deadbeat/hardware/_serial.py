@@ -117,6 +117,9 @@ class SerialRig:
         if protocol is not None and protocol not in P.PROTOCOL_VERSIONS:
             raise RigError(f"protocol must be one of {', '.join(map(str, P.PROTOCOL_VERSIONS))}, "
                            f"got {protocol}")
+        if watchdog is not None and not 0 < watchdog <= P.MAX_WATCHDOG_MS / 1e3:
+            raise RigError(f"watchdog must be in 0..{P.MAX_WATCHDOG_MS / 1e3:g} s (HELLO carries "
+                           f"milliseconds in 16 bits), got {watchdog}")
         if top_speed is not None and not (top_speed > 0 and math.isfinite(top_speed)):
             raise RigError(f"top_speed must be a positive number of counts per second, got "
                            f"{top_speed}")

@@ -459,6 +459,13 @@ def test_an_old_board_without_a_top_speed_says_how_to_read_it_late(emulators):
             rig.read()
 
 
+def test_emulator_protocol_option_is_checked():
+    r = runner.invoke(app, ["rig", "emulate", "--protocol", "3"])
+    assert r.exit_code == 2 and "--protocol must be one of 1, 2, got 3" in r.stderr
+    with pytest.raises(RigError, match=r"watchdog must be in 0\.\.65\.535 s"):
+        SerialRig("socket://127.0.0.1:1", watchdog=70.0)
+
+
 @pytest.mark.parametrize("args, message", [
     (["--top-speed", "-5"], "--top-speed must be a positive number of counts per second"),
     (["--top-speed", "1e5"], "--top-speed applies to a board or the emulator"),

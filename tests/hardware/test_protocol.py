@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -73,3 +75,37 @@ def test_decoder_says_how_many_bytes_it_still_needs():
     assert d.feed(f[3:6]) == [] and d.needed() == 5  # the length byte is in: 11 - 6
     assert d.feed(f[6:10]) == [] and d.needed() == 1
     assert len(d.feed(f[10:])) == 1 and d.needed() == 7
+
+
+def test_version_2_payloads_round_trip():
+    r = P.HelloReply(2, 1, 2, 12, 86400, -2048, 2047, 5000, 500, 50000, 1, 2441, "simrig", 100)
+    packed = r.pack()
+    assert len(packed) == 29 + 2 + len("simrig")  # version 2 adds watchdog_ms u16
+    assert P.HelloReply.unpack(packed) == r
+    v1 = P.HelloReply(1, 1, 2, 12, 86400, -2048, 2047, 5000, 500, 50000, 1, 2441, "simrig")
+    assert len(v1.pack()) == 29 + len("simrig") and P.HelloReply.unpack(v1.pack()) == v1
+    with pytest.raises(RigError, match="HELLO reply must be at least 31 bytes, got 30"):
+        P.HelloReply.unpack(packed[:30])
+    wide = P.CountsReply.pack_values(7, 0, [2**32 - 6, 5], 32)
+    assert P.CountsReply.unpack(wide, 2, 32) == P.CountsReply(7, 0, (2**32 - 6, 5))
+    with pytest.raises(RigError, match="a COUNTS reply for 2 counters must be 13 bytes, got 9"):
+        P.CountsReply.unpack(P.CountsReply.pack_values(7, 0, [1, 2]), 2, 32)
+    assert (P.counts_width(1), P.counts_width(2)) == (16, 32)
+
+
+def test_the_documented_example_frames_decode():
+    from pathlib import Path
+
+    doc = Path(__file__).parents[2] / "docs" / "rig-protocol.md"
+    rows = re.findall(r"^\| ([^|]+) \| `((?:[0-9a-f]{2} ?)+)` \|$", doc.read_text(), re.M)
+    assert len(rows) >= 6
+    for what, hexes in rows:
+        (frame,) = P.FrameDecoder().feed(bytes.fromhex(hexes))
+        assert frame.crc_ok, what
+        if what.startswith("HELLO,"):
+            hello = P.Hello.unpack(frame.payload)
+            assert f"version {hello.version}" in what and hello.dt_us == 5000
+        if "its reply in version 2" in what:
+            c = P.CountsReply.unpack(frame.payload, 2, 32)
+            signed = [v - 2**32 if v >= 2**31 else v for v in c.raw]
+            assert signed == [-6, -2]
