@@ -190,9 +190,11 @@ def wait_for_rest(rig: Rig, *, rest_time: float = REST_TIME, timeout: float = RE
     if res.reason == "interrupted":
         raise MoveInterrupted("interrupted by Ctrl-C while waiting for the rig to come to rest "
                               "(DAC at 0)")
+    if res.reason == "done":
+        raise RigError(f"the rig did not come to rest within {timeout:g} s at command 0")
     if res.reason != "stopped":
-        raise RigError(f"the rig did not come to rest within {timeout:g} s at command 0 "
-                       f"({res.message})")
+        raise RigError(f"at sample {res.samples} of the wait for the rig to come to rest: "
+                       f"{res.message}")
     return res.samples
 
 
