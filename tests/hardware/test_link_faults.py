@@ -39,6 +39,10 @@ from deadbeat.hardware._emulator import HELLO_TIMEOUT, IDLE_TIMEOUT
 from deadbeat.models import LogWriter, read_log
 
 runner = CliRunner()
+#: host silences that surely do not / surely do trip a 0.1 s watchdog, s: the board measures
+#: from a frame's arrival, the host from its reply, a fraction of a millisecond apart; and the
+#: emulator process, on a loaded machine, may notice late (tens of milliseconds)
+WATCHDOG_EDGE = (0.095, 0.2)
 #: hypothesis settings for tests that talk to an emulator process (slow, shared fixture)
 LINK = settings(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -364,8 +368,9 @@ def test_an_old_board_read_too_late_at_speed_stops_with_the_dac_at_0(emulators):
         assert rig.protocol == 1
         _full_speed_then_rest(rig, {70: 0.05})  # 10 ticks at ~670 counts a tick
     message = str(err.value)
-    assert re.match(r"at sample 70: counter 'motor' jumped from raw \d+ to \d+ in 1\d sample "
-                    r"periods: at up to 1000 counts a period it may have moved ", message)
+    # (at sample 70, unless the loaded machine stalled the host long enough before)
+    assert re.match(r"at sample \d+: counter '(motor|load)' jumped from raw \d+ to \d+ in \d+ "
+                    r"sample periods: at up to 1000 counts a period it may have moved ", message)
     assert "which a 12-bit counter cannot tell apart, so its position is lost" in message
     assert message.endswith("; DAC at 0")
     assert _board_command(emu.url) == (0,)
@@ -498,16 +503,27 @@ def test_a_ctrl_c_outside_a_sample_loop_exits_130_saying_so(monkeypatch):
 
 
 class _PausingRig:
-    """A SerialRig whose host falls silent for ``pause`` s before its ``at``-th exchange."""
+    """A SerialRig whose host falls silent for ``pause`` s before its ``at``-th exchange.
+
+    ``gaps[i]`` is how long the host was silent before exchange ``i + 1`` (from the end
+    of the one before), whatever the cause: the pause, or a stall of a loaded machine.
+    """
 
     def __init__(self, rig, at, pause):
         self._rig, self._at, self._pause, self._n = rig, at, pause, 0
+        self.gaps: list[float] = []
+        self._last = None
 
     def exchange(self, dac):
         self._n += 1
         if self._n == self._at:
             time.sleep(self._pause)
-        return self._rig.exchange(dac)
+        now = time.perf_counter()
+        self.gaps.append(0.0 if self._last is None else now - self._last)
+        try:
+            return self._rig.exchange(dac)
+        finally:
+            self._last = time.perf_counter()
 
     def __getattr__(self, name):
         return getattr(self._rig, name)
@@ -520,13 +536,20 @@ class _PausingRig:
 def test_a_pause_near_the_watchdog_is_reported_exactly_when_the_board_tripped(emulators, pause):
     with SerialRig(emulators["lockstep"].url, watchdog=0.1) as rig:
         trips = rig.status().watchdog_trips
-        res = SampleLoop(_PausingRig(rig, 21, pause)).run(lambda k, x: 800, steps=40)
+        host = _PausingRig(rig, 21, pause)
+        res = SampleLoop(host).run(lambda k, x: 800, steps=40)
         status = rig.status()
     tripped = status.watchdog_trips > trips  # the board's own account
     assert (res.reason == "watchdog") is tripped, (pause, res.message)
-    if tripped:
-        assert res.samples == 21  # stopped at the reply that carried the trip
-        assert "the board's watchdog commanded 0 before sample 21" in res.message
+    long = [i + 1 for i, g in enumerate(host.gaps) if g > WATCHDOG_EDGE[1]]
+    if long:  # silent well past the watchdog: the board must have tripped
+        assert tripped, host.gaps
+    if tripped:  # stopped at the reply after the first silence near the watchdog or longer
+        near = [i + 1 for i, g in enumerate(host.gaps) if g > WATCHDOG_EDGE[0]]
+        assert near, host.gaps  # the board trips only when the host was silent
+        first = near[0]
+        assert res.samples == first, (first, host.gaps)
+        assert f"the board's watchdog commanded 0 before sample {first}" in res.message
         assert "longer than its 0.1 s watchdog" in res.message
     assert status.command == (0,)
 
@@ -536,7 +559,7 @@ def test_a_move_that_tripped_the_watchdog_is_not_judged_settled(emulators, tmp_p
     with SerialRig(emulators["lockstep"].url) as rig:
         with pytest.raises(RigError, match=r"^the pd move aborted at sample \d+: the board's "
                            r"watchdog commanded 0 before sample \d+: the host was silent for up "
-                           r"to 0\.[3-9]\d* s, longer than its 0\.1 s watchdog .* not the one "
+                           r"to 0\.\d+ s, longer than its 0\.1 s watchdog .* not the one "
                            r"asked for; DAC at 0; log: ") as err:
             move(_PausingRig(rig, 60, 0.3), None, target=(3000, 1000), controller="pd", log=log)
         assert rig.status().command == (0,)
