@@ -7,6 +7,9 @@ is a pyserial URL: ``socket://127.0.0.1:PORT`` reaches ``deadbeat rig emulate``,
 
 from __future__ import annotations
 
+import signal
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
@@ -44,6 +47,18 @@ RETRIES_OPTION = typer.Option(2, "--retries", help="Retries of a lost or garbled
 OVERRUNS_OPTION = typer.Option(
     5, "--max-overruns", help="Stop (command 0) after this many missed deadlines in a row."
 )
+WATCHDOG_OPTION = typer.Option(
+    None, "--watchdog",
+    help="Ask the board to command 0 after this many s without a frame (default: the "
+    "board's, 0.1 s on the emulator); longer on a host that is not real-time.",
+)
+TOP_SPEED_OPTION = typer.Option(
+    None, "--top-speed",
+    help="The fastest the rig's counters change, counts/s: with an older board (protocol 1, "
+    "raw 12-bit counters) a late sample is unwrapped within it instead of refused.",
+)
+#: The longest watchdog HELLO can ask for: watchdog_ms is a u16.
+MAX_WATCHDOG = 65.535
 REALTIME_OPTION = typer.Option(
     False, "--realtime", help="Pace the in-process simulated rig on the wall clock."
 )
@@ -51,9 +66,18 @@ INTERRUPTED_EXIT = 130
 
 
 def open_rig(port: str | None, *, config: Path | None, dt: float, timeout: float = 0.1,
-             retries: int = 2, max_overruns: int = 5):
+             retries: int = 2, max_overruns: int = 5, watchdog: float | None = None,
+             top_speed: float | None = None):
     """The rig a command names: the in-process SimRig or a SerialRig on a URL."""
     from ..hardware import SerialRig, SimRig, load_simrig_config
+
+    if top_speed is not None and not (0 < top_speed < float("inf")):
+        raise BadInput(f"--top-speed must be a positive number of counts per second, got "
+                       f"{top_speed}")
+
+    if watchdog is not None and not 0.001 <= watchdog <= MAX_WATCHDOG:
+        raise BadInput(f"--watchdog must be a number of seconds in 0.001..{MAX_WATCHDOG:g}, got "
+                       f"{watchdog}")
 
     if max_overruns < 1:
         raise BadInput(f"--max-overruns must be at least 1, got {max_overruns}")
@@ -62,6 +86,11 @@ def open_rig(port: str | None, *, config: Path | None, dt: float, timeout: float
     if not timeout > 0:
         raise BadInput(f"--timeout must be positive, got {timeout}")
 
+    if watchdog is not None and port in (None, "", "sim"):
+        raise BadInput("--watchdog applies to a board or the emulator (--port URL); the "
+                       "in-process simulated rig has none")
+    if top_speed is not None and port in (None, "", "sim"):
+        raise BadInput("--top-speed applies to a board or the emulator (--port URL)")
     if dt is not None and not dt > 0:
         raise BadInput(f"--dt must be a positive number of seconds, got {dt}")
     if port in (None, "", "sim"):
@@ -73,7 +102,8 @@ def open_rig(port: str | None, *, config: Path | None, dt: float, timeout: float
     if config is not None:
         raise BadInput("--config applies to the simulated rig (--port sim) only; give it to "
                        "'deadbeat rig emulate' instead")
-    return SerialRig(port, dt=dt, timeout=timeout, retries=retries)
+    return SerialRig(port, dt=dt, timeout=timeout, retries=retries, watchdog=watchdog,
+                     top_speed=top_speed)
 
 
 def _parse_target(text: str) -> list[float]:
@@ -92,9 +122,54 @@ def _parse_gains(text: str) -> tuple[float, float]:
     return float(v[0]), float(v[1])
 
 
-def _interrupted(exc: Exception) -> None:
-    err_console.print(f"interrupted: {exc}", markup=False, highlight=False, soft_wrap=True)
+def _interrupted(message: str) -> None:
+    """Say why the command stopped and exit 130; a further Ctrl-C cannot cut the message."""
+    try:
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not the main thread
+        previous = None
+    try:
+        err_console.print(f"interrupted: {message}", markup=False, highlight=False,
+                          soft_wrap=True)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
     raise typer.Exit(INTERRUPTED_EXIT)
+
+
+def _first_interruption(exc: BaseException):
+    """The MoveInterrupted a later Ctrl-C cut short, if any (the chain of exceptions)."""
+    from ..hardware import MoveInterrupted
+
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, MoveInterrupted):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
+@contextmanager
+def _on_rig(opener: Callable[[], object]) -> Iterator:
+    """Open the rig, run a procedure on it, close it; Ctrl-C exits 130 with one sentence.
+
+    The first Ctrl-C stops the procedure at the next sample (DAC at 0, the log
+    kept) and its message is printed; a second one while it shuts down, or while
+    the rig closes, still exits 130 with the first one's message.
+    """
+    from ..hardware import MoveInterrupted
+
+    try:
+        with opener() as rig:
+            yield rig
+    except MoveInterrupted as exc:
+        _interrupted(str(exc))
+    except KeyboardInterrupt as exc:
+        first = _first_interruption(exc)
+        _interrupted(str(first) if first is not None else
+                     "interrupted by Ctrl-C (the rig was told to command 0 as it closed)")
 
 
 def _timing_line(t: dict) -> str:
@@ -125,12 +200,17 @@ def emulate(
     reset_on_connect: bool = typer.Option(
         False, "--reset-on-connect",
         help="Give every connection a fresh rig (at rest, counters 0); for tests."),
+    protocol: int = typer.Option(
+        2, "--protocol",
+        help="Newest protocol version spoken: 2 (32-bit counts) or 1 (an older board: raw "
+        "12-bit counters on the wire)."),
 ) -> None:
     """Serve the simulated rig over TCP with the rig wire protocol (docs/rig-protocol.md)."""
     from ..hardware import run_emulator
 
     run_emulator(listen, config=config, lockstep=lockstep, allow_remote=allow_remote,
-                 faults=fault, events=events, reset_on_connect=reset_on_connect)
+                 faults=fault, events=events, reset_on_connect=reset_on_connect,
+                 protocol=protocol)
 
 
 @rig_app.command("test-run")
@@ -152,11 +232,13 @@ def test_run_cmd(
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,
+    watchdog: float = WATCHDOG_OPTION,
+    top_speed: float = TOP_SPEED_OPTION,
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """The identification test run as the paper ran it; the log feeds 'deadbeat identify'."""
-    from ..hardware import MoveInterrupted, test_run
+    from ..hardware import test_run
 
     aim = _parse_target(target)
     pd_gains = _parse_gains(gains)
@@ -168,17 +250,14 @@ def test_run_cmd(
         raise BadInput(f"--premove-time must be 0 or more seconds, got {premove_time}")
     if output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
-    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
-                   max_overruns=max_overruns)
-    try:
-        with rig:
-            run = test_run(rig, output, premove=premove, premove_time=premove_time,
-                           override=override, override_steps=override_steps, target=aim,
-                           gains=pd_gains,
-                           samples=samples, force=force, realtime=realtime or None,
-                           max_overruns=max_overruns)
-    except MoveInterrupted as exc:
-        _interrupted(exc)
+    with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
+                                  max_overruns=max_overruns, watchdog=watchdog,
+                                  top_speed=top_speed)) as rig:
+        run = test_run(rig, output, premove=premove, premove_time=premove_time,
+                       override=override, override_steps=override_steps, target=aim,
+                       gains=pd_gains,
+                       samples=samples, force=force, realtime=realtime or None,
+                       max_overruns=max_overruns)
     data = {"log": str(run.path), "rows": run.rows, "dt": run.meta["dt"],
             "peak_command": int(abs(run.loop.commands).max()) if run.loop.samples else 0,
             "timing": run.loop.timing.as_dict()}
@@ -224,11 +303,17 @@ def move_cmd(
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,
+    watchdog: float = WATCHDOG_OPTION,
+    top_speed: float = TOP_SPEED_OPTION,
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """A verification move: runs until the error settles or --duration runs out."""
-    from ..hardware import CONTROLLERS, MoveInterrupted, move
+    """A verification move: runs until the error settles or --duration runs out.
+
+    A move that aborts (a lost link, a safety stop, a trip of the board's watchdog)
+    exits 1 with one sentence: the cause first, what the shutdown did, the log.
+    """
+    from ..hardware import CONTROLLERS, move
 
     aim = _parse_target(target)
     pd_gains = _parse_gains(gains)
@@ -259,16 +344,13 @@ def move_cmd(
             raise BadInput(f"--model's sample time {m.dt:g} s differs from --dt {dt:g} s")
     if output is not None and output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
-    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
-                   max_overruns=max_overruns)
-    try:
-        with rig:
-            res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
-                       force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
-                       horizon=horizon, mode=mode, gains=pd_gains,
-                       realtime=realtime or None, max_overruns=max_overruns)
-    except MoveInterrupted as exc:
-        _interrupted(exc)
+    with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
+                                  max_overruns=max_overruns, watchdog=watchdog,
+                                  top_speed=top_speed)) as rig:
+        res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
+                   force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
+                   horizon=horizon, mode=mode, gains=pd_gains,
+                   realtime=realtime or None, max_overruns=max_overruns)
     data = res.summary()
 
     def human(con):
@@ -302,25 +384,37 @@ def session_cmd(
     realtime: bool = REALTIME_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,
+    watchdog: float = WATCHDOG_OPTION,
+    top_speed: float = TOP_SPEED_OPTION,
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """The whole procedure: test run, identification, gains, verification moves, report."""
-    from ..hardware import MoveInterrupted, session
+    """The whole procedure: test run, identification, gains, verification moves, report.
+
+    A verification move that aborts makes it exit 1 with one sentence naming the move
+    and the cause, after the summary and the report (its partial log is kept).
+    """
+    from ..hardware import MoveAborted, session
 
     aim = _parse_target(target)
     if not duration > 0:
         raise BadInput(f"--duration must be positive, got {duration}")
     if not umax > 0:
         raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
-    rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries)
-    try:
-        with rig:
+    aborted = None
+    with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout,
+                                  retries=retries, watchdog=watchdog,
+                                  top_speed=top_speed)) as rig:
+        try:
             res = session(rig, output, target=aim, duration=duration, umax=umax, force=force,
                           realtime=realtime or None)
-    except MoveInterrupted as exc:
-        _interrupted(exc)
+        except MoveAborted as exc:
+            if exc.result is None:
+                raise
+            aborted, res = exc, exc.result
     data = res.summary()
+    if aborted is not None:
+        data["aborted"] = aborted.moves
 
     def human(con):
         con.print(f"session in {res.out_dir}: belt period {res.belt_period:.3f} s identified "
@@ -335,6 +429,9 @@ def session_cmd(
         con.print(f"report: {res.report}")
 
     emit(data, human, as_json)
+    if aborted is not None:  # the summary and report are out; the session still failed
+        err_console.print(f"failed: {aborted}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:
