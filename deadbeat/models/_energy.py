@@ -22,9 +22,16 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
 from ..errors import ModelError, ModelFileError
-from ._expr import RESERVED, parse_expression
+from ._expr import RESERVED, clip, name_problem, parse_expression, parse_real
 from ._lagrange import lagrange_equations
-from ._types import ContinuousModel, DiscreteModel, _check_dt
+from ._types import (
+    MAX_MODEL_INPUTS,
+    MAX_MODEL_STATES,
+    ContinuousModel,
+    DiscreteModel,
+    _check_dt,
+    read_text_file,
+)
 
 if TYPE_CHECKING:
     import casadi
@@ -49,14 +56,27 @@ EQUILIBRIUM_RTOL = 1e-9
 #: (a coordinate with no inertia), far above double rounding (1e-16).
 MASS_RCOND = 1e-12
 
+#: Gauss-Newton steps solving ``f(q*, 0, u) = 0`` for the holding input. Forces
+#: affine in the inputs take one; a smooth nonlinear force converges
+#: quadratically in a handful. Not converged after this many, the forces have
+#: no root at the endpoint (``exp(u)`` runs off towards minus infinity).
+HOLDING_ITERATIONS = 30
+
+#: A Gauss-Newton step below this fraction of ``1 + |u|`` counts as converged
+#: (a hundred times double rounding).
+HOLDING_STEP_RTOL = 1e-14
+
 
 def _fail(message: str, source: str, field: str | None = None) -> ModelFileError:
     return ModelFileError(message, path=source, field=field)
 
 
 def _identifier(name: Any, source: str, field: str) -> str:
+    if isinstance(name, str) and (problem := name_problem(name)) is not None:
+        raise _fail(problem, source, field)
     if not isinstance(name, str) or not name.isidentifier():
-        raise _fail(f"expected a name (letters, digits, _), got {name!r}", source, field)
+        raise _fail(f"expected a name (letters, digits, _), got {clip(repr(name), 60)}",
+                    source, field)
     if name.startswith("__") or name.endswith("__"):
         raise _fail(f"dunder name '{name}' not allowed", source, field)
     if name in RESERVED:
@@ -248,28 +268,36 @@ class MechanicalModel:
             s for c in self.coordinates for s in (c, f"{c}_dot")
         )
 
-        # Parameters, in order; each may use the earlier ones.
+        # Parameters, in order; each may use the earlier ones. Each is parsed with the
+        # exact values of the earlier ones (so every size bound applies to the value),
+        # and carries its double value and the effective exponent of its definition.
         self.params: dict[str, sympy.Symbol] = {}
         self.param_values: dict[sympy.Symbol, sympy.Expr] = {}
+        self.parameters: dict[str, float] = {}
+        self._param_powers: dict[str, float] = {}
+        exact: dict[str, sympy.Expr] = {}
         for pname, value in _table(data, "parameters", source).items():
             field = f"parameters.{pname}"
             _identifier(pname, source, field)
             if pname in taken:
                 raise _fail(f"'{pname}' is already a {taken[pname]} name", source, field)
-            expr = parse_expression(
-                _number_text(value, source, field), self.params, values=self.param_values,
-                path=source, field=field, hint="a parameter may use the parameters before it",
-            )
-            val = expr.xreplace(self.param_values)
-            fval = complex(val.evalf(30)) if val.is_number else None
-            if fval is None or not (math.isfinite(fval.real) and abs(fval.imag) < 1e-300):
-                raise _fail(f"expected a finite real number, got {val} from '{value}'", source,
-                            field)
+            if isinstance(value, float) and math.isfinite(value):
+                val, fval, power = sympy.Rational(repr(value)), value, 1.0  # exact decimal
+            elif isinstance(value, int) and not isinstance(value, bool):
+                val, fval, power = sympy.Integer(value), float(value), 1.0
+            else:
+                val, fval, power = parse_real(
+                    _number_text(value, source, field), exact, values=self.parameters,
+                    powers=self._param_powers, path=source, field=field,
+                    hint="a parameter may use the parameters before it",
+                )
             sym = sympy.Symbol(pname, real=True)
             self.params[pname] = sym
             self.param_values[sym] = val
+            self.parameters[pname] = fval
+            self._param_powers[pname] = power
+            exact[pname] = val
             taken[pname] = "parameter"
-        self.parameters = {k: float(self.param_values[s]) for k, s in self.params.items()}
 
         coords = dict(zip(self.coordinates, self.q, strict=True))
         vels = {f"{c}_dot": v for c, v in zip(self.coordinates, self.qd, strict=True)}
@@ -278,8 +306,16 @@ class MechanicalModel:
         def parse(text: Any, field: str, names: dict, hint: str) -> sympy.Expr:
             return parse_expression(
                 _number_text(text, source, field), {**self.params, **names},
-                values=self.param_values, path=source, field=field, hint=hint,
+                values=self.parameters, path=source, field=field, hint=hint,
             )
+
+        def number(text: Any, field: str, hint: str) -> tuple[sympy.Expr, float]:
+            """The exact value (parameters substituted) and its double."""
+            expr, value, _ = parse_real(
+                _number_text(text, source, field), exact, values=self.parameters,
+                powers=self._param_powers, path=source, field=field, hint=hint,
+            )
+            return expr, value
 
         # Energies.
         energy = _table(data, "energy", source, required=True)
@@ -327,11 +363,8 @@ class MechanicalModel:
                 raise _fail(f"expected a coordinate name ({', '.join(self.coordinates)}), "
                             f"got '{key}'{hint}", source, f"endpoint.{key}")
         for c in self.coordinates:
-            expr = parse(endpoint.get(c, 0), f"endpoint.{c}", {},
-                         "an endpoint value may use parameters")
-            val = float(expr.xreplace(self.param_values))
-            if not math.isfinite(val):
-                raise _fail(f"expected a finite number, got {val}", source, f"endpoint.{c}")
+            _, val = number(endpoint.get(c, 0), f"endpoint.{c}",
+                            "an endpoint value may use parameters")
             q_end.append(val)
             self.endpoint[c] = val
         self._q_end = np.array(q_end)
@@ -343,7 +376,7 @@ class MechanicalModel:
                 raise _fail(f"unknown key '{key}' (expected time, inputs)", source,
                             f"scaling.{key}")
         self.time_scale = self._positive(
-            parse(scaling.get("time", 1), "scaling.time", {}, "a scale may use parameters"),
+            number(scaling.get("time", 1), "scaling.time", "a scale may use parameters"),
             "scaling.time", "seconds per model time unit",
         )
         in_scale = scaling.get("inputs", {})
@@ -360,9 +393,11 @@ class MechanicalModel:
             parse(in_scale.get(n, 1), f"scaling.inputs.{n}", {}, "a scale may use parameters")
             for n in self.inputs
         ]
+        scales = [number(in_scale.get(n, 1), f"scaling.inputs.{n}", "a scale may use parameters")
+                  for n in self.inputs]
         self.input_scale = np.array([
-            self._nonzero(e, f"scaling.inputs.{n}")
-            for e, n in zip(self._input_scale_expr, self.inputs, strict=True)
+            self._nonzero(e, f"scaling.inputs.{n}") for e, n in zip(scales, self.inputs,
+                                                                   strict=True)
         ])
 
         # Discretization and limits.
@@ -392,8 +427,8 @@ class MechanicalModel:
                             source, "limits")
             vals = []
             for n in self.inputs:
-                lim = self._positive(parse(limits[n], f"limits.{n}", {},
-                                           "a limit may use parameters"),
+                lim = self._positive(number(limits[n], f"limits.{n}",
+                                            "a limit may use parameters"),
                                      f"limits.{n}", "physical input units")
                 vals.append(lim / abs(self.input_scale[self.inputs.index(n)]))
             self.limits = np.array(vals)
@@ -404,22 +439,31 @@ class MechanicalModel:
             raise _fail("missing (expected a list of names)", self.source, key)
         if not isinstance(value, list) or not value:
             raise _fail(f"expected a non-empty list of names, got {value!r}", self.source, key)
+        most = MAX_MODEL_STATES // 2 if key == "coordinates" else MAX_MODEL_INPUTS
+        if len(value) > most:
+            what = (f"{MAX_MODEL_STATES} states (MAX_MODEL_STATES), so at most {most} "
+                    "coordinates" if key == "coordinates" else f"at most {most} inputs "
+                    "(MAX_MODEL_INPUTS)")
+            raise _fail(f"{len(value)} names given; deadbeat handles models of {what}",
+                        self.source, key)
         names = tuple(_identifier(v, self.source, key) for v in value)
-        dup = [n for n in names if names.count(n) > 1]
-        if dup:
-            raise _fail(f"names must be distinct, '{dup[0]}' appears twice", self.source, key)
+        seen: set[str] = set()
+        for n in names:
+            if n in seen:
+                raise _fail(f"names must be distinct, '{n}' appears twice", self.source, key)
+            seen.add(n)
         return names
 
-    def _positive(self, expr: sympy.Expr, field: str, what: str) -> float:
-        val = float(expr.xreplace(self.param_values))
+    def _positive(self, parsed: tuple[sympy.Expr, float], field: str, what: str) -> float:
+        val = parsed[1]
         if not (math.isfinite(val) and val > 0):
-            raise _fail(f"expected a positive number ({what}), got {val}", self.source, field)
+            raise _fail(f"expected a positive number ({what}), got {val:g}", self.source, field)
         return val
 
-    def _nonzero(self, expr: sympy.Expr, field: str) -> float:
-        val = float(expr.xreplace(self.param_values))
+    def _nonzero(self, parsed: tuple[sympy.Expr, float], field: str) -> float:
+        val = parsed[1]
         if not (math.isfinite(val) and val != 0):
-            raise _fail(f"expected a finite nonzero factor, got {val}", self.source, field)
+            raise _fail(f"expected a finite nonzero factor, got {val:g}", self.source, field)
         return val
 
     @classmethod
@@ -445,6 +489,9 @@ class MechanicalModel:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise ModelFileError(f"not valid TOML ({exc})", path=source) from None
+        except RecursionError:
+            raise ModelFileError("not valid TOML: arrays or tables nested deeper than the "
+                                 "reader can follow", path=source) from None
         return cls(data, source=source, options=options)
 
     def __repr__(self) -> str:
@@ -534,7 +581,7 @@ class MechanicalModel:
         q = ca.SX.sym("q", n)
         qd = ca.SX.sym("qd", n)
         u = ca.SX.sym("u", m)
-        table = {s: ca.SX(float(v)) for s, v in self.param_values.items()}
+        table = {self.params[k]: ca.SX(v) for k, v in self.parameters.items()}
         table.update({s: q[i] for i, s in enumerate(self.q)})
         table.update({s: qd[i] for i, s in enumerate(self.qd)})
         table.update({s: u[j] for j, s in enumerate(self.u)})
@@ -553,6 +600,49 @@ class MechanicalModel:
         M, f, fq, fqd, fu = (np.array(a, dtype=float) for a in fun(q, qd, u))
         return M, f.reshape(-1), fq, fqd, fu
 
+    def _point_text(self, q: np.ndarray, u: np.ndarray) -> str:
+        qs = ", ".join(f"{c} = {v:.6g}" for c, v in zip(self.coordinates, q, strict=True))
+        us = ", ".join(f"{n} = {v:.6g}" for n, v in zip(self.inputs, u, strict=True))
+        return f"{qs}, velocities 0, {us}"
+
+    def _not_finite(self, q: np.ndarray, qd: np.ndarray, u: np.ndarray) -> ModelFileError:
+        """Which field's expression, or its derivatives the equations use, is not finite here."""
+        import casadi as ca
+
+        from ._nonlinear import to_casadi
+
+        n, m = len(self.q), len(self.u)
+        qs, qds, us = ca.SX.sym("q", n), ca.SX.sym("qd", n), ca.SX.sym("u", m)
+        table = {self.params[k]: ca.SX(v) for k, v in self.parameters.items()}
+        table.update({s: qs[i] for i, s in enumerate(self.q)})
+        table.update({s: qds[i] for i, s in enumerate(self.qd)})
+        table.update({s: us[j] for j, s in enumerate(self.u)})
+        fields = [("energy.kinetic", self.kinetic, 2), ("energy.potential", self.potential, 1),
+                  ("energy.dissipation", self.dissipation, 1)]
+        fields += [(f"forces.{c}", e, 1) for c, e in zip(self.coordinates, self.forces,
+                                                         strict=True)]
+        z = ca.vertcat(qs, qds, us)
+        for field, expr, order in fields:
+            e = to_casadi(expr, table)
+            outs = [e, ca.jacobian(e, z)]
+            if order == 2:
+                outs.append(ca.hessian(e, z)[0])
+            vals = ca.Function("check", [qs, qds, us], outs)(q, qd, u)
+            for k, v in enumerate(vals if isinstance(vals, (list, tuple)) else [vals]):
+                if not np.all(np.isfinite(np.array(v, dtype=float))):
+                    what = ("its value is", "its first derivatives are",
+                            "its second derivatives are")[k]
+                    return _fail(
+                        f"the equations are not finite at the endpoint ({self._point_text(q, u)}): "
+                        f"{what} not finite there (a division by zero, a log of 0, or a square "
+                        "root or fractional power differentiated at 0?)", self.source, field)
+        return _fail(f"the equations are not finite at the endpoint ({self._point_text(q, u)})",
+                     self.source, "endpoint")
+
+    def _finite_at(self, q, qd, u, *arrays) -> None:
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            raise self._not_finite(q, qd, u)
+
     @cached_property
     def _endpoint(self) -> tuple[np.ndarray, np.ndarray, tuple]:
         """Physical holding input and the evaluated matrices at the endpoint."""
@@ -561,31 +651,41 @@ class MechanicalModel:
         q0 = self._q_end
         qd0 = np.zeros(n)
         u = np.zeros(m)
-        M, f, fq, fqd, fu = self._evaluate(q0, qd0, u)
-        if not np.all(np.isfinite(M)) or not np.all(np.isfinite(f)):
-            raise _fail("the equations are not finite at the endpoint (a division by zero or "
-                        "a log of 0 in the energies?)", source, "endpoint")
-        self._check_mass(M)
-        # Gauss-Newton on f(q*, 0, u) = 0: one step when the forces are affine in u.
-        for _ in range(30):
-            du = np.linalg.lstsq(fu, -f, rcond=None)[0]
-            u = u + du
+        with np.errstate(all="ignore"):
             M, f, fq, fqd, fu = self._evaluate(q0, qd0, u)
-            if np.linalg.norm(du) <= 1e-14 * (1.0 + np.linalg.norm(u)):
-                break
-        scale = (1.0 + np.abs(fu) @ np.abs(u) + np.abs(fq) @ np.maximum(1.0, np.abs(q0)))
+            self._finite_at(q0, qd0, u, M, f, fq, fqd, fu)
+            self._check_mass(M)
+            # Gauss-Newton on f(q*, 0, u) = 0: one step when the forces are affine in u.
+            converged = False
+            for _ in range(HOLDING_ITERATIONS):
+                du = np.linalg.lstsq(fu, -f, rcond=None)[0]
+                u = u + du
+                if not np.all(np.isfinite(u)):
+                    raise _fail("no finite holding input at the endpoint (solving for it ran "
+                                "off to infinity)", source, "forces")
+                M, f, fq, fqd, fu = self._evaluate(q0, qd0, u)
+                self._finite_at(q0, qd0, u, M, f, fq, fqd, fu)
+                if np.linalg.norm(du) <= HOLDING_STEP_RTOL * (1.0 + np.linalg.norm(u)):
+                    converged = True
+                    break
+            scale = (1.0 + np.abs(fu) @ np.abs(u) + np.abs(fq) @ np.maximum(1.0, np.abs(q0)))
         off = np.abs(f) > EQUILIBRIUM_RTOL * scale
+        held = ", ".join(f"{nm} = {ph:.6g}" for nm, ph in zip(self.inputs, u, strict=True))
         if np.any(off):
             i = int(np.argmax(np.abs(f) / scale))
-            held = ", ".join(f"{nm} = {ph:.6g}" for nm, ph in zip(self.inputs, u, strict=True))
             raise _fail(
                 f"the endpoint is not an equilibrium and no constant input holds it: the "
                 f"equation of '{self.coordinates[i]}' is off by {f[i]:.6g} (the net generalized "
                 f"force on it at rest) even with the best constant input ({held})",
                 source, "endpoint",
             )
-        if not np.all(np.isfinite(u)):
-            raise _fail("no finite holding input at the endpoint", source, "endpoint")
+        if not converged:
+            raise _fail(
+                f"no constant input holds the endpoint: solving the equations at rest for the "
+                f"inputs did not converge in {HOLDING_ITERATIONS} steps (they drifted to "
+                f"{held}): the forces have no root at the endpoint",
+                source, "forces",
+            )
         return u, q0, (M, fq, fqd, fu)
 
     def _check_mass(self, M: np.ndarray) -> None:
@@ -645,7 +745,10 @@ class MechanicalModel:
         Raises
         ------
         ModelFileError
-            The endpoint is not an equilibrium, or the mass matrix is singular.
+            The endpoint is not an equilibrium, no constant input holds it, the
+            equations or their derivatives are not finite there (the message
+            names the field), the mass matrix is singular, or the linear model
+            overflows a double (field ``parameters``).
 
         Examples
         --------
@@ -656,9 +759,10 @@ class MechanicalModel:
         """
         u_star, q0, (M, fq, fqd, fu) = self._endpoint
         n = len(self.q)
-        Minv_fq = np.linalg.solve(M, fq)
-        Minv_fqd = np.linalg.solve(M, fqd)
-        Minv_fu = np.linalg.solve(M, fu)
+        with np.errstate(all="ignore"):
+            Minv_fq = np.linalg.solve(M, fq)
+            Minv_fqd = np.linalg.solve(M, fqd)
+            Minv_fu = np.linalg.solve(M, fu)
         A = np.zeros((2 * n, 2 * n))
         B = np.zeros((2 * n, len(self.u)))
         A[0::2, 1::2] = np.eye(n)
@@ -667,9 +771,26 @@ class MechanicalModel:
         B[1::2, :] = Minv_fu
         sx, su = self._scaling()
         ts = self.time_scale
-        A = ts * (A * sx[None, :]) / sx[:, None]
-        B = ts * (B * su[None, :]) / sx[:, None]
+        with np.errstate(all="ignore"):
+            A = ts * (A * sx[None, :]) / sx[:, None]
+            B = ts * (B * su[None, :]) / sx[:, None]
+        for name, mat, cols in (("Ac", A, self.state_names), ("Bc", B, self.inputs)):
+            if not np.all(np.isfinite(mat)):
+                i, j = np.argwhere(~np.isfinite(mat))[0]
+                raise _fail(
+                    f"the linear model overflows a double: {name}[{self.state_names[i]}, "
+                    f"{cols[j]}] is {mat[i, j]} ({self._magnitudes()})", self.source,
+                    "parameters")
         return ContinuousModel(A, B, self.state_names, self.inputs, self._meta())
+
+    def _magnitudes(self) -> str:
+        """The parameters of smallest and largest magnitude, for overflow messages."""
+        sized = [(abs(v), k) for k, v in self.parameters.items() if v != 0]
+        if not sized:
+            return "no parameters"
+        lo, hi = min(sized), max(sized)
+        return (f"parameters range from {lo[1]} = {self.parameters[lo[1]]:g} to "
+                f"{hi[1]} = {self.parameters[hi[1]]:g}")
 
     def _meta(self) -> dict[str, Any]:
         meta: dict[str, Any] = {
@@ -705,7 +826,10 @@ class MechanicalModel:
         Raises
         ------
         ModelFileError
-            No ``dt`` given and none in the file; or as :meth:`linearize`.
+            No ``dt`` given and none in the file; the discrete model overflows a
+            double at this ``dt`` (the message names the file, and the field
+            ``discretization.dt`` when the sample time is the file's); or as
+            :meth:`linearize`.
 
         Examples
         --------
@@ -713,12 +837,19 @@ class MechanicalModel:
         >>> load_model("belt-drive").A.shape
         (4, 4)
         """
+        field = None
         if dt is None:
             if self.default_dt is None:
                 raise _fail("no sample time: pass dt (--dt) or set [discretization] dt",
                             self.source, "discretization.dt")
-            dt = self.default_dt
-        return self.linearize().discretize(_check_dt(dt))
+            dt, field = self.default_dt, "discretization.dt"
+        lin = self.linearize()
+        try:
+            return lin.discretize(_check_dt(dt))
+        except ModelFileError:
+            raise
+        except ModelError as exc:
+            raise _fail(f"{exc} ({self._magnitudes()})", self.source, field) from None
 
     # ---------------------------------------------------------------- casadi
     @cached_property
@@ -875,8 +1006,5 @@ def load_energy_model(path: str | os.PathLike, *,
     ({'motor3': 'base'}, ('theta1', 'theta1_dot'))
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ModelFileError(f"cannot read: {exc.strerror}", path=str(path)) from None
+    text = read_text_file(path, ModelFileError, "model file")
     return MechanicalModel.from_toml(text, source=str(path), options=options)

@@ -40,7 +40,10 @@ def to_casadi(expr: sympy.Expr, symbols: Mapping[sympy.Symbol, ca.SX], _memo=Non
     Raises
     ------
     ModelError
-        A symbol or function that has no casadi counterpart.
+        A symbol or function that has no casadi counterpart, or a number that is
+        not a finite real double. Numbers are converted without ``evalf``: a
+        composite number (``sqrt(2)``, ``sin(1/10)``) is translated node by
+        node like any other expression.
 
     Examples
     --------
@@ -58,8 +61,16 @@ def to_casadi(expr: sympy.Expr, symbols: Mapping[sympy.Symbol, ca.SX], _memo=Non
         if expr not in symbols:
             raise ModelError(f"symbol '{expr}' has no value in the casadi model")
         out = symbols[expr]
-    elif expr.is_number:
-        out = ca.SX(float(expr))
+    elif expr.is_Number or expr.is_NumberSymbol:
+        if not expr.is_extended_real or not expr.is_finite:
+            raise ModelError(f"'{expr}' is not a finite real number")
+        # A fraction as p / q in integers: the correctly rounded double, never evalf.
+        try:
+            out = ca.SX(int(expr.p) / int(expr.q) if expr.is_Rational else float(expr))
+        except OverflowError:
+            raise ModelError(f"'{expr}' overflows a double") from None
+    elif expr is sympy.I:
+        raise ModelError("the imaginary unit has no place in a real model")
     elif expr.is_Add:
         out = ca.SX(0)
         for a in expr.args:

@@ -16,16 +16,171 @@ import scipy.linalg
 from .._files import write_atomic
 from ..errors import ModelError, ModelFileError
 
-__all__ = ["ContinuousModel", "DiscreteModel", "DISCRETE_MODEL_FORMAT"]
+__all__ = [
+    "ContinuousModel",
+    "DiscreteModel",
+    "DISCRETE_MODEL_FORMAT",
+    "MAX_MODEL_STATES",
+    "MAX_MODEL_INPUTS",
+    "MAX_MODEL_FILE_BYTES",
+    "MAX_JSON_DEPTH",
+    "read_text_file",
+    "check_json_depth",
+]
 
 #: The ``format`` tag of a discrete-model JSON file.
 DISCRETE_MODEL_FORMAT = "deadbeat.discrete-model/1"
 
+#: Most states a model may have. A ten-link arm has 20, a modal model of a
+#: flexible structure a few dozen; at 256 the dense steps (the matrix
+#: exponential, the deadbeat staircase, a simulation step) take milliseconds
+#: and a matrix half a megabyte, where 10^4 states took minutes and 6 GB.
+MAX_MODEL_STATES = 256
 
-def _matrix(name: str, value: Any, rows: int | None = None, cols: int | None = None) -> np.ndarray:
+#: Most inputs a model may have (a robot's actuators: a handful).
+MAX_MODEL_INPUTS = 64
+
+#: Largest model file read (JSON or TOML), in bytes. A model at the state limit
+#: written with its continuous matrices is about 5 MB; the margin covers
+#: free-form metadata. Larger files are refused before they are parsed.
+MAX_MODEL_FILE_BYTES = 32 * 2**20
+
+#: Deepest nesting of lists and objects in a model JSON file or a log's
+#: metadata. Models nest four levels (meta, continuous, Ac, rows); past this
+#: depth a file is refused with its name instead of exhausting Python's stack.
+MAX_JSON_DEPTH = 64
+
+
+def read_text_file(path: Path, error: type[Exception], what: str, *,
+                   limit: int = MAX_MODEL_FILE_BYTES) -> str:
+    """The UTF-8 text of ``path``; every failure is ``error`` naming the file.
+
+    Parameters
+    ----------
+    path : Path
+    error : exception class
+        Raised with the message (``ModelFileError``, ``IdentificationError``).
+    what : str
+        What the file is, for the message ("model file", "log").
+    limit : int, optional
+        Largest size read, in bytes.
+
+    Raises
+    ------
+    error
+        The file cannot be read, is larger than ``limit`` or is not UTF-8 text
+        (the message gives the offset and line of the first bad byte).
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from pathlib import Path
+    >>> from deadbeat.errors import ModelFileError
+    >>> from deadbeat.models._types import read_text_file
+    >>> p = Path(tempfile.mkdtemp()) / "m.json"
+    >>> _ = p.write_bytes(b'{"a": "\\xff"}' + bytes([255]))
+    >>> read_text_file(p, ModelFileError, "model file")
+    Traceback (most recent call last):
+    ...
+    deadbeat.errors.ModelFileError: ...m.json: not a UTF-8 text model file (byte 0xff ...)
+    """
+    def fail(message: str) -> Exception:
+        if issubclass(error, ModelFileError):
+            return error(message, path=str(path))
+        return error(f"{path}: {message}")
+
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(limit + 1)
+    except OSError as exc:
+        raise fail(f"cannot read: {exc.strerror or exc}") from None
+    if len(data) > limit:
+        raise fail(f"larger than {limit // 2**20} MiB (the largest {what} read)")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise fail(f"not a UTF-8 text {what} (byte 0x{data[exc.start]:02x} at offset "
+                   f"{exc.start}, line {line})") from None
+
+
+def check_json_depth(value: Any, limit: int = MAX_JSON_DEPTH) -> str | None:
+    """The path of the first place nested deeper than ``limit`` levels, or None.
+
+    Iterative, so that it runs on values of any depth.
+
+    Examples
+    --------
+    >>> from deadbeat.models._types import check_json_depth
+    >>> check_json_depth({"a": [[1]]}) is None
+    True
+    >>> check_json_depth({"a": [[1]]}, limit=2)
+    "['a'][0]"
+    """
+    stack: list[tuple[Any, int, str]] = [(value, 0, "")]
+    while stack:
+        item, depth, where = stack.pop()
+        if isinstance(item, Mapping):
+            children = [(v, f"{where}[{k!r}]") for k, v in item.items()]
+        elif isinstance(item, list):
+            children = [(v, f"{where}[{i}]") for i, v in enumerate(item)]
+        else:
+            continue
+        if depth >= limit:
+            return where or "the top level"
+        stack.extend((v, depth + 1, w) for v, w in children)
+    return None
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(
+        v, (bool, np.bool_))
+
+
+def _check_entries(name: str, value: Any, limits: tuple[int | None, int | None]) -> None:
+    """A list-of-rows matrix: sizes within the limits and every entry a real number.
+
+    JSON and Python lists are checked entry by entry: numpy would read a
+    boolean as 0 or 1 and a numeric string as its number without a word.
+    """
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "iuf":
+            raise ModelError(f"{name} must be a matrix of numbers, got an array of "
+                             f"{value.dtype}")
+        rows = [value] if value.ndim < 2 else value
+        shape = value.shape
+    elif isinstance(value, (list, tuple)):
+        rows, shape = value, (len(value),)
+    else:
+        return
+    max_rows, max_cols = limits
+    if max_rows is not None and len(shape) and shape[0] > max_rows:
+        raise ModelError(f"{name} has {shape[0]} rows; deadbeat handles models of at most "
+                         f"{max_rows} (MAX_MODEL_STATES)")
+    if isinstance(value, np.ndarray):
+        if max_cols is not None and value.ndim == 2 and value.shape[1] > max_cols:
+            raise ModelError(f"{name} has {value.shape[1]} columns; at most {max_cols} are "
+                             "allowed")
+        return
+    for i, row in enumerate(rows):
+        entries = row if isinstance(row, (list, tuple)) else [row]
+        if max_cols is not None and len(entries) > max_cols:
+            raise ModelError(f"{name} has {len(entries)} columns in row {i}; at most "
+                             f"{max_cols} are allowed")
+        for j, v in enumerate(entries):
+            if not _is_number(v):
+                where = f"[{i}, {j}]" if isinstance(row, (list, tuple)) else f"[{i}]"
+                shown = json.dumps(v) if isinstance(v, (bool, str, type(None))) else repr(v)
+                raise ModelError(f"{name} must be a matrix of numbers, got "
+                                 f"{shown[:40]} at {where}")
+
+
+def _matrix(name: str, value: Any, rows: int | None = None, cols: int | None = None,
+            limits: tuple[int | None, int | None] = (None, None)) -> np.ndarray:
+    _check_entries(name, value, limits)
     try:
         arr = np.array(value, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ModelError(f"{name} must be a matrix of numbers (a list of equal-length rows), "
                          f"got {value!r:.80}") from None
     if arr.ndim == 1 and cols == 1:
@@ -95,9 +250,10 @@ class ContinuousModel:
     meta: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        Ac = _matrix("Ac", self.Ac)
+        Ac = _matrix("Ac", self.Ac, limits=(MAX_MODEL_STATES, MAX_MODEL_STATES))
         n = _check_square(Ac, "Ac")
-        Bc = _matrix("Bc", self.Bc, rows=n, cols=None if np.ndim(self.Bc) == 2 else 1)
+        Bc = _matrix("Bc", self.Bc, rows=n, cols=None if np.ndim(self.Bc) == 2 else 1,
+                     limits=(MAX_MODEL_STATES, MAX_MODEL_INPUTS))
         object.__setattr__(self, "Ac", Ac)
         object.__setattr__(self, "Bc", Bc)
         object.__setattr__(self, "states", _names("states", self.states or None, n, "x"))
@@ -127,14 +283,25 @@ class ContinuousModel:
         Raises
         ------
         ModelError
-            ``dt`` is not a positive finite number.
+            ``dt`` is not a positive finite number, or the matrix exponential
+            overflows a double (a mode far too fast for ``dt``).
         """
         dt = _check_dt(dt)
         n, m = self.n, self.m
         aug = np.zeros((n + m, n + m))
         aug[:n, :n] = self.Ac
         aug[:n, n:] = self.Bc
-        phi = scipy.linalg.expm(aug * dt)
+        with np.errstate(all="ignore"):
+            phi = scipy.linalg.expm(aug * dt)
+        if not np.all(np.isfinite(phi)):
+            fastest = float(np.max(np.abs(np.linalg.eigvals(self.Ac)))) if np.all(
+                np.isfinite(self.Ac)) else math.inf
+            raise ModelError(
+                f"the zero-order hold at dt = {dt:g} overflows a double: the fastest mode of "
+                f"Ac has |eigenvalue| {fastest:.3g}, so exp(Ac dt) spans {fastest * dt:.3g} "
+                "e-folds or turns per sample; a smaller dt or parameters of realistic "
+                "magnitude give a finite model"
+            )
         meta = dict(self.meta)
         meta["continuous"] = {"Ac": self.Ac.tolist(), "Bc": self.Bc.tolist()}
         meta["discretization"] = "zero-order hold (matrix exponential)"
@@ -142,6 +309,9 @@ class ContinuousModel:
 
 
 def _check_dt(dt: Any) -> float:
+    if isinstance(dt, (bool, np.bool_, str, bytes)):
+        shown = json.dumps(dt) if isinstance(dt, (bool, str)) else repr(dt)
+        raise ModelError(f"dt must be a number of seconds, got {shown[:40]}")
     try:
         value = float(dt)
     except (TypeError, ValueError):
@@ -182,9 +352,10 @@ class DiscreteModel:
     meta: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        A = _matrix("A", self.A)
+        A = _matrix("A", self.A, limits=(MAX_MODEL_STATES, MAX_MODEL_STATES))
         n = _check_square(A, "A")
-        B = _matrix("B", self.B, rows=n, cols=None if np.ndim(self.B) == 2 else 1)
+        B = _matrix("B", self.B, rows=n, cols=None if np.ndim(self.B) == 2 else 1,
+                    limits=(MAX_MODEL_STATES, MAX_MODEL_INPUTS))
         if B.shape[1] == 0:
             raise ModelError("B must have at least one input column")
         object.__setattr__(self, "A", A)
@@ -235,10 +406,13 @@ class DiscreteModel:
             value = self.meta.get(key)
             if value is None:
                 continue
+            entries = value if isinstance(value, (list, tuple, np.ndarray)) else [value]
             try:
                 arr = np.broadcast_to(np.asarray(value, dtype=float), (self.m,)).copy()
             except (TypeError, ValueError):
                 arr = None
+            if not all(_is_number(v) for v in np.ravel(np.asarray(entries, dtype=object))):
+                arr = None  # a boolean or a numeric string is not a limit
             if arr is None or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
                 raise ModelError(f"model '{self.name}': meta['{key}'] must be positive and "
                                  f"finite, one number or {self.m} (one per input), got {value!r}")
@@ -339,6 +513,9 @@ class DiscreteModel:
                 raise ModelFileError(f"expected a list of names, got {names!r:.80}",
                                      path=source, field=key)
         if "name" in data:
+            if not isinstance(data["name"], str):
+                raise ModelFileError(f"expected the model's name (a string), got "
+                                     f"{json.dumps(data['name'])[:80]}", path=source, field="name")
             meta.setdefault("name", data["name"])
         try:
             return cls(data["A"], data["B"], data["dt"], data.get("states") or (),
@@ -350,18 +527,31 @@ class DiscreteModel:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> DiscreteModel:
-        """Read a model JSON file."""
+        """Read a model JSON file.
+
+        Raises
+        ------
+        ModelFileError
+            The file cannot be read, is larger than :data:`MAX_MODEL_FILE_BYTES`,
+            is not UTF-8 JSON, nests deeper than :data:`MAX_JSON_DEPTH`, or a
+            field is wrong (the message names the file and the field).
+        """
         path = Path(path)
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise ModelFileError(f"cannot read: {exc.strerror}", path=str(path)) from None
+        text = read_text_file(path, ModelFileError, "model file")
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ModelFileError(
                 f"not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})", path=str(path)
             ) from None
+        except RecursionError:
+            raise ModelFileError(f"not a model file: JSON nested deeper than Python can read "
+                                 f"(at most {MAX_JSON_DEPTH} levels are accepted)",
+                                 path=str(path)) from None
+        deep = check_json_depth(data)
+        if deep is not None:
+            raise ModelFileError(f"JSON nested deeper than {MAX_JSON_DEPTH} levels at {deep[:80]}",
+                                 path=str(path))
         return cls.from_dict(data, source=str(path))
 
 
