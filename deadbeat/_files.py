@@ -6,7 +6,31 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["write_atomic"]
+from .errors import OutputPathError
+
+__all__ = ["write_atomic", "output_error"]
+
+
+def output_error(path: str | os.PathLike, exc: OSError, step: str = "") -> OutputPathError:
+    """The one sentence for an output ``path`` that cannot be written, from the OS error.
+
+    Parameters
+    ----------
+    path : path-like
+        The target the user named (never a temporary file).
+    exc : OSError
+    step : str, optional
+        What failed, said before the system's reason.
+
+    Examples
+    --------
+    >>> import errno
+    >>> from deadbeat._files import output_error
+    >>> str(output_error("/sys/x.json", PermissionError(errno.EACCES, "Permission denied")))
+    'cannot write /sys/x.json: Permission denied'
+    """
+    reason = exc.strerror or str(exc)
+    return OutputPathError(f"cannot write {os.fspath(path)}: {step}{reason}")
 
 
 def write_atomic(path: str | os.PathLike, data: str | bytes, *, force: bool = False) -> Path:
@@ -25,21 +49,35 @@ def write_atomic(path: str | os.PathLike, data: str | bytes, *, force: bool = Fa
     ------
     FileExistsError
         ``path`` exists and ``force`` is false.
+    OutputPathError
+        ``path`` cannot be written (a read-only or virtual file system, no
+        permission, a folder in the way); the message names ``path``, not the
+        temporary file. Nothing is left behind.
     """
     path = Path(path)
     if path.exists() and not force:
         raise FileExistsError(f"{path} exists; pass --force to overwrite it")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        raise OutputPathError(f"cannot write {path}: it is a folder")
     mode = "wb" if isinstance(data, bytes) else "w"
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise output_error(path, exc, f"its folder {path.parent} cannot be made: ") from None
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise output_error(path, exc, f"no file can be created in {path.parent}: ") from None
     try:
         with os.fdopen(fd, mode) as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise output_error(path, exc) from None
         raise
     return path

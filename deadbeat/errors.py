@@ -17,6 +17,7 @@ __all__ = [
     "SolverError",
     "ExportError",
     "RigError",
+    "OutputPathError",
 ]
 
 
@@ -67,3 +68,13 @@ class ExportError(DeadbeatError, ValueError):
 
 class RigError(DeadbeatError, OSError):
     """The rig, its transport or its counters failed."""
+
+
+class OutputPathError(DeadbeatError, OSError, ValueError):
+    """An output file or folder cannot be written there (bad input: the command line exits 2).
+
+    A read-only or virtual file system (``/proc``, ``/sys``), a missing
+    permission, a folder where a file is asked for. The message names the
+    target the user gave, never a temporary file. It is an ``OSError`` (what
+    file trouble raises) and a ``ValueError`` (what bad input raises).
+    """

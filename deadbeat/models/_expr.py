@@ -35,6 +35,7 @@ from __future__ import annotations
 import ast
 import difflib
 import io
+import keyword
 import math
 import re
 import tokenize
@@ -117,6 +118,13 @@ MAX_NESTING = 50
 #: without bound, so a number that would pass this size is rounded to double
 #: precision (the precision of every numeric result) instead.
 MAX_EXACT_DIGITS = 100
+
+#: Most digits of an exact number whose roots stay exact. sympy's exact root
+#: extraction (perfect powers, trial division by the primes below 2**15) costs
+#: about a millisecond per distinct number of 17 digits, in every product the
+#: root enters; a fractional power of a longer exact number is taken in double
+#: precision.
+_ROOT_DIGITS = 12
 
 #: Most names an "unknown name" error lists (a file may declare thousands).
 MAX_LISTED_NAMES = 20
@@ -232,6 +240,13 @@ def _floated(expr: sympy.Expr) -> sympy.Expr:
     return expr
 
 
+def _pow(base: sympy.Expr, exponent: sympy.Expr) -> sympy.Expr:
+    """``base**exponent``; a fractional power of a long exact number in double precision."""
+    if exponent.is_Rational and not exponent.is_Integer and _coeff_size(base) > _ROOT_DIGITS:
+        base = _floated(base)
+    return sympy.Pow(base, exponent)
+
+
 def _number_value(expr: sympy.Expr) -> float:
     """The double of a sympy number (``p / q`` is correctly rounded; may overflow)."""
     if expr.is_Rational:
@@ -315,6 +330,10 @@ class _Parser:
         self.toks, self.match = self._tokenize(text)
         self._symbol_values: dict[sympy.Symbol, float] | None = None
         self._memo: dict = {}
+        # Spans already parsed, by their text: an exported energy repeats the same
+        # sub-expressions (cos(q1 - q2)) thousands of times. Reused only where the
+        # nesting check that passed for it still holds (no deeper than where it was).
+        self._spans: dict[str, tuple[_Node, int]] = {}
 
     # ---------------------------------------------------------------- errors
     def fail(self, message: str) -> ModelFileError:
@@ -406,6 +425,15 @@ class _Parser:
         if depth > MAX_NESTING:
             raise self.fail(f"expression nested too deeply (more than {MAX_NESTING} levels) in "
                             f"'{self.quoted()}'")
+        key = self.source(lo, hi)
+        seen = self._spans.get(key)
+        if seen is not None and depth <= seen[1]:
+            return seen[0]
+        node = self._sum(lo, hi, depth)
+        self._spans[key] = (node, depth)
+        return node
+
+    def _sum(self, lo: int, hi: int, depth: int) -> _Node:
         terms = self._split(lo, hi, "+-")
         if len(terms) == 1:
             return self.term(lo, hi, depth)
@@ -440,10 +468,11 @@ class _Parser:
     def factor(self, lo: int, hi: int, depth: int) -> _Node:
         """A piece without top-level sums or products, parsed by :mod:`ast`."""
         toks = self.toks
-        if hi - lo == 1 and toks[lo].kind in (tokenize.NAME, tokenize.NUMBER):
-            piece = toks[lo].text  # a name or a number: the common case, no groups
-        else:
-            piece = self._piece(lo, hi)
+        if hi - lo == 1 and toks[lo].kind == tokenize.NAME and toks[lo].text.isidentifier() \
+                and not keyword.iskeyword(toks[lo].text) and toks[lo].text not in self.placeholders:
+            # a bare name, the common case: what the ast walk would do, without the ast
+            return self.name(toks[lo].text, lambda: toks[lo].text)
+        piece = self._piece(lo, hi)
         try:
             tree = ast.parse(piece, mode="eval")
         except (RecursionError, MemoryError):
@@ -634,7 +663,7 @@ class _Parser:
         b_expr = base.expr
         if exponent.expr.is_Rational and abs(e) * _coeff_size(b_expr) > MAX_EXACT_DIGITS:
             b_expr = _floated(b_expr)
-        return self.checked(sympy.Pow(b_expr, exponent.expr), value, effective, where)
+        return self.checked(_pow(b_expr, exponent.expr), value, effective, where)
 
     def call(self, name: str, args: Sequence[_Node], where: Callable[[], str]) -> _Node:
         fn = FUNCTIONS[name][0]
@@ -649,12 +678,10 @@ class _Parser:
             except OverflowError:
                 raise self.not_real(where(), "it overflows a double") from None
         exprs = [a.expr for a in args]
-        power = 1.0
-        if name == "sqrt":  # a power of 1/2 to the exponent rules
+        if name == "sqrt":  # a power of 1/2 to the exponent and size rules
             power = 0.5 * max(1.0, args[0].power)
-            if 0.5 * _coeff_size(exprs[0]) > MAX_EXACT_DIGITS:
-                exprs = [_floated(exprs[0])]
-        return self.checked(fn(*exprs), value, power, where)  # type: ignore[operator]
+            return self.checked(_pow(exprs[0], sympy.S.Half), value, power, where)
+        return self.checked(fn(*exprs), value, 1.0, where)  # type: ignore[operator]
 
     # ---------------------------------------------------------------- names
     def name(self, name: str, where: Callable[[], str]) -> _Node:

@@ -35,11 +35,26 @@ from typing import Any
 import numpy as np
 
 from ..errors import IdentificationError
+from ._types import (
+    MAX_JSON_DEPTH,
+    MAX_MODEL_INPUTS,
+    MAX_MODEL_STATES,
+    check_json_depth,
+    read_text_file,
+)
 
-__all__ = ["LOG_FORMAT", "TestLog", "read_log", "LogWriter"]
+__all__ = ["LOG_FORMAT", "TestLog", "read_log", "LogWriter", "MAX_LOG_FILE_BYTES"]
 
 #: The first line of a log file.
 LOG_FORMAT = "deadbeat-log/1"
+
+#: Largest log file read, in bytes: about 3e7 samples of four columns (a day at
+#: 5 ms); an identification run has 41. Larger files are refused unread.
+MAX_LOG_FILE_BYTES = 2**30
+
+#: Most columns each name-list key may give (the model's limits).
+_NAME_LIST_LIMITS = {"inputs": MAX_MODEL_INPUTS, "positions": MAX_MODEL_STATES // 2,
+                     "states": MAX_MODEL_STATES}
 
 _KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]*\Z")
 _NAME_LIST_KEYS = ("inputs", "positions", "states")
@@ -61,26 +76,62 @@ def _check_meta(meta: Mapping[str, Any], columns: Sequence[str], source: str | N
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value) or not value:
             raise IdentificationError(
                 f"{where}field '{key}': expected a non-empty JSON list of column names, "
-                f"got {json.dumps(meta[key])}"
+                f"got {_shown(meta[key])}"
+            )
+        if len(value) > _NAME_LIST_LIMITS[key]:
+            raise IdentificationError(
+                f"{where}field '{key}': {len(value)} columns named; a model has at most "
+                f"{_NAME_LIST_LIMITS[key]} {key} (MAX_MODEL_STATES {MAX_MODEL_STATES}, "
+                f"MAX_MODEL_INPUTS {MAX_MODEL_INPUTS})"
             )
         missing = [v for v in value if v not in columns]
         if missing:
             raise IdentificationError(
-                f"{where}field '{key}': no column named {', '.join(missing)} "
-                f"(columns: {', '.join(columns)})"
+                f"{where}field '{key}': no column named {_listed(missing)} "
+                f"(columns: {_listed(columns)})"
             )
     if "dt" in meta:
         dt = meta["dt"]
         ok = isinstance(dt, (int, float)) and not isinstance(dt, bool)
         if not ok or not math.isfinite(dt) or dt <= 0:
             raise IdentificationError(
-                f"{where}field 'dt': expected a positive number of seconds, got {json.dumps(dt)}"
+                f"{where}field 'dt': expected a positive number of seconds, got {_shown(dt)}"
             )
-    if "run_column" in meta and meta["run_column"] not in columns:
+    if "target" in meta:
+        target = meta["target"]
+        entries = target if isinstance(target, list) else [target]
+        if not entries or not all(_is_real(v) for v in entries):
+            raise IdentificationError(
+                f"{where}field 'target': expected a JSON list of numbers (one per position or "
+                f"per state), got {_shown(target)}"
+            )
+    if "run_column" in meta and (not isinstance(meta["run_column"], str)
+                                 or meta["run_column"] not in columns):
         raise IdentificationError(
-            f"{where}field 'run_column': no column named {json.dumps(meta['run_column'])} "
-            f"(columns: {', '.join(columns)})"
+            f"{where}field 'run_column': no column named {_shown(meta['run_column'])} "
+            f"(columns: {_listed(columns)})"
         )
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _shown(value: Any, limit: int = 80) -> str:
+    """A JSON value for an error message, cut to ``limit`` characters."""
+    try:
+        text = json.dumps(value)
+    except (TypeError, ValueError, RecursionError):
+        text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit - 20]}...({len(text)} characters)"
+
+
+def _listed(names: Sequence[str], limit: int = 20) -> str:
+    """Names for an error message: at most ``limit`` of them, then how many in all."""
+    names = list(names)
+    if len(names) <= limit:
+        return ", ".join(names)
+    return ", ".join(names[:limit]) + f", ... ({len(names)} in all)"
 
 
 @dataclass(frozen=True, eq=False)
@@ -242,12 +293,7 @@ def read_log(path: str | os.PathLike) -> TestLog:
     """
     path = Path(path)
     source = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise IdentificationError(f"{source}: cannot read the log: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise IdentificationError(f"{source}: not a text (UTF-8) CSV file") from None
+    text = read_text_file(path, IdentificationError, "log", limit=MAX_LOG_FILE_BYTES)
     return _parse(text, source)
 
 
@@ -280,8 +326,19 @@ def _parse(text: str, source: str) -> TestLog:
         except json.JSONDecodeError as exc:
             raise IdentificationError(
                 f"{source}, line {i}: field '{key}': expected a JSON value, got "
-                f"{value.strip()!r} ({exc.msg})"
+                f"{_shown(value.strip())} ({exc.msg})"
             ) from None
+        except RecursionError:
+            raise IdentificationError(
+                f"{source}, line {i}: field '{key}': JSON nested deeper than Python can read "
+                f"(at most {MAX_JSON_DEPTH} levels are accepted)"
+            ) from None
+        deep = check_json_depth(meta[key])
+        if deep is not None:
+            raise IdentificationError(
+                f"{source}, line {i}: field '{key}': JSON nested deeper than {MAX_JSON_DEPTH} "
+                f"levels (at {deep[:60]})"
+            )
     if i >= len(lines):
         raise IdentificationError(f"{source}: expected a header row of column names, got none")
     columns = [c.strip() for c in lines[i].rstrip("\r\n").split(",")]
@@ -404,15 +461,34 @@ class LogWriter:
         self._fh: io.TextIOWrapper | None = None
 
     def open(self) -> LogWriter:
-        """Create the file and write the header (``with`` does this for you)."""
+        """Create the file and write the header (``with`` does this for you).
+
+        Raises
+        ------
+        FileExistsError
+            The file exists and ``force`` is false.
+        OutputPathError
+            The file cannot be created there (the message names it).
+        """
         if self._fh is not None:
             return self
+        from .._files import output_error
+
         if self.path.exists() and not self.force:
             raise FileExistsError(f"{self.path} exists; pass --force to overwrite it")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "w" if self.force else "x", encoding="utf-8", newline="\n")
-        self._fh.write(self._header)
-        self._flush()
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.path, "w" if self.force else "x", encoding="utf-8",
+                            newline="\n")
+            self._fh.write(self._header)
+            self._flush()
+        except FileExistsError:
+            raise FileExistsError(f"{self.path} exists; pass --force to overwrite it") from None
+        except OSError as exc:
+            if self._fh is not None:
+                self._fh.close()
+                self._fh = None
+            raise output_error(self.path, exc) from None
         return self
 
     def _flush(self) -> None:

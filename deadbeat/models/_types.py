@@ -93,7 +93,7 @@ def read_text_file(path: Path, error: type[Exception], what: str, *,
         with open(path, "rb") as fh:
             data = fh.read(limit + 1)
     except OSError as exc:
-        raise fail(f"cannot read: {exc.strerror or exc}") from None
+        raise fail(f"cannot read the {what}: {exc.strerror or exc}") from None
     if len(data) > limit:
         raise fail(f"larger than {limit // 2**20} MiB (the largest {what} read)")
     try:
