@@ -7,10 +7,13 @@ import math
 import numpy as np
 import typer
 
+from ..analysis import MAX_DRAWS, MAX_STEPS
+from ..synthesis import MAX_SEQUENCE_STEPS
 from .common import (
     DT_OPTION,
     JSON_OPTION,
     BadInput,
+    at_most,
     choice,
     cli_errors,
     emit,
@@ -102,7 +105,8 @@ def saturate(
         "robust", "--mode", help="Saturating controller mode: robust or time-optimal."
     ),
     horizon: int = typer.Option(
-        None, "--horizon", help="Saturating controller terminal horizon (default: its own)."
+        None, "--horizon", help="Saturating controller terminal horizon (default: its own; "
+        f"at most {MAX_SEQUENCE_STEPS})."
     ),
     plant: str = typer.Option(
         None, "--plant", help="Drive this model instead of the design model (model error)."
@@ -110,7 +114,8 @@ def saturate(
     tol: float = typer.Option(
         None, "--tol", help="Settling tolerance on every error; default 1e-3 * max|x0|."
     ),
-    steps: int = typer.Option(1000, "--steps", help="Steps to simulate."),
+    steps: int = typer.Option(1000, "--steps", help=f"Steps to simulate (at most {MAX_STEPS:,}; "
+                              "the trajectories must also fit in 1 GiB)."),
     find_onset_: bool = typer.Option(
         False, "--find-onset", help="Search the level below which the loop no longer settles."
     ),
@@ -137,8 +142,10 @@ def saturate(
     _positive(tol, "--tol")
     if steps < 1:
         raise BadInput(f"--steps must be a positive integer, got {steps}")
+    at_most(steps, "--steps", MAX_STEPS, "MAX_STEPS")
     if horizon is not None and horizon < 1:
         raise BadInput(f"--horizon must be a positive integer, got {horizon}")
+    at_most(horizon, "--horizon", MAX_SEQUENCE_STEPS, "the longest sequence")
     if not (0 < rtol < 1):
         raise BadInput(f"--rtol must be in (0, 1), got {rtol}")
     if find_onset_ and (limit is not None or certify):
@@ -234,11 +241,14 @@ def robustness(
     perturb: float = typer.Option(
         ..., "--perturb", help="Largest relative change of each entry of A and B (0.1 = 10%)."
     ),
-    draws: int = typer.Option(..., "--draws", help="Number of perturbed models."),
-    seed: int = typer.Option(0, "--seed", help="Random seed (same seed, same study)."),
+    draws: int = typer.Option(..., "--draws", help=f"Number of perturbed models (at most "
+                              f"{MAX_DRAWS:,}; draws x steps at most 1e8)."),
+    seed: int = typer.Option(0, "--seed", help="Random seed, 0 or more (same seed, same "
+                             "study)."),
     limit: float = typer.Option(None, "--limit", help="Saturation level (default: none)."),
     tol: float = typer.Option(None, "--tol", help="Settling tolerance; default 1e-3 * max|x0|."),
-    steps: int = typer.Option(1000, "--steps", help="Steps to simulate per draw."),
+    steps: int = typer.Option(1000, "--steps", help=f"Steps to simulate per draw (at most "
+                              f"{MAX_STEPS:,})."),
     design: str = typer.Option(
         "nominal", "--design",
         help="nominal: the nominal gain drives each perturbed model; perturbed: a gain "
@@ -257,8 +267,12 @@ def robustness(
         raise BadInput(f"--perturb must be a fraction in [0, 1), got {perturb}")
     if draws < 1:
         raise BadInput(f"--draws must be a positive integer, got {draws}")
+    at_most(draws, "--draws", MAX_DRAWS, "MAX_DRAWS")
     if steps < 1:
         raise BadInput(f"--steps must be a positive integer, got {steps}")
+    at_most(steps, "--steps", MAX_STEPS, "MAX_STEPS")
+    if seed < 0:
+        raise BadInput(f"--seed must be 0 or more, got {seed}")
     m = resolve_model(model, dt)
     e0 = parse_vector(x0, "--x0", m.n)
     r = robustness_study(m, _gain(m), e0, perturb=perturb, draws=draws, seed=seed,

@@ -10,11 +10,13 @@ from __future__ import annotations
 import functools
 import json
 import math
+import re
 import sys
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
+import click
 import numpy as np
 import typer
 from rich.console import Console
@@ -34,6 +36,8 @@ __all__ = [
     "resolve_model",
     "BadInput",
     "choice",
+    "at_most",
+    "MAX_LIST_VALUES",
     "JSON_OPTION",
     "DT_OPTION",
     "FORCE_OPTION",
@@ -52,6 +56,51 @@ FORCE_OPTION = typer.Option(False, "--force", help="Overwrite existing output fi
 
 class BadInput(DeadbeatError, ValueError):
     """A command-line argument is wrong (exit 2)."""
+
+
+#: Most numbers one comma-separated option may give (a state vector has at most
+#: MAX_MODEL_STATES; a sweep's list of values is far shorter).
+MAX_LIST_VALUES = 10_000
+
+#: A number as a command line may write it: decimal, optional sign and exponent.
+#: Not Python's float syntax: no underscores (1_000), no inf or nan, no blanks.
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?\Z")
+
+
+def _check_finite_options(kwargs: Mapping[str, Any]) -> None:
+    """Every float option given must be finite (typer reads 'inf' and 'nan' as floats)."""
+    ctx = click.get_current_context(silent=True)
+    if ctx is None:
+        return
+    for param in ctx.command.params:
+        value = kwargs.get(param.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            flag = param.opts[0] if param.opts else param.name
+            raise BadInput(f"{flag} must be a finite number, got {value}")
+
+
+def at_most(value: int | float | None, name: str, high: int | float, why: str) -> Any:
+    """``value`` if it is at most ``high`` (or None, an option not given); else BadInput.
+
+    The upper bound of an option that sizes the work (steps, draws, samples):
+    ``why`` names the documented maximum. Lower bounds stay with each option's
+    own message.
+
+    Examples
+    --------
+    >>> from deadbeat._cli.common import at_most
+    >>> at_most(5, "--steps", 10, "MAX_STEPS")
+    5
+    >>> at_most(1_000_000_000, "--steps", 1_000_000, "MAX_STEPS")
+    Traceback (most recent call last):
+    ...
+    deadbeat._cli.common.BadInput: --steps must be at most 1000000 (MAX_STEPS), got 1000000000
+    """
+    if value is None or value <= high:
+        return value
+    shown = f"{value:g}" if isinstance(value, float) else str(value)
+    limit = f"{high:g}" if isinstance(high, float) else str(high)
+    raise BadInput(f"{name} must be at most {limit} ({why}), got {shown}")
 
 
 def jsonable(value: Any) -> Any:
@@ -108,6 +157,7 @@ def cli_errors(fn: F) -> F:
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
+            _check_finite_options(kwargs)
             return fn(*args, **kwargs)
         except typer.Exit:
             raise
@@ -129,18 +179,43 @@ def choice(value: str | None, name: str, choices) -> str | None:
 
 
 def parse_vector(text: str | None, name: str, n: int | None = None) -> np.ndarray | None:
-    """Comma-separated numbers to a vector; ``n`` checks the length."""
+    """Comma-separated numbers to a vector; ``n`` checks the length.
+
+    Every field must be one decimal number (``-30``, ``0.5``, ``1e3``): an
+    empty field (``-30,,-10``), an underscore (``1_000``), ``inf`` or ``nan``
+    is refused with the field's position, as is a list longer than
+    :data:`MAX_LIST_VALUES`.
+
+    Examples
+    --------
+    >>> from deadbeat._cli.common import parse_vector
+    >>> parse_vector("-30, -10,0,0", "--x0").tolist()
+    [-30.0, -10.0, 0.0, 0.0]
+    >>> parse_vector("-30,,-10,0,0", "--x0")
+    Traceback (most recent call last):
+    ...
+    deadbeat._cli.common.BadInput: --x0 must be comma-separated numbers: field 2 of ... is empty
+    """
     if text is None:
         return None
-    parts = [p.strip() for p in text.split(",") if p.strip()]
-    try:
-        values = np.array([float(p) for p in parts])
-    except ValueError:
-        raise BadInput(f"{name} must be comma-separated numbers, got '{text}'") from None
+    shown = text if len(text) <= 80 else f"{text[:60]}...({len(text)} characters)"
+    parts = text.split(",")
+    if len(parts) > MAX_LIST_VALUES:
+        raise BadInput(f"{name} gives {len(parts)} numbers; at most {MAX_LIST_VALUES} are read")
+    for i, part in enumerate(parts):
+        p = part.strip()
+        if not p:
+            raise BadInput(f"{name} must be comma-separated numbers: field {i + 1} of "
+                           f"'{shown}' is empty")
+        if not _NUMBER.match(p):
+            raise BadInput(f"{name} must be comma-separated numbers: field {i + 1} of "
+                           f"'{shown}' is '{p[:40]}' (write decimals such as -30, 0.5 or 1e3)")
+    values = np.array([float(p) for p in parts])
     if not np.all(np.isfinite(values)):
-        raise BadInput(f"{name} must be finite numbers, got '{text}'")
+        raise BadInput(f"{name} must be finite numbers, got '{shown}'")
     if n is not None and values.size != n:
-        raise BadInput(f"{name} must have {n} numbers (one per state), got {values.size}: '{text}'")
+        raise BadInput(f"{name} must have {n} numbers (one per state), got {values.size}: "
+                       f"'{shown}'")
     return values
 
 

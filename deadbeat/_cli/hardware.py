@@ -7,14 +7,18 @@ is a pyserial URL: ``socket://127.0.0.1:PORT`` reaches ``deadbeat rig emulate``,
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import typer
 
+from ..hardware import MAX_RUN_SAMPLES
+from ..synthesis import MAX_SEQUENCE_STEPS
 from .common import (
     FORCE_OPTION,
     JSON_OPTION,
     BadInput,
+    at_most,
     cli_errors,
     emit,
     err_console,
@@ -39,8 +43,16 @@ CONFIG_OPTION = typer.Option(
     None, "--config", help="Simulated rig TOML (keys of simrig.toml); default: the paper's rig."
 )
 RIG_DT_OPTION = typer.Option(0.005, "--dt", help="Sample period in s (0.0005 to 0.05).")
-TIMEOUT_OPTION = typer.Option(0.1, "--timeout", help="Wait for a reply beyond one period, s.")
-RETRIES_OPTION = typer.Option(2, "--retries", help="Retries of a lost or garbled reply.")
+#: Longest wait for a reply beyond one period: a board answers in microseconds, a
+#: TCP link on a busy machine in milliseconds; a reply later than this is lost.
+MAX_REPLY_TIMEOUT = 10.0
+#: Most retries of a lost or garbled reply before the link counts as failed.
+MAX_RETRIES = 100
+
+TIMEOUT_OPTION = typer.Option(0.1, "--timeout", help="Wait for a reply beyond one period, s "
+                              f"(at most {MAX_REPLY_TIMEOUT:g}).")
+RETRIES_OPTION = typer.Option(2, "--retries", help="Retries of a lost or garbled reply (at "
+                              f"most {MAX_RETRIES}).")
 OVERRUNS_OPTION = typer.Option(
     5, "--max-overruns", help="Stop (command 0) after this many missed deadlines in a row."
 )
@@ -59,8 +71,10 @@ def open_rig(port: str | None, *, config: Path | None, dt: float, timeout: float
         raise BadInput(f"--max-overruns must be at least 1, got {max_overruns}")
     if retries < 0:
         raise BadInput(f"--retries must be 0 or more, got {retries}")
+    at_most(retries, "--retries", MAX_RETRIES, "MAX_RETRIES")
     if not timeout > 0:
         raise BadInput(f"--timeout must be positive, got {timeout}")
+    at_most(timeout, "--timeout", MAX_REPLY_TIMEOUT, "MAX_REPLY_TIMEOUT, s")
 
     if dt is not None and not dt > 0:
         raise BadInput(f"--dt must be a positive number of seconds, got {dt}")
@@ -74,6 +88,16 @@ def open_rig(port: str | None, *, config: Path | None, dt: float, timeout: float
         raise BadInput("--config applies to the simulated rig (--port sim) only; give it to "
                        "'deadbeat rig emulate' instead")
     return SerialRig(port, dt=dt, timeout=timeout, retries=retries)
+
+
+def _run_samples(seconds: float, dt: float, name: str) -> int:
+    """The samples ``seconds`` take at ``dt``; BadInput past MAX_RUN_SAMPLES."""
+    samples = math.ceil(seconds / dt - 1e-9) if dt > 0 else 0
+    if samples > MAX_RUN_SAMPLES:
+        raise BadInput(f"{name} {seconds:g} s is {samples:.3g} samples at --dt {dt:g} s; a run "
+                       f"takes at most {MAX_RUN_SAMPLES} samples ({MAX_RUN_SAMPLES * dt:g} s "
+                       "at this dt, MAX_RUN_SAMPLES)")
+    return samples
 
 
 def _parse_target(text: str) -> list[float]:
@@ -147,7 +171,8 @@ def test_run_cmd(
     target: str = typer.Option("9000,3000", "--target", help="PD aim point 'motor,load', counts."),
     gains: str = typer.Option("0.5,3", "--gains",
                               help="PD gains on motor position error and motor difference."),
-    samples: int = typer.Option(41, "--samples", help="Logged samples."),
+    samples: int = typer.Option(41, "--samples", help=f"Logged samples (2 to "
+                                f"{MAX_RUN_SAMPLES:,})."),
     realtime: bool = REALTIME_OPTION,
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
@@ -162,10 +187,14 @@ def test_run_cmd(
     pd_gains = _parse_gains(gains)
     if samples < 2:
         raise BadInput(f"--samples must be at least 2, got {samples}")
+    at_most(samples, "--samples", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
     if override_steps < 0:
         raise BadInput(f"--override-steps must be 0 or more, got {override_steps}")
+    at_most(override_steps, "--override-steps", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
     if not premove_time >= 0:
         raise BadInput(f"--premove-time must be 0 or more seconds, got {premove_time}")
+    _run_samples(premove_time, dt, "--premove-time")
+    at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
     if output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
     rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
@@ -202,7 +231,8 @@ def move_cmd(
                               "name; needed for all but --controller pd."),
     controller: str = typer.Option("pd", "--controller",
                                    help="pd, deadbeat, saturating or shaped."),
-    duration: float = typer.Option(10.0, "--duration", help="Longest run, s."),
+    duration: float = typer.Option(10.0, "--duration", help="Longest run, s (at most "
+                                   f"{MAX_RUN_SAMPLES:,} samples)."),
     port: str = PORT_OPTION,
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
@@ -237,6 +267,8 @@ def move_cmd(
                        f"'{controller}'")
     if not duration > 0:
         raise BadInput(f"--duration must be positive, got {duration}")
+    _run_samples(duration, dt, "--duration")
+    at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
     if not tol > 0:
         raise BadInput(f"--tol must be a positive number of counts, got {tol}")
     if not travel > 0:
@@ -247,6 +279,7 @@ def move_cmd(
         raise BadInput(f"--shaper must be zv, zvd or ei, got '{shaper}'")
     if horizon is not None and horizon < 1:
         raise BadInput(f"--horizon must be a positive number of samples, got {horizon}")
+    at_most(horizon, "--horizon", MAX_SEQUENCE_STEPS, "the longest sequence, samples")
     if controller != "pd" and model is None:
         raise BadInput(f"--controller {controller} needs --model (identify one from a test "
                        "run: deadbeat rig test-run, then deadbeat identify)")
@@ -297,7 +330,8 @@ def session_cmd(
     dt: float = RIG_DT_OPTION,
     target: str = typer.Option("3000,1000", "--target",
                                help="Verification moves' aim 'motor,load', counts."),
-    duration: float = typer.Option(3.0, "--duration", help="Longest verification move, s."),
+    duration: float = typer.Option(3.0, "--duration", help="Longest verification move, s "
+                                   f"(at most {MAX_RUN_SAMPLES:,} samples)."),
     umax: float = typer.Option(1300.0, "--umax", help="The rig's real command limit, DAC."),
     realtime: bool = REALTIME_OPTION,
     timeout: float = TIMEOUT_OPTION,
@@ -311,6 +345,7 @@ def session_cmd(
     aim = _parse_target(target)
     if not duration > 0:
         raise BadInput(f"--duration must be positive, got {duration}")
+    _run_samples(duration, dt, "--duration")
     if not umax > 0:
         raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
     rig = open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries)

@@ -93,7 +93,7 @@ def derive(
     """Derive the linear discrete model of an energy model at its endpoint (exact ZOH)."""
     mech = load_energy_model(_energy_file(model), options=_options(option))
     lin = mech.linearize()
-    disc = lin.discretize(dt) if dt is not None else mech.to_discrete()
+    disc = mech.to_discrete(dt)  # errors name the file (and discretization.dt when it is its)
     written = disc.save(output, force=force) if output is not None else None
     data = {
         "name": mech.name,

@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from ..synthesis import (
+    MAX_SEQUENCE_STEPS,
     bang_bang_torque,
     bounded_min_norm_sequence,
     deadbeat_gain,
@@ -21,9 +22,22 @@ from ..synthesis import (
     steps_sweep,
     switch_on_sweep,
 )
-from .common import DT_OPTION, JSON_OPTION, BadInput, cli_errors, emit, parse_vector, resolve_model
+from .common import (
+    DT_OPTION,
+    JSON_OPTION,
+    BadInput,
+    at_most,
+    cli_errors,
+    emit,
+    parse_vector,
+    resolve_model,
+)
 
-__all__ = ["register"]
+__all__ = ["register", "MAX_SWEEP_POINTS"]
+
+#: Most values one sweep evaluates (a figure's worth; each is a sequence solved).
+MAX_SWEEP_POINTS = 1000
+_SEQ = f"the longest sequence, {MAX_SEQUENCE_STEPS} steps"
 
 
 class GainMethod(str, Enum):
@@ -137,14 +151,17 @@ def sequence(
     target: str = typer.Option(None, "--target",
                                help="Required final state x(N), comma-separated (default 0)."),
     steps: int = typer.Option(None, "--steps", help="Number of steps N (min-norm, minimax, "
-                              "bounded-min-norm)."),
+                              f"bounded-min-norm), at most {MAX_SEQUENCE_STEPS}."),
     umax: str = typer.Option(None, "--umax", help="Input limit(s), one number or one per "
                              "input (default: the model's recorded limit)."),
-    max_steps: int = typer.Option(1000, "--max-steps", help="Largest N min-time tries."),
+    max_steps: int = typer.Option(1000, "--max-steps", help="Largest N min-time tries (at "
+                                  f"most {MAX_SEQUENCE_STEPS})."),
     dt: float = DT_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Open-loop N-step control sequence that takes x0 to the target."""
+    at_most(steps, "--steps", MAX_SEQUENCE_STEPS, _SEQ)
+    at_most(max_steps, "--max-steps", MAX_SEQUENCE_STEPS, _SEQ)
     m = resolve_model(model, dt)
     x = parse_vector(x0, "--x0", m.n)
     tgt = parse_vector(target, "--target", m.n)
@@ -221,19 +238,23 @@ def _values(listed: str | None, start: float | None, stop: float | None, count: 
     if listed is not None:
         if start is not None or stop is not None:
             raise BadInput(f"give either --{name} or --from/--to, not both")
-        return parse_vector(listed, f"--{name}")
+        values = parse_vector(listed, f"--{name}")
+        at_most(values.size, f"the number of --{name}", MAX_SWEEP_POINTS, "MAX_SWEEP_POINTS")
+        return values
     if start is None or stop is None:
         raise BadInput(f"give --{name} (comma-separated) or --from and --to")
     if count < 1:
         raise BadInput(f"--count must be at least 1, got {count}")
+    at_most(count, "--count", MAX_SWEEP_POINTS, "MAX_SWEEP_POINTS")
     return np.linspace(start, stop, count)
 
 
 _FROM = typer.Option(None, "--from", help="First value of an evenly spaced range.")
 _TO = typer.Option(None, "--to", help="Last value of an evenly spaced range.")
-_COUNT = typer.Option(14, "--count", help="Number of values from --from to --to.")
+_COUNT = typer.Option(14, "--count", help="Number of values from --from to --to (at most "
+                      f"{MAX_SWEEP_POINTS}).")
 _STEPS_N = typer.Option(None, "--steps", help="Use N-step minimum-norm sequences instead of "
-                        "the deadbeat sequence.")
+                        f"the deadbeat sequence (N at most {MAX_SEQUENCE_STEPS}).")
 
 
 def _table(console: Console, title: str, header: list[str], rows: list[list[str]]) -> None:
@@ -259,6 +280,7 @@ def sweep_dt(
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Peak control of the deadbeat sequence as a function of the sample time."""
+    at_most(steps, "--steps", MAX_SEQUENCE_STEPS, _SEQ)
     values = _values(dts, start, stop, count, "dts")
     x = parse_vector(x0, "--x0")
     s = dt_sweep(model, x, values, steps=steps)
@@ -291,13 +313,17 @@ def sweep_steps(
     dt_min: float = typer.Option(..., "--dt-min", help="Smallest sample time searched (the "
                                  "peak there must exceed --level)."),
     dt_max: float = typer.Option(..., "--dt-max", help="Largest sample time searched."),
-    grid: int = typer.Option(200, "--grid", help="Points of the scan before the root find."),
+    grid: int = typer.Option(200, "--grid", help="Points of the scan before the root find "
+                             f"(at most {MAX_SWEEP_POINTS})."),
     as_json: bool = JSON_OPTION,
 ) -> None:
     """For each N, the sample time at which the N-step minimum-norm peak equals --level."""
     ns = parse_vector(steps, "--steps")
-    if np.any(ns != np.round(ns)) or np.any(ns < 1):
-        raise BadInput(f"--steps must be whole numbers of steps, got '{steps}'")
+    if np.any(ns != np.round(ns)) or np.any(ns < 1) or np.any(ns > MAX_SEQUENCE_STEPS):
+        raise BadInput(f"--steps must be whole numbers of steps in 1..{MAX_SEQUENCE_STEPS} "
+                       f"({_SEQ}), got '{steps}'")
+    at_most(ns.size, "the number of --steps", MAX_SWEEP_POINTS, "MAX_SWEEP_POINTS")
+    at_most(grid, "--grid", MAX_SWEEP_POINTS, "MAX_SWEEP_POINTS")
     x = parse_vector(x0, "--x0")
     s = steps_sweep(model, x, [int(n) for n in ns], level=level, dt_range=(dt_min, dt_max),
                     grid=grid)
@@ -337,6 +363,7 @@ def sweep_switch_on(
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Peak terminal control as a function of when the terminal controller starts."""
+    at_most(steps, "--steps", MAX_SEQUENCE_STEPS, _SEQ)
     values = _values(times, start, stop, count, "times")
     bb = bang_bang_torque(distance, duration, inertia=inertia, switch_time=switch_time)
     xs = parse_vector(x_start, "--x-start")

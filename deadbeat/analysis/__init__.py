@@ -17,10 +17,18 @@ from ._onset import DEFAULT_ONSET_RTOL, OnsetResult, bisect_onset, find_onset
 from ._plots import plot_crossing_function, plot_describing_function, plot_saturation_run
 from ._report import Report, ReportFigure, ReportTable, prepare_output_dir
 from ._reproduce import Comparison, Reproduction, reproduce
-from ._robustness import RobustnessResult, perturbed_models, robustness_study
+from ._robustness import (
+    MAX_DRAWS,
+    MAX_STUDY_STEPS,
+    RobustnessResult,
+    perturbed_models,
+    robustness_study,
+)
 from ._saturation import (
     DEFAULT_STEPS,
     DEFAULT_TOL_FRACTION,
+    MAX_STEPS,
+    MAX_TRAJECTORY_BYTES,
     SaturationRun,
     saturated_deadbeat,
     simulate_closed_loop,
@@ -40,6 +48,10 @@ __all__: list[str] = [
     "saturated_deadbeat",
     "DEFAULT_STEPS",
     "DEFAULT_TOL_FRACTION",
+    "MAX_STEPS",
+    "MAX_TRAJECTORY_BYTES",
+    "MAX_DRAWS",
+    "MAX_STUDY_STEPS",
     "describing_function",
     "inverse_describing_function",
     "faddeev_leverrier",

@@ -62,14 +62,21 @@ def prepare_output_dir(path: str | os.PathLike | None, *, default_stem: str,
     ------
     FileExistsError
         ``path`` exists, is not empty, and ``force`` is false.
+    OutputPathError
+        The folder cannot be made there (the message names it).
     """
+    from .._files import output_error
+
     if path is None:
         base = Path.cwd() / default_stem
         candidate, k = base, 1
         while candidate.exists():
             k += 1
             candidate = base.with_name(f"{default_stem}-{k}")
-        candidate.mkdir(parents=True)
+        try:
+            candidate.mkdir(parents=True)
+        except OSError as exc:
+            raise output_error(candidate, exc) from None
         return candidate
     out = Path(path)
     if out.exists():
@@ -77,7 +84,10 @@ def prepare_output_dir(path: str | os.PathLike | None, *, default_stem: str,
             raise FileExistsError(f"{out} exists and is not a folder")
         if any(out.iterdir()) and not force:
             raise FileExistsError(f"{out} exists and is not empty; pass --force to write into it")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise output_error(out, exc) from None
     return out
 
 

@@ -23,6 +23,7 @@ from ..errors import ModelError
 from ..models import DiscreteModel
 from ._saturation import (
     DEFAULT_STEPS,
+    MAX_TRAJECTORY_BYTES,
     _gain,
     _limit,
     _steps,
@@ -32,7 +33,15 @@ from ._saturation import (
     simulate_batch,
 )
 
-__all__ = ["RobustnessResult", "robustness_study", "perturbed_models"]
+__all__ = ["RobustnessResult", "robustness_study", "perturbed_models", "MAX_DRAWS",
+           "MAX_STUDY_STEPS"]
+
+#: Most perturbed models in one study: a failure fraction is then known to
+#: +-0.3% (95%), far finer than the perturbation model itself.
+MAX_DRAWS = 100_000
+#: Most simulated steps in one study, draws times steps: 1e8 take about 20 s at
+#: n = 4 (2e7 measured at 3.8 s). Both bounds are checked before any work.
+MAX_STUDY_STEPS = 100_000_000
 
 #: Draws simulated per batch (bounds memory at ~30 MB for n = 4 and 1000 steps).
 _CHUNK = 256
@@ -96,6 +105,7 @@ def perturbed_models(model: DiscreteModel, *, perturb: float, draws: int, seed: 
     """
     perturb = _perturb(perturb)
     draws = _draws(draws)
+    _check_study_size(model, draws, 1)
     rng = np.random.default_rng(seed)
     A = model.A * (1 + perturb * rng.uniform(-1, 1, (draws, *model.A.shape)))
     B = model.B * (1 + perturb * rng.uniform(-1, 1, (draws, *model.B.shape)))
@@ -110,9 +120,23 @@ def _perturb(value) -> float:
 
 
 def _draws(value) -> int:
-    if not isinstance(value, (int, np.integer)) or value < 1:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ModelError(f"draws must be a positive integer, got {value!r}")
+    if value > MAX_DRAWS:
+        raise ModelError(f"draws must be at most {MAX_DRAWS} (MAX_DRAWS), got {value}")
     return int(value)
+
+
+def _check_study_size(model: DiscreteModel, draws: int, steps: int) -> None:
+    if draws * steps > MAX_STUDY_STEPS:
+        raise ModelError(f"{draws} draws of {steps} steps are {draws * steps:.3g} simulated "
+                         f"steps; a study runs at most {MAX_STUDY_STEPS:.0e} (MAX_STUDY_STEPS)")
+    # The perturbed A and B (and the uniform draws that make them) are held at once.
+    need = 3 * draws * model.n * (model.n + model.m) * 8
+    if need > MAX_TRAJECTORY_BYTES:
+        raise ModelError(f"{draws} perturbed models of {model.n} states would need about "
+                         f"{need / 2**30:.1f} GiB (at most {MAX_TRAJECTORY_BYTES / 2**30:g} "
+                         "GiB, MAX_TRAJECTORY_BYTES)")
 
 
 def robustness_study(
@@ -163,8 +187,9 @@ def robustness_study(
     Raises
     ------
     ModelError
-        ``perturb`` outside ``[0, 1)``, ``draws`` not a positive integer, an
-        unknown ``design``, bad shapes.
+        ``perturb`` outside ``[0, 1)``, ``draws`` not a positive integer or
+        above :data:`MAX_DRAWS`, ``draws * steps`` above
+        :data:`MAX_STUDY_STEPS`, an unknown ``design``, bad shapes.
 
     Examples
     --------
@@ -181,6 +206,7 @@ def robustness_study(
     perturb = _perturb(perturb)
     draws = _draws(draws)
     K = _steps(steps)
+    _check_study_size(model, draws, K)
     t = _tol(tol, x)
     lim = _limit(limit, model.m)
     lim_row = np.full(model.m, np.inf) if lim is None else lim

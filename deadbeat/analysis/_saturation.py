@@ -43,6 +43,8 @@ __all__ = [
     "saturated_deadbeat",
     "DEFAULT_TOL_FRACTION",
     "DEFAULT_STEPS",
+    "MAX_STEPS",
+    "MAX_TRAJECTORY_BYTES",
 ]
 
 #: Default settling tolerance, as a fraction of the largest initial error component
@@ -52,6 +54,12 @@ DEFAULT_TOL_FRACTION = 1e-3
 #: 31-sample oscillation, enough to tell a trend of 2% per period from the +-7%
 #: period-to-period fluctuation of its quasi-periodic amplitude.
 DEFAULT_STEPS = 1000
+#: Longest run: a thousand times the default, some ten seconds of simulation at n = 4
+#: (1e6 steps measured at 10.8 s); 1e9 steps would need 30 GB for the trajectory.
+MAX_STEPS = 1_000_000
+#: Largest memory the trajectories of one simulation (or one batch) may take: the
+#: states, the requested and applied commands, in doubles. Checked before any work.
+MAX_TRAJECTORY_BYTES = 2**30
 #: Per-period relative amplitude change below which an oscillation counts as sustained.
 AMPLITUDE_DRIFT_TOL = 0.02
 #: A command within this fraction of its limit counts as saturated (general controllers).
@@ -160,9 +168,34 @@ def _limit(limit, m: int) -> np.ndarray | None:
 
 
 def _steps(steps) -> int:
-    if not isinstance(steps, (int, np.integer)) or steps < 1:
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
         raise ModelError(f"steps must be a positive integer, got {steps!r}")
+    if steps > MAX_STEPS:
+        raise ModelError(f"steps must be at most {MAX_STEPS} (MAX_STEPS), got {steps}")
     return int(steps)
+
+
+def check_trajectory_size(steps: int, runs: int, n: int, m: int) -> None:
+    """Refuse a simulation whose trajectories would pass :data:`MAX_TRAJECTORY_BYTES`.
+
+    The estimate counts the states and twice the commands (requested and
+    applied), in doubles, for every run of a batch.
+
+    Raises
+    ------
+    ModelError
+        The estimate, said in GiB, and the most steps that fit.
+    """
+    per_step = runs * (n + 2 * m) * 8
+    need = (steps + 1) * per_step
+    if need > MAX_TRAJECTORY_BYTES:
+        most = MAX_TRAJECTORY_BYTES // per_step - 1
+        raise ModelError(
+            f"{steps} steps of {runs} run(s) with {n} states and {m} input(s) would need about "
+            f"{need / 2**30:.1f} GiB for the trajectories (at most "
+            f"{MAX_TRAJECTORY_BYTES / 2**30:g} GiB, MAX_TRAJECTORY_BYTES): ask for at most "
+            f"{most} steps"
+        )
 
 
 def default_tol(x0) -> float:
@@ -227,6 +260,7 @@ def simulate_batch(A, B, G, X0, limits, steps: int):
     X0 = np.asarray(X0, dtype=float)
     P, n = X0.shape
     m = G.shape[-2]
+    check_trajectory_size(steps, P, n, m)
     # Time-major buffers: each step reads and writes one contiguous (P, n) block.
     states = np.empty((steps + 1, P, n))
     requested = np.empty((steps, P, m))
@@ -416,7 +450,8 @@ def saturated_deadbeat(
     ------
     ModelError
         Shapes, non-finite values, a non-positive ``limit``, ``tol`` or ``steps``;
-        a ``plant`` of other size or sample time.
+        ``steps`` above :data:`MAX_STEPS` or trajectories beyond
+        :data:`MAX_TRAJECTORY_BYTES`; a ``plant`` of other size or sample time.
 
     Examples
     --------
@@ -487,7 +522,9 @@ def simulate_closed_loop(
     ------
     ModelError
         Bad shapes or values (a ``plant`` of other size or sample time), a
-        controller that returns the wrong number of commands or non-finite ones.
+        controller that returns the wrong number of commands or non-finite ones,
+        ``steps`` above :data:`MAX_STEPS` or trajectories beyond
+        :data:`MAX_TRAJECTORY_BYTES`.
 
     Examples
     --------
@@ -508,6 +545,7 @@ def simulate_closed_loop(
     p = _plant(model, plant)
     umax = getattr(controller, "umax", None)
     umax = None if umax is None else np.broadcast_to(np.asarray(umax, float), (model.m,))
+    check_trajectory_size(K, 1, model.n, model.m)
     states = np.empty((K + 1, model.n))
     applied = np.empty((K, model.m))
     statuses = []

@@ -8,7 +8,14 @@
 
 from ._demo import DemoResult, demo
 from ._emulator import run_emulator
-from ._loop import LOG_COLUMNS, LoopResult, SampleLoop, TimingStats, timing_stats
+from ._loop import (
+    LOG_COLUMNS,
+    MAX_RUN_SAMPLES,
+    LoopResult,
+    SampleLoop,
+    TimingStats,
+    timing_stats,
+)
 from ._procedures import (
     CONTROLLERS,
     MoveInterrupted,
@@ -47,6 +54,7 @@ __all__ = [
     "test_run",
     "wait_for_rest",
     "LOG_COLUMNS",
+    "MAX_RUN_SAMPLES",
     "LoopResult",
     "SampleLoop",
     "SerialRig",

@@ -22,7 +22,13 @@ import numpy as np
 from ..errors import RigError
 from ._rig import Rig, check_command
 
-__all__ = ["SampleLoop", "LoopResult", "TimingStats", "LOG_COLUMNS", "timing_stats"]
+__all__ = ["SampleLoop", "LoopResult", "TimingStats", "LOG_COLUMNS", "timing_stats",
+           "MAX_RUN_SAMPLES"]
+
+#: Most samples one run may take: 83 minutes at 5 ms, far past any test run (41
+#: samples) or move (seconds). The loop keeps every sample in memory (a few hundred
+#: bytes each) and a longer run is a mistyped duration; checked before the rig moves.
+MAX_RUN_SAMPLES = 1_000_000
 
 #: Columns of a rig log, in order. ``identify`` reads ``motor``, ``load`` (positions) and
 #: ``dac`` (input) from the header metadata; the rest are timing.
@@ -225,10 +231,14 @@ class SampleLoop:
         ------
         RigError
             From the rig (lost, faulty), after commanding 0; the log keeps every
-            sample up to the failure.
+            sample up to the failure. Before anything moves: ``steps`` negative or
+            above :data:`MAX_RUN_SAMPLES`.
         """
         if steps < 0:
             raise RigError(f"steps must be 0 or more, got {steps}")
+        if steps > MAX_RUN_SAMPLES:
+            raise RigError(f"a run takes at most {MAX_RUN_SAMPLES} samples (MAX_RUN_SAMPLES), "
+                           f"got {steps}")
         rig, dt, info = self.rig, self.dt, self.info
         paced = info.clocked if self.realtime is None else self.realtime
         host_paced = paced and not info.clocked

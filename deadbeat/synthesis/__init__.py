@@ -7,7 +7,7 @@ All gains follow the paper's sign convention ``u = G e`` with the error
 from ._controller import Controller, LinearFeedback, saturate
 from ._counts import CountsController, round_half_away
 from ._deadbeat import DeadbeatGain, Staircase, controllability_staircase, deadbeat_gain
-from ._export import ExportResult, export_c
+from ._export import MAX_SEQUENCE_STEPS, ExportResult, export_c
 from ._export_check import ExportCheck, check_export, find_c_compiler
 from ._saturating import (
     MODES,
@@ -87,6 +87,7 @@ __all__ = [
     "check_export",
     "find_c_compiler",
     "export_c",
+    "MAX_SEQUENCE_STEPS",
     # saturation-aware control (issue 6)
     "MODES",
     "STATUSES",
