@@ -198,6 +198,14 @@ def _matrix(name: str, value: Any, rows: int | None = None, cols: int | None = N
     return arr
 
 
+def _ndim(value: Any) -> int:
+    """``np.ndim`` of ``value``, 2 for a ragged list (``_matrix`` then says what is wrong)."""
+    try:
+        return np.ndim(value)
+    except ValueError:
+        return 2
+
+
 def _names(kind: str, names: Sequence[str] | None, count: int, prefix: str) -> tuple[str, ...]:
     if names is None:
         return tuple(f"{prefix}{i + 1}" for i in range(count))
@@ -252,7 +260,7 @@ class ContinuousModel:
     def __post_init__(self) -> None:
         Ac = _matrix("Ac", self.Ac, limits=(MAX_MODEL_STATES, MAX_MODEL_STATES))
         n = _check_square(Ac, "Ac")
-        Bc = _matrix("Bc", self.Bc, rows=n, cols=None if np.ndim(self.Bc) == 2 else 1,
+        Bc = _matrix("Bc", self.Bc, rows=n, cols=None if _ndim(self.Bc) == 2 else 1,
                      limits=(MAX_MODEL_STATES, MAX_MODEL_INPUTS))
         object.__setattr__(self, "Ac", Ac)
         object.__setattr__(self, "Bc", Bc)
@@ -354,7 +362,7 @@ class DiscreteModel:
     def __post_init__(self) -> None:
         A = _matrix("A", self.A, limits=(MAX_MODEL_STATES, MAX_MODEL_STATES))
         n = _check_square(A, "A")
-        B = _matrix("B", self.B, rows=n, cols=None if np.ndim(self.B) == 2 else 1,
+        B = _matrix("B", self.B, rows=n, cols=None if _ndim(self.B) == 2 else 1,
                     limits=(MAX_MODEL_STATES, MAX_MODEL_INPUTS))
         if B.shape[1] == 0:
             raise ModelError("B must have at least one input column")
