@@ -8,6 +8,7 @@ for a failure.
 from __future__ import annotations
 
 import functools
+import inspect
 import json
 import math
 import re
@@ -16,7 +17,6 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
-import click
 import numpy as np
 import typer
 from rich.console import Console
@@ -67,16 +67,21 @@ MAX_LIST_VALUES = 10_000
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?\Z")
 
 
-def _check_finite_options(kwargs: Mapping[str, Any]) -> None:
+def _option_flags(fn: Callable[..., Any]) -> dict[str, str]:
+    """Each parameter of a command to the flag a user types for it (``limit`` -> ``--limit``)."""
+    flags = {}
+    for name, param in inspect.signature(fn).parameters.items():
+        decls = getattr(param.default, "param_decls", None) or ()
+        long = [d for d in decls if d.startswith("--")]
+        flags[name] = long[0] if long else (decls[0] if decls else name)
+    return flags
+
+
+def _check_finite_options(kwargs: Mapping[str, Any], flags: Mapping[str, str]) -> None:
     """Every float option given must be finite (typer reads 'inf' and 'nan' as floats)."""
-    ctx = click.get_current_context(silent=True)
-    if ctx is None:
-        return
-    for param in ctx.command.params:
-        value = kwargs.get(param.name)
+    for name, value in kwargs.items():
         if isinstance(value, float) and not math.isfinite(value):
-            flag = param.opts[0] if param.opts else param.name
-            raise BadInput(f"{flag} must be a finite number, got {value}")
+            raise BadInput(f"{flags.get(name, name)} must be a finite number, got {value}")
 
 
 def at_most(value: int | float | None, name: str, high: int | float, why: str) -> Any:
@@ -152,12 +157,18 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 
 def cli_errors(fn: F) -> F:
-    """Map errors to the contract: one sentence on stderr, exit 2 (bad input) or 1 (failure)."""
+    """Map errors to the contract: one sentence on stderr, exit 2 (bad input) or 1 (failure).
+
+    Before the command runs, every float option must be finite: typer reads
+    ``inf`` and ``nan`` as floats, and no option of deadbeat means either.
+    """
+
+    flags = _option_flags(fn)
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
-            _check_finite_options(kwargs)
+            _check_finite_options(kwargs, flags)
             return fn(*args, **kwargs)
         except typer.Exit:
             raise
