@@ -100,10 +100,10 @@ RESERVED = frozenset(FUNCTIONS) | frozenset(CONSTANTS)
 MAX_EXPONENT = 100
 
 #: Longest expression, in characters. A ten-link chain's kinetic energy
-#: written out term by term has some thousands of terms (a few hundred
-#: thousand characters); the parser handles about 50 000 characters a second
-#: in the worst case (distinct numeric function calls), so this bounds the time
-#: of any one expression to well under a minute.
+#: written out term by term has 7 942 terms (775 000 characters, parsed in
+#: about 3 s); the worst case, a sum of distinct numeric function calls, runs at
+#: 25 000 to 55 000 characters a second (a loaded to an idle machine,
+#: ``benchmarks/parse_expressions.py``), so one expression takes under a minute.
 MAX_EXPRESSION_LENGTH = 1_000_000
 
 #: Deepest nesting: each parenthesized group, call, power and unary sign is a
