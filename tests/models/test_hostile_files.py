@@ -113,6 +113,20 @@ def test_a_parameter_is_accepted_exactly_when_its_double_value_is_finite_and_rea
         assert spring(text).parameters["p"] == pytest.approx(expected, rel=1e-12, abs=1e-300)
 
 
+@settings(max_examples=80, deadline=None)
+@given(st.integers(1, 9), st.integers(0, 10**6), st.integers(-420, 420))
+def test_numeric_literals_are_accepted_exactly_when_a_double_holds_them(lead, digits, exponent):
+    literal = f"{lead}.{digits}e{exponent}"
+    value = float(literal)
+    text = SPRING.replace("m = 2.0", f'm = "{literal}"')
+    if math.isinf(value):
+        refused(text, "parameters.m", f"'{literal}' is not finite")
+    elif value == 0.0:
+        refused(text, "parameters.m", f"'{literal}' is too small for a double")
+    else:
+        assert spring(text).parameters["m"] == value
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.integers(1, 6), st.floats(-5.0, 800.0))
 def test_nested_exponentials_are_refused_at_the_first_overflow(depth, c):
