@@ -11,9 +11,17 @@ built-in name such as ``experiment``).
 from ._energy import MechanicalModel, load_energy_model
 from ._identify import IdentificationResult, SpuriousSample, identify
 from ._library import LibraryEntry, library_path, list_library, load_model
-from ._log import LOG_FORMAT, LogWriter, TestLog, read_log
+from ._log import LOG_FORMAT, MAX_LOG_FILE_BYTES, LogWriter, TestLog, read_log
 from ._test_signals import TestSignal, prbs, step_override
-from ._types import DISCRETE_MODEL_FORMAT, ContinuousModel, DiscreteModel
+from ._types import (
+    DISCRETE_MODEL_FORMAT,
+    MAX_JSON_DEPTH,
+    MAX_MODEL_FILE_BYTES,
+    MAX_MODEL_INPUTS,
+    MAX_MODEL_STATES,
+    ContinuousModel,
+    DiscreteModel,
+)
 
 __all__ = [
     "ContinuousModel",
@@ -35,4 +43,10 @@ __all__ = [
     "TestSignal",
     "prbs",
     "step_override",
+    # limits of what is read (issue 13)
+    "MAX_MODEL_STATES",
+    "MAX_MODEL_INPUTS",
+    "MAX_MODEL_FILE_BYTES",
+    "MAX_JSON_DEPTH",
+    "MAX_LOG_FILE_BYTES",
 ]
