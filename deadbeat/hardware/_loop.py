@@ -26,7 +26,12 @@ from ..errors import RigError
 from ._rig import Rig, check_command
 
 __all__ = ["SampleLoop", "LoopResult", "TimingStats", "LOG_COLUMNS", "timing_stats",
-           "with_shutdown", "end_safely", "who_stops"]
+           "with_shutdown", "end_safely", "who_stops", "MAX_RUN_SAMPLES"]
+
+#: Most samples one run may take: 83 minutes at 5 ms, far past any test run (41
+#: samples) or move (seconds). The loop keeps every sample in memory (a few hundred
+#: bytes each) and a longer run is a mistyped duration; checked before the rig moves.
+MAX_RUN_SAMPLES = 1_000_000
 
 #: Columns of a rig log, in order. ``identify`` reads ``motor``, ``load`` (positions) and
 #: ``dac`` (input) from the header metadata; the rest are timing.
@@ -298,9 +303,13 @@ class SampleLoop:
             From the rig (lost, faulty, counters that cannot be unwrapped), after
             commanding 0: the message says at which sample, what failed, and then
             what the shutdown did; the log keeps every sample up to the failure.
+            Before anything moves: ``steps`` negative or above :data:`MAX_RUN_SAMPLES`.
         """
         if steps < 0:
             raise RigError(f"steps must be 0 or more, got {steps}")
+        if steps > MAX_RUN_SAMPLES:
+            raise RigError(f"a run takes at most {MAX_RUN_SAMPLES} samples (MAX_RUN_SAMPLES), "
+                           f"got {steps}")
         rig, dt, info = self.rig, self.dt, self.info
         paced = info.clocked if self.realtime is None else self.realtime
         host_paced = paced and not info.clocked
