@@ -148,7 +148,23 @@ def test_parse_equals_the_directly_built_tree(case):
     text, expected = case
     try:
         got = parse(text)
-    except ModelFileError as exc:  # only 0**negative may be refused
-        assert "divides by zero" in str(exc) or "division by zero" in str(exc)
+    except ModelFileError as exc:
+        # only a value that is not a finite real double may be refused (0**negative, an
+        # overflow), and then the directly built tree really holds one
+        assert "not a finite real number" in str(exc) or "divides by zero" in str(exc)
+        assert _has_nonfinite_constant(expected), (text, expected)
         return
     assert sympy.simplify(got - expected) == 0
+
+
+def _has_nonfinite_constant(expr) -> bool:
+    """Whether a constant sub-expression of ``expr`` is not a finite real double."""
+    for sub in sympy.preorder_traversal(expr):
+        if sub.free_symbols:
+            continue
+        if sub.has(sympy.zoo, sympy.nan, sympy.oo, -sympy.oo):
+            return True
+        value = complex(sub.evalf(30))
+        if not (abs(value.real) <= 1.7976931348623157e308 and value.imag == 0):
+            return True
+    return False
