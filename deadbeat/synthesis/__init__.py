@@ -7,13 +7,14 @@ All gains follow the paper's sign convention ``u = G e`` with the error
 from ._controller import Controller, LinearFeedback, saturate
 from ._counts import CountsController, round_half_away
 from ._deadbeat import DeadbeatGain, Staircase, controllability_staircase, deadbeat_gain
+from ._dual import DualSolution, HorizonSearch, SaturatingDual
 from ._export import ExportResult, export_c
 from ._export_check import ExportCheck, check_export, find_c_compiler
 from ._saturating import (
     MODES,
     STATUSES,
     SaturatingController,
-    SaturatingQP,
+    admissibility_rows,
     minimum_norm_gain,
     robust_terminal_gain,
 )
@@ -91,7 +92,10 @@ __all__ = [
     "MODES",
     "STATUSES",
     "SaturatingController",
-    "SaturatingQP",
+    "SaturatingDual",
+    "DualSolution",
+    "HorizonSearch",
+    "admissibility_rows",
     "minimum_norm_gain",
     "robust_terminal_gain",
     # input shaping (issue 6)

@@ -6,9 +6,9 @@ and brings the error to zero in minimum or near-minimum time:
 
 - **far from the endpoint**, a receding-horizon minimum-time step. At each
   sample it finds the shortest horizon ``N`` for which a sequence with
-  ``|u_i| <= umax_i`` reaches ``e = 0`` (searching from the previous horizon
-  minus one, which is the answer whenever the model is exact), and applies the
-  first control of the minimum-norm such sequence;
+  ``|u_i| <= umax_i`` reaches ``e = 0`` (proven both ways: the sequence for
+  ``N``, an infeasibility certificate for ``N - 1``), and applies the first
+  control of the minimum-norm such sequence;
 - **near the endpoint**, once a linear terminal law ``u = K e`` stays within
   the bounds along the whole path it will follow from the current error (on
   the design model), it switches to that law: the deadbeat gain in
@@ -16,34 +16,34 @@ and brings the error to zero in minimum or near-minimum time:
   receding minimum-norm law over a longer horizon ``H`` (``terminal_horizon``),
   a linear gain that is much less aggressive and tolerates model error.
 
-Every step solves one quadratic program with a **fixed structure** (OSQP,
-warm-started): the horizon ``N`` and the error enter only through the bound
-vectors, so the same problem can be generated as C (OSQP code generation) for
-the robot's controller board. :class:`SaturatingQP` documents the layout.
-A horizon is feasible when the QP's terminal slack is zero; an infeasible one
-is recognized early by an exact separating-direction certificate built from
-the solver's multipliers (:meth:`SaturatingQP.infeasibility_certificate`).
-Failures never raise mid-run: the step falls back and says so in ``status``
-(:data:`STATUSES`).
+Every step is solved exactly on the problem's own structure
+(:class:`~deadbeat.synthesis.SaturatingDual`): the minimum-norm bounded
+sequence is ``clip(M_N' mu)`` for the ``n`` multipliers ``mu`` of its dual,
+found by semismooth Newton in a few iterations of ``O(N m n)`` work; a
+direction along which the dual falls without bound proves a horizon
+unreachable, and the same direction answers for every shorter horizon. The
+previous step's multiplier and certificate are the warm start (exact on the
+design model). The work per step has a hard cap
+(:data:`~deadbeat.synthesis._dual.STEP_ITERATIONS`), no allocation beyond a few
+small arrays, and the generated C runs the same algorithm. Failures never
+raise mid-run: the step falls back and says so in ``status`` (:data:`STATUSES`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
-import scipy.sparse as sp
 
 from ..errors import ModelError
 from ._controller import saturate
+from ._dual import NEWTON_ITERATIONS, SaturatingDual
 
 __all__ = [
     "SaturatingController",
-    "SaturatingQP",
     "MODES",
     "STATUSES",
     "minimum_norm_gain",
     "robust_terminal_gain",
+    "admissibility_rows",
 ]
 
 #: The presets between time-optimal and robust.
@@ -51,15 +51,20 @@ MODES = ("robust", "time-optimal")
 
 #: The statuses a step reports (``controller.status``), in words a caller can act on.
 STATUSES = {
-    "min-time": "receding-horizon minimum-time step: the target is reachable in `horizon` steps",
+    "min-time": ("receding-horizon minimum-time step: the target is reachable in `horizon` "
+                 "steps and not in one fewer (proven both ways, unless the step's iteration "
+                 "budget ran out first: then the shortest reachable horizon it found)"),
     "terminal": "the linear terminal law, unsaturated along its predicted path",
     "infeasible": (
         "fallback: the target is not reachable within max_horizon steps; the command is the "
-        "bounded sequence that leaves the smallest error at max_horizon (best reduction)"
+        "bounded sequence that leaves the smallest terminal error at max_horizon (best "
+        "reduction)"
     ),
     "solver-failed": (
-        "fallback: the QP solver did not converge; the command is the previous plan shifted by "
-        "one sample, or the saturated terminal law when there is none"
+        "fallback: the step's iteration budget ran out before any horizon was proven "
+        "reachable or max_horizon unreachable (or the error was not finite); the command is "
+        "the previous plan shifted by one sample, or the saturated terminal law when there "
+        "is none"
     ),
 }
 
@@ -84,42 +89,14 @@ ROBUST_GAIN_ITERATIONS = 3000
 #: reduction) until they come within reach.
 MIN_MAX_HORIZON = 64
 
-#: A horizon is feasible when the QP's terminal slack (the largest terminal error, in scaled
-#: state units, see ``SaturatingQP.x_scale``) is below this. It is 100x the solver's absolute
-#: tolerance so that solver noise never reads as infeasible; in counts on ``experiment`` it is
-#: about 1e-3 of a count.
-FEASIBILITY_TOL = 1e-4
-
-#: Weight of the terminal slack (scaled units) against the input energy ``sum (u/umax)^2``.
-#: An exact penalty: it exceeds the terminal constraint's multiplier for every horizon that
-#: is not at the very edge of reachability, so a reachable target gives zero slack.
-SLACK_WEIGHT = 1e3
-
-#: OSQP settings (tolerances in the scaled units of :class:`SaturatingQP`).
-OSQP_SETTINGS = {
-    "eps_abs": 1e-5,
-    "eps_rel": 1e-5,
-    "eps_prim_inf": 1e-7,
-    "eps_dual_inf": 1e-7,
-    "max_iter": 4000,
-    "polishing": True,
-    "warm_starting": True,
-    "verbose": False,
-}
-
-#: OSQP iterations between two tries of an infeasibility certificate (the solve continues,
-#: warm, up to ``max_iter`` in all). Feasible warm-started steps need about 25.
-PROBE_ITERATIONS = 200
-
-#: The terminal law's predicted path is followed until its scaled error is below this
-#: fraction of the starting one (a stable linear law converges geometrically).
-PATH_DECAY = 1e-6
-
-#: Relative margin of an infeasibility certificate over rounding of the sums it compares.
-CERTIFICATE_RTOL = 1e-9
-
 #: Relative slack on ``|K x| <= umax`` in the terminal-law admission test (rounding only).
 BOUND_RTOL = 1e-9
+
+#: Most samples of the terminal law's path the admission test checks. The test is exact with
+#: the number :func:`admissibility_rows` proves enough (3-60 on the library's laws); only a
+#: closed loop that is not stable, or decays too slowly to prove it within this many samples,
+#: is checked over this many (40 s at 5 ms).
+MAX_ADMISSIBILITY_ROWS = 8000
 
 
 def _umax(model, umax) -> np.ndarray:
@@ -337,173 +314,79 @@ def robust_terminal_gain(model, *, horizon: int, uncertainty=(0.10, 0.20), umax=
     return res.x.reshape(K0.shape) * K0
 
 
-@dataclass(frozen=True, eq=False)
-class SaturatingQP:
-    """The fixed-structure QP of one controller step (what code generation needs).
 
-    In scaled units ``v = u / umax`` and ``w = x / x_scale``, with horizon
-    ``H = max_horizon`` and the decision vector
-    ``z = [v(0) .. v(H-1), w(1) .. w(H), s]`` (``H m + H n + 1`` entries)::
+def admissibility_rows(Ks: np.ndarray, Acl: np.ndarray, *, limit: int = MAX_ADMISSIBILITY_ROWS
+                       ) -> np.ndarray:
+    """The rows ``Ks Acl^k``, ``k < L``, of the terminal law's exact admission test.
 
-        minimize    1/2 z' P z + q' z  =  1/2 sum |v(k)|^2 + SLACK_WEIGHT s
-        subject to  l <= Acon z <= u
+    ``x`` is admissible when the law's command stays within its bound along the
+    whole closed-loop path, ``|Ks Acl^k x|_inf <= 1`` for every ``k >= 0`` (the
+    maximal output-admissible set of Gilbert and Tan). ``L`` samples are enough
+    when every later row is implied by the first ``n``: with ``O`` those ``n``
+    block rows, ``Ks Acl^k x = Ks Acl^k O^+ (O x)``, so row ``k`` is implied once
+    ``beta_k = ||Ks Acl^k O^+||_inf <= 1``. A power ``p`` with ``||Acl^p||_inf < 1``
+    bounds every later ``beta`` by ``||Ks||_inf max_{r<p} ||Acl^(j+r) O^+||_inf``; ``L``
+    is past the last ``k`` with ``beta_k > 1`` before that bound drops below 1 (at
+    least ``n``). A nilpotent (deadbeat) law needs ``n``.
 
-    Constraint rows, in order:
-
-    - ``H n`` dynamics rows ``w(k+1) - As w(k) - Bs v(k) = 0`` with
-      ``w(0) = e / x_scale`` moved to the right-hand side of the first block
-      (``l = u = As e / x_scale`` there, zero elsewhere);
-    - ``H m`` input rows ``v(k)``: bounds ``[-1, 1]`` for ``k < N``, ``[0, 0]``
-      for ``k >= N`` (this is how the horizon ``N`` enters);
-    - ``H n`` rows ``w(k) - s <= 0`` and ``H n`` rows ``w(k) + s >= 0``: active
-      only for ``k = N`` (bounds ``0``), free (``+-inf``) for the others, so
-      ``s >= |w(N)|_inf``;
-    - one row ``s >= 0``.
-
-    Only ``l`` and ``u`` change between steps (:meth:`bounds`); ``P``, ``q``
-    and ``Acon`` never do. The problem is always feasible: ``s`` is the
-    largest terminal error that the bounds allow, so ``s = 0`` (below
-    ``FEASIBILITY_TOL``) certifies that ``N`` steps suffice, and at ``N = H``
-    an ``s > 0`` solution is the best reduction of the error within bounds.
-
-    Attributes
+    Parameters
     ----------
-    P, Acon : scipy.sparse.csc_matrix
-    q : ndarray
-    horizon : int
-        ``H``.
-    n, m : int
-    x_scale : (n,) ndarray
-        State scaling (``w = x / x_scale``): per state, the largest change the
-        full command makes over one controllability index.
-    umax : (m,) ndarray
-    As, Bs : ndarray
-        The scaled model.
-    settings : dict
-        OSQP settings.
+    Ks : (m, n) ndarray
+        The law, scaled (``|Ks x| <= 1`` is the bound).
+    Acl : (n, n) ndarray
+        Its closed loop, scaled.
+    limit : int
+        Largest ``L``; a law whose admission cannot be proven within it (an unstable
+        or very slowly decaying closed loop) is checked over ``limit`` samples.
+
+    Returns
+    -------
+    (L m, n) ndarray
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from deadbeat.synthesis import admissibility_rows
+    >>> Y = admissibility_rows(np.array([[-0.5, -1.0]]), np.array([[1.0, 1.0], [-0.5, 0.0]]))
+    >>> Y.shape[1], Y.shape[0] >= 2
+    (2, True)
     """
-
-    P: sp.csc_matrix
-    q: np.ndarray
-    Acon: sp.csc_matrix
-    horizon: int
-    n: int
-    m: int
-    x_scale: np.ndarray
-    umax: np.ndarray
-    As: np.ndarray
-    Bs: np.ndarray
-    settings: dict = field(default_factory=dict)
-
-    @property
-    def n_variables(self) -> int:
-        """Length of ``z``."""
-        return self.horizon * (self.m + self.n) + 1
-
-    @property
-    def n_constraints(self) -> int:
-        """Rows of ``Acon``."""
-        return self.horizon * (3 * self.n + self.m) + 1
-
-    def bounds(self, e: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
-        """The bound vectors ``l, u`` for the error ``e`` and horizon ``steps`` (1..H)."""
-        H, n, m = self.horizon, self.n, self.m
-        dyn = np.zeros(H * n)
-        dyn[:n] = self.As @ (np.asarray(e, dtype=float) / self.x_scale)
-        vb = np.zeros(H * m)
-        vb[: steps * m] = 1.0
-        upper_free = np.full(H * n, np.inf)
-        lower_free = np.full(H * n, -np.inf)
-        rows = slice((steps - 1) * n, steps * n)
-        upper_free[rows] = 0.0
-        lower_free[rows] = 0.0
-        lo = np.concatenate([dyn, -vb, np.full(H * n, -np.inf), lower_free, [0.0]])
-        hi = np.concatenate([dyn, vb, upper_free, np.full(H * n, np.inf), [np.inf]])
-        return lo, hi
-
-    def infeasibility_certificate(self, y: np.ndarray, e: np.ndarray, steps: int) -> bool:
-        """Whether the duals ``y`` prove that no bounded sequence reaches 0 from ``e`` in ``steps``.
-
-        The terminal rows' multipliers give a direction ``c``; the target is
-        unreachable when ``|c' As^N w0| > sum_j |c' As^j Bs|_1`` (``w0 = e /
-        x_scale``): the support function of the ``N``-step reachable set in
-        direction ``c`` is smaller than the free response. Exact arithmetic on
-        the model, not the solver's tolerance, decides.
-        """
-        H, n, m = self.horizon, self.n, self.m
-        rows = slice((steps - 1) * n, steps * n)
-        o = H * n + H * m
-        c = y[o: o + H * n][rows] + y[o + H * n: o + 2 * H * n][rows]
-        if not np.any(c):
-            return False
-        g = np.einsum("i,kij->kj", c, self._powers[: steps + 1])  # c' As^k, k = 0..N
-        free = abs(float(g[steps] @ (np.asarray(e, dtype=float) / self.x_scale)))
-        reach = float(np.abs(g[:steps] @ self.Bs).sum())
-        return free > reach * (1 + CERTIFICATE_RTOL) + CERTIFICATE_RTOL * free
-
-    @property
-    def _powers(self) -> np.ndarray:
-        cache = self.__dict__.get("_powers_cache")
-        if cache is None:
-            cache = np.empty((self.horizon + 1, self.n, self.n))
-            cache[0] = np.eye(self.n)
-            for k in range(self.horizon):
-                cache[k + 1] = cache[k] @ self.As
-            object.__setattr__(self, "_powers_cache", cache)
-        return cache
-
-    def shift(self, z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Primal and dual solutions moved one sample ahead (the receding warm start)."""
-        H, n, m = self.horizon, self.n, self.m
-        z = z.copy()
-        y = y.copy()
-        nu = H * m
-        z[: nu - m] = z[m:nu]
-        z[nu - m: nu] = 0.0
-        z[nu: nu + (H - 1) * n] = z[nu + n: nu + H * n]
-        z[nu + (H - 1) * n: nu + H * n] = 0.0
-        o = 0
-        for width in (n, m, n, n):
-            y[o: o + (H - 1) * width] = y[o + width: o + H * width]
-            y[o + (H - 1) * width: o + H * width] = 0.0
-            o += H * width
-        return z, y
-
-
-def _build_qp(A: np.ndarray, B: np.ndarray, umax: np.ndarray, horizon: int,
-              index: int) -> SaturatingQP:
-    n, m = B.shape
-    # x_scale: the largest change of each state under the full command over one index
-    reach = np.zeros(n)
-    Ak = np.eye(n)
-    for _ in range(max(index, 1)):
-        reach = np.maximum(reach, np.max(np.abs(Ak @ B * umax), axis=1))
-        Ak = A @ Ak
-    # states the full command never moves keep unit scale (they cannot be reached anyway)
-    floor = max(float(reach.max()), 1.0) * 1e-9
-    x_scale = np.where(reach > floor, reach, 1.0)
-    As = A * x_scale[None, :] / x_scale[:, None]
-    Bs = B * umax[None, :] / x_scale[:, None]
-    H = horizon
-    nu, nx = H * m, H * n
-    nz = nu + nx + 1
-    eye_H = sp.eye(H, format="csc")
-    sub_H = sp.eye(H, k=-1, format="csc")
-    dyn = sp.hstack([
-        -sp.kron(eye_H, sp.csc_matrix(Bs)),
-        sp.kron(eye_H, sp.eye(n)) - sp.kron(sub_H, sp.csc_matrix(As)),
-        sp.csc_matrix((nx, 1)),
-    ])
-    inputs = sp.hstack([sp.eye(nu), sp.csc_matrix((nu, nx + 1))])
-    states = sp.hstack([sp.csc_matrix((nx, nu)), sp.eye(nx), sp.csc_matrix((nx, 1))])
-    slack = sp.hstack([sp.csc_matrix((nx, nu + nx)), sp.csc_matrix(np.ones((nx, 1)))])
-    last = sp.csc_matrix(([1.0], ([0], [nz - 1])), shape=(1, nz))
-    Acon = sp.vstack([dyn, inputs, states - slack, states + slack, last], format="csc")
-    P = sp.diags(np.concatenate([np.ones(nu), np.zeros(nx + 1)]), format="csc")
-    q = np.zeros(nz)
-    q[-1] = SLACK_WEIGHT
-    return SaturatingQP(P=P, q=q, Acon=Acon, horizon=H, n=n, m=m, x_scale=x_scale, umax=umax,
-                        As=As, Bs=Bs, settings=dict(OSQP_SETTINGS))
+    Ks = np.atleast_2d(np.asarray(Ks, dtype=float))
+    Acl = np.asarray(Acl, dtype=float)
+    m, n = Ks.shape
+    blocks = [Ks]
+    for _ in range(n - 1):
+        blocks.append(blocks[-1] @ Acl)
+    pinv = np.linalg.pinv(np.vstack(blocks))
+    # p: a power of the closed loop that contracts in the inf-norm
+    power, p = Acl.copy(), 1
+    while np.abs(power).sum(axis=1).max() >= 1.0 and p < limit:
+        power, p = power @ Acl, p + 1
+    contracting = np.abs(power).sum(axis=1).max() < 1.0
+    k_norm = float(np.abs(Ks).sum(axis=1).max())
+    Z = [pinv]  # Acl^j O^+, a window of p of them
+    for _ in range(p - 1):
+        Z.append(Acl @ Z[-1])
+    znorm = [float(np.abs(z).sum(axis=1).max()) for z in Z]
+    last_needed = -1
+    j = 0
+    while j < limit:
+        if float(np.abs(Ks @ Z[0]).sum(axis=1).max()) > 1.0:
+            last_needed = j
+        if contracting and k_norm * max(znorm) <= 1.0:
+            break
+        Z.append(Acl @ Z[-1])
+        znorm.append(float(np.abs(Z[-1]).sum(axis=1).max()))
+        Z.pop(0)
+        znorm.pop(0)
+        j += 1
+    rows = max(n, last_needed + 1) if j < limit else limit
+    out = np.empty((rows, m, n))
+    Y = Ks.copy()
+    for k in range(rows):
+        out[k] = Y
+        Y = Y @ Acl
+    return out.reshape(rows * m, n)
 
 
 class SaturatingController:
@@ -511,9 +394,9 @@ class SaturatingController:
 
     Far from the endpoint, a receding-horizon minimum-time step; near it, a
     linear terminal law once that law stays unsaturated along its predicted
-    path (see the module docstring). One QP of fixed structure per solve
-    (:class:`SaturatingQP`, OSQP, warm-started from the previous plan shifted
-    by one sample).
+    path (see the module docstring). Each minimum-time step is solved exactly on
+    the problem's structure (:class:`SaturatingDual`), warm-started from the
+    previous step's multiplier and certificate.
 
     Parameters
     ----------
@@ -535,7 +418,7 @@ class SaturatingController:
         controllability index in ``"robust"`` mode. Given in
         ``"time-optimal"`` mode it replaces the deadbeat gain.
     max_horizon : int, optional
-        Largest horizon of the minimum-time search (the QP's size). Default:
+        Largest horizon of the minimum-time search. Default:
         ``max(MIN_MAX_HORIZON, 4 * terminal horizon)``.
     uncertainty : (float, float) or None
         Robust mode: relative frequency and decay-rate uncertainty of the
@@ -552,10 +435,16 @@ class SaturatingController:
         The last minimum-time horizon (``None`` in the terminal phase).
     terminal_gain : (m, n) ndarray
         The terminal law ``u = K e``.
-    qp : SaturatingQP
-        The fixed-structure problem.
+    dual : SaturatingDual
+        The structured problem (scaled model, rows of the reachability matrices).
+    admissibility : (L m, n) ndarray
+        The rows of the terminal law's admission test (:func:`admissibility_rows`),
+        scaled: ``e`` is admissible when ``|admissibility @ (e / x_scale)| <= 1``.
     solves : int
-        QP solves in the last step.
+        Horizons tried in the last step.
+    iterations : int
+        Newton iterations in the last step (at most ``STEP_ITERATIONS +
+        NEWTON_ITERATIONS``).
 
     Raises
     ------
@@ -589,8 +478,6 @@ class SaturatingController:
     def __init__(self, model, *, umax=None, mode: str = "robust",
                  terminal_horizon: int | None = None, max_horizon: int | None = None,
                  uncertainty=DEFAULT_UNCERTAINTY):
-        import osqp
-
         if mode not in MODES:
             raise ModelError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         self.model = model
@@ -622,19 +509,12 @@ class SaturatingController:
         if max_horizon is None:
             max_horizon = max(MIN_MAX_HORIZON, 4 * self.terminal_horizon)
         self.max_horizon = _horizon(max_horizon, "max_horizon", self.index)
-        self._closed = A + B @ self.terminal_gain
-        self._nilpotent = bool(
-            np.abs(np.linalg.matrix_power(self._closed, self.n)).max()
-            <= 1e-9 * max(1.0, np.abs(A).max()) ** self.n
-        )
-        self.qp = _build_qp(A, B, self.umax, self.max_horizon, self.index)
-        self._solver = osqp.OSQP()
-        lo, hi = self.qp.bounds(np.zeros(self.n), self.max_horizon)
-        settings = dict(self.qp.settings)
-        settings["max_iter"] = PROBE_ITERATIONS
-        self._solver.setup(self.qp.P, self.qp.q, self.qp.Acon, lo, hi, **settings)
-        self._solved = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
-        self._max_iter = osqp.SolverStatus.OSQP_MAX_ITER_REACHED
+        self.dual = SaturatingDual(A, B, self.umax, horizon=self.max_horizon, index=self.index)
+        xs = self.dual.x_scale
+        Ks = self.terminal_gain * xs[None, :] / self.umax[:, None]
+        Acl = (A + B @ self.terminal_gain) * xs[None, :] / xs[:, None]
+        self.admissibility = admissibility_rows(Ks, Acl)
+        self.admissibility.setflags(write=False)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -653,9 +533,24 @@ class SaturatingController:
         self.status = "ok"
         self.horizon: int | None = None
         self.solves = 0
+        self.iterations = 0
         self._terminal = False
         self._plan: np.ndarray | None = None  # scaled inputs v(0..H-1) of the last plan
-        self._warm: tuple[np.ndarray, np.ndarray] | None = None
+        # the receding warm start: (horizon, multiplier or None, certificate or None)
+        self._warm: tuple[int, np.ndarray | None, np.ndarray | None] | None = None
+        self._penalized: np.ndarray | None = None  # multiplier of the last best reduction
+
+    @property
+    def plan(self) -> np.ndarray | None:
+        """The last minimum-time step's plan in command units, ``(horizon, m)`` (``None``: none).
+
+        The bounded sequence that brings the error to zero in ``horizon`` steps on the
+        design model (``"min-time"``), or the best reduction (``"infeasible"``); the
+        step applied its first row.
+        """
+        if self._plan is None or self.horizon is None:
+            return None
+        return self._plan.reshape(-1, self.m)[: self.horizon] * self.umax
 
     def __repr__(self) -> str:
         return (f"SaturatingController(model={self.model.name!r}, umax={self.umax.tolist()}, "
@@ -666,24 +561,11 @@ class SaturatingController:
     def terminal_admissible(self, e) -> bool:
         """Whether the terminal law stays within ``umax`` along its whole predicted path from ``e``.
 
-        The path is the design model's closed loop ``e(k+1) = (A + B K) e(k)``,
-        followed until it reaches zero (a nilpotent law) or its scaled size
-        has decayed by ``PATH_DECAY``.
+        The path is the design model's closed loop ``e(k+1) = (A + B K) e(k)``;
+        the test is exact over every sample of it (:func:`admissibility_rows`).
         """
-        x = np.asarray(e, dtype=float) / self.qp.x_scale
-        Ks = self.terminal_gain * self.qp.x_scale[None, :] / self.umax[:, None]
-        Acl = self._closed * self.qp.x_scale[None, :] / self.qp.x_scale[:, None]
-        start = np.abs(x).max()
-        if start == 0.0:
-            return True
-        limit = self.n if self._nilpotent else 100 * self.terminal_horizon * self.n
-        for _ in range(limit):
-            if np.abs(Ks @ x).max() > 1.0 + BOUND_RTOL:
-                return False
-            x = Acl @ x
-            if np.abs(x).max() <= PATH_DECAY * start:
-                return True
-        return self._nilpotent
+        x = np.asarray(e, dtype=float) / self.dual.x_scale
+        return float(np.abs(self.admissibility @ x).max()) <= 1.0 + BOUND_RTOL
 
     def make_step(self, e) -> np.ndarray:
         """The command for the error ``e``: ``|u_i| <= umax_i``, never an exception mid-run.
@@ -694,6 +576,7 @@ class SaturatingController:
         if e.size != self.n:
             raise ModelError(f"e must have {self.n} entries, got {e.size}")
         self.solves = 0
+        self.iterations = 0
         if not np.all(np.isfinite(e)):
             self.status = "solver-failed"
             return np.zeros(self.m)
@@ -705,109 +588,56 @@ class SaturatingController:
             self._terminal = True
             self.horizon = None
             self._plan = None
+            self._warm = None
             self.status = "terminal"
             return saturate(u_lin, self.umax)
         self._terminal = False
         return self._min_time_step(e, u_lin)
 
-    # ------------------------------------------------------------ the QP
-    def _solve(self, e: np.ndarray, steps: int):
-        """One horizon: ``(result, ok, feasible)``; OSQP in chunks, stopped by a certificate.
-
-        Strongly infeasible horizons converge slowly (the slack's exact penalty makes the
-        optimum a degenerate vertex), yet the search only needs "no". Every
-        ``PROBE_ITERATIONS`` iterations the terminal rows' multipliers are tried as a
-        separating direction (:meth:`SaturatingQP.infeasibility_certificate`): when one
-        proves the target unreachable in ``steps`` steps, the solve stops there.
-        """
-        lo, hi = self.qp.bounds(e, steps)
-        self._solver.update(l=lo, u=hi)
-        self.solves += 1
-        total = 0
-        budget = int(self.qp.settings["max_iter"])
-        while True:
-            res = self._solver.solve(raise_error=False)
-            total += int(res.info.iter)
-            finite = bool(np.all(np.isfinite(res.x))) and bool(np.all(np.isfinite(res.y)))
-            if not finite:
-                return res, False, False
-            if res.info.status_val in self._solved:
-                return res, True, float(res.x[-1]) <= FEASIBILITY_TOL
-            if self.qp.infeasibility_certificate(res.y, e, steps):
-                return res, True, False
-            if res.info.status_val != self._max_iter or total >= budget:
-                break
-        if res.info.status_val == self._max_iter and res.x[-1] > FEASIBILITY_TOL:
-            # an unconverged iterate still far from zero slack: treat as "no" (the search then
-            # takes a longer horizon, never an unreachable one)
-            return res, True, False
-        return res, False, False
-
+    # ------------------------------------------------------------ the minimum-time step
     def _min_time_step(self, e: np.ndarray, u_lin: np.ndarray) -> np.ndarray:
+        dual = self.dual
         H = self.max_horizon
-        if self._warm is not None:
-            self._solver.warm_start(x=self._warm[0], y=self._warm[1])
-        best = None  # (steps, res) of the shortest feasible horizon found
-        failed = False
-
-        def attempt(steps: int) -> bool:
-            nonlocal best, failed
-            res, ok, feasible = self._solve(e, steps)
-            if not ok:
-                failed = True
-                return False
-            if feasible:
-                if best is None or steps < best[0]:
-                    best = (steps, res)
-                return True
-            return False
-
-        lo, hi = 1, H  # the answer lies in [lo, hi] once hi is known feasible
-        if self.horizon is not None:
-            # the previous horizon minus one: the answer whenever the model is exact (a
-            # shorter one would have made the previous horizon shorter too); under model error
-            # gallop upward from it (N, N+1, N+3, ...) and bisect
-            probe, stride = max(self.horizon - 1, 1), 1
-            lo = probe
-            while probe < H:
-                if attempt(probe):
-                    hi = probe
-                    break
-                lo = probe + 1
-                probe = min(lo + stride, H)
-                stride *= 2
-        if best is None:
-            if not attempt(H):
-                return self._fallback(e, u_lin, failed)
-            hi = H
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if attempt(mid):
-                hi = mid
-            else:
-                lo = mid + 1
-        steps, res = best
-        self.horizon = steps
-        self._store(res)
-        self.status = "min-time"
-        return saturate(res.x[: self.m] * self.umax, self.umax)
-
-    def _store(self, res) -> None:
-        self._plan = res.x[: self.max_horizon * self.m].copy()
-        self._warm = self.qp.shift(res.x, res.y)
-
-    def _fallback(self, e: np.ndarray, u_lin: np.ndarray, failed: bool) -> np.ndarray:
-        if not failed:
-            # the horizon-H solution: bounded, smallest error left at H (best reduction)
-            res, ok, _ = self._solve(e, self.max_horizon)
-            if ok:
-                self.horizon = self.max_horizon
-                self._store(res)
+        R = dual.targets(e / dual.x_scale)
+        if self._warm is None:
+            found = dual.search(R)
+        else:
+            steps, mu, cert = self._warm
+            found = dual.search(R, mu=mu, probe=max(steps - 1, 1), direction=cert)
+        self.solves, self.iterations = found.solves, found.iterations
+        if found.horizon is not None:
+            steps = found.horizon
+            self._keep(found.mu, steps)
+            self._warm = (steps, found.mu, found.certificate)
+            self.status = "min-time"
+            return self._first()
+        if found.lower > H:  # H proven unreachable (or undecided: never used as reachable)
+            best = dual.solve(R[H], H, self._penalized, iterations=NEWTON_ITERATIONS,
+                              penalized=True)
+            self.solves += 1
+            self.iterations += best.iterations
+            if best.status == "reachable":  # converged
+                self._keep(best.mu, H)
+                self._penalized = best.mu
+                self._warm = (H + 1, None, found.certificate)
                 self.status = "infeasible"
-                return saturate(res.x[: self.m] * self.umax, self.umax)
+                return self._first()
+        return self._fallback(u_lin)
+
+    def _keep(self, mu: np.ndarray, steps: int) -> None:
+        self.horizon = steps
+        plan = np.zeros((self.max_horizon, self.m))
+        plan[:steps] = self.dual.plan(mu, steps)
+        self._plan = plan.reshape(-1)
+
+    def _first(self) -> np.ndarray:
+        return saturate(self._plan[: self.m] * self.umax, self.umax)
+
+    def _fallback(self, u_lin: np.ndarray) -> np.ndarray:
         self.status = "solver-failed"
         self.horizon = None
         self._warm = None
+        self._penalized = None
         if self._plan is not None and np.any(self._plan[self.m:]):
             v = self._plan[self.m: 2 * self.m].copy()
             self._plan = np.concatenate([self._plan[self.m:], np.zeros(self.m)])

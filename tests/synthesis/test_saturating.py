@@ -225,24 +225,22 @@ def test_minimum_norm_gain_is_deadbeat_at_the_index(experiment):
         minimum_norm_gain(A, B, 3)
 
 
-def test_qp_plan_reaches_the_target_in_its_horizon(experiment):
+def test_plan_reaches_the_target_in_its_horizon(experiment):
     c = SaturatingController(experiment, umax=UMAX, mode="time-optimal")
     e0 = np.array(MOVES["30/10"][0])
-    c.make_step(e0)
+    u0 = c.make_step(e0)
     assert c.status == "min-time" and c.horizon == 13
-    # the plan the QP returned: bounded, and it brings e0 to zero in 13 steps
-    plan = c._plan.reshape(-1, 1) * UMAX
-    assert np.abs(plan).max() <= UMAX * (1 + 1e-6)
-    assert np.abs(plan[13:]).max() < 1e-9 * UMAX  # inputs past the horizon bound to 0
-    X = experiment.simulate(e0, plan[:13])
-    assert np.abs(X[-1]).max() < 1e-3
-    # the structure is fixed: only the bound vectors depend on (e, N)
-    lo, hi = c.qp.bounds(e0, 13)
-    lo2, hi2 = c.qp.bounds(2 * e0, 20)
-    assert lo.shape == lo2.shape == (c.qp.n_constraints,) and c.qp.Acon.shape[0] == lo.size
-    n, H, m = c.qp.n, c.qp.horizon, c.qp.m
-    np.testing.assert_allclose(lo2[:n], 2 * lo[:n])
-    assert np.all(hi[H * n: H * n + 13 * m] == 1) and np.all(hi[H * n + 13 * m: H * (n + m)] == 0)
+    # the plan: bounded, its first row applied, and it brings e0 to zero in 13 steps
+    plan = c.plan
+    assert plan.shape == (13, 1) and np.abs(plan).max() <= UMAX
+    np.testing.assert_array_equal(u0, plan[0])
+    X = experiment.simulate(e0, plan)
+    assert np.abs(X[-1]).max() < 1e-9 * np.abs(e0).max()
+    # on the design model the next step needs no Newton iteration: the previous multiplier
+    # solves the 12-step problem and the previous certificate proves 11 steps too few
+    c.make_step(X[1])
+    assert c.horizon == 12 and c.solves == 1 and c.iterations == 1
+    np.testing.assert_allclose(c.plan, plan[1:], rtol=0, atol=1e-9 * UMAX)
 
 
 def test_infeasible_far_error_falls_back_and_recovers(experiment):
@@ -255,30 +253,36 @@ def test_infeasible_far_error_falls_back_and_recovers(experiment):
 
 
 def test_solver_failure_is_a_status_not_an_exception(experiment, monkeypatch):
+    from deadbeat.synthesis import DualSolution, SaturatingDual
+    from deadbeat.synthesis._dual import NEWTON_ITERATIONS, STEP_ITERATIONS
+
     c = SaturatingController(experiment, umax=UMAX, mode="time-optimal")
     e0 = np.array(MOVES["30/10"][0])
     u0 = c.make_step(e0)
     e1 = experiment.A @ e0 + experiment.B @ u0
+    plan = c.plan.copy()
 
-    class Failed:
-        def __init__(self, res):
-            self.x = np.full_like(res.x, np.nan)
-            self.y = res.y
-            self.info = res.info
+    def undecided(self, r, steps, mu=None, *, iterations=NEWTON_ITERATIONS, penalized=False):
+        return DualSolution("undecided", steps, np.zeros(self.n), None, iterations)
 
-    plan = c._plan.copy()
-    solve = c._solver.solve
-    monkeypatch.setattr(c._solver, "solve", lambda **kw: Failed(solve(**kw)))
+    monkeypatch.setattr(SaturatingDual, "solve", undecided)
     u1 = c.make_step(e1)
-    assert c.status == "solver-failed"
+    assert c.status == "solver-failed" and c.horizon is None
+    assert c.iterations <= STEP_ITERATIONS + NEWTON_ITERATIONS  # the step's budget held
     assert np.all(np.isfinite(u1)) and np.abs(u1).max() <= UMAX
     # the fallback is the previous plan shifted by one sample
-    assert u1[0] == pytest.approx(plan[1] * UMAX, rel=1e-12)
+    assert u1[0] == pytest.approx(plan[1, 0], rel=1e-12)
     # and with no plan left, the saturated terminal law
     c.reset()
     u = c.make_step(e0 * 100)
     assert c.status == "solver-failed"
     np.testing.assert_allclose(u, np.clip(c.terminal_gain @ (e0 * 100), -UMAX, UMAX))
+
+
+def test_nonfinite_error_is_a_status(experiment):
+    c = SaturatingController(experiment, umax=UMAX)
+    u = c.make_step([np.nan, 0.0, 0.0, 0.0])
+    assert c.status == "solver-failed" and u.tolist() == [0.0]
 
 
 def test_statuses_are_documented(experiment):
