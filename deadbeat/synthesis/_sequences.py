@@ -402,17 +402,36 @@ class MinimaxProblem:
         ``Cs v = r`` (only their bounds change per solve), ``v - t <= 0``, ``-v - t <= 0``.
         The simplex restarts from the previous optimal basis."""
         import highspy
-        import scipy.sparse as sp
 
         n = self._Cs.shape[0]
         nv = self._Cs.shape[1]
         inf = highspy.kHighsInf
-        ones = np.ones((nv, 1))
-        A = sp.vstack([
-            sp.hstack([sp.csr_matrix(self._Cs), sp.csr_matrix((n, 1))]),
-            sp.hstack([sp.identity(nv), -ones]),
-            sp.hstack([-sp.identity(nv), -ones]),
-        ]).tocsc()
+        # column-wise: column j < nv holds Cs[:, j] (its nonzeros), +1 in row n + j and -1 in
+        # row n + nv + j; the last column (t) holds -1 in the 2 nv bound rows
+        keep = self._Cs != 0
+        counts = keep.sum(axis=0) + 2
+        start = np.zeros(nv + 2, dtype=np.int64)
+        start[1:nv + 1] = np.cumsum(counts)
+        start[nv + 1] = start[nv] + 2 * nv
+        rows_of = np.broadcast_to(np.arange(n)[:, None], (n, nv))
+        index = np.empty(start[-1], dtype=np.int32)
+        value = np.empty(start[-1])
+        ends = start[1:nv + 1]
+        body = np.ones(start[nv], dtype=bool)
+        body[ends - 1] = False
+        body[ends - 2] = False
+        index[: start[nv]][body] = rows_of.T[keep.T]
+        value[: start[nv]][body] = self._Cs.T[keep.T]
+        index[ends - 2] = n + np.arange(nv)
+        value[ends - 2] = 1.0
+        index[ends - 1] = n + nv + np.arange(nv)
+        value[ends - 1] = -1.0
+        index[start[nv]:] = n + np.arange(2 * nv)
+        value[start[nv]:] = -1.0
+
+        class A:  # the CSC arrays HiGHS takes
+            indptr, indices, data = start, index, value
+
         lp = highspy.HighsLp()
         lp.num_col_ = nv + 1
         lp.num_row_ = n + 2 * nv
@@ -844,8 +863,16 @@ def min_time_sequence(model, x0, *, umax, target=None, max_steps: int = DEFAULT_
                       solver: str = "HIGHS", backend: str = "highs") -> ControlSequence:
     """The fewest steps in which ``|u_i| <= umax_i`` reaches ``target``; its minimax sequence.
 
-    A doubling-then-bisection search on ``N`` with the minimax LP as the
-    feasibility test (see :class:`MinimumTimeSearch`; ``backend`` as there).
+    The number of steps is found on the problem's own structure
+    (:class:`SaturatingDual`, as the saturating controller does): for each
+    horizon tried, the bounded minimum-norm sequence proves it reachable, or a
+    direction ``d`` with ``r_N' d`` above the reachable set's support function
+    proves it (and every shorter horizon) unreachable. The minimax LP
+    (:class:`MinimumTimeSearch`, the tests' reference) decides only where the
+    structured solver cannot within its iteration cap (a target within about
+    1e-9 of a reachable set's boundary), and for a target that the model does
+    not hold with zero command. The returned sequence is the minimax one at that
+    number of steps (one LP, ``solver`` and ``backend`` as in :class:`MinimaxProblem`).
 
     Raises
     ------
@@ -861,5 +888,57 @@ def min_time_sequence(model, x0, *, umax, target=None, max_steps: int = DEFAULT_
     (13, 1005)
     """
     search = MinimumTimeSearch(model, umax, max_steps=max_steps, solver=solver, backend=backend)
-    return search.solve(x0, target)
+    x0 = _vector(x0, model.n, "x0")
+    target = np.zeros(model.n) if target is None else _vector(target, model.n, "target")
+    if np.array_equal(x0, target):
+        return search.solve(x0, target)
+    steps = _structured_min_steps(model, x0 - target, search) if _is_fixed_point(
+        model, target) else None
+    if steps is None:
+        return search.solve(x0, target)
+    seq = search.problem(steps).solve(x0, target)
+    return _finish(model, x0, target, seq.U, "min-time", seq.status, search.umax)
 
+
+#: The structured minimum-time search starts with this many steps and doubles them (up to
+#: ``max_steps``) while the target is proven out of reach: the reachable sets' rows are built
+#: only as far as needed (64 covers the library's moves at their limits).
+STRUCTURED_FIRST_HORIZON = 64
+
+
+def _is_fixed_point(model, target: np.ndarray) -> bool:
+    """``A target == target`` (to rounding): the target is held by zero command."""
+    scale = np.linalg.norm(model.A, 2) * np.linalg.norm(target) + np.linalg.norm(target)
+    return bool(np.linalg.norm(model.A @ target - target) <= REACH_RTOL * max(scale, 1e-300))
+
+
+def _structured_min_steps(model, e: np.ndarray, search: MinimumTimeSearch) -> int | None:
+    """The minimum number of steps from the error ``e`` on the dual's structure.
+
+    ``None`` when only the LP can decide (undecided horizons within the iteration
+    cap, or reachable sets too large for floating point). Raises the search's
+    ``InfeasibleError`` when ``max_steps`` is proven too few.
+    """
+    from ._dual import STEP_ITERATIONS, SaturatingDual
+
+    top = search.max_steps
+    horizon = min(STRUCTURED_FIRST_HORIZON, top)
+    mu = direction = None
+    while True:
+        dual = SaturatingDual(model.A, model.B, search.umax, horizon=horizon, index=model.n)
+        if not (np.all(np.isfinite(dual.rows)) and np.all(np.isfinite(dual.powers))):
+            return None
+        R = dual.targets(e / dual.x_scale)
+        found = dual.search(R, mu=mu, direction=direction, budget=4 * STEP_ITERATIONS)
+        if found.horizon is not None:
+            if found.proven_minimal:
+                return found.horizon
+            return None
+        if found.certified < horizon:  # undecided at the largest horizon
+            return None
+        if horizon >= top:
+            zero = np.zeros(model.n)
+            raise search._too_far(e, zero)
+        horizon = min(2 * horizon, top)
+        direction = found.certificate
+        mu = None

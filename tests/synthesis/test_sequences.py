@@ -140,6 +140,68 @@ def test_minimum_time_search_is_not_a_linear_scan(experiment):
     assert search.steps(LARGE, hint=40) == 55
 
 
+@pytest.mark.parametrize("name", ["experiment", "belt-drive", "two-link-belt"])
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), magnitude=st.floats(-1.0, 2.3))
+def test_min_time_on_the_structure_equals_the_lp_search(name, seed, magnitude):
+    # min_time_sequence finds N on the dual's structure; the LP search is the reference
+    # (including the horizons beyond the first 64, where the structure is rebuilt larger)
+    model = _library(name)
+    umax = model.recorded_limits()
+    rng = np.random.default_rng(seed)
+    x0 = rng.normal(size=model.n) * 10.0**magnitude * np.abs(model.B).max(axis=1).clip(1e-3)
+    try:
+        lp = MinimumTimeSearch(model, umax, max_steps=200).steps(x0)
+    except InfeasibleError:
+        with pytest.raises(InfeasibleError, match="within max_steps = 200"):
+            min_time_sequence(model, x0, umax=umax, max_steps=200)
+        return
+    seq = min_time_sequence(model, x0, umax=umax, max_steps=200)
+    assert seq.steps == lp
+    assert seq.peak_ratio <= 1 + 1e-9 and seq.final_error_norm < 1e-8 * max(
+        1.0, np.linalg.norm(x0))
+
+
+_MODELS: dict = {}
+
+
+def _library(name):
+    if name not in _MODELS:
+        _MODELS[name] = load_model(name)
+    return _MODELS[name]
+
+
+def test_min_time_solves_one_lp_where_the_structure_decides(experiment, monkeypatch):
+    # the structured search proves 55 reachable and 54 not; the LP runs once, for the
+    # minimax sequence at 55 (the LP search solved 12 LPs)
+    calls = []
+    solve = MinimaxProblem._solve_v_uncached
+
+    def counted(self, *args):
+        calls.append(self.steps)
+        return solve(self, *args)
+
+    monkeypatch.setattr(MinimaxProblem, "_solve_v_uncached", counted)
+    seq = min_time_sequence(experiment, LARGE, umax=DAC)
+    assert seq.steps == 55 and calls == [55]
+    # a target the model does not hold with zero command goes to the LP scan
+    calls.clear()
+    seq = min_time_sequence(experiment, [0, 0, 0, 0], umax=DAC, target=[0.0, 0.0, 5.0, 0.0],
+                            max_steps=40)
+    assert calls == list(range(1, seq.steps + 1))  # (the last LP's solution is reused)
+
+
+def test_min_time_to_a_held_target_on_the_structure():
+    # belt-drive holds any position with zero torque (a rigid body): the target is a fixed
+    # point of A, so the structure decides in error coordinates
+    model = load_model("belt-drive")
+    target = np.array([0.5, 0.0, 0.25, 0.0])
+    assert np.allclose(model.A @ target, target)
+    seq = min_time_sequence(model, [0.0, 0.0, 0.0, 0.0], umax=20, target=target)
+    lp = MinimumTimeSearch(model, 20).steps([0.0, 0.0, 0.0, 0.0], target)
+    assert seq.steps == lp and np.allclose(seq.states[-1], target, atol=1e-9)
+
+
 def test_min_time_at_target_is_zero_steps(experiment):
     seq = min_time_sequence(experiment, [0, 0, 0, 0], umax=DAC)
     assert seq.steps == 0 and seq.U.shape == (0, 1) and seq.final_error_norm == 0
