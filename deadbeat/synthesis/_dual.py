@@ -532,8 +532,10 @@ def _exact_line_search(c: np.ndarray, q: np.ndarray, d0: float, a0: float, kappa
     change = np.concatenate([q2[enter], -q2[leave]])
     order = np.argsort(at, kind="stable")
     at, change = at[order], change[order]
-    slopes = slope0 + np.concatenate(([0.0], np.cumsum(change)))  # slope before each event
-    values = d0 + np.cumsum(slopes[:-1] * np.diff(np.concatenate(([0.0], at))))
+    # accumulated in event order from slope0 and d0, as the generated C does
+    slopes = np.cumsum(np.concatenate(([slope0], change)))  # the slope before each event
+    values = np.cumsum(np.concatenate(([d0], slopes[:-1] * np.diff(np.concatenate(([0.0],
+                                                                                 at))))))[1:]
     cross = np.flatnonzero(values >= 0.0)
     if cross.size:
         j = int(cross[0])

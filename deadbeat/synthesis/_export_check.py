@@ -24,9 +24,10 @@ from ._controller import Controller, LinearFeedback
 __all__ = ["ExportCheck", "check_export", "find_c_compiler"]
 
 #: Commands must agree to this fraction of the command scale (the largest Python command,
-#: or ``umax`` when that is smaller). The deadbeat law agrees to rounding (1e-12 and
-#: better); the saturating controller's solver stops at its own tolerance, 1e-6 of umax.
-COMMAND_RTOL = 1e-6
+#: or ``umax`` when that is smaller). Both laws agree to rounding: the deadbeat law to 1e-12
+#: and better, the saturating controller (the same exact solver in C and Python) to ~1e-11
+#: on the library models, so 1e-9 leaves two digits of margin.
+COMMAND_RTOL = 1e-9
 #: With ``--float`` the C computes in single precision: commands agree to float precision.
 COMMAND_RTOL_FLOAT = 1e-4
 #: The closed loops settle when every error stays within this fraction of the largest
@@ -209,15 +210,16 @@ def check_export(result, model, *, reference: Controller | None = None, steps: i
             return ExportCheck(False, False, 0, None, cc,
                                "the build failed: " + (proc.stderr or proc.stdout).strip()[-400:])
         real = "float" if result.use_float else "double"
-        (work / "check_harness.c").write_text(_HARNESS.replace("@P@", P).replace("@REAL@", real))
-        proc = subprocess.run([cc, "-std=c99", "-O2", "-I.", "check_harness.c", f"lib{P}.a",
-                               "-lm", "-o", "check_harness"], cwd=work, capture_output=True,
+        # a hyphen cannot appear in a prefix: the harness never overwrites an exported file
+        (work / "check-harness.c").write_text(_HARNESS.replace("@P@", P).replace("@REAL@", real))
+        proc = subprocess.run([cc, "-std=c99", "-O2", "-I.", "check-harness.c", f"lib{P}.a",
+                               "-lm", "-o", "check-harness"], cwd=work, capture_output=True,
                               text=True, timeout=timeout)
         if proc.returncode != 0:
             return ExportCheck(False, False, 0, None, cc, "the check harness did not build: "
                                + proc.stderr.strip()[-400:])
         feed = "\n".join(" ".join(repr(float(v)) for v in x) for x in X_py[:-1]) + "\n"
-        stepped = subprocess.run([str(work / "check_harness")], input=feed, capture_output=True,
+        stepped = subprocess.run([str(work / "check-harness")], input=feed, capture_output=True,
                                  text=True, timeout=timeout)
         loop = subprocess.run([str(work / "example_main"), str(steps),
                                *[repr(float(v)) for v in x0]],

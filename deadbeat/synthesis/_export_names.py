@@ -43,8 +43,21 @@ _STANDARD_HEADERS = frozenset(
     stdarg stdbool stddef stdint stdio stdlib string tgmath time wchar wctype""".split()
 )
 
-# Files every export writes besides NAME.c and NAME.h; a prefix must not collide with them.
-_RESERVED_STEMS = frozenset({"example_main", "makefile", "readme"})
+# Files every export writes besides NAME.c and NAME.h, and the makefile names make reads (a
+# NAME.c next to them would let make's implicit rules rebuild the makefile from it): a
+# prefix must not collide with them, in any letter case (case-insensitive file systems).
+_RESERVED_STEMS = frozenset({"example_main", "makefile", "gnumakefile", "readme"})
+
+# casadi's generated code defines its own macros in this namespace (casadi_real, casadi_int,
+# casadi_f0, casadi_s0, casadi_fmax, ... and CASADI_PREFIX, CASADI_CAST, ...): every name an
+# export defines begins with the prefix, so a prefix inside it could be replaced by them.
+_CASADI_NAMESPACE = "casadi"
+
+# Names Windows reserves for devices: NAME.c cannot be created there, with any extension.
+_DEVICE_NAMES = frozenset(
+    ["con", "prn", "aux", "nul"] + [f"com{i}" for i in range(1, 10)]
+    + [f"lpt{i}" for i in range(1, 10)]
+)
 
 _COMMENT_SAFE = re.compile(r"[^A-Za-z0-9 _.,:;=+()\[\]<>'#%&|^~!@$-]")
 
@@ -94,13 +107,38 @@ def c_identifier(name: object, *, what: str) -> str:
 
 
 def c_prefix(name: object) -> str:
-    """The export prefix: a sanitized identifier that names no clashing file."""
+    """The export prefix: a sanitized identifier that collides with no generated or library name.
+
+    Raises
+    ------
+    ExportError
+        As :func:`c_identifier`; or the prefix would write a file that shadows a C
+        standard header, a generated file or a makefile, or a Windows device name; or
+        its identifiers would enter casadi's namespace (``casadi_*``, ``CASADI_*``).
+
+    Examples
+    --------
+    >>> c_prefix("arm ctl")
+    'arm_ctl'
+    """
     ident = c_identifier(name, what="prefix")
     stem = ident.lower()
-    if stem in _STANDARD_HEADERS or stem in _RESERVED_STEMS:
+    clash = None
+    if stem in _STANDARD_HEADERS:
+        clash = "the C standard header"
+    elif stem in _RESERVED_STEMS:
+        clash = "a generated file or the Makefile"
+    elif stem in _DEVICE_NAMES:
+        clash = "a Windows device name"
+    if clash:
         raise ExportError(
-            f"prefix {name!r} would write {ident}.h or {ident}.c, which clashes with "
-            f"{'the C standard header' if stem in _STANDARD_HEADERS else 'a generated file'}; "
+            f"prefix {name!r} would write {ident}.h and {ident}.c, which clashes with {clash}; "
+            "choose another prefix"
+        )
+    if stem == _CASADI_NAMESPACE or stem.startswith(_CASADI_NAMESPACE + "_"):
+        raise ExportError(
+            f"prefix {name!r} would name identifiers {ident}_step, {ident}_NX, ... inside "
+            "casadi's namespace (casadi_* and CASADI_* are the generated code's own macros); "
             "choose another prefix"
         )
     return ident

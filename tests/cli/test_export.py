@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from deadbeat.cli import app
@@ -92,7 +95,37 @@ def test_export_saturating_json(tmp_path):
     data = json.loads(res.stdout)
     assert data["umax"] == [1300.0] and data["details"]["mode"] == "time-optimal"
     assert "deadbeat_controller_status" in data["functions"]
-    assert any(f.endswith("osqp/deadbeat_controller_qp_workspace.c") for f in data["files"])
+    assert len(data["files"]) == 7 and not any("osqp" in f for f in data["files"])
+    assert data["details"]["solver"].startswith("structured dual")
     bad = run("export-c", "experiment", "--controller", "saturating", "--umax", "none",
               "-o", str(tmp_path / "t"))
     assert bad.exit_code == 2 and "needs umax" in bad.stderr
+
+
+@pytest.mark.parametrize("controller", ["deadbeat", "saturating"])
+def test_the_printed_build_commands_work_as_printed(tmp_path, controller):
+    # the summary's "build:" line and the JSON's build_command, each run by a shell as printed
+    if shutil.which("make") is None or shutil.which("cc") is None:
+        pytest.skip("no make or no cc on this machine")
+    out = tmp_path / "c"
+    res = run("export-c", "experiment", "--controller", controller, "-o", str(out))
+    assert res.exit_code == 0, res.output
+    line = next(ln for ln in res.stdout.splitlines() if ln.strip().startswith("build:"))
+    command = line.split("build:", 1)[1].strip()
+    assert command == f"cd {out} && make run"
+    proc = subprocess.run(command, shell=True, capture_output=True, text=True)
+    assert proc.returncode == 0 and "warning" not in proc.stderr, proc.stderr
+    rows = [ln for ln in proc.stdout.splitlines() if ln[:1].isdigit()]  # (make echoes too)
+    assert len(rows) == 61 and rows[0].split()[1:3] == ["1", "0"]
+    data = json.loads(run("export-c", "experiment", "--controller", controller, "-o",
+                          str(tmp_path / "j"), "--json").stdout)
+    proc = subprocess.run(data["build_command"], shell=True, cwd=data["out_dir"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0 and not proc.stderr, proc.stderr
+    assert (tmp_path / "j" / "example_main").is_file()
+
+
+def test_a_prefix_in_casadis_namespace_is_bad_input(tmp_path):
+    res = run("export-c", "experiment", "-o", str(tmp_path / "x"), "--prefix", "casadi_real")
+    assert res.exit_code == 2 and "casadi's namespace" in res.stderr
+    assert res.stderr.count("\n") == 1 and not (tmp_path / "x").exists()

@@ -1,6 +1,6 @@
 """Generated C: compiled with the system compiler here and compared with the Python controllers.
 
-Each export is compiled under ``-std=c99 -Wall -Wextra -Werror -O2`` together
+Each export is compiled under ``-std=c99 -Wall -Wextra -Werror -pedantic -O2`` together
 with a small harness that reads commands from stdin and prints the step's
 results, so one process answers a whole batch of states.
 """
@@ -29,7 +29,7 @@ from deadbeat.synthesis import (
     round_half_away,
 )
 
-STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
+STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
 F32 = 2.0**-24  # unit roundoff of IEEE single precision
 MOVES = ([-30.0, -10.0, 0.0, 0.0], [-3000.0, -1000.0, 0.0, 0.0])
 
@@ -79,7 +79,8 @@ int main(void) {
 #endif
 #ifdef ${P}_HAS_STATUS
         } else if (tok[0][0] == 'T') {
-            printf("%d %d %d\n", ${P}_status(), ${P}_horizon(), ${P}_solves());
+            printf("%d %d %d %d\n", ${P}_status(), ${P}_horizon(), ${P}_solves(),
+                   ${P}_iterations());
 #endif
         } else {
             printf("?\n");
@@ -106,21 +107,6 @@ def _run(cmd: list[str]) -> None:
     assert not proc.stderr.strip(), f"compiler diagnostics: {proc.stderr}"
 
 
-def _third_party(result, cc: str, workdir: Path) -> list[str]:
-    """Generated solver sources (OSQP), compiled with the flags the export's Makefile gives."""
-    own = {f"{result.prefix}.c", f"{result.prefix}_plant.c", "example_main.c"}
-    objs = []
-    flags = list(result.details.get("third_party_cflags", ()))
-    incs = [f"-I{result.out_dir / d}" for d in result.details.get("include_dirs", ())]
-    for i, src in enumerate(sorted(result.out_dir.glob("**/*.c"))):
-        if src.name in own and src.parent == result.out_dir:
-            continue
-        obj = workdir / f"tp{i}_{src.stem}.o"
-        _run([cc, *flags, *incs, "-c", str(src), "-o", str(obj)])
-        objs.append(str(obj))
-    return objs
-
-
 def build_harness(result, cc: str, workdir: Path) -> Path:
     P = result.prefix
     src = workdir / f"harness_{P}.c"
@@ -128,18 +114,16 @@ def build_harness(result, cc: str, workdir: Path) -> Path:
         P=P, REAL="float" if result.use_float else "double",
         FMT="%.9g" if result.use_float else "%.17g"))
     exe = workdir / f"harness_{P}"
-    incs = [f"-I{result.out_dir / d}" for d in result.details.get("include_dirs", ())]
-    _run([cc, *STRICT, "-I", str(result.out_dir), *incs, str(result.source), str(src),
-          *_third_party(result, cc, workdir), "-o", str(exe), "-lm"])
+    _run([cc, *STRICT, "-I", str(result.out_dir), str(result.source), str(src), "-o", str(exe),
+          "-lm"])
     return exe
 
 
 def build_example(result, cc: str, workdir: Path) -> Path:
     P, d = result.prefix, result.out_dir
     exe = workdir / f"example_{P}"
-    incs = [f"-I{d / sub}" for sub in result.details.get("include_dirs", ())]
-    _run([cc, *STRICT, "-I", str(d), *incs, str(d / f"{P}.c"), str(d / f"{P}_plant.c"),
-          str(d / "example_main.c"), *_third_party(result, cc, workdir), "-o", str(exe), "-lm"])
+    _run([cc, *STRICT, "-I", str(d), str(d / f"{P}.c"), str(d / f"{P}_plant.c"),
+          str(d / "example_main.c"), "-o", str(exe), "-lm"])
     return exe
 
 
@@ -367,7 +351,7 @@ def test_rig_step_of_the_saturating_controller_on_a_logged_run(experiment, tmp_p
     # controller gallops and bisects its horizon and takes its fallbacks; the C must follow
     from deadbeat.synthesis import SaturatingController
 
-    log, res = _logged_move(tmp_path, experiment, "saturating", duration=0.5)
+    log, res = _logged_move(tmp_path, experiment, "saturating", duration=1.0)
     meta = res.meta
     ctrl = SaturatingController(experiment, umax=meta["umax"], mode=meta["mode"],
                                 terminal_horizon=meta["terminal_horizon"], uncertainty=None)
@@ -375,7 +359,7 @@ def test_rig_step_of_the_saturating_controller_on_a_logged_run(experiment, tmp_p
     counts = log.select(["motor", "load"]).astype(np.int64)
     logged = log.column("dac").astype(np.int64)[:-1]
     assert np.sum(np.abs(logged) < 1300) > 20 and np.max(np.abs(logged)) == 1300
-    assert len(logged) == 100
+    assert len(logged) == 200
     r = export_c(experiment, controller="saturating", umax=1300, saturating=ctrl,
                  out_dir=tmp_path / "out")
     exe = build_harness(r, cc, tmp_path)
@@ -616,6 +600,7 @@ class CController:
         self.umax = np.atleast_1d(np.asarray(umax, dtype=float))
         self.status = "ok"
         self.horizon = None
+        self.solves = self.iterations = 0
 
     def _ask(self, line: str) -> list[str]:
         self.proc.stdin.write(line + "\n")
@@ -629,7 +614,7 @@ class CController:
     def make_step(self, e) -> np.ndarray:
         out = self._ask("S " + " ".join(repr(float(v)) for v in e))
         assert out[0] == "0"
-        status, horizon, _ = (int(v) for v in self._ask("T"))
+        status, horizon, self.solves, self.iterations = (int(v) for v in self._ask("T"))
         self.status, self.horizon = STATUS_NAMES[status], horizon or None
         return np.array([float(v) for v in out[1:]])
 
@@ -638,77 +623,134 @@ class CController:
         self.proc.wait(timeout=10)
 
 
+#: The saturating moves compared: the experiment's two, the belt drive's 1 rad, and a
+#: two-link-belt error (two inputs with separate limits, 20 and 16 N m).
+SATURATING_MOVES = {
+    "experiment-30-10": ("experiment", MOVES[0]),
+    "experiment-3000-1000": ("experiment", MOVES[1]),
+    "belt-drive": ("belt-drive", [-1.0, 0.0, -0.5, 0.0]),
+    "two-link-belt": ("two-link-belt", [0.6, -0.9, 0.05, 0.3, -0.4, 1.2, -0.02, 0.5]),
+}
+
+
 @pytest.fixture(scope="module")
 def saturating_builds(tmp_path_factory, cc):
-    """One export and harness per (mode, precision), shared by the saturating tests."""
+    """One export and harness per (model, mode, precision), shared by the saturating tests."""
     from deadbeat.synthesis import SaturatingController
 
-    model = load_model("experiment")
     cache = {}
+    controllers = {}
 
-    def get(mode: str, use_float: bool = False):
-        if (mode, use_float) not in cache:
-            work = tmp_path_factory.mktemp(f"sat-{mode}-{'f' if use_float else 'd'}")
-            r = export_c(model, controller="saturating", mode=mode, umax=1300,
-                         use_float=use_float, out_dir=work / "out", x0=MOVES[1])
-            cache[mode, use_float] = (r, build_harness(r, cc, work), work)
-        return cache[mode, use_float]
+    def python(name: str, mode: str):
+        if (name, mode) not in controllers:
+            controllers[name, mode] = SaturatingController(load_model(name), mode=mode)
+        return controllers[name, mode]
 
-    get.python = lambda mode: SaturatingController(model, umax=1300, mode=mode)
-    get.model = model
+    def get(mode: str, use_float: bool = False, name: str = "experiment"):
+        if (name, mode, use_float) not in cache:
+            work = tmp_path_factory.mktemp(f"sat-{name}-{mode}-{'f' if use_float else 'd'}")
+            ctrl = python(name, mode)
+            r = export_c(ctrl.model, controller="saturating", mode=mode, use_float=use_float,
+                         out_dir=work / "out", x0=MOVES[1] if name == "experiment" else None,
+                         saturating=ctrl)
+            cache[name, mode, use_float] = (r, build_harness(r, cc, work), work)
+        return cache[name, mode, use_float]
+
+    get.python = python
     return get
+
+
+def _plants(model):
+    """The design model and two plants whose belt mode is 10 % off in frequency."""
+    from deadbeat.synthesis._saturating import _mode_family
+
+    family = _mode_family(model, 0.10, 0.0)
+    return {"model": model, "belt-10%": model.replace(A=family[0]),
+            "belt+10%": model.replace(A=family[-1])}
+
+
+@pytest.mark.parametrize("mode", ["time-optimal", "robust"])
+@pytest.mark.parametrize("move", SATURATING_MOVES)
+def test_saturating_step_matches_python_controller(saturating_builds, mode, move):
+    # the C is a transcription: fed the Python closed loop's states one after the other
+    # (on the model and on plants it does not know), it returns the same commands to 1e-9
+    # of umax, and takes the same decisions: status, horizon, horizons tried, iterations
+    from deadbeat.analysis import simulate_closed_loop
+    from deadbeat.synthesis._dual import NEWTON_ITERATIONS, STEP_ITERATIONS
+
+    name, x0 = SATURATING_MOVES[move]
+    r, exe, _ = saturating_builds(mode, name=name)
+    py = saturating_builds.python(name, mode)
+    model = py.model
+    assert r.details["mode"] == mode and np.array_equal(r.umax, py.umax)
+    c = CController(exe, py.umax)
+    try:
+        for plant in _plants(model).values():
+            run = simulate_closed_loop(model, py, x0, steps=120, tol=0.5, plant=plant)
+            c.reset()
+            py.reset()
+            for k in range(run.states.shape[0] - 1):
+                u = c.make_step(run.states[k])
+                want = py.make_step(run.states[k])
+                np.testing.assert_allclose(u / py.umax, want / py.umax, rtol=0, atol=1e-9,
+                                           err_msg=f"step {k}")
+                assert (c.status, c.horizon, c.solves, c.iterations) == (
+                    py.status, py.horizon, py.solves, py.iterations), k
+                assert c.iterations <= STEP_ITERATIONS + NEWTON_ITERATIONS
+    finally:
+        c.close()
 
 
 @pytest.mark.parametrize("mode", ["time-optimal", "robust"])
 @pytest.mark.parametrize("x0", MOVES, ids=["30-10", "3000-1000"])
-def test_saturating_step_matches_python_controller(saturating_builds, mode, x0):
+def test_saturating_closed_loop_in_c_keeps_the_presets_settle_times(saturating_builds, mode,
+                                                                    x0):
     from deadbeat.analysis import simulate_closed_loop
 
-    model = saturating_builds.model
-    r, exe, _ = saturating_builds(mode)
-    assert r.details["mode"] == mode and r.umax.tolist() == [1300.0]
-    py = simulate_closed_loop(model, saturating_builds.python(mode), x0, steps=150, tol=0.5)
-    # step by step on the Python run's states: same commands to 1e-6 of umax, same statuses
+    model = load_model("experiment")
+    _, exe, _ = saturating_builds(mode)
     c = CController(exe, 1300)
     try:
-        c.reset()
-        for k in range(py.states.shape[0] - 1):
-            u = c.make_step(py.states[k])
-            assert abs(u[0] - py.commands[k, 0]) <= 1e-6 * 1300, (k, u, py.commands[k])
-            assert c.status == py.statuses[k], (k, c.status, py.statuses[k])
-        # and in closed loop on the model: the same settle step, no limit cycle
         run = simulate_closed_loop(model, c, x0, steps=150, tol=0.5)
     finally:
         c.close()
+    py = simulate_closed_loop(model, saturating_builds.python("experiment", mode), x0,
+                              steps=150, tol=0.5)
     assert run.settled_step == py.settled_step and not run.limit_cycle
     assert np.max(np.abs(run.commands)) <= 1300
-    if mode == "time-optimal":  # the minimum time (13 and 55 steps) + 1
-        assert run.settled_step <= {-30.0: 13, -3000.0: 55}[x0[0]] + 1
+    if mode == "time-optimal":  # the minimum time (13 and 55 steps) exactly
+        assert run.settled_step == {-30.0: 13, -3000.0: 55}[x0[0]]
 
 
+@pytest.mark.parametrize("mode", ["time-optimal", "robust"])
 @pytest.mark.parametrize("x0", MOVES, ids=["30-10", "3000-1000"])
-def test_saturating_float_variant_settles_within_bounds(saturating_builds, x0):
-    # Single precision cannot certify the minimum horizon at the edge of reachability on
-    # every step (the 55-step sequence's terminal condition is resolved to ~1e-5 in float),
-    # so commands are not float-exact copies of the double controller's. What holds is the
-    # robust mode's own promise (issue 6): it settles, within 1.7 times the minimum time for
-    # the 3000/1000 move and 3 times for the 30/10 move, never above umax.
+def test_saturating_float_variant_settles_within_a_tenth_of_the_double(saturating_builds,
+                                                                       mode, x0):
+    # single precision resolves the terminal condition to 1e-5 of the target, not 1e-9, so
+    # its horizons may differ at the very edge of reachability; it settles within 1.1 times
+    # the double version's steps, on the model and on plants whose belt mode is 10 % off
     from deadbeat.analysis import simulate_closed_loop
 
-    model = saturating_builds.model
-    r, exe, _ = saturating_builds("robust", True)
+    model = load_model("experiment")
+    r, exe32, _ = saturating_builds(mode, True)
+    _, exe64, _ = saturating_builds(mode, False)
     assert "double" not in r.header.read_text()
-    py = simulate_closed_loop(model, saturating_builds.python("robust"), x0, steps=150, tol=0.5)
-    c = CController(exe, 1300)
-    try:
-        run = simulate_closed_loop(model, c, x0, steps=150, tol=0.5)
-    finally:
-        c.close()
-    assert run.settled_step is not None and not run.limit_cycle
-    assert np.max(np.abs(run.commands)) <= 1300
-    minimum = {-30.0: 13, -3000.0: 55}[x0[0]]
-    assert run.settled_step <= {-30.0: 3.0, -3000.0: 1.7}[x0[0]] * minimum
-    assert py.settled_step <= run.settled_step
+    for label, plant in _plants(model).items():
+        runs = {}
+        for precision, exe in (("double", exe64), ("float", exe32)):
+            c = CController(exe, 1300)
+            try:
+                runs[precision] = simulate_closed_loop(model, c, x0, steps=200, tol=0.5,
+                                                       plant=plant)
+            finally:
+                c.close()
+        double, single = runs["double"], runs["float"]
+        assert np.max(np.abs(single.commands)) <= 1300
+        if double.settled_step is None:  # the deadbeat law under model error: both cycle
+            assert mode == "time-optimal" and label != "model"
+            continue
+        assert single.settled_step is not None and not single.limit_cycle, label
+        assert single.settled_step <= 1.1 * double.settled_step, label
 
 
 def test_saturating_status_api_and_nonfinite(saturating_builds):
@@ -716,30 +758,92 @@ def test_saturating_status_api_and_nonfinite(saturating_builds):
     P = r.prefix
     header = r.header.read_text()
     for name in (f"int {P}_status(void);", f"int {P}_horizon(void);",
-                 f"#define {P}_STATUS_MIN_TIME 1", f"#define {P}_MAX_HORIZON 64"):
+                 f"int {P}_iterations(void);", f"#define {P}_STATUS_MIN_TIME 1",
+                 f"#define {P}_MAX_HORIZON 64"):
         assert name in header
-    assert {f"{P}_status", f"{P}_horizon", f"{P}_solves"} <= set(r.functions)
+    assert {f"{P}_status", f"{P}_horizon", f"{P}_solves", f"{P}_iterations"} <= set(
+        r.functions)
     out = drive(exe, ["Z", "T", "S -30 -10 0 0", "T", "S nan 0 0 0", "T", "Z", "T"])
-    assert out[1] == ["0", "0", "0"]                        # after reset: ok, no horizon
+    assert out[1] == ["0", "0", "0", "0"]                    # after reset: ok, no horizon
     assert out[3][:2] == ["1", "13"] and int(out[3][2]) >= 1  # min-time, 13 steps
-    assert out[4] == ["1", "0"] and out[5][0] == "4"        # non-finite: u = 0, solver-failed
-    assert out[7] == ["0", "0", "0"]
-    assert r.details["n_variables"] == 321 and r.details["n_constraints"] == 833
-    assert all((r.out_dir / "osqp" / d).is_dir() for d in ("src", "inc"))
+    assert out[4] == ["1", "0"] and out[5][0] == "4"         # non-finite: u = 0, solver-failed
+    assert out[7] == ["0", "0", "0", "0"]
+    # no solver sources: the seven files of every export, nothing else
+    assert sorted(p.name for p in r.out_dir.iterdir()) == sorted(
+        [f"{P}.c", f"{P}.h", f"{P}_plant.c", f"{P}_plant.h", "example_main.c", "Makefile",
+         "README.md"])
+    source = r.source.read_text()
+    assert "#include" in source and "osqp" not in source.lower()
+    for word in ("malloc", "calloc", "realloc", "free("):
+        assert word not in source
+    assert r.details["step_iterations"] == 160 and r.details["newton_iterations"] == 40
 
 
-def test_saturating_folder_builds_with_its_makefile(saturating_builds, cc, tmp_path):
+# ----------------------------------------------------------------------------- documented builds
+def _documented_commands(result) -> list[str]:
+    """Every build command the folder documents: the README's Build block and the result's."""
+    readme = (result.out_dir / "README.md").read_text()
+    block = readme.split("## Build", 1)[1].split("```")[1]
+    commands = [line.split("#", 1)[0].strip() for line in block.strip().splitlines()]
+    return [c for c in commands if c] + [result.build_command]
+
+
+@pytest.mark.parametrize("use_float", [False, True], ids=["double", "float"])
+@pytest.mark.parametrize("controller", ["deadbeat", "saturating", "sequence"])
+def test_every_documented_build_command_works_as_printed(experiment, tmp_path, cc, controller,
+                                                         use_float):
+    # each command of the README's Build block and ExportResult.build_command, run as printed
+    # by a shell in a fresh copy of the folder: it succeeds, prints no diagnostic, and leaves
+    # a working example_main (make clean: removes what make built)
     if shutil.which("make") is None:
         pytest.skip("no make on this machine")
-    r, _, _ = saturating_builds("time-optimal")
-    work = tmp_path / "copy"
-    shutil.copytree(r.out_dir, work)
-    proc = subprocess.run(["make", "-s", f"CC={cc}", "run"], cwd=work, capture_output=True,
-                          text=True)
-    assert proc.returncode == 0, proc.stderr
-    rows = [ln.split() for ln in proc.stdout.splitlines() if ln and not ln.startswith("#")]
-    X = np.array([[float(v) for v in row[1:5]] for row in rows])
-    assert X[0].tolist() == MOVES[1] and np.max(np.abs(X[57])) < 0.5  # settled by step 56
-    # deadbeat's files are strict-clean: any warning comes from OSQP's sources only
-    warned = {ln.split(":")[0] for ln in proc.stderr.splitlines() if "warning" in ln}
-    assert all(w.startswith("osqp/") for w in warned), warned
+    r = export_c(experiment, controller=controller, out_dir=tmp_path / "out", x0=MOVES[0],
+                 use_float=use_float)
+    commands = _documented_commands(r)
+    assert commands[:3] == ["make", "make run", "make clean"] and commands[3].startswith("cc ")
+    assert r.build_command in commands[3] and "-pedantic" in r.build_command
+    env = {**os.environ, "CC": cc}
+    for command in commands:
+        work = tmp_path / f"copy-{len(list(tmp_path.iterdir()))}"
+        shutil.copytree(r.out_dir, work)
+        proc = subprocess.run(command, shell=True, cwd=work, capture_output=True, text=True,
+                              env=env, timeout=300)
+        assert proc.returncode == 0, (command, proc.stderr)
+        assert "warning" not in proc.stderr.lower() and "error" not in proc.stderr.lower(), (
+            command, proc.stderr)
+        if command == "make clean":
+            assert sorted(p.name for p in work.iterdir()) == sorted(p.name for p in r.files)
+            continue
+        if command != "make run":
+            rows = subprocess.run(["./example_main", "3"], cwd=work, capture_output=True,
+                                  text=True, check=True).stdout.splitlines()
+            assert rows[1].split()[1:5] == ["-30", "-10", "0", "0"]
+    # and every generated file on its own under the strict flags, with no other option
+    for path in r.files:
+        if path.suffix == ".c":
+            _run([cc, *STRICT, "-c", str(path), "-o", str(tmp_path / (path.stem + ".o"))])
+
+
+@pytest.mark.parametrize(
+    ("prefix", "match"),
+    [("casadi", "casadi"), ("casadi_real", "casadi"), ("CASADI_PREFIX", "casadi"),
+     ("osqp", None), ("osqp_api_types", None), ("gnumakefile", "a generated file"),
+     ("check_harness", None), ("stdint", "C standard header"), ("CON", "device name")],
+)
+def test_prefixes_that_collide_are_refused_and_others_build(experiment, tmp_path, cc, prefix,
+                                                            match):
+    # a prefix entering casadi's namespace (its macros casadi_real, casadi_f0, ... and
+    # CASADI_*), naming a generated file, a standard header or a device is refused; the names
+    # of the solver once bundled (osqp, osqp_api_types) are ordinary prefixes now
+    if match is not None:
+        with pytest.raises(ExportError, match=match):
+            export_c(experiment, controller="saturating", out_dir=tmp_path / "o", prefix=prefix)
+        assert not (tmp_path / "o").exists()
+        return
+    for controller in ("deadbeat", "saturating"):
+        r = export_c(experiment, controller=controller, out_dir=tmp_path / controller,
+                     prefix=prefix)
+        assert r.prefix == prefix
+        proc = subprocess.run(r.build_command, shell=True, cwd=r.out_dir, capture_output=True,
+                              text=True)
+        assert proc.returncode == 0 and not proc.stderr, proc.stderr

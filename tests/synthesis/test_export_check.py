@@ -69,4 +69,12 @@ def test_saturating_export_matches_python_on_the_experiment(model, tmp_path):
                          reference=SaturatingController(model, umax=1300, mode="time-optimal"))
     assert check.ok, check.reason
     assert check.settled_step == 55  # the minimum time, in C as in Python
-    assert check.max_command_error <= 1e-6
+    assert check.max_command_error <= 1e-9  # the same exact solver: agreement to rounding
+
+
+def test_the_check_never_overwrites_an_exported_file(model, tmp_path):
+    # its harness is check-harness.c: no prefix can name that file (a hyphen is not kept)
+    r = export_c(model, controller="deadbeat", umax=1e9, out_dir=tmp_path / "c",
+                 prefix="check_harness")
+    check = check_export(r, model, x0=[-30, -10, 0, 0])
+    assert check.ok, check.reason
