@@ -1,17 +1,22 @@
-"""Generated C against the Python controllers, on the ``experiment`` model.
+"""Generated C against the Python controllers, and the saturating C against the OSQP baseline.
 
 1. The compiled deadbeat step ``NAME_step`` (casadi-generated ``u = sat(G x)``):
    nanoseconds per call over a loop of 10^7 calls in C (the state changes every
    call and the commands are summed, so nothing is hoisted out of the loop),
    against the Python law ``LinearFeedback.make_step`` timed in this process.
    Target: under 50 ns per call.
-2. The compiled saturating controller ``NAME_step`` (OSQP-generated solver), per
-   step over the closed-loop 3000/1000-count move at umax 1300: median, 99th
-   percentile and max in microseconds, against the Python ``SaturatingController``
-   on the same move in this process. Targets: max under 500 us, median under 100 us.
+2. The compiled saturating controller ``NAME_step`` (the structured dual solver,
+   plain C99), per step over closed-loop moves: the 30/10- and 3000/1000-count
+   moves of ``experiment`` at umax 1300 and a two-input move of ``two-link-belt``
+   (limits 20 and 16 N m), in both modes. Baseline, in the same run: the OSQP
+   code-generated controller that the export wrote before issue 12
+   (``benchmarks/osqp_baseline.py``). Per step the best of three runs (timer and
+   machine noise); the first (cold) step, the largest step, and the median over
+   the moving steps (the first step up to the one where the move has settled).
+   Targets: every step, the first included, under 100 us; that median under 10 us.
 
-Both C programs are compiled here with ``cc -std=c99 -O2`` (the exports' own flags)
-and timed with ``clock_gettime(CLOCK_MONOTONIC)``.
+Both C programs are compiled here with ``cc -std=c99 -O2`` and timed with
+``clock_gettime(CLOCK_MONOTONIC)`` around each ``NAME_step`` call.
 
 Run: ``python benchmarks/export_c.py [--calls N] [--skip-saturating]``.
 """
@@ -34,9 +39,15 @@ from deadbeat.models import load_model
 from deadbeat.synthesis import LinearFeedback, export_c
 
 DEADBEAT_TARGET_NS = 50.0
-SATURATING_MAX_TARGET_US = 500.0
-SATURATING_MEDIAN_TARGET_US = 100.0
-MOVE = [-3000.0, -1000.0, 0.0, 0.0]
+SATURATING_MAX_TARGET_US = 100.0
+SATURATING_MEDIAN_TARGET_US = 10.0
+#: (label, model, x0, settle tolerance in the model's units)
+MOVES = [
+    ("experiment 30/10", "experiment", [-30.0, -10.0, 0.0, 0.0], 0.5),
+    ("experiment 3000/1000", "experiment", [-3000.0, -1000.0, 0.0, 0.0], 0.5),
+    ("two-link-belt", "two-link-belt", [0.6, -0.9, 0.05, 0.3, -0.4, 1.2, -0.02, 0.5], 1e-3),
+]
+RUNS = 3
 
 _DEADBEAT_BENCH = r"""
 #define _POSIX_C_SOURCE 199309L
@@ -78,15 +89,16 @@ int main(int argc, char **argv) {
     double x[%(P)s_NX] = {%(X0)s}, u[%(P)s_NU], xn[%(P)s_NX];
     struct timespec t0, t1;
     long k;
-    int i;
+    int i, rc;
     %(P)s_reset();
     for (k = 0; k < steps; ++k) {
         clock_gettime(CLOCK_MONOTONIC, &t0);
-        int rc = %(P)s_step(x, u);
+        rc = %(P)s_step(x, u);
         clock_gettime(CLOCK_MONOTONIC, &t1);
-        printf("%%.1f %%d %%d %%.17g %%d\n",
-               (double)(t1.tv_sec - t0.tv_sec) * 1e9 + (double)(t1.tv_nsec - t0.tv_nsec),
-               rc, %(P)s_status(), u[0], %(P)s_solves());
+        printf("%%.1f %%d %%d", (double)(t1.tv_sec - t0.tv_sec) * 1e9
+               + (double)(t1.tv_nsec - t0.tv_nsec), rc, %(P)s_status());
+        for (i = 0; i < %(P)s_NX; ++i) printf(" %%.17g", x[i]);
+        printf("\n");
         %(P)s_plant_step(x, u, xn);
         for (i = 0; i < %(P)s_NX; ++i) x[i] = xn[i];
     }
@@ -107,18 +119,8 @@ def _compile(result, bench_src: str, work: Path, name: str) -> Path:
     src.write_text(bench_src)
     exe = work / name
     d = result.out_dir
-    incs = [f"-I{d / sub}" for sub in result.details.get("include_dirs", ())]
-    objs = []
-    own = {f"{result.prefix}.c", f"{result.prefix}_plant.c", "example_main.c"}
-    for i, c in enumerate(sorted(d.glob("**/*.c"))):
-        if c.name in own and c.parent == d:
-            continue
-        obj = work / f"tp{i}.o"
-        subprocess.run([_cc(), *result.details.get("third_party_cflags", ()), *incs, "-c",
-                        str(c), "-o", str(obj)], check=True)
-        objs.append(str(obj))
-    subprocess.run([_cc(), "-std=c99", "-O2", f"-I{d}", *incs, str(d / f"{result.prefix}.c"),
-                    str(d / f"{result.prefix}_plant.c"), str(src), *objs, "-o", str(exe), "-lm"],
+    subprocess.run([_cc(), "-std=c99", "-O2", f"-I{d}", str(d / f"{result.prefix}.c"),
+                    str(d / f"{result.prefix}_plant.c"), str(src), "-o", str(exe), "-lm"],
                    check=True)
     return exe
 
@@ -144,7 +146,7 @@ def bench_deadbeat(model, work: Path, calls: int) -> None:
             x[2] = 1e-6 * (k & 1023)
             law.make_step(x)
         best = min(best, (time.perf_counter() - t0) / n_py * 1e9)
-    print("deadbeat step, experiment (4 states, 1 input), umax 1300")
+    print("1. deadbeat step, experiment (4 states, 1 input), umax 1300")
     verdict = "met" if c_ns < DEADBEAT_TARGET_NS else "MISSED"
     print(f"  compiled C   : {c_ns:8.2f} ns/call  (best of 3 loops of {calls:.0e} calls; "
           f"target < {DEADBEAT_TARGET_NS:g} ns: {verdict})")
@@ -152,81 +154,73 @@ def bench_deadbeat(model, work: Path, calls: int) -> None:
     print(f"  ratio        : Python / C = {best / c_ns:,.0f}")
 
 
-def bench_saturating(model, work: Path) -> None:
-    try:
-        from deadbeat.synthesis import SaturatingController
-    except ImportError:
-        print("saturating step: SaturatingController is not available; skipped")
-        return
-    r = export_c(model, controller="saturating", out_dir=work / "saturating", umax=1300,
-                 x0=MOVE)
-    steps = 120
-    exe = _compile(r, _SATURATING_BENCH % {"P": r.prefix, "X0": ", ".join(map(repr, MOVE))},
-                   work, "bench_saturating")
+def _c_runs(exe: Path, steps: int, n: int):
+    """Per-step times (us, best of RUNS), statuses and states of the C closed loop."""
     runs = []
-    for _ in range(3):
+    for _ in range(RUNS):
         out = subprocess.run([str(exe), str(steps)], capture_output=True, text=True,
                              check=True).stdout.splitlines()
-        runs.append([float(line.split()[0]) / 1e3 for line in out])
-        c_status = np.array([int(line.split()[2]) for line in out])
-        c_solves = np.array([int(line.split()[4]) for line in out])
-    c_us = np.min(np.array(runs), axis=0)  # per step, the best of three runs (timer noise)
+        rows = [line.split() for line in out]
+        assert all(r[1] == "0" for r in rows)
+        runs.append([float(r[0]) / 1e3 for r in rows])
+    X = np.array([[float(v) for v in r[3:3 + n]] for r in rows])
+    return np.min(np.array(runs), axis=0), [int(r[2]) for r in rows], X
 
-    ctl = SaturatingController(model, umax=1300, **r.details.get("controller_kwargs", {}))
-    py_us = []
-    for _ in range(2):
-        ctl.reset()
-        x = np.array(MOVE)
-        times = []
-        for _ in range(steps):
-            t0 = time.perf_counter()
-            u = ctl.make_step(x)
-            times.append((time.perf_counter() - t0) * 1e6)
-            x = model.A @ x + model.B @ u
-        py_us.append(times)
-    py = np.min(np.array(py_us), axis=0)
 
-    def stats(v):
-        return statistics.median(v), float(np.percentile(v, 99)), float(np.max(v))
+def _settled(X: np.ndarray, tol: float) -> int:
+    big = np.nonzero(np.max(np.abs(X), axis=1) > tol)[0]
+    return 0 if big.size == 0 else int(big[-1]) + 1
 
-    # the move: from the first step to the one where the error has settled (0.5 count)
-    settle = _settle_step(model, ctl, MOVE)
-    move = slice(0, settle + 1)
-    warm = slice(1, settle + 1)
-    print(f"saturating step, 3000/1000 move, umax 1300, {r.details.get('solver', 'OSQP')}; "
-          f"the move settles (0.5 count) at step {settle}")
-    for label, sl in (("whole move", move), ("after step 0", warm)):
-        cm, cp, cx = stats(c_us[sl])
-        pm, pp, px = stats(py[sl])
-        print(f"  {label:13s} C     : median {cm:8.2f} us, p99 {cp:8.2f} us, max {cx:9.2f} us")
-        print(f"  {label:13s} Python: median {pm:8.2f} us, p99 {pp:8.2f} us, max {px:9.2f} us"
-              f"   (Python / C: median {pm / cm:,.1f}, max {px / cx:,.1f})")
-    print(f"  step 0 (cold search, {int(c_solves[0])} QP solves): C {c_us[0]:,.0f} us, "
-          f"Python {py[0]:,.0f} us")
-    cm, _, cx = stats(c_us[move])
+
+def bench_saturating(work: Path) -> dict:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from osqp_baseline import build_osqp_example, write_osqp_export
+
+    from deadbeat.synthesis import SaturatingController
+
+    steps = 120
+    verdicts = {"first": True, "max": True, "median": True}
+    print("2. saturating step in C, per step (us): new = structured dual, baseline = OSQP "
+          "code generation (before issue 12), same moves, same run")
+    for label, name, x0, tol in MOVES:
+        model = load_model(name)
+        for mode in ("time-optimal", "robust"):
+            ctrl = SaturatingController(model, mode=mode)
+            tag = f"{name.replace('-', '_')}_{mode.replace('-', '_')}"
+            r = export_c(model, controller="saturating", mode=mode, saturating=ctrl,
+                         out_dir=work / f"new_{tag}", prefix="sat", x0=x0, force=True)
+            src = _SATURATING_BENCH % {"P": "sat", "X0": ", ".join(map(repr, x0))}
+            new_us, new_status, X = _c_runs(_compile(r, src, work, f"bench_{tag}"), steps,
+                                            model.n)
+            old_dir = write_osqp_export(model, work / f"old_{tag}", umax=ctrl.umax, mode=mode,
+                                        x0=x0, prefix="base")
+            old_src = _SATURATING_BENCH % {"P": "base", "X0": ", ".join(map(repr, x0))}
+            old_exe = build_osqp_example(old_dir, old_src, work / f"old_{tag}.exe", prefix="base")
+            old_us, _, X_old = _c_runs(old_exe, steps, model.n)
+            settle = _settled(X, tol)
+            settle_old = _settled(X_old, tol)
+            moving = slice(0, max(settle, 1))
+            new_med, old_med = statistics.median(new_us[moving]), statistics.median(
+                old_us[: max(settle_old, 1)])
+            print(f"  {label}, {mode}: settles at step {settle} (baseline {settle_old}); "
+                  f"statuses {sorted(set(new_status[:settle + 1]))}")
+            print(f"    first step   new {new_us[0]:9.2f}   baseline {old_us[0]:10.2f}   "
+                  f"ratio {old_us[0] / new_us[0]:8.1f}x")
+            print(f"    max step     new {new_us.max():9.2f}   baseline {old_us.max():10.2f}   "
+                  f"ratio {old_us.max() / new_us.max():8.1f}x")
+            print(f"    median moving new {new_med:8.2f}   baseline {old_med:10.2f}   "
+                  f"ratio {old_med / new_med:8.1f}x")
+            verdicts["first"] &= bool(new_us[0] < SATURATING_MAX_TARGET_US)
+            verdicts["max"] &= bool(new_us.max() < SATURATING_MAX_TARGET_US)
+            verdicts["median"] &= bool(new_med < SATURATING_MEDIAN_TARGET_US)
 
     def verdict(ok: bool) -> str:
         return "met" if ok else "MISSED"
 
-    print(f"  targets: median < {SATURATING_MEDIAN_TARGET_US:g} us: "
-          f"{verdict(cm < SATURATING_MEDIAN_TARGET_US)}; max < {SATURATING_MAX_TARGET_US:g} us: "
-          f"{verdict(cx < SATURATING_MAX_TARGET_US)} (after step 0: "
-          f"{verdict(np.max(c_us[warm]) < SATURATING_MAX_TARGET_US)})")
-    print(f"  statuses, C: {sorted(set(int(v) for v in c_status[move]))} "
-          "(1 min-time, 2 terminal)")
-
-
-def _settle_step(model, controller, x0, tol=0.5) -> int:
-    controller.reset()
-    x = np.array(x0, dtype=float)
-    settled = None
-    for k in range(400):
-        if np.max(np.abs(x)) <= tol:
-            settled = k if settled is None else settled
-        else:
-            settled = None
-        x = model.A @ x + model.B @ controller.make_step(x)
-    return settled
+    print(f"  targets: every step (first included) < {SATURATING_MAX_TARGET_US:g} us: "
+          f"{verdict(verdicts['first'] and verdicts['max'])}; median over moving steps < "
+          f"{SATURATING_MEDIAN_TARGET_US:g} us: {verdict(verdicts['median'])}")
+    return verdicts
 
 
 def main() -> None:
@@ -239,7 +233,7 @@ def main() -> None:
         work = Path(tmp)
         bench_deadbeat(model, work, args.calls)
         if not args.skip_saturating:
-            bench_saturating(model, work)
+            bench_saturating(work)
 
 
 if __name__ == "__main__":

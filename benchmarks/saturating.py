@@ -1,11 +1,13 @@
 """The saturation-aware controller: per-step time, and settle steps against the physical limit.
 
-1. Per-step controller time (median, 99th percentile, max, in ms) in Python for
-   the 3000/1000-count move on ``experiment`` (umax 1300): the controller's
-   fixed-structure OSQP problem, set up once and warm-started from the
-   previous plan, against the same controller whose every QP is a cvxpy
-   problem re-built from scratch (same matrices, same OSQP tolerances). Ratios
-   printed; the first step (the horizon search from nothing) is shown apart.
+1. Per-step controller time in Python (ms) on the 30/10- and 3000/1000-count moves
+   of ``experiment`` at umax 1300 and a two-input move of ``two-link-belt``, both
+   modes: ``SaturatingController`` (the structured dual solver) against the
+   controller as it was before issue 12, one OSQP QP per horizon tried
+   (``benchmarks/osqp_baseline.py``), run in this process on the same moves. The
+   first (cold) step, the largest step, and the median over the moving steps (the
+   first up to the one where the move has settled), per step the best of three runs.
+   Targets: every step, the first included, under 2 ms; that median under 0.3 ms.
 2. Settle steps (tolerance 0.5 count) against the minimum-time bound (the LP
    bound of ``min_time_sequence``: 13 and 55 steps), as a ratio, for both modes
    on the exact model and for the robust mode under the belt-mode errors of
@@ -19,8 +21,11 @@ Run: ``python benchmarks/saturating.py``.
 
 from __future__ import annotations
 
+import statistics
+import sys
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import scipy.linalg
@@ -34,11 +39,22 @@ from deadbeat.synthesis import (
     min_time_sequence,
     shaped_move,
 )
-from deadbeat.synthesis._saturating import FEASIBILITY_TOL
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from osqp_baseline import OsqpSaturatingController  # noqa: E402
 
 UMAX = 1300.0
 TOL = 0.5
 MOVES = {"30/10": [-30.0, -10.0, 0.0, 0.0], "3000/1000": [-3000.0, -1000.0, 0.0, 0.0]}
+#: the timed moves: (label, model, x0, settle tolerance in the model's units)
+TIMED = [
+    ("experiment 30/10", "experiment", MOVES["30/10"], TOL),
+    ("experiment 3000/1000", "experiment", MOVES["3000/1000"], TOL),
+    ("two-link-belt", "two-link-belt", [0.6, -0.9, 0.05, 0.3, -0.4, 1.2, -0.02, 0.5], 1e-3),
+]
+PY_MAX_TARGET_MS = 2.0
+PY_MEDIAN_TARGET_MS = 0.3
+RUNS = 3
 SINGLE = [(-0.10, 0.0), (-0.05, 0.0), (0.05, 0.0), (0.10, 0.0), (0.0, -0.20), (0.0, 0.20)]
 CORNERS = [(f, d) for f in (-0.10, 0.10) for d in (-0.20, 0.20)]
 
@@ -58,67 +74,28 @@ def belt_mode_changed(model, frequency, decay):
     return model.replace(A=Z @ S @ D @ np.linalg.inv(S) @ Z.T)
 
 
-class _Result:
-    def __init__(self, x, status_val):
-        self.x = x
-        self.y = np.zeros(0)
-
-        class Info:
-            pass
-
-        self.info = Info()
-        self.info.status_val = status_val
-        self.info.iter = 0
-
-
-class RebuiltEveryStep(SaturatingController):
-    """The same controller, each QP a fresh cvxpy problem (the baseline)."""
-
-    def _solve(self, e, steps):
-        import cvxpy as cp
-        import osqp
-
-        qp = self.qp
-        lo, hi = qp.bounds(e, steps)
-        z = cp.Variable(qp.n_variables)
-        rows = np.isfinite(lo) | np.isfinite(hi)
-        Acon = qp.Acon[rows]
-        lo_f, hi_f = lo[rows], hi[rows]
-        eq = lo_f == hi_f
-        cons = [Acon[eq] @ z == lo_f[eq]]
-        ineq_lo = ~eq & np.isfinite(lo_f)
-        ineq_hi = ~eq & np.isfinite(hi_f)
-        cons += [Acon[ineq_lo] @ z >= lo_f[ineq_lo], Acon[ineq_hi] @ z <= hi_f[ineq_hi]]
-        nu = qp.horizon * qp.m
-        obj = 0.5 * cp.sum_squares(z[:nu]) + qp.q @ z
-        prob = cp.Problem(cp.Minimize(obj), cons)
-        self.solves += 1
-        try:
-            prob.solve(solver=cp.OSQP, eps_abs=qp.settings["eps_abs"],
-                       eps_rel=qp.settings["eps_rel"], max_iter=qp.settings["max_iter"],
-                       polish=True, warm_start=False)
-        except cp.error.SolverError:
-            return _Result(np.full(qp.n_variables, np.nan), -1), False, False
-        ok = prob.status in ("optimal", "optimal_inaccurate") and z.value is not None
-        x = z.value if ok else np.full(qp.n_variables, np.nan)
-        return _Result(x, osqp.SolverStatus.OSQP_SOLVED), ok, ok and x[-1] <= FEASIBILITY_TOL
-
-    def _store(self, res):
-        self._plan = res.x[: self.max_horizon * self.m].copy()
-        self._warm = None
-
-
 def step_times(controller, model, e0, steps):
+    """Per-step times (ms) over the closed loop on the model, and the states."""
     controller.reset()
     e = np.asarray(e0, dtype=float)
-    times, statuses = [], []
+    times, states = [], [e]
     for _ in range(steps):
         t0 = time.perf_counter()
         u = controller.make_step(e)
         times.append(time.perf_counter() - t0)
-        statuses.append(controller.status)
         e = model.A @ e + model.B @ u
-    return np.array(times) * 1e3, statuses, e
+        states.append(e)
+    return np.array(times) * 1e3, np.array(states)
+
+
+def best_times(controller, model, e0, steps):
+    runs = [step_times(controller, model, e0, steps) for _ in range(RUNS)]
+    return np.min(np.array([r[0] for r in runs]), axis=0), runs[0][1]
+
+
+def settled(X, tol):
+    big = np.nonzero(np.max(np.abs(X), axis=1) > tol)[0]
+    return 0 if big.size == 0 else int(big[-1]) + 1
 
 
 def stats(t):
@@ -128,28 +105,31 @@ def stats(t):
 def main() -> None:
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
     model = load_model("experiment")
-    e0 = MOVES["3000/1000"]
-    print("1. per-step controller time, 3000/1000 move on experiment (ms)")
-    for mode in ("time-optimal", "robust"):
-        fast = SaturatingController(model, umax=UMAX, mode=mode)
-        slow = RebuiltEveryStep(model, umax=UMAX, mode=mode)
-        tf, sf, ef = step_times(fast, model, e0, 70)
-        ts, ss, es = step_times(slow, model, e0, 70)
-        same = sum(a == b for a, b in zip(sf, ss, strict=True))
-        qp = np.array([s != "terminal" for s in sf]) & np.array([s != "terminal" for s in ss])
-        print(f"  {mode}: {qp.sum()} QP steps of 70 (statuses agree on {same} of 70), final "
-              f"error {np.abs(ef).max():.2e} (baseline {np.abs(es).max():.2e})")
-        print(f"    first step (horizon search)  fixed OSQP {tf[0]:8.3f}   rebuilt cvxpy "
-              f"{ts[0]:8.3f}   ratio {ts[0] / tf[0]:6.1f}x")
-        sel = qp.copy()
-        sel[0] = False
-        print(f"    later QP steps, fixed OSQP    {stats(tf[sel])}")
-        print(f"    later QP steps, rebuilt cvxpy {stats(ts[sel])}")
-        print(f"    ratio rebuilt / fixed: median {np.median(ts[sel]) / np.median(tf[sel]):6.1f}x"
-              f"  p99 {np.percentile(ts[sel], 99) / np.percentile(tf[sel], 99):6.1f}x"
-              f"  max {ts[sel].max() / tf[sel].max():6.1f}x")
-        term = np.array([s == "terminal" for s in sf])
-        print(f"    terminal steps (linear law)   {stats(tf[term])}")
+    print("1. per-step controller time in Python (ms): new = structured dual, baseline = "
+          "one OSQP QP per horizon (before issue 12), same moves, same run")
+    ok = {"max": True, "median": True}
+    for label, name, x0, tol in TIMED:
+        m = load_model(name)
+        for mode in ("time-optimal", "robust"):
+            new = SaturatingController(m, mode=mode)
+            old = OsqpSaturatingController(m, mode=mode)
+            t_new, X_new = best_times(new, m, x0, 100)
+            t_old, X_old = best_times(old, m, x0, 100)
+            k_new, k_old = settled(X_new, tol), settled(X_old, tol)
+            med_new = statistics.median(t_new[: max(k_new, 1)])
+            med_old = statistics.median(t_old[: max(k_old, 1)])
+            print(f"  {label}, {mode}: settles at step {k_new} (baseline {k_old})")
+            print(f"    first step    new {t_new[0]:8.3f}   baseline {t_old[0]:8.3f}   ratio "
+                  f"{t_old[0] / t_new[0]:7.1f}x")
+            print(f"    max step      new {t_new.max():8.3f}   baseline {t_old.max():8.3f}   "
+                  f"ratio {t_old.max() / t_new.max():7.1f}x")
+            print(f"    median moving new {med_new:8.3f}   baseline {med_old:8.3f}   ratio "
+                  f"{med_old / med_new:7.1f}x")
+            ok["max"] &= bool(t_new.max() < PY_MAX_TARGET_MS)
+            ok["median"] &= bool(med_new < PY_MEDIAN_TARGET_MS)
+    print(f"  targets: every step (first included) < {PY_MAX_TARGET_MS:g} ms: "
+          f"{'met' if ok['max'] else 'MISSED'}; median over moving steps < "
+          f"{PY_MEDIAN_TARGET_MS:g} ms: {'met' if ok['median'] else 'MISSED'}")
 
     print("\n2. settle steps / minimum-time bound (tolerance 0.5 count)")
     for name, x0 in MOVES.items():

@@ -5,9 +5,13 @@
    built and solved each time (the same formulation), and against a direct
    ``scipy.optimize.linprog`` (HiGHS) call on the raw LP; and the persistent,
    warm-started HiGHS backend against all three.
-2. Minimum time for the 3000/1000-count error at umax 1300 (answer 55): the
-   doubling-then-bisection search against a linear scan N = 1, 2, ... with the
-   same LP (each builds its own problems: no shared cache), for both backends.
+2. Minimum time for the 3000/1000-count error at umax 1300 (answer 55):
+   ``min_time_sequence`` (N found on the dual's structure, one minimax LP for the
+   sequence) against the LP search it replaced (``MinimumTimeSearch.solve``:
+   doubling-then-bisection on the minimax LP, persistent HiGHS), both from nothing
+   (no cache), for the 3000/1000 and 30/10 errors; target under 5 ms for
+   3000/1000. Then the LP search against a linear scan N = 1, 2, ... with the same
+   LP, for both backends.
 3. Accuracy of the deadbeat gain on ill-conditioned single-input systems (a
    nearly singular A, a badly scaled state): nilpotency residual of the default
    (staircase) method against the paper's inverse-power method and
@@ -31,11 +35,14 @@ from deadbeat.synthesis import (
     MinimaxProblem,
     MinimumTimeSearch,
     deadbeat_gain,
+    min_time_sequence,
     reachability_matrix,
 )
 
 UMAX = 1300.0
 LARGE = np.array([-3000.0, -1000.0, 0.0, 0.0])
+SMALL = np.array([-30.0, -10.0, 0.0, 0.0])
+MIN_TIME_TARGET_MS = 5.0
 
 
 def _time(fn, repeat: int) -> float:
@@ -102,7 +109,25 @@ def bench_minimax(repeat: int) -> None:
 
 def bench_min_time(repeat: int) -> None:
     model = load_model("experiment")
-    print("2. minimum time, error [-3000, -1000, 0, 0], umax 1300 (answer 55)")
+    print("2. minimum time at umax 1300: min_time_sequence (structure) vs the LP search")
+    for label, x0, answer in (("3000/1000", LARGE, 55), ("30/10", SMALL, 13)):
+        def structured(x0=x0):
+            return min_time_sequence(model, x0, umax=UMAX)
+
+        def lp_search(x0=x0):
+            return MinimumTimeSearch(model, UMAX).solve(x0)
+
+        a, b = structured(), lp_search()
+        assert a.steps == b.steps == answer and abs(a.peak - b.peak) <= 1e-9 * b.peak
+        t_new = _time(structured, max(repeat, 10))
+        t_lp = _time(lp_search, max(repeat, 10))
+        verdict = ("" if label != "3000/1000" else
+                   f"   target < {MIN_TIME_TARGET_MS:g} ms: "
+                   f"{'met' if 1e3 * t_new < MIN_TIME_TARGET_MS else 'MISSED'}")
+        print(f"   {label}: min_time_sequence {1e3 * t_new:7.2f} ms   LP search "
+              f"{1e3 * t_lp:7.2f} ms   ratio {t_lp / t_new:5.1f}x   (N = {answer}, same "
+              f"minimax peak {a.peak:.1f}){verdict}")
+    print("   the LP search, error [-3000, -1000, 0, 0] (answer 55):")
     for backend in ("cvxpy", "highs"):
         def search(backend=backend):
             s = MinimumTimeSearch(model, UMAX, backend=backend)

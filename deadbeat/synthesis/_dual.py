@@ -364,11 +364,12 @@ class SaturatingDual:
             g = np.clip(c, -1.0, 1.0) @ T - r
             if rho:
                 g = g + rho * mu
-            if float(np.abs(g).max()) <= tol:
+            gmax = float(np.abs(g).max())  # NaN when g is not finite
+            if gmax <= tol:
                 return DualSolution("reachable", steps, mu, None, it)
             if not rho and _certifies(r, mu, ac):
                 return DualSolution("unreachable", steps, mu, mu, it)
-            if it >= iterations or not np.all(np.isfinite(g)):
+            if it >= iterations or not math.isfinite(gmax):
                 return DualSolution("undecided", steps, mu, None, it)
             it += 1
             if last is not None and last[2] is not None:
@@ -411,11 +412,13 @@ class SaturatingDual:
                ) -> HorizonSearch:
         """The shortest reachable horizon for the targets ``R`` (:meth:`targets`).
 
-        Every horizon below ``lower`` is unreachable; the next horizon tried is
-        ``lower`` itself (``probe`` first, when given), so a reachable try ends the
-        search once the horizon below it is proven unreachable. Every multiplier a
-        solve ends with, feasible or not, is tested as a certificate against all
-        horizons (:meth:`certified`), which moves ``lower`` by many steps at once.
+        Every horizon below ``lower`` is unreachable. ``probe`` (the previous horizon
+        minus one) is tried first, else ``lower``; while no horizon is known reachable
+        the tries gallop upward (strides 1, 2, 4, ...), then they bisect between
+        ``lower`` and the shortest reachable one: at most about ``2 log2(H)`` tries.
+        Every multiplier a solve ends with, feasible or not, is tested as a
+        certificate against all horizons (:meth:`certified`), which moves ``lower``
+        by many steps at once (a cold search typically ends in 4-6 tries).
 
         Parameters
         ----------
@@ -439,6 +442,7 @@ class SaturatingDual:
         upper = H + 1  # shortest reachable horizon found (H + 1: none)
         best = None
         used = solves = 0
+        stride = 1
         probe = lower if probe is None else max(int(probe), lower)
         while lower < upper and lower <= H and used < budget:
             probe = min(max(probe, lower), upper - 1)
@@ -458,7 +462,11 @@ class SaturatingDual:
             if k >= lower:
                 lower, cert, certified = k + 1, (sol.mu if sol.status == "reachable"
                                                  else sol.direction), k
-            probe = lower
+            if upper <= H:  # bisect between the bounds
+                probe = (lower + upper) // 2
+            else:  # gallop upward from the last try, never below the proven bound
+                probe = max(lower, probe + stride)
+                stride *= 2
         return HorizonSearch(
             horizon=None if upper > H else upper, mu=best, lower=lower, certificate=cert,
             certified=certified, iterations=used, solves=solves,
@@ -478,7 +486,7 @@ def _floored_cholesky_solve(Hm: np.ndarray, g: np.ndarray, floor: np.ndarray) ->
     are the same factorization); otherwise the floored one, column by column.
     """
     L, info = _potrf(Hm, lower=1, clean=0)
-    if info == 0 and bool(np.all(np.diag(L) ** 2 > floor)):
+    if info == 0 and bool((L.diagonal() ** 2 > floor).all()):
         return _potrs(L, g, lower=1)[0]
     n = g.size
     L = np.zeros((n, n))
@@ -507,24 +515,25 @@ def _exact_line_search(c: np.ndarray, q: np.ndarray, d0: float, a0: float, kappa
     """
     # the Newton step's own piece first: the root of the linear piece through s = 1, kept when
     # every entry has the same status (below, free, above) there as at s = 1, so that no
-    # breakpoint lies between them (the usual case near the solution)
+    # breakpoint lies between them (the usual case near the solution); the status of an entry
+    # is the sign of what clipping removes from it
     c1 = c + q
-    status1 = (c1 > 1.0).view(np.int8) - (c1 < -1.0).view(np.int8)
-    free1 = status1 == 0
-    slope1 = kappa + float(q[free1] @ q[free1])
+    k1 = np.clip(c1, -1.0, 1.0)
+    side1 = np.sign(c1 - k1)
+    q2 = q * q
+    slope1 = kappa + float(q2 @ (side1 == 0.0))
     if slope1 > 0.0:
-        root = 1.0 - (a0 + float(q @ np.clip(c1, -1.0, 1.0)) + kappa) / slope1
+        root = 1.0 - (a0 + float(q @ k1) + kappa) / slope1
         if root > 0.0:
             cr = c + root * q
-            if np.array_equal((cr > 1.0).view(np.int8) - (cr < -1.0).view(np.int8), status1):
+            if np.array_equal(np.sign(cr - np.clip(cr, -1.0, 1.0)), side1):
                 return root
     nz = q != 0.0
-    cq, qq = c[nz], q[nz]
+    cq, qq, q2 = c[nz], q[nz], q2[nz]
     s1 = (-1.0 - cq) / qq
     s2 = (1.0 - cq) / qq
     lo = np.minimum(s1, s2)
     hi = np.maximum(s1, s2)
-    q2 = qq * qq
     slope0 = kappa + float(q2[(lo < 0.0) & (hi > 0.0)].sum())
     enter = lo >= 0.0
     leave = hi > 0.0

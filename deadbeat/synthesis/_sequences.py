@@ -896,8 +896,13 @@ def min_time_sequence(model, x0, *, umax, target=None, max_steps: int = DEFAULT_
         model, target) else None
     if steps is None:
         return search.solve(x0, target)
-    seq = search.problem(steps).solve(x0, target)
-    return _finish(model, x0, target, seq.U, "min-time", seq.status, search.umax)
+    problem = search.problem(steps)
+    out = problem._solve_v(x0, target)
+    if out is None:  # pragma: no cover - the structure proved `steps` reachable
+        raise _not_reachable(model, steps, float("inf"))
+    v, t = out
+    status = "exceeds-umax" if t > 1.0 + FEASIBILITY_RTOL else "ok"
+    return _finish(model, x0, target, v * problem._weights, "min-time", status, search.umax)
 
 
 #: The structured minimum-time search starts with this many steps and doubles them (up to

@@ -53,14 +53,19 @@ def setups():
     return out
 
 
-def reference_qp(dual: SaturatingDual, w0: np.ndarray, steps: int) -> np.ndarray:
+def reference_qp(dual: SaturatingDual, w0: np.ndarray, steps: int) -> np.ndarray | None:
     """``min 1/2 |v|^2  s.t.  M_N v = r_N, |v| <= 1`` by OSQP (polished), else by Clarabel.
 
     ``v`` in the dual's order (last command first, as ``dual.rows``). Rows of the
     equality are normalized. OSQP's answer is taken when its polish solved the active
     set exactly, or its residuals are below 1e-10 (the objective is 1-strongly convex,
     so ``v`` is then off by no more than about that); otherwise the interior-point
-    solver Clarabel (through cvxpy, tolerances 1e-12) answers.
+    solver Clarabel (through cvxpy, tolerances 1e-12) answers. An answer counts only
+    when it meets the terminal condition to ``FEASIBILITY_TOL`` itself (on
+    ill-conditioned problems ADMM's small residuals still leave ``v`` off by 1e-6).
+    ``None`` when neither solves it so (it happens on the two-input model's flattest
+    reachable sets, Gram condition numbers near 1e9: OSQP may then even report a
+    reachable target infeasible).
     """
     import cvxpy as cp
     import osqp
@@ -77,15 +82,40 @@ def reference_qp(dual: SaturatingDual, w0: np.ndarray, steps: int) -> np.ndarray
     solver.setup(sp.identity(nv, format="csc"), np.zeros(nv), A, lo, hi, eps_abs=1e-11,
                  eps_rel=1e-11, polishing=True, max_iter=1_000_000, verbose=False)
     res = solver.solve(raise_error=False)
+    tol = FEASIBILITY_TOL * max(1.0, float(np.abs(r).max()))
+
+    def accurate(v) -> bool:
+        return bool(np.abs(M @ v - r).max() <= tol and np.abs(v).max() <= 1 + 1e-12)
+
     if str(res.info.status).lower() == "solved" and (
             res.info.status_polish == 1 or max(res.info.prim_res, res.info.dual_res) < 1e-10):
-        return np.asarray(res.x, dtype=float)
+        if accurate(res.x):
+            return np.asarray(res.x, dtype=float)
     v = cp.Variable(nv)
     problem = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(v)), [Ms @ v == rs, cp.abs(v) <= 1])
-    problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12,
-                  max_iter=500)
-    assert problem.status == "optimal", problem.status
+    try:
+        problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12,
+                      max_iter=500)
+    except cp.error.SolverError:
+        return None
+    if problem.status != "optimal" or not accurate(v.value):
+        return None
     return np.asarray(v.value, dtype=float)
+
+
+def assert_kkt(dual: SaturatingDual, w0: np.ndarray, steps: int, mu: np.ndarray) -> None:
+    """The optimality conditions of the bounded minimum-norm QP, in extended precision.
+
+    ``v`` is optimal exactly when it meets ``M v = r`` and ``v = clip(M' mu)`` for some
+    ``mu`` (the QP's KKT conditions: the free entries are ``M' mu``, the others sit at the
+    bound on the side ``M' mu`` points to). Checked from the unscaled powers of ``A``.
+    """
+    T = dual.rows[: steps * dual.m].astype(np.longdouble)
+    c = T @ np.asarray(mu, dtype=np.longdouble)
+    v = np.clip(c, -1, 1)
+    r = -(dual.powers[steps].astype(np.longdouble) @ np.asarray(w0, dtype=np.longdouble))
+    scale = max(1.0, float(np.abs(r).max()))
+    assert float(np.abs(v @ T - r).max()) <= 1e-9 * scale * 1.01
 
 
 def assert_plan_reaches(model, c, e, plan) -> None:
@@ -128,12 +158,17 @@ def test_first_step_uses_the_lp_minimum_time_and_the_exact_command(setups, name,
     u = c.make_step(e)
     assert c.status == "min-time"
     assert c.horizon == lp_steps
-    # the command and the whole plan are the OSQP reference's, to 1e-7 of umax
+    # the plan is optimal (its KKT conditions, in extended precision), and the command and
+    # the whole plan are the OSQP / cvxpy reference's to 1e-7 of umax wherever one of them
+    # solves the problem
     w0 = e / c.dual.x_scale
-    ref = reference_qp(c.dual, w0, lp_steps).reshape(lp_steps, model.m)[::-1]  # time order
+    assert np.all(np.abs(u) <= c.umax)
+    assert_kkt(c.dual, w0, lp_steps, c._warm[1])
+    ref = reference_qp(c.dual, w0, lp_steps)
+    assume(ref is not None)
+    ref = ref.reshape(lp_steps, model.m)[::-1]  # time order
     np.testing.assert_allclose(u / c.umax, ref[0], rtol=0, atol=COMMAND_ATOL)
     np.testing.assert_allclose(c.plan / c.umax, ref, rtol=0, atol=COMMAND_ATOL)
-    assert np.all(np.abs(u) <= c.umax)
 
 
 @pytest.mark.parametrize("name", MODELS)
