@@ -119,10 +119,14 @@ PENALTY_RTOL = 1e-9
 #: other way round), and the search takes a longer one.
 NEWTON_ITERATIONS = 40
 
-#: Iterations of one controller step at most, over every horizon it tries (each try counts at
-#: least one): the bounded time of a step. A cold horizon search takes 5-32 on the library
-#: models, a warm step 1-3.
-STEP_ITERATIONS = 160
+#: Iterations of one controller step's horizon search at most, over every horizon it tries
+#: (each try counts at least one): with the best-reduction fallback's NEWTON_ITERATIONS, the
+#: bounded time of a step. A cold search takes 5-29 on the library models; over 18,000
+#: closed-loop steps on plants with belt-mode errors up to 15 % in frequency and 30 % in decay
+#: rate the median step took 0, the 99.9th percentile 22 and the largest 50 (a two-input
+#: target near the boundary). When the budget runs out the step uses the shortest reachable
+#: horizon found, else the stated fallback.
+STEP_ITERATIONS = 60
 
 #: Where a state is not moved by the full command within a controllability index, its scale is
 #: 1 (it cannot be reached anyway): below this fraction of the largest state's reach.

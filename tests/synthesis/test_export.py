@@ -776,7 +776,8 @@ def test_saturating_status_api_and_nonfinite(saturating_builds):
     assert "#include" in source and "osqp" not in source.lower()
     for word in ("malloc", "calloc", "realloc", "free("):
         assert word not in source
-    assert r.details["step_iterations"] == 160 and r.details["newton_iterations"] == 40
+    assert r.details["step_iterations"] == 60 and r.details["newton_iterations"] == 40
+    assert f"#define {P}_STEP_ITERATIONS 60" in source
 
 
 # ----------------------------------------------------------------------------- documented builds
