@@ -95,8 +95,8 @@ int main(int argc, char **argv) {
         clock_gettime(CLOCK_MONOTONIC, &t0);
         rc = %(P)s_step(x, u);
         clock_gettime(CLOCK_MONOTONIC, &t1);
-        printf("%%.1f %%d %%d", (double)(t1.tv_sec - t0.tv_sec) * 1e9
-               + (double)(t1.tv_nsec - t0.tv_nsec), rc, %(P)s_status());
+        printf("%%.1f %%d %%d %%d", (double)(t1.tv_sec - t0.tv_sec) * 1e9
+               + (double)(t1.tv_nsec - t0.tv_nsec), rc, %(P)s_status(), %(ITER)s);
         for (i = 0; i < %(P)s_NX; ++i) printf(" %%.17g", x[i]);
         printf("\n");
         %(P)s_plant_step(x, u, xn);
@@ -163,8 +163,8 @@ def _c_runs(exe: Path, steps: int, n: int):
         rows = [line.split() for line in out]
         assert all(r[1] == "0" for r in rows)
         runs.append([float(r[0]) / 1e3 for r in rows])
-    X = np.array([[float(v) for v in r[3:3 + n]] for r in rows])
-    return np.min(np.array(runs), axis=0), [int(r[2]) for r in rows], X
+    X = np.array([[float(v) for v in r[4:4 + n]] for r in rows])
+    return np.min(np.array(runs), axis=0), [int(r[2]) for r in rows], X, [int(r[3]) for r in rows]
 
 
 def _settled(X: np.ndarray, tol: float) -> int:
@@ -177,6 +177,7 @@ def bench_saturating(work: Path) -> dict:
     from osqp_baseline import build_osqp_example, write_osqp_export
 
     from deadbeat.synthesis import SaturatingController
+    from deadbeat.synthesis._dual import NEWTON_ITERATIONS, STEP_ITERATIONS
 
     steps = 120
     verdicts = {"first": True, "max": True, "median": True}
@@ -189,14 +190,16 @@ def bench_saturating(work: Path) -> dict:
             tag = f"{name.replace('-', '_')}_{mode.replace('-', '_')}"
             r = export_c(model, controller="saturating", mode=mode, saturating=ctrl,
                          out_dir=work / f"new_{tag}", prefix="sat", x0=x0, force=True)
-            src = _SATURATING_BENCH % {"P": "sat", "X0": ", ".join(map(repr, x0))}
-            new_us, new_status, X = _c_runs(_compile(r, src, work, f"bench_{tag}"), steps,
-                                            model.n)
+            src = _SATURATING_BENCH % {"P": "sat", "X0": ", ".join(map(repr, x0)),
+                                       "ITER": "sat_iterations()"}
+            new_us, new_status, X, iters = _c_runs(_compile(r, src, work, f"bench_{tag}"),
+                                                   steps, model.n)
             old_dir = write_osqp_export(model, work / f"old_{tag}", umax=ctrl.umax, mode=mode,
                                         x0=x0, prefix="base")
-            old_src = _SATURATING_BENCH % {"P": "base", "X0": ", ".join(map(repr, x0))}
+            old_src = _SATURATING_BENCH % {"P": "base", "X0": ", ".join(map(repr, x0)),
+                                           "ITER": "base_solves()"}
             old_exe = build_osqp_example(old_dir, old_src, work / f"old_{tag}.exe", prefix="base")
-            old_us, _, X_old = _c_runs(old_exe, steps, model.n)
+            old_us, _, X_old, _ = _c_runs(old_exe, steps, model.n)
             settle = _settled(X, tol)
             settle_old = _settled(X_old, tol)
             moving = slice(0, max(settle, 1))
@@ -210,6 +213,14 @@ def bench_saturating(work: Path) -> dict:
                   f"ratio {old_us.max() / new_us.max():8.1f}x")
             print(f"    median moving new {new_med:8.2f}   baseline {old_med:10.2f}   "
                   f"ratio {old_med / new_med:8.1f}x")
+            per_it = new_us[0] / max(iters[0], 1)
+            print(f"    cold step: {iters[0]} Newton iterations, {per_it:.2f} us each; at the "
+                  f"cap ({STEP_ITERATIONS} + {NEWTON_ITERATIONS}) a step would take about "
+                  f"{per_it * (STEP_ITERATIONS + NEWTON_ITERATIONS):.0f} us")
+            qp = [k for k in range(1, settle) if new_status[k] == 1]  # later min-time steps
+            if qp:
+                print(f"    median of the {len(qp)} later min-time steps: new "
+                      f"{statistics.median(new_us[qp]):.2f}")
             verdicts["first"] &= bool(new_us[0] < SATURATING_MAX_TARGET_US)
             verdicts["max"] &= bool(new_us.max() < SATURATING_MAX_TARGET_US)
             verdicts["median"] &= bool(new_med < SATURATING_MEDIAN_TARGET_US)

@@ -39,6 +39,7 @@ from deadbeat.synthesis import (
     min_time_sequence,
     shaped_move,
 )
+from deadbeat.synthesis._dual import NEWTON_ITERATIONS, STEP_ITERATIONS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from osqp_baseline import OsqpSaturatingController  # noqa: E402
@@ -75,22 +76,23 @@ def belt_mode_changed(model, frequency, decay):
 
 
 def step_times(controller, model, e0, steps):
-    """Per-step times (ms) over the closed loop on the model, and the states."""
+    """Per-step times (ms) over the closed loop on the model, the states and the statuses."""
     controller.reset()
     e = np.asarray(e0, dtype=float)
-    times, states = [], [e]
+    times, states, statuses = [], [e], []
     for _ in range(steps):
         t0 = time.perf_counter()
         u = controller.make_step(e)
         times.append(time.perf_counter() - t0)
+        statuses.append((controller.status, getattr(controller, "iterations", 0)))
         e = model.A @ e + model.B @ u
         states.append(e)
-    return np.array(times) * 1e3, np.array(states)
+    return np.array(times) * 1e3, np.array(states), statuses
 
 
 def best_times(controller, model, e0, steps):
     runs = [step_times(controller, model, e0, steps) for _ in range(RUNS)]
-    return np.min(np.array([r[0] for r in runs]), axis=0), runs[0][1]
+    return np.min(np.array([r[0] for r in runs]), axis=0), runs[0][1], runs[0][2]
 
 
 def settled(X, tol):
@@ -113,8 +115,8 @@ def main() -> None:
         for mode in ("time-optimal", "robust"):
             new = SaturatingController(m, mode=mode)
             old = OsqpSaturatingController(m, mode=mode)
-            t_new, X_new = best_times(new, m, x0, 100)
-            t_old, X_old = best_times(old, m, x0, 100)
+            t_new, X_new, st_new = best_times(new, m, x0, 100)
+            t_old, X_old, _ = best_times(old, m, x0, 100)
             k_new, k_old = settled(X_new, tol), settled(X_old, tol)
             med_new = statistics.median(t_new[: max(k_new, 1)])
             med_old = statistics.median(t_old[: max(k_old, 1)])
@@ -125,6 +127,14 @@ def main() -> None:
                   f"ratio {t_old.max() / t_new.max():7.1f}x")
             print(f"    median moving new {med_new:8.3f}   baseline {med_old:8.3f}   ratio "
                   f"{med_old / med_new:7.1f}x")
+            per_it = t_new[0] / max(st_new[0][1], 1)
+            print(f"    cold step: {st_new[0][1]} Newton iterations, {per_it * 1e3:.0f} us each; "
+                  f"at the cap ({STEP_ITERATIONS} + {NEWTON_ITERATIONS}) a step would take "
+                  f"about {per_it * (STEP_ITERATIONS + NEWTON_ITERATIONS):.1f} ms")
+            later = [k for k in range(1, k_new) if st_new[k][0] == "min-time"]
+            if later:
+                print(f"    median of the {len(later)} later min-time steps: new "
+                      f"{statistics.median(t_new[later]):.3f}")
             ok["max"] &= bool(t_new.max() < PY_MAX_TARGET_MS)
             ok["median"] &= bool(med_new < PY_MEDIAN_TARGET_MS)
     print(f"  targets: every step (first included) < {PY_MAX_TARGET_MS:g} ms: "

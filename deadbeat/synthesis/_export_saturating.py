@@ -16,6 +16,7 @@ Python controller object, and the tests compare the two step by step.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
@@ -33,6 +34,7 @@ __all__ = [
     "FEASIBILITY_TOL_FLOAT",
     "CERTIFICATE_RTOL_FLOAT",
     "PIVOT_RTOL_FLOAT",
+    "FLOAT_GRAM_CONDITION",
 ]
 
 #: ``NAME_status()`` codes.
@@ -46,6 +48,12 @@ CERTIFICATE_RTOL_FLOAT = 1e-5
 #: With ``--float`` Cholesky pivots below this fraction of the diagonal are floored: single
 #: precision resolves a pivot to about n epsilons of the diagonal (6e-8 each).
 PIVOT_RTOL_FLOAT = 1e-6
+#: A ``--float`` export warns when the largest reachability Gram matrix ``M_H M_H'`` (scaled)
+#: has a condition number above this: single precision (6e-8) then resolves its smallest
+#: directions to no better than a few percent, and the controller may take extra steps or
+#: run out of iterations (``two-link-belt``: ~1e9; the single-input library models: ~1e4-1e5,
+#: where the float and double controllers settle on the same step).
+FLOAT_GRAM_CONDITION = 1e6
 
 _HEADER = """
 /* The saturating controller's status after each ${P}_step (${P}_status). */
@@ -121,6 +129,13 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
         return c_array(np.asarray(values, dtype=float).ravel(), use_float=use_float)
 
     nadm = ctrl.admissibility.shape[0]
+    gram = float(np.linalg.cond(dual.rows.T @ dual.rows))
+    if use_float and gram > FLOAT_GRAM_CONDITION:
+        warnings.warn(
+            f"single precision cannot resolve model '{model.name}''s reachable sets: their Gram "
+            f"matrix has condition number {gram:.1e} (float resolves about 1e7); the float "
+            "controller may take extra steps or run out of iterations near the edge of "
+            "reachability; export in double precision", stacklevel=3)
     body = Template(_template()).substitute(
         P=P,
         REAL=real,
@@ -188,7 +203,9 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
             "\n\nSingle precision: the terminal condition is resolved to "
             f"{FEASIBILITY_TOL_FLOAT:g} of the scaled target (double: {_dual.FEASIBILITY_TOL:g}), "
             "so near the edge of reachability the float controller may take one step more "
-            "than the double one."
+            "than the double one. The reachable sets' Gram matrix here has condition number "
+            f"{gram:.1e}" + (" (fine for single precision)." if gram <= FLOAT_GRAM_CONDITION
+                             else ": too large for single precision; use double.")
         )
     details = {
         "solver": "structured dual (semismooth Newton on the n multipliers), no solver sources",
@@ -200,6 +217,7 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
         "feasibility_tol": feas,
         "certificate_rtol": cert,
         "admissibility_rows": int(nadm),
+        "gram_condition": gram,
         "const_bytes": int(const_bytes),
         "work_bytes": int(work_bytes),
         "status_codes": dict(STATUS_CODES),

@@ -35,7 +35,7 @@ DT = 0.005
 CONTROLLER_SHARE = 0.6
 #: The replay is timed this many times, per sample the fastest: the controller's own cost,
 #: not the moments the shared machine gave its core to another process.
-REPLAYS = 3
+REPLAYS = 5
 READY_TIMEOUT = 90.0
 COMMAND_TIMEOUT = 600.0
 #: ``rig move`` runs with this many late samples in a row allowed (the default stops at 5), so

@@ -753,6 +753,39 @@ def test_saturating_float_variant_settles_within_a_tenth_of_the_double(saturatin
         assert single.settled_step <= 1.1 * double.settled_step, label
 
 
+@pytest.mark.parametrize("mode", ["time-optimal", "robust"])
+def test_saturating_float_variant_on_the_belt_drive(saturating_builds, mode):
+    from deadbeat.analysis import simulate_closed_loop
+
+    model = load_model("belt-drive")
+    x0 = SATURATING_MOVES["belt-drive"][1]
+    settled = {}
+    for use_float in (False, True):
+        r, exe, _ = saturating_builds(mode, use_float, name="belt-drive")
+        assert r.details["gram_condition"] < 1e6
+        c = CController(exe, 20.0)
+        try:
+            run = simulate_closed_loop(model, c, x0, steps=200, tol=1e-3)
+        finally:
+            c.close()
+        settled[use_float] = run.settled_step
+    assert settled[True] is not None and settled[True] <= 1.1 * settled[False]
+
+
+def test_float_export_of_a_model_too_flat_for_single_precision_warns(tmp_path):
+    # two-link-belt's reachable sets: Gram condition ~1e9, beyond single precision's reach
+    model = load_model("two-link-belt")
+    with pytest.warns(UserWarning, match=r"condition number .*e\+0[89].*export in double"):
+        r = export_c(model, controller="saturating", use_float=True, out_dir=tmp_path / "f")
+    assert r.details["gram_condition"] > 1e8
+    assert "too large for single precision" in (r.out_dir / "README.md").read_text()
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # double precision: no warning
+        export_c(model, controller="saturating", out_dir=tmp_path / "d")
+
+
 def test_saturating_status_api_and_nonfinite(saturating_builds):
     r, exe, _ = saturating_builds("time-optimal")
     P = r.prefix
