@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import shutil
 import statistics
 import subprocess
@@ -167,6 +168,57 @@ def _c_runs(exe: Path, steps: int, n: int):
     return np.min(np.array(runs), axis=0), [int(r[2]) for r in rows], X, [int(r[3]) for r in rows]
 
 
+_WORST_BENCH = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <time.h>
+#include "sat_capped.c"
+
+/* sat.c's solver with no verdict possible (a negative tolerance, certificates off): every iteration
+ * is real Newton work at the largest horizon, the step budget's worst case */
+static double now(void) {
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec * 1e6 + (double)t.tv_nsec * 1e-3;
+}
+
+int main(void) {
+    double x[sat_NX] = {%(X0)s}, u[sat_NU], mu[sat_NX], dir[sat_NX], best = 1e300, t0, t;
+    int used1 = 0, used2 = 0, rep, i;
+    for (rep = 0; rep < 5; ++rep) {
+        sat_reset();
+        sat_step(x, u); /* fills sat_R for this error */
+        for (i = 0; i < sat_NX; ++i) mu[i] = 0;
+        t0 = now();
+        sat_solve(sat_R + sat_H * sat_NX, sat_H, mu, sat_STEP_ITERATIONS, 0, &used1, dir);
+        for (i = 0; i < sat_NX; ++i) mu[i] = 0;
+        sat_solve(sat_R + sat_H * sat_NX, sat_H, mu, sat_NEWTON_ITERATIONS, 1, &used2, dir);
+        t = now() - t0;
+        if (t < best) best = t;
+    }
+    printf("%%.2f %%d %%d\n", best, used1, used2);
+    return 0;
+}
+"""
+
+
+def _worst_step_us(result, work: Path, tag: str, x0) -> dict:
+    d = result.out_dir
+    capped = (d / "sat.c").read_text()
+    capped = re.sub(r"#define sat_FEASIBILITY_TOL \S+", "#define sat_FEASIBILITY_TOL -1.0", capped)
+    capped = re.sub(r"#define sat_CERTIFICATE_RTOL \S+", "#define sat_CERTIFICATE_RTOL 1e300",
+                    capped)
+    (d / "sat_capped.c").write_text(capped)
+    src = work / f"worst_{tag}.c"
+    src.write_text(_WORST_BENCH % {"X0": ", ".join(map(repr, x0))})
+    exe = work / f"worst_{tag}"
+    subprocess.run([_cc(), "-std=c99", "-O2", f"-I{d}", str(src), "-o", str(exe), "-lm"],
+                   check=True)
+    us, a, b = subprocess.run([str(exe)], capture_output=True, text=True,
+                              check=True).stdout.split()
+    return {"us": float(us), "search": int(a), "penalized": int(b)}
+
+
 def _settled(X: np.ndarray, tol: float) -> int:
     big = np.nonzero(np.max(np.abs(X), axis=1) > tol)[0]
     return 0 if big.size == 0 else int(big[-1]) + 1
@@ -177,7 +229,6 @@ def bench_saturating(work: Path) -> dict:
     from osqp_baseline import build_osqp_example, write_osqp_export
 
     from deadbeat.synthesis import SaturatingController
-    from deadbeat.synthesis._dual import NEWTON_ITERATIONS, STEP_ITERATIONS
 
     steps = 120
     verdicts = {"first": True, "max": True, "median": True}
@@ -213,10 +264,10 @@ def bench_saturating(work: Path) -> dict:
                   f"ratio {old_us.max() / new_us.max():8.1f}x")
             print(f"    median moving new {new_med:8.2f}   baseline {old_med:10.2f}   "
                   f"ratio {old_med / new_med:8.1f}x")
-            per_it = new_us[0] / max(iters[0], 1)
-            print(f"    cold step: {iters[0]} Newton iterations, {per_it:.2f} us each; at the "
-                  f"cap ({STEP_ITERATIONS} + {NEWTON_ITERATIONS}) a step would take about "
-                  f"{per_it * (STEP_ITERATIONS + NEWTON_ITERATIONS):.0f} us")
+            cap = _worst_step_us(r, work, tag, x0)
+            print(f"    cold step {iters[0]} iterations; at the cap, every iteration at the "
+                  f"largest horizon H = {ctrl.max_horizon} ({cap['search']} + {cap['penalized']} "
+                  f"iterations): {cap['us']:.0f} us")
             qp = [k for k in range(1, settle) if new_status[k] == 1]  # later min-time steps
             if qp:
                 print(f"    median of the {len(qp)} later min-time steps: new "

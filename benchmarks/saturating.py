@@ -39,7 +39,7 @@ from deadbeat.synthesis import (
     min_time_sequence,
     shaped_move,
 )
-from deadbeat.synthesis._dual import NEWTON_ITERATIONS, STEP_ITERATIONS
+from deadbeat.synthesis._dual import NEWTON_ITERATIONS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from osqp_baseline import OsqpSaturatingController  # noqa: E402
@@ -95,6 +95,32 @@ def best_times(controller, model, e0, steps):
     return np.min(np.array([r[0] for r in runs]), axis=0), runs[0][1], runs[0][2]
 
 
+def capped_step(controller, e0):
+    """The step budget's worst case: every iteration real Newton work at the largest horizon.
+
+    With no verdict possible (a negative tolerance, certificates off), STEP_ITERATIONS iterations of
+    the search and NEWTON_ITERATIONS of the penalized fallback, both at ``H``. Best of RUNS,
+    ms, and the iterations taken.
+    """
+    from deadbeat.synthesis import _dual
+
+    dual = controller.dual
+    R = dual.targets(np.asarray(e0, dtype=float) / dual.x_scale)
+    H = dual.horizon
+    saved = _dual.FEASIBILITY_TOL, _dual.CERTIFICATE_RTOL
+    _dual.FEASIBILITY_TOL, _dual.CERTIFICATE_RTOL = -1.0, 1e300
+    try:
+        times = []
+        for _ in range(RUNS):
+            t0 = time.perf_counter()
+            a = dual.solve(R[H], H, iterations=_dual.STEP_ITERATIONS)
+            b = dual.solve(R[H], H, iterations=NEWTON_ITERATIONS, penalized=True)
+            times.append(time.perf_counter() - t0)
+        return min(times) * 1e3, a.iterations + b.iterations
+    finally:
+        _dual.FEASIBILITY_TOL, _dual.CERTIFICATE_RTOL = saved
+
+
 def settled(X, tol):
     big = np.nonzero(np.max(np.abs(X), axis=1) > tol)[0]
     return 0 if big.size == 0 else int(big[-1]) + 1
@@ -127,10 +153,10 @@ def main() -> None:
                   f"ratio {t_old.max() / t_new.max():7.1f}x")
             print(f"    median moving new {med_new:8.3f}   baseline {med_old:8.3f}   ratio "
                   f"{med_old / med_new:7.1f}x")
-            per_it = t_new[0] / max(st_new[0][1], 1)
-            print(f"    cold step: {st_new[0][1]} Newton iterations, {per_it * 1e3:.0f} us each; "
-                  f"at the cap ({STEP_ITERATIONS} + {NEWTON_ITERATIONS}) a step would take "
-                  f"about {per_it * (STEP_ITERATIONS + NEWTON_ITERATIONS):.1f} ms")
+            cap_ms, cap_iters = capped_step(new, x0)
+            print(f"    cold step {st_new[0][1]} iterations; at the cap, every iteration at "
+                  f"the largest horizon H = {new.max_horizon} ({cap_iters} iterations): "
+                  f"{cap_ms:.1f} ms")
             later = [k for k in range(1, k_new) if st_new[k][0] == "min-time"]
             if later:
                 print(f"    median of the {len(later)} later min-time steps: new "

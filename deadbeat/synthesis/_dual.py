@@ -249,6 +249,10 @@ class SaturatingDual:
         ``As^N``.
     pivot_floor : (H, n) ndarray
         Row ``N - 1``: the Cholesky pivot floors at horizon ``N``.
+    seed_horizons : (k,) ndarray
+        ``1, 2, 4, ..., H``: where a cold search's seed certificates are taken.
+    seed_grams : (k, n, n) ndarray
+        ``M_N M_N'`` at those horizons.
 
     Examples
     --------
@@ -293,7 +297,14 @@ class SaturatingDual:
         # a state no command reaches in N steps gets the floor of the largest one
         self.pivot_floor = PIVOT_RTOL * np.where(diag > PIVOT_RTOL * top, diag, top)
         self.penalty = PENALTY_RTOL * float(top[-1, 0])
-        for arr in (self.As, self.Bs, self.rows, self.powers, self.pivot_floor):
+        # the seeds of a cold search: the unconstrained minimum-norm multipliers
+        # (M_N M_N')^-1 r_N at N = 1, 2, 4, ..., H, tried as certificates before any Newton
+        # step (on the library models they prove all but the last 2-6 horizons unreachable)
+        seeds = sorted({min(1 << k, H) for k in range(H.bit_length() + 1)})
+        self.seed_horizons = np.array(seeds, dtype=int)
+        self.seed_grams = np.array([self.rows[: N * m].T @ self.rows[: N * m] for N in seeds])
+        for arr in (self.As, self.Bs, self.rows, self.powers, self.pivot_floor,
+                    self.seed_horizons, self.seed_grams):
             arr.setflags(write=False)
 
     # ------------------------------------------------------------------ pieces
@@ -416,8 +427,11 @@ class SaturatingDual:
                ) -> HorizonSearch:
         """The shortest reachable horizon for the targets ``R`` (:meth:`targets`).
 
-        Every horizon below ``lower`` is unreachable. ``probe`` (the previous horizon
-        minus one) is tried first, else ``lower``; while no horizon is known reachable
+        Every horizon below ``lower`` is unreachable. A cold search (no ``mu``, no
+        ``direction``) first tries the unconstrained minimum-norm multipliers
+        ``(M_N M_N')^-1 r_N`` at ``N = 1, 2, 4, ..., H`` as certificates
+        (:attr:`seed_horizons`). ``probe`` (the previous horizon minus one) is tried
+        first, else ``lower``; while no horizon is known reachable
         the tries gallop upward (strides 1, 2, 4, ...), then they bisect between
         ``lower`` and the shortest reachable one: at most about ``2 log2(H)`` tries.
         Every multiplier a solve ends with, feasible or not, is tested as a
@@ -442,6 +456,12 @@ class SaturatingDual:
         certified = self.certified(direction, R)
         if certified:
             cert = direction
+        if mu is None and direction is None:  # a cold search: the seed certificates first
+            for N, gram in zip(self.seed_horizons, self.seed_grams, strict=True):
+                d = _floored_cholesky_solve(gram, R[N], self.pivot_floor[N - 1])
+                k = self.certified(d, R)
+                if k > certified:
+                    cert, certified = d, k
         lower = certified + 1
         upper = H + 1  # shortest reachable horizon found (H + 1: none)
         best = None

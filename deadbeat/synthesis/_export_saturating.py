@@ -156,12 +156,16 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
         ROWS=arr(dual.rows),
         FLOOR=arr(floor),
         GAIN=arr(ctrl.terminal_gain),
+        NSEEDS=len(dual.seed_horizons),
+        SEEDN=", ".join(str(int(N)) for N in dual.seed_horizons),
+        SEEDG=arr(dual.seed_grams),
         ADM=arr(ctrl.admissibility),
     )
     header = Template(_HEADER).substitute(P=P, H=dual.horizon)
     n, m, H = dual.n, dual.m, dual.horizon
     size = 4 if use_float else 8
-    const_bytes = size * (m + n + n * n + H * m * n + H * n + m * n + nadm * n)
+    const_bytes = size * (m + n + n * n + H * m * n + H * n + m * n + nadm * n
+                          + len(dual.seed_horizons) * n * n) + 4 * len(dual.seed_horizons)
     work_bytes = size * ((H + 1) * n + 5 * H * m + 4 * H * m + 2 * n * n + H * m + 3 * n) \
         + H * m
     readme = "\n".join([
