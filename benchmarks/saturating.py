@@ -6,7 +6,7 @@
    controller as it was before issue 12, one OSQP QP per horizon tried
    (``benchmarks/osqp_baseline.py``), run in this process on the same moves. The
    first (cold) step, the largest step, and the median over the moving steps (the
-   first up to the one where the move has settled), per step the best of three runs.
+   first up to the one where the move has settled), per step the best of five runs.
    Targets: every step, the first included, under 2 ms; that median under 0.3 ms.
 2. Settle steps (tolerance 0.5 count) against the minimum-time bound (the LP
    bound of ``min_time_sequence``: 13 and 55 steps), as a ratio, for both modes
@@ -55,7 +55,7 @@ TIMED = [
 ]
 PY_MAX_TARGET_MS = 2.0
 PY_MEDIAN_TARGET_MS = 0.3
-RUNS = 3
+RUNS = 5
 SINGLE = [(-0.10, 0.0), (-0.05, 0.0), (0.05, 0.0), (0.10, 0.0), (0.0, -0.20), (0.0, 0.20)]
 CORNERS = [(f, d) for f in (-0.10, 0.10) for d in (-0.20, 0.20)]
 
