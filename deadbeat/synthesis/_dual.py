@@ -254,6 +254,12 @@ class SaturatingDual:
     seed_grams : (k, n, n) ndarray
         ``M_N M_N'`` at those horizons.
 
+    Raises
+    ------
+    ModelError
+        ``A`` is not square, ``B`` has another number of rows, ``umax`` is not one
+        positive finite number per input, or ``horizon`` is not a positive whole number.
+
     Examples
     --------
     >>> import numpy as np
@@ -272,7 +278,14 @@ class SaturatingDual:
         B = np.asarray(B, dtype=float)
         B = B.reshape(-1, 1) if B.ndim == 1 else B
         n, m = B.shape
-        umax = np.broadcast_to(np.asarray(umax, dtype=float), (m,)).copy()
+        if A.shape != (n, n):
+            raise ModelError(f"A must be {n}x{n} (B has {n} rows), got {A.shape}")
+        try:
+            umax = np.broadcast_to(np.asarray(umax, dtype=float), (m,)).copy()
+        except ValueError:
+            raise ModelError(f"umax must be one number or {m} (one per input)") from None
+        if not np.all(np.isfinite(umax)) or np.any(umax <= 0):
+            raise ModelError(f"umax must be positive and finite, got {umax.tolist()}")
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) \
                 or horizon < 1:
             raise ModelError(f"horizon must be a positive whole number of steps, got {horizon!r}")

@@ -362,3 +362,17 @@ def test_floored_cholesky_is_a_descent_solve(seed, n, rank):
 
 def test_certificate_margin_is_far_above_rounding():
     assert 1e-13 < CERTIFICATE_RTOL < 1e-6
+
+
+def test_bad_arguments_are_model_errors():
+    from deadbeat.errors import ModelError
+
+    A, B = np.eye(2), np.ones((2, 1))
+    with pytest.raises(ModelError, match="A must be 3x3"):
+        SaturatingDual(A, np.ones((3, 1)), [1.0], horizon=4)
+    with pytest.raises(ModelError, match="umax must be positive and finite"):
+        SaturatingDual(A, B, [0.0], horizon=4)
+    with pytest.raises(ModelError, match="umax must be one number or 1"):
+        SaturatingDual(A, B, [1.0, 2.0], horizon=4)
+    with pytest.raises(ModelError, match="horizon must be a positive whole number"):
+        SaturatingDual(A, B, 1.0, horizon=0)
