@@ -1,45 +1,567 @@
-"""The saturating controller as C: its fixed-structure QP by OSQP code generation.
+"""The saturating controller as it was before issue 12: the benchmarks' named baseline.
 
-:class:`SaturatingController` (``_saturating``) solves one QP of fixed structure
-per solve (:class:`SaturatingQP`): the horizon and the error enter only through
-the bound vectors ``l, u``. The export generates that QP with OSQP's code
-generator (embedded mode 2, so that the iteration-based rho adaptation of the
-Python solver runs on the board too; the data are OSQP's own scaled and factored
-workspace, from the same setup as the Python controller's) and writes, around
-it, the controller's logic in C: the terminal-law admission test, the horizon
-search (previous horizon minus one, gallop, bisection), the receding warm start
-(previous plan shifted by one sample), and the fallbacks. The small linear maps
-(terminal law, its predicted path, the first dynamics block) are casadi-generated.
+Until the structured solver (``deadbeat.synthesis.SaturatingDual``) replaced it,
+every minimum-time step of ``SaturatingController`` solved one QP of fixed
+structure per horizon tried (321 variables and 833 rows on ``experiment``) with
+OSQP, warm-started from the previous plan shifted by one sample, and the C export
+generated that QP with OSQP's code generator (embedded mode 2) next to a
+transcription of the controller's logic. Both are kept here, verbatim but for
+their names, so that ``benchmarks/saturating.py`` and ``benchmarks/export_c.py``
+measure the new path against the old one in the same process:
 
-This is a transcription of ``SaturatingController.make_step``, not a second
-design: every number comes from the Python controller object, and the tests
-compare the two step by step.
+- :class:`OsqpSaturatingController` (and :class:`SaturatingQP`), the old Python
+  controller; the gains, modes and terminal law are the package's own;
+- :func:`write_osqp_export`, the old generated C (controller, plant step and
+  OSQP's sources in ``osqp/``), built by :func:`build_osqp_example`.
 
-OSQP's embedded code has no solution polishing (a reduced KKT solve after ADMM).
-In its place the C polishes exactly for this QP's structure: for a horizon ``N``
-whose ADMM solve converged, the minimum-norm bounded sequence reaching the target
-is ``v = clip(M' mu)`` with ``n`` terminal multipliers ``mu``; Newton steps on
-``mu`` from the ADMM active set give it to rounding (each an ``n x n`` Cholesky
-solve). Both the command and the feasibility test read the polished sequence, as
-the Python controller reads OSQP's polished one, so the C agrees with the exact QP
-solution to rounding and with the Python controller to the Python solver's accuracy.
+Not part of the package: nothing in ``deadbeat`` imports it.
 """
 
 from __future__ import annotations
 
+import shutil
+import subprocess
 import tempfile
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from string import Template
 
 import numpy as np
+import scipy.sparse as sp
 
-from ..errors import ExportError
-from ._export_names import c_array, c_number
+from deadbeat.errors import ModelError
+from deadbeat.synthesis._controller import saturate
+from deadbeat.synthesis._saturating import (
+    BOUND_RTOL,
+    DEFAULT_UNCERTAINTY,
+    MIN_MAX_HORIZON,
+    MODES,
+    ROBUST_HORIZON_FACTOR,
+    _horizon,
+    _umax,
+    _uncertainty,
+    minimum_norm_gain,
+    robust_terminal_gain,
+)
 
-__all__ = ["SaturatingParts", "saturating_parts", "OSQP_WARNING_FLAGS"]
+__all__ = ["OsqpSaturatingController", "SaturatingQP", "write_osqp_export",
+           "build_osqp_example", "OSQP_WARNING_FLAGS"]
 
+#: A horizon is feasible when the QP's terminal slack (the largest terminal error, in scaled
+#: state units, see ``SaturatingQP.x_scale``) is below this. It is 100x the solver's absolute
+#: tolerance so that solver noise never reads as infeasible; in counts on ``experiment`` it is
+#: about 1e-3 of a count.
+FEASIBILITY_TOL = 1e-4
+
+#: Weight of the terminal slack (scaled units) against the input energy ``sum (u/umax)^2``.
+#: An exact penalty: it exceeds the terminal constraint's multiplier for every horizon that
+#: is not at the very edge of reachability, so a reachable target gives zero slack.
+SLACK_WEIGHT = 1e3
+
+#: OSQP settings (tolerances in the scaled units of :class:`SaturatingQP`).
+OSQP_SETTINGS = {
+    "eps_abs": 1e-5,
+    "eps_rel": 1e-5,
+    "eps_prim_inf": 1e-7,
+    "eps_dual_inf": 1e-7,
+    "max_iter": 4000,
+    "polishing": True,
+    "warm_starting": True,
+    "verbose": False,
+}
+
+#: OSQP iterations between two tries of an infeasibility certificate (the solve continues,
+#: warm, up to ``max_iter`` in all). Feasible warm-started steps need about 25.
+PROBE_ITERATIONS = 200
+
+#: The terminal law's predicted path is followed until its scaled error is below this
+#: fraction of the starting one (a stable linear law converges geometrically).
+PATH_DECAY = 1e-6
+
+#: Relative margin of an infeasibility certificate over rounding of the sums it compares.
+CERTIFICATE_RTOL = 1e-9
+
+
+
+@dataclass(frozen=True, eq=False)
+class SaturatingQP:
+    """The fixed-structure QP of one controller step (what code generation needs).
+
+    In scaled units ``v = u / umax`` and ``w = x / x_scale``, with horizon
+    ``H = max_horizon`` and the decision vector
+    ``z = [v(0) .. v(H-1), w(1) .. w(H), s]`` (``H m + H n + 1`` entries)::
+
+        minimize    1/2 z' P z + q' z  =  1/2 sum |v(k)|^2 + SLACK_WEIGHT s
+        subject to  l <= Acon z <= u
+
+    Constraint rows, in order:
+
+    - ``H n`` dynamics rows ``w(k+1) - As w(k) - Bs v(k) = 0`` with
+      ``w(0) = e / x_scale`` moved to the right-hand side of the first block
+      (``l = u = As e / x_scale`` there, zero elsewhere);
+    - ``H m`` input rows ``v(k)``: bounds ``[-1, 1]`` for ``k < N``, ``[0, 0]``
+      for ``k >= N`` (this is how the horizon ``N`` enters);
+    - ``H n`` rows ``w(k) - s <= 0`` and ``H n`` rows ``w(k) + s >= 0``: active
+      only for ``k = N`` (bounds ``0``), free (``+-inf``) for the others, so
+      ``s >= |w(N)|_inf``;
+    - one row ``s >= 0``.
+
+    Only ``l`` and ``u`` change between steps (:meth:`bounds`); ``P``, ``q``
+    and ``Acon`` never do. The problem is always feasible: ``s`` is the
+    largest terminal error that the bounds allow, so ``s = 0`` (below
+    ``FEASIBILITY_TOL``) certifies that ``N`` steps suffice, and at ``N = H``
+    an ``s > 0`` solution is the best reduction of the error within bounds.
+
+    Attributes
+    ----------
+    P, Acon : scipy.sparse.csc_matrix
+    q : ndarray
+    horizon : int
+        ``H``.
+    n, m : int
+    x_scale : (n,) ndarray
+        State scaling (``w = x / x_scale``): per state, the largest change the
+        full command makes over one controllability index.
+    umax : (m,) ndarray
+    As, Bs : ndarray
+        The scaled model.
+    settings : dict
+        OSQP settings.
+    """
+
+    P: sp.csc_matrix
+    q: np.ndarray
+    Acon: sp.csc_matrix
+    horizon: int
+    n: int
+    m: int
+    x_scale: np.ndarray
+    umax: np.ndarray
+    As: np.ndarray
+    Bs: np.ndarray
+    settings: dict = field(default_factory=dict)
+
+    @property
+    def n_variables(self) -> int:
+        """Length of ``z``."""
+        return self.horizon * (self.m + self.n) + 1
+
+    @property
+    def n_constraints(self) -> int:
+        """Rows of ``Acon``."""
+        return self.horizon * (3 * self.n + self.m) + 1
+
+    def bounds(self, e: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """The bound vectors ``l, u`` for the error ``e`` and horizon ``steps`` (1..H)."""
+        H, n, m = self.horizon, self.n, self.m
+        dyn = np.zeros(H * n)
+        dyn[:n] = self.As @ (np.asarray(e, dtype=float) / self.x_scale)
+        vb = np.zeros(H * m)
+        vb[: steps * m] = 1.0
+        upper_free = np.full(H * n, np.inf)
+        lower_free = np.full(H * n, -np.inf)
+        rows = slice((steps - 1) * n, steps * n)
+        upper_free[rows] = 0.0
+        lower_free[rows] = 0.0
+        lo = np.concatenate([dyn, -vb, np.full(H * n, -np.inf), lower_free, [0.0]])
+        hi = np.concatenate([dyn, vb, upper_free, np.full(H * n, np.inf), [np.inf]])
+        return lo, hi
+
+    def infeasibility_certificate(self, y: np.ndarray, e: np.ndarray, steps: int) -> bool:
+        """Whether the duals ``y`` prove that no bounded sequence reaches 0 from ``e`` in ``steps``.
+
+        The terminal rows' multipliers give a direction ``c``; the target is
+        unreachable when ``|c' As^N w0| > sum_j |c' As^j Bs|_1`` (``w0 = e /
+        x_scale``): the support function of the ``N``-step reachable set in
+        direction ``c`` is smaller than the free response. Exact arithmetic on
+        the model, not the solver's tolerance, decides.
+        """
+        H, n, m = self.horizon, self.n, self.m
+        rows = slice((steps - 1) * n, steps * n)
+        o = H * n + H * m
+        c = y[o: o + H * n][rows] + y[o + H * n: o + 2 * H * n][rows]
+        if not np.any(c):
+            return False
+        g = np.einsum("i,kij->kj", c, self._powers[: steps + 1])  # c' As^k, k = 0..N
+        free = abs(float(g[steps] @ (np.asarray(e, dtype=float) / self.x_scale)))
+        reach = float(np.abs(g[:steps] @ self.Bs).sum())
+        return free > reach * (1 + CERTIFICATE_RTOL) + CERTIFICATE_RTOL * free
+
+    @property
+    def _powers(self) -> np.ndarray:
+        cache = self.__dict__.get("_powers_cache")
+        if cache is None:
+            cache = np.empty((self.horizon + 1, self.n, self.n))
+            cache[0] = np.eye(self.n)
+            for k in range(self.horizon):
+                cache[k + 1] = cache[k] @ self.As
+            object.__setattr__(self, "_powers_cache", cache)
+        return cache
+
+    def shift(self, z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Primal and dual solutions moved one sample ahead (the receding warm start)."""
+        H, n, m = self.horizon, self.n, self.m
+        z = z.copy()
+        y = y.copy()
+        nu = H * m
+        z[: nu - m] = z[m:nu]
+        z[nu - m: nu] = 0.0
+        z[nu: nu + (H - 1) * n] = z[nu + n: nu + H * n]
+        z[nu + (H - 1) * n: nu + H * n] = 0.0
+        o = 0
+        for width in (n, m, n, n):
+            y[o: o + (H - 1) * width] = y[o + width: o + H * width]
+            y[o + (H - 1) * width: o + H * width] = 0.0
+            o += H * width
+        return z, y
+
+
+def _build_qp(A: np.ndarray, B: np.ndarray, umax: np.ndarray, horizon: int,
+              index: int) -> SaturatingQP:
+    n, m = B.shape
+    # x_scale: the largest change of each state under the full command over one index
+    reach = np.zeros(n)
+    Ak = np.eye(n)
+    for _ in range(max(index, 1)):
+        reach = np.maximum(reach, np.max(np.abs(Ak @ B * umax), axis=1))
+        Ak = A @ Ak
+    # states the full command never moves keep unit scale (they cannot be reached anyway)
+    floor = max(float(reach.max()), 1.0) * 1e-9
+    x_scale = np.where(reach > floor, reach, 1.0)
+    As = A * x_scale[None, :] / x_scale[:, None]
+    Bs = B * umax[None, :] / x_scale[:, None]
+    H = horizon
+    nu, nx = H * m, H * n
+    nz = nu + nx + 1
+    eye_H = sp.eye(H, format="csc")
+    sub_H = sp.eye(H, k=-1, format="csc")
+    dyn = sp.hstack([
+        -sp.kron(eye_H, sp.csc_matrix(Bs)),
+        sp.kron(eye_H, sp.eye(n)) - sp.kron(sub_H, sp.csc_matrix(As)),
+        sp.csc_matrix((nx, 1)),
+    ])
+    inputs = sp.hstack([sp.eye(nu), sp.csc_matrix((nu, nx + 1))])
+    states = sp.hstack([sp.csc_matrix((nx, nu)), sp.eye(nx), sp.csc_matrix((nx, 1))])
+    slack = sp.hstack([sp.csc_matrix((nx, nu + nx)), sp.csc_matrix(np.ones((nx, 1)))])
+    last = sp.csc_matrix(([1.0], ([0], [nz - 1])), shape=(1, nz))
+    Acon = sp.vstack([dyn, inputs, states - slack, states + slack, last], format="csc")
+    P = sp.diags(np.concatenate([np.ones(nu), np.zeros(nx + 1)]), format="csc")
+    q = np.zeros(nz)
+    q[-1] = SLACK_WEIGHT
+    return SaturatingQP(P=P, q=q, Acon=Acon, horizon=H, n=n, m=m, x_scale=x_scale, umax=umax,
+                        As=As, Bs=Bs, settings=dict(OSQP_SETTINGS))
+
+
+class OsqpSaturatingController:
+    """Saturation-aware terminal feedback ``u = k(e)``, ``|u_i| <= umax_i``, no limit cycle.
+
+    Far from the endpoint, a receding-horizon minimum-time step; near it, a
+    linear terminal law once that law stays unsaturated along its predicted
+    path (see the module docstring). One QP of fixed structure per solve
+    (:class:`SaturatingQP`, OSQP, warm-started from the previous plan shifted
+    by one sample).
+
+    Parameters
+    ----------
+    model : DiscreteModel
+        The design model (error coordinates ``e = x - x_target``).
+    umax : float or (m,) array_like, optional
+        Per-input limits; default the model's recorded limits
+        (``meta["umax"]`` or ``meta["dac_limit"]``).
+    mode : {"robust", "time-optimal"}
+        ``"time-optimal"``: the deadbeat gain as terminal law, the minimum time
+        on an exact model. ``"robust"`` (default): a linear law that tolerates
+        model error at the cost of a few extra steps: the receding
+        minimum-norm law over ``terminal_horizon`` steps, tuned for the
+        fastest worst-case decay over ``uncertainty``
+        (:func:`robust_terminal_gain`).
+    terminal_horizon : int, optional
+        Horizon ``H`` of the terminal minimum-norm law. Default: the deadbeat
+        gain in ``"time-optimal"`` mode, ``ROBUST_HORIZON_FACTOR`` times the
+        controllability index in ``"robust"`` mode. Given in
+        ``"time-optimal"`` mode it replaces the deadbeat gain.
+    max_horizon : int, optional
+        Largest horizon of the minimum-time search (the QP's size). Default:
+        ``max(MIN_MAX_HORIZON, 4 * terminal horizon)``.
+    uncertainty : (float, float) or None
+        Robust mode: relative frequency and decay-rate uncertainty of the
+        lightly damped modes the terminal gain is designed for (default
+        ``DEFAULT_UNCERTAINTY``); ``None``: the plain minimum-norm law.
+        Ignored in ``"time-optimal"`` mode.
+
+    Attributes
+    ----------
+    umax : (m,) ndarray
+    status : str
+        The last step's status, one of :data:`STATUSES`.
+    horizon : int or None
+        The last minimum-time horizon (``None`` in the terminal phase).
+    terminal_gain : (m, n) ndarray
+        The terminal law ``u = K e``.
+    qp : SaturatingQP
+        The fixed-structure problem.
+    solves : int
+        QP solves in the last step.
+
+    Raises
+    ------
+    ModelError
+        Unknown ``mode``, bad horizons, ``uncertainty`` or ``umax``.
+    NotControllableError
+        The model is not controllable.
+
+    Notes
+    -----
+    The robust preset is designed for *linear* model error in the lightly
+    damped modes (the belt mode's frequency and decay). Against nonlinear
+    error (gearhead backlash, stiction) a gentler terminal law settles better:
+    a longer ``terminal_horizon`` (about one belt period) with
+    ``uncertainty=None``, which is what the hardware layer's rig procedures use.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from deadbeat.models import load_model
+    >>> model = load_model("experiment")
+    >>> c = OsqpSaturatingController(model, umax=1300, mode="time-optimal")
+    >>> e = np.array([-30.0, -10.0, 0.0, 0.0])
+    >>> for k in range(14):
+    ...     e = model.A @ e + model.B @ c.make_step(e)
+    >>> bool(np.abs(e).max() < 0.5)
+    True
+    """
+
+    def __init__(self, model, *, umax=None, mode: str = "robust",
+                 terminal_horizon: int | None = None, max_horizon: int | None = None,
+                 uncertainty=DEFAULT_UNCERTAINTY):
+        import osqp
+
+        if mode not in MODES:
+            raise ModelError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+        self.model = model
+        self.mode = mode
+        self.umax = _umax(model, umax)
+        A, B = model.A, model.B
+        from deadbeat.synthesis import deadbeat_gain
+
+        dbg = deadbeat_gain(A, B)  # raises NotControllableError
+        self.index = int(dbg.index)
+        self.uncertainty = (None if mode == "time-optimal" or uncertainty is None
+                            else _uncertainty(uncertainty))
+        if terminal_horizon is None and mode == "time-optimal":
+            self.terminal_horizon = self.index
+            self.terminal_gain = np.array(dbg.G, dtype=float)
+        else:
+            if terminal_horizon is None:
+                self.terminal_horizon = ROBUST_HORIZON_FACTOR * self.index
+            else:
+                self.terminal_horizon = _horizon(terminal_horizon, "terminal_horizon",
+                                                 self.index)
+            if self.uncertainty is None:
+                self.terminal_gain = minimum_norm_gain(A, B, self.terminal_horizon,
+                                                       umax=self.umax)
+            else:
+                self.terminal_gain = robust_terminal_gain(
+                    model, horizon=self.terminal_horizon, uncertainty=self.uncertainty,
+                    umax=self.umax)
+        if max_horizon is None:
+            max_horizon = max(MIN_MAX_HORIZON, 4 * self.terminal_horizon)
+        self.max_horizon = _horizon(max_horizon, "max_horizon", self.index)
+        self._closed = A + B @ self.terminal_gain
+        self._nilpotent = bool(
+            np.abs(np.linalg.matrix_power(self._closed, self.n)).max()
+            <= 1e-9 * max(1.0, np.abs(A).max()) ** self.n
+        )
+        self.qp = _build_qp(A, B, self.umax, self.max_horizon, self.index)
+        self._solver = osqp.OSQP()
+        lo, hi = self.qp.bounds(np.zeros(self.n), self.max_horizon)
+        settings = dict(self.qp.settings)
+        settings["max_iter"] = PROBE_ITERATIONS
+        self._solver.setup(self.qp.P, self.qp.q, self.qp.Acon, lo, hi, **settings)
+        self._solved = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
+        self._max_iter = osqp.SolverStatus.OSQP_MAX_ITER_REACHED
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    @property
+    def n(self) -> int:
+        """Number of states."""
+        return self.model.n
+
+    @property
+    def m(self) -> int:
+        """Number of inputs."""
+        return self.model.m
+
+    def reset(self) -> None:
+        """Forget the horizon, the plan and the phase (before a new run)."""
+        self.status = "ok"
+        self.horizon: int | None = None
+        self.solves = 0
+        self._terminal = False
+        self._plan: np.ndarray | None = None  # scaled inputs v(0..H-1) of the last plan
+        self._warm: tuple[np.ndarray, np.ndarray] | None = None
+
+    def __repr__(self) -> str:
+        return (f"OsqpSaturatingController(model={self.model.name!r}, umax={self.umax.tolist()}, "
+                f"mode={self.mode!r}, terminal_horizon={self.terminal_horizon}, "
+                f"max_horizon={self.max_horizon})")
+
+    # ------------------------------------------------------------ the law
+    def terminal_admissible(self, e) -> bool:
+        """Whether the terminal law stays within ``umax`` along its whole predicted path from ``e``.
+
+        The path is the design model's closed loop ``e(k+1) = (A + B K) e(k)``,
+        followed until it reaches zero (a nilpotent law) or its scaled size
+        has decayed by ``PATH_DECAY``.
+        """
+        x = np.asarray(e, dtype=float) / self.qp.x_scale
+        Ks = self.terminal_gain * self.qp.x_scale[None, :] / self.umax[:, None]
+        Acl = self._closed * self.qp.x_scale[None, :] / self.qp.x_scale[:, None]
+        start = np.abs(x).max()
+        if start == 0.0:
+            return True
+        limit = self.n if self._nilpotent else 100 * self.terminal_horizon * self.n
+        for _ in range(limit):
+            if np.abs(Ks @ x).max() > 1.0 + BOUND_RTOL:
+                return False
+            x = Acl @ x
+            if np.abs(x).max() <= PATH_DECAY * start:
+                return True
+        return self._nilpotent
+
+    def make_step(self, e) -> np.ndarray:
+        """The command for the error ``e``: ``|u_i| <= umax_i``, never an exception mid-run.
+
+        ``status`` tells what the step did (:data:`STATUSES`).
+        """
+        e = np.asarray(e, dtype=float).reshape(-1)
+        if e.size != self.n:
+            raise ModelError(f"e must have {self.n} entries, got {e.size}")
+        self.solves = 0
+        if not np.all(np.isfinite(e)):
+            self.status = "solver-failed"
+            return np.zeros(self.m)
+        u_lin = self.terminal_gain @ e
+        if self._terminal and np.all(np.abs(u_lin) <= self.umax * (1 + BOUND_RTOL)):
+            self.status = "terminal"
+            return saturate(u_lin, self.umax)
+        if self.terminal_admissible(e):
+            self._terminal = True
+            self.horizon = None
+            self._plan = None
+            self.status = "terminal"
+            return saturate(u_lin, self.umax)
+        self._terminal = False
+        return self._min_time_step(e, u_lin)
+
+    # ------------------------------------------------------------ the QP
+    def _solve(self, e: np.ndarray, steps: int):
+        """One horizon: ``(result, ok, feasible)``; OSQP in chunks, stopped by a certificate.
+
+        Strongly infeasible horizons converge slowly (the slack's exact penalty makes the
+        optimum a degenerate vertex), yet the search only needs "no". Every
+        ``PROBE_ITERATIONS`` iterations the terminal rows' multipliers are tried as a
+        separating direction (:meth:`SaturatingQP.infeasibility_certificate`): when one
+        proves the target unreachable in ``steps`` steps, the solve stops there.
+        """
+        lo, hi = self.qp.bounds(e, steps)
+        self._solver.update(l=lo, u=hi)
+        self.solves += 1
+        total = 0
+        budget = int(self.qp.settings["max_iter"])
+        while True:
+            res = self._solver.solve(raise_error=False)
+            total += int(res.info.iter)
+            finite = bool(np.all(np.isfinite(res.x))) and bool(np.all(np.isfinite(res.y)))
+            if not finite:
+                return res, False, False
+            if res.info.status_val in self._solved:
+                return res, True, float(res.x[-1]) <= FEASIBILITY_TOL
+            if self.qp.infeasibility_certificate(res.y, e, steps):
+                return res, True, False
+            if res.info.status_val != self._max_iter or total >= budget:
+                break
+        if res.info.status_val == self._max_iter and res.x[-1] > FEASIBILITY_TOL:
+            # an unconverged iterate still far from zero slack: treat as "no" (the search then
+            # takes a longer horizon, never an unreachable one)
+            return res, True, False
+        return res, False, False
+
+    def _min_time_step(self, e: np.ndarray, u_lin: np.ndarray) -> np.ndarray:
+        H = self.max_horizon
+        if self._warm is not None:
+            self._solver.warm_start(x=self._warm[0], y=self._warm[1])
+        best = None  # (steps, res) of the shortest feasible horizon found
+        failed = False
+
+        def attempt(steps: int) -> bool:
+            nonlocal best, failed
+            res, ok, feasible = self._solve(e, steps)
+            if not ok:
+                failed = True
+                return False
+            if feasible:
+                if best is None or steps < best[0]:
+                    best = (steps, res)
+                return True
+            return False
+
+        lo, hi = 1, H  # the answer lies in [lo, hi] once hi is known feasible
+        if self.horizon is not None:
+            # the previous horizon minus one: the answer whenever the model is exact (a
+            # shorter one would have made the previous horizon shorter too); under model error
+            # gallop upward from it (N, N+1, N+3, ...) and bisect
+            probe, stride = max(self.horizon - 1, 1), 1
+            lo = probe
+            while probe < H:
+                if attempt(probe):
+                    hi = probe
+                    break
+                lo = probe + 1
+                probe = min(lo + stride, H)
+                stride *= 2
+        if best is None:
+            if not attempt(H):
+                return self._fallback(e, u_lin, failed)
+            hi = H
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if attempt(mid):
+                hi = mid
+            else:
+                lo = mid + 1
+        steps, res = best
+        self.horizon = steps
+        self._store(res)
+        self.status = "min-time"
+        return saturate(res.x[: self.m] * self.umax, self.umax)
+
+    def _store(self, res) -> None:
+        self._plan = res.x[: self.max_horizon * self.m].copy()
+        self._warm = self.qp.shift(res.x, res.y)
+
+    def _fallback(self, e: np.ndarray, u_lin: np.ndarray, failed: bool) -> np.ndarray:
+        if not failed:
+            # the horizon-H solution: bounded, smallest error left at H (best reduction)
+            res, ok, _ = self._solve(e, self.max_horizon)
+            if ok:
+                self.horizon = self.max_horizon
+                self._store(res)
+                self.status = "infeasible"
+                return saturate(res.x[: self.m] * self.umax, self.umax)
+        self.status = "solver-failed"
+        self.horizon = None
+        self._warm = None
+        if self._plan is not None and np.any(self._plan[self.m:]):
+            v = self._plan[self.m: 2 * self.m].copy()
+            self._plan = np.concatenate([self._plan[self.m:], np.zeros(self.m)])
+            return saturate(v * self.umax, self.umax)
+        self._plan = None
+        return saturate(u_lin, self.umax)
+
+
+# ----------------------------------------------------------------------------- the old C
 #: Flags for OSQP's generated sources (third-party code): the same strict set as the
 #: controller's own files, minus the five warnings OSQP 1.x's embedded sources trigger
 #: (unused static helpers and debug parameters, a missing ``owned`` field initializer in
@@ -71,57 +593,16 @@ POLISH_BOUND_TOL = 1e-6
 POLISH_RESIDUAL_TOL = 1e-9
 POLISH_RESIDUAL_TOL_FLOAT = 1e-4
 
-_STATUS_CODES = {
-    "ok": 0,
-    "min-time": 1,
-    "terminal": 2,
-    "infeasible": 3,
-    "solver-failed": 4,
-}
 
-
-@dataclass(frozen=True)
-class SaturatingParts:
-    """What ``export_c`` splices into the folder for the saturating controller."""
-
-    body: str
-    header: str
-    readme: str
-    files: Mapping[str, bytes]
-    make: Mapping[str, str]
-    details: Mapping[str, object]
-    casadi_functions: tuple = field(default_factory=tuple)
-
-
-def _controller(model, umax, mode, controller):
-    from ._saturating import SaturatingController
-
-    if controller is None:
-        try:
-            return SaturatingController(model, umax=umax, mode=mode)
-        except ValueError as exc:  # a bad mode, a model that is not controllable
-            raise ExportError(f"no saturating controller for this model: {exc}") from exc
-    if not isinstance(controller, SaturatingController):
-        raise ExportError(
-            f"saturating must be a SaturatingController, got {type(controller).__name__}"
-        )
-    if controller.model.n != model.n or controller.model.m != model.m or not (
-        np.array_equal(controller.model.A, model.A) and np.array_equal(controller.model.B, model.B)
-    ):
-        raise ExportError("the SaturatingController was designed on another model")
-    if not np.array_equal(controller.umax, umax):
-        raise ExportError(
-            f"the SaturatingController has umax {controller.umax.tolist()}, not {umax.tolist()}"
-        )
-    return controller
 
 
 def _osqp_code(qp, prefix: str, use_float: bool) -> dict[str, bytes]:
     """OSQP's generated folder for ``qp`` (embedded mode 2), as relative path -> bytes."""
+    import sys
+
     import osqp
 
-    from . import _saturating as sat
-
+    sat = sys.modules[__name__]
     settings = dict(qp.settings)
     settings.update(
         polishing=False,  # not in OSQP's embedded code: the exact polish below instead
@@ -148,7 +629,7 @@ def _osqp_code(qp, prefix: str, use_float: bool) -> dict[str, bytes]:
                 continue
             files[f"osqp/{rel}"] = path.read_bytes()
     if f"osqp/{prefix}_qp_workspace.c" not in files:
-        raise ExportError("OSQP code generation did not write the workspace")
+        raise RuntimeError("OSQP code generation did not write the workspace")
     return files
 
 
@@ -865,14 +1346,14 @@ def _casadi_functions(P: str, ctrl, qp):
     return (terminal, path, rhs)
 
 
-def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, mode: str,
-                     controller=None) -> SaturatingParts:
-    """Generate the saturating controller's C for :func:`export_c`."""
-    from . import _saturating as sat
+def _body(ctrl, P: str, use_float: bool):
+    """The old NAME.c body and the casadi functions it calls."""
+    import sys
 
-    ctrl = _controller(model, umax, mode, controller)
+    from deadbeat.synthesis._export_names import c_array, c_number
+
+    sat = sys.modules[__name__]
     qp = ctrl.qp
-    P = prefix
     real = "float" if use_float else "double"
     funcs = _casadi_functions(P, ctrl, qp)
     sizes = [f.sz_arg() for f in funcs], [f.sz_res() for f in funcs], \
@@ -910,83 +1391,65 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
         SZIW=max(1, *sizes[2]),
         SZW=max(1, *sizes[3]),
     )
-    header = Template(_HEADER).substitute(P=P, H=qp.horizon)
-    files = _osqp_code(qp, P, use_float)
-    eps = C_EPS_FLOAT if use_float else qp.settings.get("eps_abs")
-    make = {
-        "note": (
-            "\n# OSQP's generated solver in osqp/ (third-party code) compiles with OSQP_CFLAGS:"
-            "\n# the same warnings minus five that OSQP's own sources trigger, no -Werror."
-        ),
-        "vars": (
-            "OSQP_CFLAGS = " + " ".join(OSQP_WARNING_FLAGS) + "\n"
-            "OSQP_INC = -Iosqp/inc/public -Iosqp/inc/private -Iosqp\n"
-            f"OSQP_SRCS = $(wildcard osqp/src/*.c) osqp/{P}_qp_workspace.c\n"
-            "OSQP_OBJS = $(OSQP_SRCS:.c=.o)\n"
-        ),
-        "objs": " $(OSQP_OBJS)",
-        "deps": f" osqp/{P}_qp_workspace.h",
-        "inc": " -Iosqp/inc/public -Iosqp",
-        "rules": (
-            "\nosqp/%.o: osqp/%.c\n\t$(CC) $(OSQP_CFLAGS) $(OSQP_INC) -c $< -o $@\n"
-        ),
-        "clean": " $(OSQP_OBJS)",
-        "build": f" osqp/src/*.c osqp/{P}_qp_workspace.c -Iosqp/inc/public -Iosqp/inc/private "
-                 "-Iosqp",
+    return body, funcs
+
+
+def write_osqp_export(model, out_dir, *, umax: float, mode: str, x0, prefix: str = "base",
+                      controller=None) -> Path:
+    """The old generated folder (controller, plant step, OSQP's sources in ``osqp/``)."""
+    import casadi
+
+    from deadbeat import __version__
+    from deadbeat.synthesis import _export_casadi as cgen
+    from deadbeat.synthesis import _export_templates as tpl
+    from deadbeat.synthesis._export_names import c_comment_text
+
+    ctrl = controller or OsqpSaturatingController(model, umax=umax, mode=mode)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    body, funcs = _body(ctrl, prefix, False)
+    spec = tpl.CSpec(
+        prefix=prefix, controller="saturating", nx=model.n, nu=model.m, dt=model.dt,
+        use_float=False, umax=ctrl.umax, model_name=c_comment_text(model.name),
+        state_names=tuple(model.states), input_names=tuple(model.inputs), units="",
+        state_definition="", x0=np.asarray(x0, float), example_steps=60,
+        tool_version=__version__, casadi_version=casadi.__version__,
+        extra_header=Template(_HEADER).substitute(P=prefix, H=ctrl.qp.horizon))
+    law = cgen.generate(list(funcs), prefix=f"{prefix}_cg", use_float=False)
+    plant = cgen.generate([cgen.linear_step_function(f"{prefix}_cg_plant", model.A, model.B)],
+                          prefix=f"{prefix}_cgp", use_float=False)
+    files = {
+        f"{prefix}.h": tpl.header(spec),
+        f"{prefix}.c": tpl.source(spec, law, body=body),
+        f"{prefix}_plant.h": tpl.plant_header(spec),
+        f"{prefix}_plant.c": tpl.plant_source(spec, plant, plant.sizes[f"{prefix}_cg_plant"]),
     }
-    readme = "\n".join([
-        "## The saturating controller",
-        "",
-        f"`{P}_step` is `deadbeat.synthesis.SaturatingController` (mode `{ctrl.mode}`, terminal "
-        f"horizon {ctrl.terminal_horizon}, largest horizon {qp.horizon}) transcribed: far "
-        "from the endpoint a receding-horizon minimum-time step (one QP per horizon tried, "
-        "OSQP, warm-started from the previous plan shifted by one sample); near it the linear "
-        "terminal law once it stays within umax along its predicted path. It keeps its "
-        f"warm-start state inside the module (`{P}_reset()` before a move). After each step "
-        f"`{P}_status()` says what it did: `{P}_STATUS_MIN_TIME`, `{P}_STATUS_TERMINAL`, "
-        f"`{P}_STATUS_INFEASIBLE` (target beyond {qp.horizon} steps: the bounded command that "
-        f"leaves the smallest error) or `{P}_STATUS_SOLVER_FAILED` (the previous plan shifted, "
-        f"or the saturated terminal law); `{P}_horizon()` is the horizon N of the last QP step.",
-        "",
-        "Timing: every step after the first is warm-started from the previous plan and needs "
-        "one QP solve (tens of ADMM iterations, well under a millisecond on a PC). The first "
-        f"step after `{P}_reset()` searches the horizon cold (a bisection over up to "
-        f"{qp.horizon} steps, several QP solves, tens of milliseconds on a PC): call "
-        f"`{P}_step` once when the move is armed, outside the sample interrupt, with the "
-        "error the move starts from, then reset nothing and run the loop.",
-        "",
-        f"The QP ({qp.n_variables} variables, {qp.n_constraints} constraints) is OSQP's "
-        "generated embedded code (mode 2, in `osqp/`: OSQP's sources and the workspace "
-        "with the problem data, scaled and factored at generation). It runs ADMM with the "
-        f"Python controller's tolerances (eps_abs = eps_rel = {eps:g}) in chunks of "
-        f"{sat.PROBE_ITERATIONS} iterations with the controller's infeasibility certificate "
-        f"between chunks, at most {qp.settings['max_iter']} per horizon. OSQP's embedded code "
-        "has no polish step, so an exact polish for this QP (Newton on the n terminal "
-        "multipliers from the ADMM active set) replaces the ADMM sequence. No memory "
-        "is allocated at run time. OSQP's sources compile with "
-        "`OSQP_CFLAGS` in the Makefile: the strict flags minus `-Wno-unused-function "
-        "-Wno-unused-parameter -Wno-missing-field-initializers -Wno-parentheses "
-        "-Wno-empty-body`, which OSQP's own code needs; the controller's files compile with "
-        "the strict flags.",
-    ])
-    details = {
-        "solver": f"OSQP {_osqp_version()} code generation (embedded mode 2)",
-        "mode": ctrl.mode,
-        "terminal_horizon": ctrl.terminal_horizon,
-        "max_horizon": qp.horizon,
-        "n_variables": qp.n_variables,
-        "n_constraints": qp.n_constraints,
-        "eps": eps,
-        "status_codes": dict(_STATUS_CODES),
-        "third_party_cflags": list(OSQP_WARNING_FLAGS),
-        "include_dirs": ["osqp/inc/public", "osqp/inc/private", "osqp"],
-        "controller_kwargs": {"mode": ctrl.mode},
-    }
-    return SaturatingParts(body=body, header=header, readme=readme, files=files, make=make,
-                           details=details, casadi_functions=funcs)
+    for name, text in files.items():
+        (out / name).write_text(text)
+    for name, data in _osqp_code(ctrl.qp, prefix, False).items():
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        (out / name).write_bytes(data)
+    return out
 
 
-def _osqp_version() -> str:
-    import osqp
-
-    return getattr(osqp, "__version__", "")
+def build_osqp_example(folder: Path, main_source: str, exe: Path, *, prefix: str = "base",
+                       cc: str = "cc") -> Path:
+    """Compile ``main_source`` against the old folder: OSQP's sources with its own flags."""
+    folder = Path(folder)
+    incs = [f"-I{folder / d}" for d in ("osqp/inc/public", "osqp/inc/private", "osqp")]
+    work = Path(tempfile.mkdtemp(prefix="osqp-baseline-"))
+    try:
+        objs = []
+        for i, src in enumerate(sorted((folder / "osqp").rglob("*.c"))):
+            obj = work / f"o{i}.o"
+            subprocess.run([cc, *OSQP_WARNING_FLAGS, *incs, "-c", str(src), "-o", str(obj)],
+                           check=True, capture_output=True)
+            objs.append(str(obj))
+        main = work / "main.c"
+        main.write_text(main_source)
+        subprocess.run([cc, "-std=c99", "-O2", f"-I{folder}", *incs, str(folder / f"{prefix}.c"),
+                        str(folder / f"{prefix}_plant.c"), str(main), *objs, "-o", str(exe),
+                        "-lm"], check=True, capture_output=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return exe
