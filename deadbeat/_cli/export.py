@@ -109,6 +109,12 @@ def export_c_command(
     example_steps: int = typer.Option(
         None, "--example-steps", help="Samples example_main runs (default 60)."
     ),
+    board: bool = typer.Option(
+        False, "--board",
+        help="Add the board firmware (board/): the portable C core that speaks the rig "
+        "protocol and runs the controller's rig step in the sample interrupt, and a POSIX "
+        "host build ('make -C DIR board-host').",
+    ),
     dt: float = DT_OPTION,
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
@@ -130,6 +136,17 @@ def export_c_command(
         raise BadInput("--controller sequence needs --x0 (the initial error the tables are for)")
     aim_v = parse_vector(aim, "--aim")
     mech = _mechanical(model, plant) if plant == "nonlinear" else None
+    if board:
+        from ..hardware import check_board_target
+
+        if controller == "sequence":
+            raise BadInput("--board runs a feedback controller in the sample interrupt "
+                           "(--controller deadbeat or saturating), not open-loop tables")
+        if rig is False:
+            raise BadInput("--board runs the controller's rig step (encoder counts in, DAC "
+                           "counts out): drop --no-rig")
+        rig = True  # the board needs NAME_rig_step; export_c refuses a model without one
+        check_board_target(out, force=force)  # before anything is written
     r = export_c(
         m, controller=controller, out_dir=out, prefix=prefix, umax=_umax(umax, m.m), x0=e0,
         use_float=use_float, force=force, method=method, steps=steps, mode=mode, rig=rig,
@@ -156,6 +173,14 @@ def export_c_command(
         "build_command": r.build_command,
         "details": {k: v for k, v in r.details.items() if k != "casadi_sizes"},
     }
+    fw = None
+    if board:
+        from ..hardware import write_board
+
+        fw = write_board(r, m, mode=mode, force=force)
+        data["files"] += [str(p) for p in fw.files if str(p) not in data["files"]]
+        data["board"] = {"controller_hash": f"{fw.controller_hash:016x}", "name": fw.name,
+                         "build_command": fw.build_command, "run_command": fw.run_command}
 
     def human(con):
         real = "float" if r.use_float else "double"
@@ -176,6 +201,9 @@ def export_c_command(
         if r.prefix != prefix:
             con.print(f"  prefix sanitized from {prefix!r}", markup=False, highlight=False)
         con.print(f"  build: cd {r.out_dir} && make run", markup=False, highlight=False)
+        if fw is not None:
+            con.print(f"  board: {fw.build_command}, then {fw.run_command} (controller hash "
+                      f"{fw.controller_hash:016x})", markup=False, highlight=False)
 
     emit(data, human, as_json)
 

@@ -201,16 +201,28 @@ def emulate(
         False, "--reset-on-connect",
         help="Give every connection a fresh rig (at rest, counters 0); for tests."),
     protocol: int = typer.Option(
-        2, "--protocol",
-        help="Newest protocol version spoken: 2 (32-bit counts) or 1 (an older board: raw "
-        "12-bit counters on the wire)."),
+        3, "--protocol",
+        help="Newest protocol version spoken: 3 (the on-board move), 2 (32-bit counts) or 1 "
+        "(an older board: raw 12-bit counters on the wire)."),
+    model: str = typer.Option(
+        None, "--model",
+        help="With --controller: the model (built-in name or JSON) of the controller the "
+        "emulator runs on-board, as a board exported with 'export-c --board' runs it."),
+    controller: str = typer.Option(None, "--controller",
+                                   help="The on-board controller: deadbeat or saturating."),
+    umax: float = typer.Option(
+        None, "--umax",
+        help="The on-board controller's command limit, DAC counts (default: the model's "
+        "recorded limit, as export-c)."),
+    mode: str = typer.Option("robust", "--mode",
+                             help="The on-board saturating controller's mode."),
 ) -> None:
     """Serve the simulated rig over TCP with the rig wire protocol (docs/rig-protocol.md)."""
     from ..hardware import run_emulator
 
     run_emulator(listen, config=config, lockstep=lockstep, allow_remote=allow_remote,
                  faults=fault, events=events, reset_on_connect=reset_on_connect,
-                 protocol=protocol)
+                 protocol=protocol, model=model, controller=controller, umax=umax, mode=mode)
 
 
 @rig_app.command("test-run")
@@ -286,8 +298,15 @@ def move_cmd(
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
     tol: float = typer.Option(25.0, "--tol", help="Settled: position errors within this, counts."),
-    umax: float = typer.Option(1300.0, "--umax",
-                               help="Saturating controller's command limit, DAC counts."),
+    umax: float = typer.Option(
+        None, "--umax",
+        help="Saturating controller's command limit, DAC counts (default 1300; with "
+        "--on-board: the limit the board was exported with, default the model's recorded one)."),
+    on_board: bool = typer.Option(
+        False, "--on-board",
+        help="Run the board's own controller in its sample interrupt (protocol 3; a board "
+        "from 'export-c --board'): --model, --controller, --umax, --mode must be those it was "
+        "exported with; the samples stream back, logged and judged as a host-run move."),
     shaper: str = typer.Option("zv", "--shaper", help="Shaper of --controller shaped: zv, zvd, "
                                "ei."),
     gains: str = typer.Option("0.5,3", "--gains",
@@ -332,6 +351,13 @@ def move_cmd(
         raise BadInput(f"--shaper must be zv, zvd or ei, got '{shaper}'")
     if horizon is not None and horizon < 1:
         raise BadInput(f"--horizon must be a positive number of samples, got {horizon}")
+    if umax is not None and not umax > 0:
+        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
+    if on_board and controller not in ("deadbeat", "saturating"):
+        raise BadInput(f"--on-board runs the board's own controller: --controller deadbeat or "
+                       f"saturating, got '{controller}'")
+    if on_board and (port in (None, "", "sim")):
+        raise BadInput("--on-board needs a board or the emulator (--port URL)")
     if controller != "pd" and model is None:
         raise BadInput(f"--controller {controller} needs --model (identify one from a test "
                        "run: deadbeat rig test-run, then deadbeat identify)")
@@ -350,7 +376,7 @@ def move_cmd(
         res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
                    force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
                    horizon=horizon, mode=mode, gains=pd_gains,
-                   realtime=realtime or None, max_overruns=max_overruns)
+                   realtime=realtime or None, max_overruns=max_overruns, on_board=on_board)
     data = res.summary()
 
     def human(con):
@@ -361,8 +387,9 @@ def move_cmd(
         else:
             how = "did not settle within the duration"
         err = ", ".join(f"{e:+.0f}" for e in res.final_error)
-        con.print(f"{controller} move to {aim[0]:g},{aim[1]:g}: {how}; final error {err} counts; "
-                  f"peak command {res.peak_command}")
+        where = " on the board" if on_board else ""
+        con.print(f"{controller} move{where} to {aim[0]:g},{aim[1]:g}: {how}; final error {err} "
+                  f"counts; peak command {res.peak_command}")
         con.print(f"timing: {_timing_line(data['timing'])}")
         if output is not None:
             con.print(f"log: {output}")

@@ -4,11 +4,22 @@
     emulator at socket://127.0.0.1:PORT serving a SimRig)
     SampleLoop: fixed period, timing statistics, safety, every sample logged
     procedures: test_run (identification data), move (verification), session
+    board firmware: write_board (the C core, its interface and the POSIX host build,
+    generated with an exported controller); run_on_board (the controller on the board)
 """
 
 from ._demo import DemoResult, demo
 from ._emulator import run_emulator
+from ._firmware import BoardFirmware, check_board_target, write_board
 from ._loop import LOG_COLUMNS, LoopResult, SampleLoop, TimingStats, timing_stats
+from ._onboard import (
+    BOARD_CONTROLLERS,
+    OnBoardSample,
+    board_controller,
+    controller_description,
+    controller_fingerprint,
+    run_on_board,
+)
 from ._procedures import (
     CONTROLLERS,
     MoveAborted,
@@ -30,6 +41,15 @@ from ._serial import SerialRig
 from ._simrig import DEFAULT_SIMRIG_CONFIG, SimPlant, SimRig, SimRigConfig, load_simrig_config
 
 __all__ = [
+    "BOARD_CONTROLLERS",
+    "BoardFirmware",
+    "OnBoardSample",
+    "board_controller",
+    "check_board_target",
+    "controller_description",
+    "controller_fingerprint",
+    "run_on_board",
+    "write_board",
     "run_emulator",
     "DemoResult",
     "demo",

@@ -29,12 +29,20 @@ def main(argv: list[str] | None = None) -> int:
                      help="A fresh rig for every connection (tests).")
     emu.add_argument("--protocol", type=int, default=PROTOCOL_VERSION,
                      help="Newest protocol version spoken (1: an older board, raw 12-bit "
-                     "counters on the wire).")
+                     "counters on the wire; 2: no on-board move).")
+    emu.add_argument("--model", help="Model (built-in name or JSON) of the on-board "
+                     "controller (protocol 3's on-board move).")
+    emu.add_argument("--controller", help="On-board controller: deadbeat or saturating.")
+    emu.add_argument("--umax", type=float, help="Its command limit, DAC counts (default: the "
+                     "model's recorded limit, as export-c).")
+    emu.add_argument("--mode", default="robust", help="The saturating controller's mode.")
     args = parser.parse_args(argv)
     try:
         run_emulator(args.listen, config=args.config, lockstep=args.lockstep,
                      allow_remote=args.allow_remote, faults=args.fault, events=args.events,
-                     reset_on_connect=args.reset_on_connect, protocol=args.protocol)
+                     reset_on_connect=args.reset_on_connect, protocol=args.protocol,
+                     model=args.model, controller=args.controller, umax=args.umax,
+                     mode=args.mode)
     except (ValueError, FileNotFoundError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2

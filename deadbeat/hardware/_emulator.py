@@ -18,9 +18,12 @@ connection that sends no HELLO within :data:`HELLO_TIMEOUT` is closed, so an
 idle client never blocks the others. The watchdog commands 0 when the holder
 is silent for longer than it asked for in HELLO, and losing its connection
 commands 0. Protocol versions 1 (raw 12-bit counters) and 2 (32-bit counts
-extended at every tick) are both spoken, or only 1 with ``protocol=1`` (an
-older board, for tests). Faults can be injected for tests: drop an EXCHANGE,
-garble a reply's checksum, close the connection mid-move.
+extended at every tick) and 3 (version 2 and the on-board move) are spoken, or
+only the older ones with ``protocol=1`` or ``2`` (an older board, for tests).
+Given an :class:`~deadbeat.hardware.OnBoardController`, the emulator runs it
+on-board as a board exported with ``export-c --board`` runs its C: armed by ARM,
+one step at every tick, every sample streamed back. Faults can be injected for
+tests: drop an EXCHANGE, garble a reply's checksum, close the connection mid-move.
 """
 
 from __future__ import annotations
@@ -171,11 +174,15 @@ class Emulator:
     protocol : int, optional
         The newest protocol version spoken (default :data:`PROTOCOL_VERSION`; 1: an
         older board that sends raw 12-bit counters).
+    on_board : OnBoardController, optional
+        The controller an on-board move runs (protocol version 3); its hash is in the
+        HELLO reply. Default: none (ARM is refused).
     """
 
     def __init__(self, config: SimRigConfig, *, lockstep: bool = False,
                  faults: Sequence[Fault] = (), events: str | os.PathLike | None = None,
-                 reset_on_connect: bool = False, protocol: int = P.PROTOCOL_VERSION):
+                 reset_on_connect: bool = False, protocol: int = P.PROTOCOL_VERSION,
+                 on_board=None):
         if protocol not in P.PROTOCOL_VERSIONS:
             raise ValueError(f"--protocol must be one of "
                              f"{', '.join(map(str, sorted(P.PROTOCOL_VERSIONS)))}, got {protocol}")
@@ -186,6 +193,7 @@ class Emulator:
         self.faults = tuple(faults)
         self.event = _EventLog(events)
         self.versions = tuple(sorted(v for v in P.PROTOCOL_VERSIONS if v <= protocol))
+        self.on_board = on_board
         self.watchdog_trips = 0
         self.exchanges_total = 0
         self.owner: _Session | None = None
@@ -242,6 +250,10 @@ class Emulator:
         while not (should_stop and should_stop()):
             now = time.monotonic()
             timeout = min([0.2, *(s.timeout(now) for s in self.sessions)])
+            owner = self.owner
+            if owner is not None and self.lockstep and owner.move_due():
+                self._guard(owner, owner.run_lockstep_samples)
+                timeout = 0.0
             readable, _, _ = select.select([srv, *(s.conn for s in self.sessions)], [], [],
                                            max(0.0, timeout))
             owner = self.owner
@@ -342,6 +354,9 @@ class _Session:
         self.cache: tuple[int, int, bytes] | None = None  # (type, seq, reply frame)
         self.pending: tuple[int, bool] | None = None  # (seq, garble) awaiting the next tick
         self.running = False
+        self.move: _Move | None = None  # an armed on-board move
+        self.history: dict[int, bytes] = {}  # its last samples, as sent
+        self._ended: _Move | None = None  # the move that ended (its samples may be asked for)
 
     # Transport ----------------------------------------------------------------------------
 
@@ -386,10 +401,14 @@ class _Session:
 
     def check_watchdog(self, now: float) -> None:
         emu = self.emu
-        if self.ready and now - self.last_frame > self.watchdog and any(emu.plant.command):
+        if self.ready and now - self.last_frame > self.watchdog and (
+                any(emu.plant.command) or self.move is not None):
             emu.watchdog_trips += 1
             self.status |= P.Status.WATCHDOG | P.Status.SAFE
             self.running = False
+            if self.move is not None:
+                emu._catch_up(now)
+                self.end_move(P.End.WATCHDOG)
             emu._command_zero(f"watchdog: host silent for more than {self.watchdog:g} s")
 
     def on_readable(self) -> None:
@@ -409,7 +428,9 @@ class _Session:
         emu._catch_up(self.next_tick)
         self.tick += 1
         self.next_tick += self.dt
-        if self.pending is not None:
+        if self.move is not None:
+            self.move_sample()
+        elif self.pending is not None:
             seq, garble = self.pending
             self.pending = None
             req = P.Frame(P.MsgType.EXCHANGE, seq, b"")
@@ -451,6 +472,9 @@ class _Session:
                 if fault.kind == "close" and fault.at == self.exchanges:
                     emu.event("fault", kind="close", seq=f.seq, exchange=self.exchanges)
                     raise _Closed("fault injection: closed mid-move")
+        if f.type == T.ACK and self.version >= P.ON_BOARD_VERSION:
+            self.on_ack(f)  # not answered, not cached
+            return
         # A retry of the last request: answer again, do not execute again.
         if self.cache is not None and self.cache[0] == f.type and self.cache[1] == f.seq:
             garble = f.type == T.EXCHANGE and any(
@@ -468,6 +492,11 @@ class _Session:
             T.EXCHANGE: self.on_exchange, T.READ: self.on_read, T.ZERO: self.on_zero,
             T.SAFE: self.on_safe, T.STATUS: self.on_status, T.BYE: self.on_bye,
         }.get(f.type)
+        if f.type == T.ARM and self.version >= P.ON_BOARD_VERSION:
+            handler = self.on_arm
+        if self.move is not None and f.type in (T.EXCHANGE, T.ZERO):
+            self.error(f, P.ErrorCode.ON_BOARD, "an on-board move is running (SAFE stops it)")
+            return
         if handler is None:
             self.error(f, P.ErrorCode.FRAME, f"unknown frame type 0x{f.type:02x}")
             return
@@ -481,8 +510,9 @@ class _Session:
             self.error(f, P.ErrorCode.FRAME, str(exc))
             return
         if hello.version not in emu.versions:
-            spoken = (f"version {emu.versions[0]}" if len(emu.versions) == 1 else
-                      "versions " + " and ".join(map(str, emu.versions)))
+            names = list(map(str, emu.versions))
+            spoken = (f"version {names[0]}" if len(names) == 1 else
+                      "versions " + ", ".join(names[:-1]) + " and " + names[-1])
             self.error(f, P.ErrorCode.VERSION,
                        f"the board speaks protocol {spoken}, the host asked for {hello.version}")
             return
@@ -501,6 +531,9 @@ class _Session:
         self.dt = dt
         self.watchdog = (hello.watchdog_ms * 1e-3 if hello.watchdog_ms
                          else max(0.1, DEFAULT_WATCHDOG_PERIODS * dt))
+        if self.move is not None:
+            emu._catch_up(time.monotonic())
+            self.end_move(P.End.SAFE)
         emu._command_zero("hello")
         self.ready = True
         self.last_frame = time.monotonic()
@@ -511,11 +544,15 @@ class _Session:
         self.cache = None
         self.next_tick = time.monotonic() + dt
         flags = P.HelloReply.LOCKSTEP if emu.lockstep else P.HelloReply.CLOCKED
+        board = emu.on_board if hello.version >= P.ON_BOARD_VERSION else None
+        if board is not None:
+            flags |= P.HelloReply.ON_BOARD
         reply = P.HelloReply(
             hello.version, 1, 2, cfg.counter_bits, cfg.counts_per_rev, cfg.dac_min,
             cfg.dac_max, round(dt * 1e6), round(cfg.dt_min * 1e6), round(cfg.dt_max * 1e6), flags,
-            round(2.0 * cfg.dac_volts / (1 << cfg.dac_bits) * 1e6), cfg.name,
-            round(self.watchdog * 1e3),
+            round(2.0 * cfg.dac_volts / (1 << cfg.dac_bits) * 1e6),
+            cfg.name if board is None else f"{cfg.name}: {board.description}",
+            round(self.watchdog * 1e3), 0 if board is None else board.hash,
         )
         emu.event("hello", dt=dt, watchdog=self.watchdog, version=hello.version,
                   mode="lockstep" if emu.lockstep else "wall-clock")
@@ -569,6 +606,9 @@ class _Session:
         self.running = False
         self.pending = None
         self.status |= P.Status.SAFE
+        if self.move is not None:
+            self.emu._catch_up(time.monotonic())
+            self.end_move(P.End.SAFE)
         self.emu._command_zero("host SAFE")
         self.reply(f, P.MsgType.SAFE | P.MsgType.REPLY)
 
@@ -579,23 +619,172 @@ class _Session:
         self.reply(f, P.MsgType.STATUS | P.MsgType.REPLY, payload)
 
     def on_bye(self, f: P.Frame) -> None:
+        if self.move is not None:
+            self.emu._catch_up(time.monotonic())
+            self.end_move(P.End.SAFE)
         self.emu._command_zero("host BYE")
         self.reply(f, P.MsgType.BYE | P.MsgType.REPLY)
         raise _Closed("host said BYE")
+
+    # The on-board move (version 3) ------------------------------------------------------
+
+    def on_arm(self, f: P.Frame) -> None:
+        emu = self.emu
+        board = emu.on_board
+        if board is None:
+            self.error(f, P.ErrorCode.ON_BOARD, "this board has no on-board controller")
+            return
+        if self.move is not None:
+            self.error(f, P.ErrorCode.ON_BOARD, "an on-board move is already running")
+            return
+        try:
+            arm = P.Arm.unpack(f.payload, 2)
+        except RigError as exc:
+            self.error(f, P.ErrorCode.FRAME, str(exc))
+            return
+        if abs(self.dt - board.dt) > 1e-9:
+            self.error(f, P.ErrorCode.SAMPLE_TIME,
+                       f"the on-board controller was designed for a sample period of "
+                       f"{board.dt * 1e3:g} ms; the board runs at {self.dt * 1e3:g} ms")
+            return
+        self.running = False
+        self.pending = None
+        self.status = 0
+        self.history = {}
+        self.move = _Move(arm, board.begin(arm.target))
+        emu.event("arm", max_samples=arm.max_samples)
+        self.reply(f, P.MsgType.ARM | P.MsgType.REPLY, self.tick.to_bytes(4, "big"))
+
+    def on_ack(self, f: P.Frame) -> None:
+        try:
+            ack = P.Ack.unpack(f.payload)
+        except RigError as exc:
+            self.error(f, P.ErrorCode.FRAME, str(exc))
+            return
+        mv = self.last_move
+        if mv is None:
+            return
+        if mv.acked < ack.next <= mv.produced:
+            mv.acked = ack.next
+        if ack.resend:
+            for k in range(ack.next, mv.produced):
+                frame = self.history.get(k)
+                if frame is not None:
+                    self.send(frame)
+
+    @property
+    def last_move(self) -> _Move | None:
+        return self.move if self.move is not None else getattr(self, "_ended", None)
+
+    def move_due(self) -> bool:
+        mv = self.move
+        return mv is not None and mv.produced - mv.acked < P.SAMPLE_HISTORY
+
+    def run_lockstep_samples(self) -> None:
+        """Lock-step: the next samples of the move, back to back, as far as the host allows."""
+        emu = self.emu
+        for _ in range(8):
+            if not self.move_due():
+                return
+            if self.move.k > 0:  # sample 0: the counts at arming
+                emu.plant.advance(self.dt)
+                self.tick += 1
+            self.move_sample()
+
+    def _record(self, end: int, detail: int = 0) -> None:
+        mv = self.move
+        wide = self.emu.counters(P.ON_BOARD_VERSION)
+        frame = P.encode_frame(P.MsgType.SAMPLE, mv.k & 0xFF, P.SampleFrame(
+            mv.k, self.tick, self.status, end, detail, tuple(wide),
+            tuple(int(v) for v in self.emu.plant.command)).pack())
+        self.status = 0
+        self.history[mv.k] = frame
+        self.history.pop(mv.k - P.SAMPLE_HISTORY, None)
+        mv.produced = mv.k + 1
+        self.send(frame)
+
+    def end_move(self, end: int, detail: int = 0) -> None:
+        """The move ends at sample k (the counts now): command 0 and say why."""
+        mv = self.move
+        if mv is None:
+            return
+        self.emu.plant.apply([0])
+        self._record(end, detail)
+        self._ended = mv
+        self.move = None
+        self.emu.event("move-end", end=_END_NAMES.get(end, end), samples=mv.k + 1)
+
+    def move_sample(self) -> None:
+        """One sample of the move on the counts latched now, as the C core runs it."""
+        mv = self.move
+        emu = self.emu
+        if not emu.lockstep and mv.produced - mv.acked >= P.SAMPLE_HISTORY:
+            self.end_move(P.End.BEHIND)
+            emu._command_zero("on-board move ended: host behind")
+            return
+        x = [P.signed32(v) for v in emu.counters(P.ON_BOARD_VERSION)]
+        if mv.k == 0:
+            mv.prev = list(x)
+        arm = mv.arm
+        if arm.travel is not None:
+            for i, (lo, hi) in enumerate(arm.travel):
+                if not lo <= x[i] <= hi:
+                    self.end_move(P.End.TRAVEL, i)
+                    emu._command_zero("on-board move ended: travel-limit")
+                    return
+        if mv.k >= arm.max_samples:
+            self.end_move(P.End.DONE)
+            emu._command_zero("on-board move ended: done")
+            return
+        try:
+            u = [int(v) for v in mv.controller.step(x)]
+        except Exception as exc:  # noqa: BLE001 (reported to the host as the C's failure)
+            emu.event("fault", kind="controller", message=str(exc))
+            self.end_move(P.End.CONTROLLER, 1)
+            emu._command_zero("on-board move ended: controller")
+            return
+        settled = all(abs(x[i] - arm.target[i]) <= arm.tol and abs(x[i] - mv.prev[i])
+                      <= arm.rate_tol for i in range(len(x)))
+        mv.prev = list(x)
+        mv.calm = mv.calm + 1 if settled else 0
+        if arm.settle_samples and mv.calm >= arm.settle_samples:
+            self.end_move(P.End.SETTLED)
+            emu._command_zero("on-board move ended: settled")
+            return
+        emu.plant.apply(u)
+        self._record(P.End.RUNNING)
+        mv.k += 1
+
+
+_END_NAMES = {0: "running", 1: "settled", 2: "done", 3: "travel-limit", 4: "watchdog",
+              5: "host SAFE", 6: "controller", 7: "host behind"}
+
+
+@dataclass
+class _Move:
+    """An armed on-board move: its ARM, its controller, where it is."""
+
+    arm: P.Arm
+    controller: Any
+    k: int = 0
+    produced: int = 0
+    acked: int = 0
+    calm: int = 0
+    prev: list | None = None
 
 
 def serve(address: tuple[str, int], config: SimRigConfig, *, lockstep: bool = False,
           faults: Sequence[Fault] = (), events: str | os.PathLike | None = None,
           reset_on_connect: bool = False, on_ready: Callable[[tuple[str, int]], None] | None = None,
           should_stop: Callable[[], bool] | None = None,
-          protocol: int = P.PROTOCOL_VERSION) -> None:
+          protocol: int = P.PROTOCOL_VERSION, on_board=None) -> None:
     """Listen on ``address`` and serve hosts until stopped.
 
     Parameters
     ----------
     address : (host, port)
         Port 0 picks a free port; ``on_ready`` gets the bound address.
-    config, lockstep, faults, events, reset_on_connect, protocol
+    config, lockstep, faults, events, reset_on_connect, protocol, on_board
         See :class:`Emulator`.
     on_ready : callable, optional
         Called once with the bound ``(host, port)``, when connections are accepted.
@@ -605,7 +794,7 @@ def serve(address: tuple[str, int], config: SimRigConfig, *, lockstep: bool = Fa
     host, port = address
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     emu = Emulator(config, lockstep=lockstep, faults=faults, events=events,
-                   reset_on_connect=reset_on_connect, protocol=protocol)
+                   reset_on_connect=reset_on_connect, protocol=protocol, on_board=on_board)
     with socket.socket(family, socket.SOCK_STREAM) as srv:
         srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         srv.bind((host, port))
@@ -624,17 +813,23 @@ def serve(address: tuple[str, int], config: SimRigConfig, *, lockstep: bool = Fa
 def run_emulator(listen: str, *, config: str | os.PathLike | None = None, lockstep: bool = False,
                  allow_remote: bool = False, faults: Sequence[str] = (),
                  events: str | os.PathLike | None = None, reset_on_connect: bool = False,
-                 protocol: int = P.PROTOCOL_VERSION, out=None) -> None:
+                 protocol: int = P.PROTOCOL_VERSION, model: str | None = None,
+                 controller: str | None = None, umax: float | None = None,
+                 mode: str = "robust", out=None) -> None:
     """What ``deadbeat rig emulate`` does: check the arguments, announce, serve until stopped.
 
     Prints ``listening on HOST:PORT (...)`` (one line, flushed) once connections are
-    accepted; ends on SIGINT or SIGTERM with the command at 0.
+    accepted; ends on SIGINT or SIGTERM with the command at 0. With ``model`` and
+    ``controller`` (a built-in name or a discrete-model JSON file; deadbeat or
+    saturating, with ``umax`` and ``mode`` as ``export-c`` takes them) it runs that
+    controller on-board (protocol version 3).
 
     Raises
     ------
     ValueError
         A bad ``--listen`` (or one that is not loopback without ``allow_remote``),
-        ``--fault`` or ``--protocol``; a bad rig configuration file.
+        ``--fault``, ``--protocol``, ``--model`` or ``--controller``; a bad rig
+        configuration file.
     """
     import signal
     import sys
@@ -648,6 +843,7 @@ def run_emulator(listen: str, *, config: str | os.PathLike | None = None, lockst
                          f"{', '.join(map(str, sorted(P.PROTOCOL_VERSIONS)))}, got {protocol}")
     cfg = load_simrig_config(config)
     out = sys.stdout if out is None else out
+    on_board = _on_board(model, controller, umax, mode, cfg)
 
     def on_term(signum, frame):  # noqa: ARG001
         raise KeyboardInterrupt
@@ -655,13 +851,41 @@ def run_emulator(listen: str, *, config: str | os.PathLike | None = None, lockst
     signal.signal(signal.SIGTERM, on_term)
 
     def ready(bound):
-        mode = "lock-step" if lockstep else "wall-clock"
-        out.write(f"listening on {bound[0]}:{bound[1]} ({mode}, dt {cfg.dt * 1e3:g} ms, "
-                  f"protocol {protocol})\n")
+        how = "lock-step" if lockstep else "wall-clock"
+        board = "" if on_board is None else (f", controller {on_board.hash:016x}: "
+                                             f"{on_board.description}")
+        out.write(f"listening on {bound[0]}:{bound[1]} ({how}, dt {cfg.dt * 1e3:g} ms, "
+                  f"protocol {protocol}{board})\n")
         out.flush()
 
     try:
         serve(address, cfg, lockstep=lockstep, faults=parsed, events=events,
-              reset_on_connect=reset_on_connect, on_ready=ready, protocol=protocol)
+              reset_on_connect=reset_on_connect, on_ready=ready, protocol=protocol,
+              on_board=on_board)
     except KeyboardInterrupt:
         pass
+
+
+def _on_board(model, controller, umax, mode, cfg):
+    """The on-board controller the emulator runs (None without --model and --controller)."""
+    if model is None and controller is None:
+        return None
+    if model is None or controller is None:
+        raise ValueError("--model and --controller go together: the controller the emulator "
+                         "runs on-board, designed on that model")
+    from ..models import load_model
+    from ._onboard import BOARD_CONTROLLERS, OnBoardController
+
+    if controller not in BOARD_CONTROLLERS:
+        raise ValueError(f"--controller must be one of {', '.join(BOARD_CONTROLLERS)}, got "
+                         f"'{controller}'")
+    if mode not in ("robust", "time-optimal"):
+        raise ValueError(f"--mode must be robust or time-optimal, got '{mode}'")
+    if umax is not None and not (umax > 0):
+        raise ValueError(f"--umax must be a positive number of DAC counts, got {umax}")
+    m = load_model(model)
+    if (m.n, m.m) != (4, 1):
+        raise ValueError(f"--model must have 4 states [motor, load, motor_diff, load_diff] and "
+                         f"1 input for the simulated rig, got {m.n} states and {m.m} inputs")
+    return OnBoardController(m, controller=controller, umax=umax, mode=mode,
+                             dac_range=(cfg.dac_min, cfg.dac_max))

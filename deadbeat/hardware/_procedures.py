@@ -139,6 +139,9 @@ def _close_out(rig: Rig, writer, what: str, log) -> bool:
 PAPER_PD_GAINS = (0.5, 3.0)
 #: Controllers a move can run.
 CONTROLLERS = ("pd", "deadbeat", "saturating", "shaped")
+#: The saturating controller's command limit on a host-run move when none is given: the
+#: paper's rig's torque saturation (Fig. 10), DAC counts.
+RIG_UMAX = 1300.0
 #: Settled: every position error within this many counts. Stiction holds the rig still
 #: wherever the command is below ~350 DAC counts, and the gearhead backlash is 120 counts
 #: at the motor pulley, so a few tens of counts is as close as a fixed-gain loop can hold.
@@ -437,6 +440,7 @@ class MoveResult:
             "samples": int(self.commands.shape[0]),
             "reason": self.reason,
             "tol": self.tol,
+            "on_board": bool(self.meta.get("on_board", False)),
             "timing": self.timing.as_dict(),
             "log": None if self.log is None else str(self.log),
         }
@@ -539,6 +543,41 @@ def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_k
     raise RigError(f"controller must be one of {', '.join(CONTROLLERS)}, got '{kind}'")
 
 
+def _check_on_board(rig: Rig, model, controller: str, umax, mode: str, target) -> dict:
+    """Refuse an on-board move the board cannot run as asked; the log's controller metadata."""
+    from ._onboard import BOARD_CONTROLLERS, board_umax, controller_description
+    from ._onboard import controller_fingerprint as fingerprint
+
+    info = rig.info()
+    if controller not in BOARD_CONTROLLERS:
+        raise RigError(f"an on-board move runs the board's own controller, one of "
+                       f"{', '.join(BOARD_CONTROLLERS)}; got '{controller}'")
+    if model is None:
+        raise RigError(f"an on-board {controller} move needs the model the board's controller "
+                       "was exported from (its hash is checked against the board's)")
+    if np.any(target != np.round(target)):
+        raise RigError(f"an on-board move's target must be whole counts, got {target.tolist()}")
+    limit = board_umax(model, umax)
+    kind_mode = mode if controller == "saturating" else None
+    expected = fingerprint(model, controller=controller, umax=limit, mode=kind_mode,
+                           dac_range=(info.dac_min, info.dac_max))
+    what = controller_description(model, controller=controller, umax=limit, mode=kind_mode)
+    url = getattr(rig, "url", "the rig")
+    if not getattr(info, "controller_hash", None):
+        raise RigError(f"the rig at {url} runs no on-board controller (a board exported with "
+                       "'deadbeat export-c MODEL --controller ... --board' speaking protocol "
+                       "version 3 does)")
+    if info.controller_hash != expected:
+        raise RigError(
+            f"the board at {url} runs another controller than this host expects: the board's "
+            f"hash is {info.controller_hash:016x} ('{info.name}'), the host's "
+            f"{expected:016x} ({what}); re-export (deadbeat export-c MODEL --controller "
+            f"{controller} --board) and reflash the board, or give the host the model and "
+            "options the board was exported with")
+    return {"on_board": True, "controller_hash": f"{expected:016x}", "board": info.name,
+            "umax": None if limit is None else limit.tolist(), "mode": kind_mode}
+
+
 def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
          controller: str = "pd", duration: float = 10.0, log: str | os.PathLike | None = None,
          force: bool = False, tol: float = DEFAULT_TOL, rate_tol: float = DEFAULT_RATE_TOL,
@@ -547,7 +586,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
          travel: float | Sequence[tuple[float, float]] | None = DEFAULT_TRAVEL,
          realtime: bool | None = None, stop_when_settled: bool = True,
          from_rest: bool = True, max_overruns: int = 5, horizon: int | None = None,
-         mode: str = "robust") -> MoveResult:
+         mode: str = "robust", on_board: bool = False) -> MoveResult:
     """Move to ``target`` under one of :data:`CONTROLLERS` and judge the result.
 
     Parameters
@@ -574,7 +613,9 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         PD gains (``pd`` and ``shaped``).
     umax : float, optional
         Command limit of the saturating controller (the rig's torque saturation,
-        1300 DAC counts on the paper's rig).
+        1300 DAC counts on the paper's rig); with ``on_board``, the limit the board's
+        controller was exported with (None: the model's recorded limit, as
+        ``export-c``).
     horizon : int, optional
         The saturating controller's terminal horizon, samples (default
         :func:`rig_terminal_horizon`: 1.1 belt periods, gentle enough for the
@@ -594,6 +635,12 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     from_rest : bool, optional
         First hold 0 until the rig is at rest (:func:`wait_for_rest`), so that the
         move starts from a rest position as the paper's Figs. 8-9 did.
+    on_board : bool, optional
+        Run the board's own controller in its sample interrupt (protocol version 3,
+        :func:`run_on_board`) instead of the host's: ``controller`` (deadbeat or
+        saturating), ``model``, ``umax`` and ``mode`` must be those the board was
+        exported with (their hash is checked against the board's). The samples are
+        logged and the move judged exactly as a host-run move.
 
     Returns
     -------
@@ -602,7 +649,9 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     Raises
     ------
     RigError
-        A model that does not fit the rig; or the move aborted: "the CONTROLLER
+        A model that does not fit the rig; on-board, a board that runs no controller
+        or another one than ``model`` and the options say (a stale firmware), or a
+        target that is not whole counts; or the move aborted: "the CONTROLLER
         move aborted at sample K: " the cause (a rig fault first, or a safety stop:
         the travel limit, overruns in a row, a trip of the board's watchdog), what
         commanding 0 did, and the log, which keeps every sample taken. A move that
@@ -633,10 +682,16 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
                        f"{list(target)}")
     if not duration > 0:
         raise RigError(f"duration must be positive, got {duration}")
-    ctrl, schedule, ctrl_meta = _controller(controller, model, gains=gains, umax=float(umax),
-                                            shaper_kind=shaper, dt=dt, horizon=horizon,
-                                            mode=mode)
-    counts_ctrl = CountsController(ctrl, aim=target_arr, dac_range=(info.dac_min, info.dac_max))
+    if on_board:
+        schedule, ctrl_meta = None, _check_on_board(rig, model, controller, umax, mode,
+                                                    target_arr)
+        counts_ctrl = None
+    else:
+        ctrl, schedule, ctrl_meta = _controller(
+            controller, model, gains=gains, umax=float(RIG_UMAX if umax is None else umax),
+            shaper_kind=shaper, dt=dt, horizon=horizon, mode=mode)
+        counts_ctrl = CountsController(ctrl, aim=target_arr,
+                                       dac_range=(info.dac_min, info.dac_max))
     steps = max(1, math.ceil(duration / dt - 1e-9))
     window = max(2, math.ceil(settle_time / dt))
     meta = {
@@ -666,7 +721,6 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         if zero:
             rig.zero()
         start = rig.read()
-        counts_ctrl.reset()
         calm = 0
 
         def policy(k: int, x: np.ndarray):
@@ -684,8 +738,16 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
                 return None
             return u
 
-        loop = SampleLoop(rig, log=writer, realtime=realtime, max_overruns=max_overruns,
-                          travel_limit=_travel(travel, start)).run(policy, steps=steps)
+        if on_board:
+            from ._onboard import run_on_board
+
+            loop = run_on_board(rig, target=target_arr, steps=steps, tol=tol, rate_tol=rate_tol,
+                                settle_samples=window if stop_when_settled else 0,
+                                travel=_travel(travel, start), log=writer)
+        else:
+            counts_ctrl.reset()
+            loop = SampleLoop(rig, log=writer, realtime=realtime, max_overruns=max_overruns,
+                              travel_limit=_travel(travel, start)).run(policy, steps=steps)
     except BaseException as exc:
         fault = _failed(exc, rig, writer, stage, log)
         if fault is exc:

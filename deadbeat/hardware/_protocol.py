@@ -11,11 +11,14 @@ carries the request's sequence number; a request that repeats the sequence
 number and type of the previous one is a retry, and the board answers it with
 the reply it already sent, without executing it again.
 
-Two versions: 1 carries the board's raw 12-bit counters, 2 (the present one)
-carries 32-bit counts that the board extends at every sample tick, so that a
-host that reads late never loses a wrap, and says in HELLO which watchdog
-time it armed. A board answers a HELLO in the version the host asked for, or
-ERROR 1 when it does not speak it; the host then tries the older version.
+Three versions: 1 carries the board's raw 12-bit counters, 2 carries 32-bit
+counts that the board extends at every sample tick, so that a host that reads
+late never loses a wrap, and says in HELLO which watchdog time it armed; 3 (the
+present one) adds the on-board move (ARM, SAMPLE, ACK: the board runs the
+exported controller in its sample interrupt and streams the samples back) and
+the hash of the board's controller in the HELLO reply. A board answers a HELLO
+in the version the host asked for, or ERROR 1 when it does not speak it; the
+host then tries the older version.
 """
 
 from __future__ import annotations
@@ -47,12 +50,21 @@ __all__ = [
     "StatusReply",
     "counts_width",
     "MAX_PAYLOAD",
+    "ON_BOARD_VERSION",
+    "Arm",
+    "Ack",
+    "SampleFrame",
+    "End",
+    "SAMPLE_HISTORY",
+    "signed32",
 ]
 
 #: The newest protocol version this implementation speaks (host and emulator).
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 #: Every version it speaks, newest first: a host offers them in this order.
-PROTOCOL_VERSIONS = (2, 1)
+PROTOCOL_VERSIONS = (3, 2, 1)
+#: The version that brought the on-board move (ARM, SAMPLE, ACK, the controller's hash).
+ON_BOARD_VERSION = 3
 #: Width of the counts in a version-2 COUNTS reply: the board extends its hardware counters
 #: at every tick, so 2**31 counts (24,855 revolutions at 86,400 counts) pass before a wrap.
 WIDE_COUNTER_BITS = 32
@@ -79,14 +91,19 @@ class MsgType:
     SAFE = 0x05
     STATUS = 0x06
     BYE = 0x07
+    ARM = 0x08  # version 3: arm an on-board move
+    ACK = 0x09  # version 3: samples received (not answered)
     REPLY = 0x80
     ERROR = 0x7F
+    SAMPLE = 0x90  # version 3: one sample of an on-board move, sent by the board unasked
 
     NAMES = {0x01: "HELLO", 0x02: "EXCHANGE", 0x03: "READ", 0x04: "ZERO", 0x05: "SAFE",
-             0x06: "STATUS", 0x07: "BYE", 0x7F: "ERROR"}
+             0x06: "STATUS", 0x07: "BYE", 0x08: "ARM", 0x09: "ACK", 0x7F: "ERROR"}
 
     @classmethod
     def name(cls, t: int) -> str:
+        if t == cls.SAMPLE:
+            return "SAMPLE"
         base = cls.NAMES.get(t & 0x7F if t != cls.ERROR else t, f"0x{t:02x}")
         return f"{base} reply" if t & 0x80 else base
 
@@ -108,9 +125,26 @@ class ErrorCode:
     NOT_READY = 4  # a request before HELLO
     SAMPLE_TIME = 5  # sample period outside the board's range
     BUSY = 6  # another host holds the board (the emulator on TCP); try again later
+    ON_BOARD = 7  # version 3: no on-board controller, or an on-board move is running
 
     NAMES = {1: "version", 2: "frame", 3: "command", 4: "not-ready", 5: "sample-time",
-             6: "busy"}
+             6: "busy", 7: "on-board"}
+
+
+class End:
+    """How an on-board move ended (a SAMPLE's ``end`` byte; 0 while it runs)."""
+
+    RUNNING = 0
+    SETTLED = 1  # settled for settle_samples in a row
+    DONE = 2  # max_samples ran
+    TRAVEL = 3  # a counter left the travel limit (detail: which)
+    WATCHDOG = 4  # the host fell silent
+    SAFE = 5  # the host sent SAFE, BYE or HELLO
+    CONTROLLER = 6  # the controller's step failed (detail: its return code)
+    BEHIND = 7  # the host acknowledged too few samples to keep up
+
+#: Samples of an on-board move a board keeps to send again (ACK with resend).
+SAMPLE_HISTORY = 64
 
 
 def crc16(data: bytes) -> int:
@@ -276,10 +310,12 @@ class HelloReply:
 
     ``version:u8 n_dac:u8 n_counters:u8 counter_bits:u8 counts_per_rev:u32
     dac_min:i16 dac_max:i16 dt_us:u32 dt_min_us:u32 dt_max_us:u32 flags:u8
-    volts_per_count_uV:u32``, in version 2 then ``watchdog_ms:u16`` (the watchdog
-    time the board armed), then ``name:utf-8`` (flags: bit 0 clocked, bit 1
-    lock-step). ``counter_bits`` is the width of the board's hardware counters in
-    both versions; version 2 sends them extended to :data:`WIDE_COUNTER_BITS`.
+    volts_per_count_uV:u32``, from version 2 then ``watchdog_ms:u16`` (the watchdog
+    time the board armed), in version 3 then ``controller_hash:u64`` (0: no on-board
+    controller), then ``name:utf-8`` (flags: bit 0 clocked, bit 1 lock-step, bit 2
+    on-board controller). ``counter_bits`` is the width of the board's hardware
+    counters in every version; from version 2 they are sent extended to
+    :data:`WIDE_COUNTER_BITS`.
     """
 
     version: int
@@ -295,12 +331,15 @@ class HelloReply:
     flags: int
     volts_per_count_uv: int
     name: str
-    watchdog_ms: int = 0  # version 2 only; 0: not said (version 1)
+    watchdog_ms: int = 0  # from version 2; 0: not said (version 1)
+    controller_hash: int = 0  # version 3; 0: no on-board controller (or not said)
 
     _S = struct.Struct(">BBBBIhhIIIBI")
     _S2 = struct.Struct(">H")  # version 2: watchdog_ms
+    _S3 = struct.Struct(">Q")  # version 3: controller_hash
     CLOCKED = 0x01
     LOCKSTEP = 0x02
+    ON_BOARD = 0x04
 
     def pack(self) -> bytes:
         head = self._S.pack(
@@ -310,17 +349,23 @@ class HelloReply:
         )
         if self.version >= 2:
             head += self._S2.pack(min(self.watchdog_ms, 0xFFFF))
+        if self.version >= 3:
+            head += self._S3.pack(self.controller_hash)
         return head + self.name.encode("utf-8")[: MAX_PAYLOAD - len(head)]
 
     @classmethod
     def unpack(cls, payload: bytes) -> HelloReply:
-        size = cls._S.size + (cls._S2.size if payload[:1] and payload[0] >= 2 else 0)
+        version = payload[0] if payload[:1] else 0
+        base = cls._S.size
+        size = base + (cls._S2.size if version >= 2 else 0) + (cls._S3.size if version >= 3
+                                                                 else 0)
         if len(payload) < size:
             raise RigError(f"HELLO reply must be at least {size} bytes, got {len(payload)}")
-        fields = cls._S.unpack(payload[: cls._S.size])
-        watchdog = cls._S2.unpack(payload[cls._S.size : size])[0] if size > cls._S.size else 0
+        fields = cls._S.unpack(payload[:base])
+        watchdog = cls._S2.unpack(payload[base : base + 2])[0] if version >= 2 else 0
+        digest = cls._S3.unpack(payload[base + 2 : base + 10])[0] if version >= 3 else 0
         name = payload[size:].decode("utf-8", errors="replace")
-        return cls(*fields, name, watchdog)
+        return cls(*fields, name, watchdog, digest)
 
 
 @dataclass(frozen=True)
@@ -401,3 +446,114 @@ def unpack_error(payload: bytes) -> tuple[int, str]:
     if not payload:
         return 0, "(no message)"
     return payload[0], payload[1:].decode("utf-8", errors="replace")
+
+
+def signed32(value: int) -> int:
+    """A u32 on the wire read as the signed count it carries (two's complement)."""
+    value &= 0xFFFFFFFF
+    return value - (1 << 32) if value >= 1 << 31 else value
+
+
+@dataclass(frozen=True)
+class Arm:
+    """ARM (version 3): arm an on-board move.
+
+    ``flags:u8 max_samples:u32 tol:u16 rate_tol:u16 settle_samples:u16 target:i32 * n``
+    and, with flags bit 0, the travel limit ``low:i32 * n high:i32 * n``. The board
+    answers ``tick:u32`` (its tick at arming) and streams SAMPLE frames from the next
+    tick (sample 0: the counts then; a lock-step board: the counts at arming).
+    """
+
+    target: tuple[int, ...]
+    max_samples: int
+    tol: int
+    rate_tol: int
+    settle_samples: int
+    travel: tuple[tuple[int, int], ...] | None = None
+
+    _HEAD = struct.Struct(">BIHHH")
+    TRAVEL = 0x01
+
+    def pack(self) -> bytes:
+        n = len(self.target)
+        flags = self.TRAVEL if self.travel is not None else 0
+        out = self._HEAD.pack(flags, self.max_samples, self.tol, self.rate_tol,
+                              self.settle_samples) + struct.pack(f">{n}i", *self.target)
+        if self.travel is not None:
+            out += struct.pack(f">{n}i", *(lo for lo, _ in self.travel))
+            out += struct.pack(f">{n}i", *(hi for _, hi in self.travel))
+        return out
+
+    @classmethod
+    def unpack(cls, payload: bytes, n: int) -> Arm:
+        flags = payload[0] if payload else 0
+        size = cls._HEAD.size + 4 * n * (3 if flags & cls.TRAVEL else 1)
+        if len(payload) != size:
+            raise RigError(f"ARM payload must be {size} bytes for {n} counters, got "
+                           f"{len(payload)}")
+        flags, max_samples, tol, rate_tol, settle = cls._HEAD.unpack(payload[: cls._HEAD.size])
+        values = struct.unpack(f">{(size - cls._HEAD.size) // 4}i", payload[cls._HEAD.size :])
+        travel = None
+        if flags & cls.TRAVEL:
+            travel = tuple(zip(values[n : 2 * n], values[2 * n :], strict=True))
+        return cls(tuple(values[:n]), max_samples, tol, rate_tol, settle, travel)
+
+
+@dataclass(frozen=True)
+class Ack:
+    """ACK (version 3, not answered): ``next:u32 flags:u8``.
+
+    The host has every sample before ``next``; with flags bit 0 it asks for the
+    samples from ``next`` on again (a frame lost or garbled on the line).
+    """
+
+    next: int
+    resend: bool = False
+
+    _S = struct.Struct(">IB")
+
+    def pack(self) -> bytes:
+        return self._S.pack(self.next & 0xFFFFFFFF, 1 if self.resend else 0)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> Ack:
+        if len(payload) != cls._S.size:
+            raise RigError(f"ACK payload must be {cls._S.size} bytes, got {len(payload)}")
+        nxt, flags = cls._S.unpack(payload)
+        return cls(nxt, bool(flags & 1))
+
+
+@dataclass(frozen=True)
+class SampleFrame:
+    """SAMPLE (version 3, board to host; its seq is the sample number modulo 256).
+
+    ``sample:u32 tick:u32 status:u8 end:u8 detail:u8 counts:u32 * n command:i16 * m``:
+    the counts latched at the tick (extended, modulo 2**32) and the command the board
+    holds from then on (0 in the last sample, whose ``end`` says why the move ended).
+    """
+
+    sample: int
+    tick: int
+    status: int
+    end: int
+    detail: int
+    counts: tuple[int, ...]
+    command: tuple[int, ...]
+
+    _HEAD = struct.Struct(">IIBBB")
+
+    def pack(self) -> bytes:
+        return self._HEAD.pack(self.sample & 0xFFFFFFFF, self.tick & 0xFFFFFFFF, self.status,
+                               self.end, self.detail) + struct.pack(
+            f">{len(self.counts)}I{len(self.command)}h",
+            *(c & 0xFFFFFFFF for c in self.counts), *self.command)
+
+    @classmethod
+    def unpack(cls, payload: bytes, n: int, m: int) -> SampleFrame:
+        size = cls._HEAD.size + 4 * n + 2 * m
+        if len(payload) != size:
+            raise RigError(f"a SAMPLE for {n} counters and {m} D/A channels must be {size} "
+                           f"bytes, got {len(payload)}")
+        sample, tick, status, end, detail = cls._HEAD.unpack(payload[: cls._HEAD.size])
+        rest = struct.unpack(f">{n}I{m}h", payload[cls._HEAD.size :])
+        return cls(sample, tick, status, end, detail, tuple(rest[:n]), tuple(rest[n:]))

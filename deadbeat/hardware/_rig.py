@@ -56,6 +56,10 @@ class RigInfo:
     watchdog : float or None
         The silence after which the board commands 0 itself, s (None: no watchdog,
         or the board did not say).
+    controller_hash : int or None
+        The hash of the controller the board runs on-board (protocol version 3;
+        :func:`~deadbeat.hardware.controller_fingerprint`), None when it runs none
+        or does not say.
     """
 
     name: str
@@ -71,6 +75,7 @@ class RigInfo:
     dt_max: float
     clocked: bool = False
     watchdog: float | None = None
+    controller_hash: int | None = None
 
     @property
     def counter_range(self) -> int:
@@ -101,6 +106,8 @@ class RigInfo:
             "dt_max": self.dt_max,
             "clocked": self.clocked,
             "watchdog": self.watchdog,
+            "controller_hash": None if self.controller_hash is None
+            else f"{self.controller_hash:016x}",
         }
 
 

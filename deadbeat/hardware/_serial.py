@@ -9,16 +9,18 @@ retry never applies a command twice or advances the plant twice. When the
 retries run out, or the connection is lost, or the board reports an error, the
 driver raises :class:`~deadbeat.errors.RigError` saying what happened.
 
-The driver offers protocol version 2 first (32-bit counts extended by the board
-at every tick) and falls back to version 1 for an older board (raw 12-bit
-counters, unwrapped here with the tick numbers the board sends and the rig's
-top speed, so that a late sample is never a wrong count).
+The driver offers protocol version 3 first (version 2's 32-bit counts extended
+by the board at every tick, and the on-board move: :meth:`SerialRig.arm` and
+:meth:`SerialRig.receive_samples`), then 2, and falls back to version 1 for an
+older board (raw 12-bit counters, unwrapped here with the tick numbers the board
+sends and the rig's top speed, so that a late sample is never a wrong count).
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections import deque
 
 import numpy as np
 import serial
@@ -135,6 +137,11 @@ class SerialRig:
         self._top_speed = top_speed
         self._busy_wait = float(busy_wait)
         self._latched_tick: int | None = None
+        self._stream: deque[P.Frame] = deque()  # SAMPLE frames read while awaiting a reply
+        self._next_sample = 0
+        self._early: dict[int, P.SampleFrame] = {}
+        self._last_ack = 0.0
+        self._acked = 0
         self._seq = 0
         self._closed = True
         self._decoder = P.FrameDecoder()
@@ -216,6 +223,9 @@ class SerialRig:
                 continue
             garbled = False
             for f in self._decoder.feed(data):
+                if f.crc_ok and f.type == P.MsgType.SAMPLE:
+                    self._stream.append(f)  # an on-board move's stream: not a reply
+                    continue
                 if not f.crc_ok:
                     garbled = True
                     problems.append(f"bad CRC on the reply (computed 0x{f.crc_expected:04x}, "
@@ -259,6 +269,11 @@ class SerialRig:
             clocked=bool(info.flags & P.HelloReply.CLOCKED), watchdog=board_watchdog,
         )
         self._dt = self._info.dt
+        if version >= P.ON_BOARD_VERSION and info.flags & P.HelloReply.ON_BOARD and (
+                info.controller_hash):
+            from dataclasses import replace
+
+            self._info = replace(self._info, controller_hash=info.controller_hash)
         self._width = P.counts_width(version)
         if version >= 2:
             self._unwrap = CounterUnwrapper(P.WIDE_COUNTER_BITS, channels)
@@ -367,6 +382,139 @@ class SerialRig:
         self._check_open()
         reply = self._request(P.MsgType.STATUS, wait=0.0)
         return P.StatusReply.unpack(reply.payload, len(self._info.dac_channels))
+
+    # The on-board move (protocol version 3) ----------------------------------------------
+
+    def arm(self, target, *, max_samples: int, tol: float, rate_tol: float,
+            settle_samples: int, travel=None) -> int:
+        """Arm an on-board move to ``target``; the board's tick at arming.
+
+        The board then runs its controller at every tick and streams the samples
+        (:meth:`receive_samples`). ``tol``, ``rate_tol`` (counts) are compared with whole
+        counts, so their integer parts are sent; ``travel`` is one ``(low, high)`` per
+        counter, sent as the whole counts within it.
+
+        Raises
+        ------
+        RigError
+            The board speaks an older protocol or runs no controller, the target is not
+            whole counts within 32 bits, or the board refused (a move already running,
+            another sample period than its controller's).
+        """
+        self._check_open()
+        info = self._info
+        if self.protocol < P.ON_BOARD_VERSION or not info.controller_hash:
+            raise RigError(f"the rig at {self.url} runs no on-board controller (it speaks "
+                           f"protocol version {self.protocol}; an on-board move needs version "
+                           f"{P.ON_BOARD_VERSION} and a board exported with "
+                           "'deadbeat export-c ... --board')")
+        t = np.asarray(target, dtype=float).reshape(-1)
+        n = len(info.counter_channels)
+        if t.shape != (n,) or not np.all(np.isfinite(t)) or np.any(t != np.round(t)) or np.any(
+                np.abs(t) >= 2**31):
+            raise RigError(f"an on-board move's target must be {n} whole counts within 32 "
+                           f"bits, got {np.asarray(target).tolist()}")
+        if not 0 <= max_samples < 2**32 or not 0 <= settle_samples <= 0xFFFF:
+            raise RigError(f"max_samples must be in 0..2^32-1 and settle_samples in 0..65535, "
+                           f"got {max_samples} and {settle_samples}")
+        bounds = None
+        if travel is not None:
+            lim = np.asarray(travel, dtype=float).reshape(n, 2)
+            lo = np.clip(np.ceil(lim[:, 0]), -2**31, 2**31 - 1).astype(int)
+            hi = np.clip(np.floor(lim[:, 1]), -2**31, 2**31 - 1).astype(int)
+            bounds = tuple(zip(lo.tolist(), hi.tolist(), strict=True))
+        frame = P.Arm(tuple(int(v) for v in t), int(max_samples),
+                      min(0xFFFF, max(0, int(math.floor(tol)))),
+                      min(0xFFFF, max(0, int(math.floor(rate_tol)))), int(settle_samples),
+                      bounds)
+        self._stream.clear()
+        self._early.clear()
+        self._next_sample = self._acked = 0
+        self._last_ack = time.monotonic()
+        reply = self._request(P.MsgType.ARM, frame.pack(), wait=0.0)
+        if len(reply.payload) != 4:
+            raise RigError(f"the ARM reply must carry the tick (4 bytes), got "
+                           f"{len(reply.payload)}")
+        return int.from_bytes(reply.payload, "big")
+
+    def _ack(self, resend: bool = False) -> None:
+        frame = P.encode_frame(P.MsgType.ACK, self._next_seq(),
+                               P.Ack(self._next_sample, resend).pack())
+        try:
+            self._port.write(frame)
+        except (serial.SerialException, OSError) as exc:
+            raise RigError(f"lost the rig at {self.url} acknowledging sample "
+                           f"{self._next_sample}: {exc}") from None
+        self._acked = self._next_sample
+        self._last_ack = time.monotonic()
+
+    def receive_samples(self, wait: float) -> list:
+        """The next samples of an on-board move, in order, waiting at most ``wait`` s.
+
+        Acknowledges them (every few samples or milliseconds: that also feeds the
+        board's watchdog) and asks again for any the line lost. Returns an empty list
+        when none came in time (it has then asked for them again).
+
+        Raises
+        ------
+        RigError
+            The link failed, or a sample is malformed.
+        """
+        from ._onboard import ACK_EVERY, ACK_INTERVAL, OnBoardSample
+
+        self._check_open()
+        info = self._info
+        n, m = len(info.counter_channels), len(info.dac_channels)
+        out: list[OnBoardSample] = []
+        deadline = time.monotonic() + wait
+        asked = False
+
+        def take(f: P.Frame) -> None:
+            s = P.SampleFrame.unpack(f.payload, n, m)
+            if s.sample >= self._next_sample:
+                self._early.setdefault(s.sample, s)
+
+        while True:
+            while self._stream:
+                take(self._stream.popleft())
+            while self._next_sample in self._early:
+                s = self._early.pop(self._next_sample)
+                counts = self._unwrap.update(s.counts)
+                out.append(OnBoardSample(s.sample, s.tick, s.status, s.end, s.detail, counts,
+                                         np.asarray(s.command, dtype=np.int64)))
+                self._next_sample += 1
+                if s.end:
+                    self._early.clear()
+                    self._ack()
+                    return out
+            now = time.monotonic()
+            if self._early and not asked:  # a gap: a frame was lost or garbled
+                self._ack(resend=True)
+                asked = True
+            elif self._next_sample - self._acked >= ACK_EVERY or (
+                    now - self._last_ack >= ACK_INTERVAL):
+                self._ack()
+            if out and not self._early:
+                return out
+            left = deadline - now
+            if left <= 0:
+                if not out:
+                    self._ack(resend=True)  # nothing came: ask again from the next one
+                return out
+            self._port.timeout = min(left, ACK_INTERVAL)
+            try:
+                data = self._port.read(self._decoder.needed())
+            except (serial.SerialException, OSError) as exc:
+                raise RigError(f"lost the rig at {self.url} waiting for sample "
+                               f"{self._next_sample} of the on-board move: the connection "
+                               f"closed ({exc})") from None
+            for f in self._decoder.feed(data) if data else ():
+                if f.crc_ok and f.type == P.MsgType.SAMPLE:
+                    take(f)
+                elif f.crc_ok and f.type == P.MsgType.ERROR:
+                    code, message = P.unpack_error(f.payload)
+                    raise RigError(f"the rig reported during the on-board move: "
+                                   f"{P.ErrorCode.NAMES.get(code, code)} error: {message}")
 
     def close(self) -> None:
         """Command 0, say goodbye and close the port (quietly if the link is already gone)."""

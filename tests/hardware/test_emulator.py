@@ -1,4 +1,8 @@
-"""The wire protocol against the emulator running as a separate process on loopback."""
+"""The wire protocol against a board running as a separate process on loopback.
+
+Every test runs against the Python emulator and against board-host, the generated C
+firmware's host build (the ``emulators`` fixture is parametrized over both).
+"""
 
 from __future__ import annotations
 
@@ -31,7 +35,7 @@ def test_handshake_reports_the_rig(emulators):
     with SerialRig(emulators["lockstep"].url) as rig:
         info = rig.info()
     sim = SimRig().info()
-    assert (info.name, info.counts_per_rev, info.counter_bits) == ("simrig", 86400, 12)
+    assert (info.name, info.counts_per_rev, info.counter_bits) == (emulators.rig_name, 86400, 12)
     assert (info.dac_min, info.dac_max) == (-2048, 2047)
     assert info.counter_channels == sim.counter_channels == ("motor", "load")
     assert info.dt == pytest.approx(0.005, abs=1e-12)
@@ -41,7 +45,7 @@ def test_handshake_reports_the_rig(emulators):
 
 
 def test_lockstep_counters_and_commands_round_trip(emulators):
-    expected = reference(COMMANDS)
+    expected = emulators.reference(COMMANDS)
     with SerialRig(emulators["lockstep"].url) as rig:
         got = np.array([rig.exchange(u) for u in COMMANDS])
         status = rig.status()
@@ -87,8 +91,11 @@ def test_version_mismatch_is_refused(emulators):
         assert rig.protocol == 1 and rig.exchange(0).tolist() == [0, 0]
     with SerialRig(emulators["lockstep"].url, protocol=1) as rig:  # an older host is served
         assert rig.protocol == 1 and rig.info().watchdog is None
-    with SerialRig(emulators["lockstep"].url) as rig:
+    with SerialRig(emulators["lockstep"].url) as rig:  # the newest: version 3
+        assert rig.protocol == 3 and rig.info().watchdog == pytest.approx(0.1)
+    with SerialRig(emulators["lockstep"].url, protocol=2) as rig:  # a version-2 host is served
         assert rig.protocol == 2 and rig.info().watchdog == pytest.approx(0.1)
+        assert rig.info().controller_hash is None
 
 
 def _raw(port):
@@ -149,11 +156,11 @@ def _logged_run(rig, path, steps=60):
         return SampleLoop(rig, log=log).run(lambda k, x: COMMANDS[k], steps=steps)
 
 
-def _check_log_prefix(path, rows):
+def _check_log_prefix(path, rows, backend):
     """The log holds exactly ``rows`` samples, equal to the fault-free run's."""
     log = read_log(path)
     assert log.rows == rows
-    expected = np.vstack([[0, 0], reference(COMMANDS[: rows - 1])])
+    expected = np.vstack([[0, 0], backend.reference(COMMANDS[: rows - 1])])
     np.testing.assert_array_equal(log.column("motor"), expected[:, 0])
     np.testing.assert_array_equal(log.column("load"), expected[:, 1])
     np.testing.assert_array_equal(log.column("dac"), COMMANDS[:rows])
@@ -166,7 +173,7 @@ def test_a_single_lost_frame_is_retried_without_executing_twice(emulators, tmp_p
         assert rig.retried == 1
     assert result.reason == "done"
     # the plant advanced once per sample: the counts are the fault-free run's
-    np.testing.assert_array_equal(result.counts[1:], reference(COMMANDS[:60]))
+    np.testing.assert_array_equal(result.counts[1:], emulators.reference(COMMANDS[:60]))
     emulators["drop1"].wait_event(lambda e: e["event"] == "fault" and e["kind"] == "drop")
 
 
@@ -198,7 +205,7 @@ def test_faults_raise_rig_error_and_the_loop_commands_zero(emulators, tmp_path, 
     assert any(e["event"] == "dac-zero" and e["reason"] == "host SAFE"
                for e in events[fault_at:])
     # sample 29 was logged before its exchange failed; nothing after it
-    _check_log_prefix(path, 30)
+    _check_log_prefix(path, 30, emulators)
 
 
 def test_connection_closed_mid_move(emulators, tmp_path):
@@ -218,7 +225,7 @@ def test_connection_closed_mid_move(emulators, tmp_path):
     kinds = [(e["event"], e.get("kind"), e.get("reason")) for e in events]
     i = kinds.index(("fault", "close", None))
     assert ("dac-zero", None, "connection closed") in kinds[i:]
-    _check_log_prefix(path, 30)
+    _check_log_prefix(path, 30, emulators)
 
 
 def test_wall_clock_board_paces_the_loop(emulators):

@@ -465,8 +465,8 @@ def test_an_old_board_without_a_top_speed_says_how_to_read_it_late(emulators):
 
 
 def test_emulator_protocol_option_is_checked():
-    r = runner.invoke(app, ["rig", "emulate", "--protocol", "3"])
-    assert r.exit_code == 2 and "--protocol must be one of 1, 2, got 3" in r.stderr
+    r = runner.invoke(app, ["rig", "emulate", "--protocol", "4"])
+    assert r.exit_code == 2 and "--protocol must be one of 1, 2, 3, got 4" in r.stderr
     with pytest.raises(RigError, match=r"watchdog must be in 0\.\.65\.535 s"):
         SerialRig("socket://127.0.0.1:1", watchdog=70.0)
 
