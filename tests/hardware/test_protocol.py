@@ -109,3 +109,59 @@ def test_the_documented_example_frames_decode():
             c = P.CountsReply.unpack(frame.payload, 2, 32)
             signed = [v - 2**32 if v >= 2**31 else v for v in c.raw]
             assert signed == [-6, -2]
+
+
+def test_version_3_hello_reply_carries_the_controller_hash():
+    r = P.HelloReply(3, 1, 2, 12, 86400, -2048, 2047, 5000, 500, 50000, 5, 2441, "board", 100,
+                     0x0123456789ABCDEF)
+    packed = r.pack()
+    assert len(packed) == 29 + 2 + 8 + len("board")
+    assert P.HelloReply.unpack(packed) == r
+    v2 = P.HelloReply(2, 1, 2, 12, 86400, -2048, 2047, 5000, 500, 50000, 1, 2441, "b", 100,
+                      0x55)
+    assert P.HelloReply.unpack(v2.pack()).controller_hash == 0  # not carried in version 2
+    with pytest.raises(RigError, match="HELLO reply must be at least 39 bytes, got 31"):
+        P.HelloReply.unpack(packed[:31])
+
+
+@settings(max_examples=100, deadline=None)
+@given(n=st.integers(1, 4), data=st.data())
+def test_on_board_payloads_round_trip(n, data):
+    i32 = st.integers(-(2**31), 2**31 - 1)
+    target = tuple(data.draw(st.lists(i32, min_size=n, max_size=n)))
+    travel = data.draw(st.none() | st.lists(st.tuples(i32, i32), min_size=n, max_size=n))
+    arm = P.Arm(target, data.draw(st.integers(0, 2**32 - 1)), data.draw(st.integers(0, 65535)),
+                data.draw(st.integers(0, 65535)), data.draw(st.integers(0, 65535)),
+                None if travel is None else tuple(travel))
+    assert P.Arm.unpack(arm.pack(), n) == arm
+    counts = tuple(data.draw(st.lists(st.integers(0, 2**32 - 1), min_size=n, max_size=n)))
+    s = P.SampleFrame(data.draw(st.integers(0, 2**32 - 1)), 7, 1, 0, 0, counts, (-1300, 5))
+    assert P.SampleFrame.unpack(s.pack(), n, 2) == s
+    assert P.Ack.unpack(P.Ack(9, True).pack()) == P.Ack(9, True)
+    assert [P.signed32(c) for c in counts] == [c - 2**32 if c >= 2**31 else c for c in counts]
+
+
+def test_on_board_payload_errors():
+    with pytest.raises(RigError, match="ARM payload must be 19 bytes for 2 counters, got 3"):
+        P.Arm.unpack(b"\x00ab", 2)
+    with pytest.raises(RigError, match="ARM payload must be 35 bytes"):  # travel flag set
+        P.Arm.unpack(b"\x01" + bytes(18), 2)
+    with pytest.raises(RigError, match="a SAMPLE for 2 counters and 1 D/A channels must be 21"):
+        P.SampleFrame.unpack(bytes(20), 2, 1)
+    with pytest.raises(RigError, match="ACK payload must be 5 bytes, got 4"):
+        P.Ack.unpack(bytes(4))
+    assert P.MsgType.name(P.MsgType.SAMPLE) == "SAMPLE" and P.MsgType.name(0x88) == "ARM reply"
+
+
+def test_the_documented_on_board_frames_say_what_the_table_says():
+    from pathlib import Path
+
+    doc = (Path(__file__).parents[2] / "docs" / "rig-protocol.md").read_text()
+    rows = dict(re.findall(r"^\| ([^|]+) \| `((?:[0-9a-f]{2} ?)+)` \|$", doc, re.M))
+    (arm,) = [P.FrameDecoder().feed(bytes.fromhex(v))[0] for k, v in rows.items()
+              if k.startswith("ARM, seq 4")]
+    assert P.Arm.unpack(arm.payload, 2) == P.Arm((3000, 1000), 600, 25, 2, 50, None)
+    (sample,) = [P.FrameDecoder().feed(bytes.fromhex(v))[0] for k, v in rows.items()
+                 if k.startswith("SAMPLE 0")]
+    assert P.SampleFrame.unpack(sample.payload, 2, 1) == P.SampleFrame(0, 13, 0, 0, 0, (0, 0),
+                                                                      (-1300,))

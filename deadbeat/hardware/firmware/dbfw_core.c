@@ -1028,16 +1028,24 @@ void dbfw_serial_rx(const uint8_t *data, uint16_t n) {
     }
 }
 
-void dbfw_timer_isr(void) {
+void dbfw_timer_isr(uint32_t elapsed) {
     if (!B.ready) {
         return;
     }
-    if (B.silence_us <= 0xFFFFFFFFul - B.dt_us) {
-        B.silence_us += B.dt_us;
+    if (elapsed < 1u) {
+        elapsed = 1u;
+    }
+    if (elapsed > (0xFFFFFFFFul - B.silence_us) / B.dt_us) {
+        B.silence_us = 0xFFFFFFFFul; /* silent for longer than any watchdog */
+    } else {
+        B.silence_us += elapsed * B.dt_us;
     }
     if (!B.opt.lockstep) {
-        ++B.tick;
+        B.tick += elapsed;
         extend_counts();
+        if (elapsed > 1u && B.running) {
+            B.status |= DBFW_S_LATE; /* ticks passed without this interrupt */
+        }
     }
     if (B.silence_us > B.watchdog_us && (any_command() || B.armed)) {
         /* the host is silent: command 0 (and end a move) */

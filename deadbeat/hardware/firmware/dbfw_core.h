@@ -118,8 +118,11 @@ void dbfw_init(const dbfw_options *options);
 void dbfw_serial_rx(const uint8_t *data, uint16_t n);
 
 /* The periodic timer's interrupt: latch and extend the counters, run the watchdog, answer
- * an EXCHANGE waiting for this tick, run one sample of an on-board move. */
-void dbfw_timer_isr(void);
+ * an EXCHANGE waiting for this tick, run one sample of an on-board move. `elapsed` is the
+ * number of periods since the previous call: 1, or more when the interrupt was held up
+ * past whole periods (a port whose timer can tell; others pass 1). The tick number and the
+ * watchdog's clock advance by it, so that late samples show as a jump in the tick. */
+void dbfw_timer_isr(uint32_t elapsed);
 
 /* Main loop, as often as convenient: work that is not due at a tick (lock-step boards run
  * an on-board move's samples here, at most DBFW_POLL_SAMPLES a call). Returns non-zero

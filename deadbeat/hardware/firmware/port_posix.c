@@ -3,7 +3,7 @@
  *
  *   board-host --listen 127.0.0.1:PORT [--lockstep] [--reset-on-connect] [--protocol N]
  *              [--fault KIND:AT[:COUNT]]... [--events FILE] [--timing FILE]
- *              [--origin C1,C2,...] [--start C1,C2,...] [--allow-remote]
+ *              [--origin C1,C2,...] [--start C1,C2,...] [--spin-us US] [--allow-remote]
  *
  * The serial link is a loopback TCP socket; the timer is a thread that sleeps with
  * clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME) on an absolute schedule and runs
@@ -47,8 +47,6 @@
 #define TX_SIZE 65536u
 /* Ticks whose timing --timing keeps (the last ones). */
 #define TIMING_MAX 400000u
-/* Interrupts a clocked board runs back to back when its timer thread was held up. */
-#define CATCH_UP 4
 /* The main loop wakes at least this often, ns (housekeeping). */
 #define MAIN_WAKE_NS 20000000LL
 
@@ -81,6 +79,7 @@ static struct {
     int16_t dac[DBFW_N_DAC];
     uint8_t tx[TX_SIZE];
     uint32_t tx_head, tx_len;
+    unsigned tx_gen; /* bumped whenever the queue is emptied for another link */
     int link_broken;
     int plant_diverged;
     /* the timer */
@@ -91,6 +90,7 @@ static struct {
     unsigned generation;
     int timer_started, timer_stop;
     int rt; /* SCHED_FIFO granted */
+    int64_t spin_ns; /* --spin-us */
     /* timing records */
     int64_t *t_wake, *t_isr;
     uint8_t *t_armed;
@@ -251,27 +251,50 @@ void dbfw_hal_lockstep_advance(void) {
     plant_sample();
 }
 
-/* ---- the serial link: a TX queue flushed to the link's socket ------------------------- */
+/* ---- the serial link: a TX queue the main thread sends to the link's socket ------------
+ * The core queues frames (from the interrupt too) under core_mx; only the main thread
+ * sends, outside the lock, so that the timer interrupt never waits for a system call. */
 static void flush_tx(void) {
-    while (H.tx_len && H.link >= 0 && !H.link_broken) {
-        uint32_t chunk = H.tx_len;
-        ssize_t n;
-        if (H.tx_head + chunk > TX_SIZE) {
-            chunk = TX_SIZE - H.tx_head;
+    for (;;) {
+        uint8_t chunk[4096];
+        uint32_t n, gen;
+        int fd, err;
+        ssize_t sent;
+        pthread_mutex_lock(&H.core_mx);
+        n = H.tx_len;
+        if (n > TX_SIZE - H.tx_head) {
+            n = TX_SIZE - H.tx_head;
         }
-        n = send(H.conns[H.link].fd, H.tx + H.tx_head, chunk, MSG_NOSIGNAL);
-        if (n < 0) {
-            if (errno == EAGAIN || errno == EWOULDBLOCK) {
-                return;
-            }
-            if (errno == EINTR) {
-                continue;
-            }
-            H.link_broken = 1;
+        if (n > sizeof chunk) {
+            n = sizeof chunk;
+        }
+        fd = H.link >= 0 && !H.link_broken ? H.conns[H.link].fd : -1;
+        gen = H.tx_gen;
+        if (n && fd >= 0) {
+            memcpy(chunk, H.tx + H.tx_head, n);
+        }
+        pthread_mutex_unlock(&H.core_mx);
+        if (!n || fd < 0) {
             return;
         }
-        H.tx_head = (H.tx_head + (uint32_t)n) % TX_SIZE;
-        H.tx_len -= (uint32_t)n;
+        sent = send(fd, chunk, n, MSG_NOSIGNAL);
+        err = errno;
+        if (sent < 0 && err == EINTR) {
+            continue;
+        }
+        pthread_mutex_lock(&H.core_mx);
+        if (gen == H.tx_gen) { /* the queue was not emptied for another link meanwhile */
+            if (sent > 0) {
+                H.tx_head = (H.tx_head + (uint32_t)sent) % TX_SIZE;
+                H.tx_len -= (uint32_t)sent;
+            } else if (err != EAGAIN && err != EWOULDBLOCK) {
+                H.link_broken = 1;
+            }
+        }
+        pthread_mutex_unlock(&H.core_mx);
+        if (sent < (ssize_t)n) {
+            return; /* the socket is full: POLLOUT says when to go on */
+        }
     }
 }
 
@@ -331,18 +354,20 @@ static struct timespec to_timespec(int64_t ns) {
     return ts;
 }
 
-/* One period of the board: the hardware moves, then the interrupt runs (core_mx held). */
-static void tick_once(int64_t woke) {
-    int64_t isr0, isr1;
+/* The timer interrupt after `due` periods (core_mx held): the hardware moved that many
+ * periods under the command held, then the interrupt runs once. */
+static void tick_once(int64_t woke, int64_t due) {
+    int64_t isr0, isr1, k;
     int armed;
     if (!H.lockstep) {
-        plant_sample(); /* the hardware moved one period under the held command */
+        for (k = 0; k < due; ++k) {
+            plant_sample();
+        }
     }
     isr0 = now_ns();
-    dbfw_timer_isr();
+    dbfw_timer_isr((uint32_t)due);
     isr1 = now_ns();
     armed = dbfw_armed();
-    flush_tx();
     if (H.t_wake) {
         uint32_t i = (uint32_t)(H.ticks % TIMING_MAX);
         H.t_wake[i] = woke;
@@ -377,10 +402,13 @@ static void *timer_main(void *arg) {
             next = now_ns() + period;
         }
         pthread_mutex_unlock(&H.timer_mx);
-        ts = to_timespec(next);
+        ts = to_timespec(next - H.spin_ns);
         rc = clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL);
         if (rc == EINTR) {
             continue; /* a new period, or the end */
+        }
+        while (H.spin_ns && now_ns() < next) {
+            /* --spin-us: the last stretch polled (a wake-up from sleep is late by tens of us) */
         }
         pthread_mutex_lock(&H.timer_mx);
         rc = H.timer_stop || H.generation != seen;
@@ -391,24 +419,17 @@ static void *timer_main(void *arg) {
         pthread_mutex_lock(&H.core_mx);
         wake = now_ns();
         /* periods due: 1, or more when the thread was held up (the core busy, the machine
-         * loaded). The hardware always moves in wall time; a clocked board runs at most
-         * CATCH_UP interrupts back to back and loses the rest (counted in `missed`). */
+         * loaded) as a timer interrupt held up past whole periods: the hardware moved all of
+         * them under the held command, the interrupt runs once and is told how many */
         due = 1 + (wake > next ? (wake - next) / period : 0);
-        if (!H.lockstep && due > CATCH_UP) {
-            int64_t lost = due - CATCH_UP, k;
-            for (k = 0; k < lost; ++k) {
-                plant_sample();
-            }
-            H.missed += (uint64_t)lost;
-            next += lost * period;
-            due = CATCH_UP;
-        }
-        while (due-- > 0) {
-            tick_once(wake);
-            next += period;
-            wake = now_ns();
-        }
+        H.missed += (uint64_t)(due - 1);
+        tick_once(wake, due);
+        next += due * period;
+        rc = H.tx_len > 0;
         pthread_mutex_unlock(&H.core_mx);
+        if (rc && write(H.wake[1], "t", 1) < 0) {
+            /* the pipe is full: the main loop is awake anyway */
+        }
     }
 }
 
@@ -419,6 +440,7 @@ static void drop_conn(int i, const char *why) {
     if (i == H.link) {
         pthread_mutex_lock(&H.core_mx);
         H.tx_len = H.tx_head = 0;
+        ++H.tx_gen;
         H.link = -1;
         H.link_broken = 0;
         pthread_mutex_unlock(&H.core_mx);
@@ -471,6 +493,7 @@ static void bind_link(int i) {
     }
     pthread_mutex_lock(&H.core_mx);
     H.tx_len = H.tx_head = 0;
+    ++H.tx_gen;
     H.link = i;
     H.link_broken = 0;
     pthread_mutex_unlock(&H.core_mx);
@@ -499,9 +522,7 @@ static void to_core(const uint8_t *data, size_t n) {
         n -= chunk;
         check_holder();
     }
-    pthread_mutex_lock(&H.core_mx);
     flush_tx();
-    pthread_mutex_unlock(&H.core_mx);
 }
 
 static void send_direct(conn_t *c, uint8_t type, uint8_t seq, uint8_t code, const char *msg) {
@@ -610,9 +631,7 @@ static void housekeeping(int64_t now) {
     int i;
     if (H.link >= 0 && (H.link_broken || H.close_link)) {
         char why[96];
-        pthread_mutex_lock(&H.core_mx);
         flush_tx();
-        pthread_mutex_unlock(&H.core_mx);
         snprintf(why, sizeof why, "%s", H.link_broken ? "connection error: send failed"
                                                      : H.close_why);
         H.close_link = 0;
@@ -645,7 +664,7 @@ static void usage(FILE *f) {
             "usage: board-host --listen HOST:PORT [--lockstep] [--reset-on-connect]\n"
             "                  [--protocol N] [--fault KIND:AT[:COUNT]]... [--events FILE]\n"
             "                  [--timing FILE] [--origin C1,C2,...] [--start C1,C2,...]\n"
-            "                  [--allow-remote]\n"
+            "                  [--spin-us US] [--allow-remote]\n"
             "Serve the board firmware over TCP (the rig protocol, docs/rig-protocol.md), with\n"
             "the exported plant step as the hardware. It listens on loopback only unless\n"
             "--allow-remote is given; port 0 picks a free port (the first line says which).\n");
@@ -764,6 +783,14 @@ int main(int argc, char **argv) {
             ++i;
         } else if (v && !strcmp(a, "--timing")) {
             H.timing_path = v;
+            ++i;
+        } else if (v && !strcmp(a, "--spin-us")) {
+            char *end;
+            long us = strtol(v, &end, 10);
+            if (*end || us < 0 || us > 1000) {
+                return bad("--spin-us must be a whole number of microseconds in 0..1000");
+            }
+            H.spin_ns = (int64_t)us * 1000;
             ++i;
         } else if (v && !strcmp(a, "--protocol")) {
             char *end;
@@ -899,6 +926,7 @@ int main(int argc, char **argv) {
         return 1;
     }
     fcntl(H.wake[0], F_SETFL, fcntl(H.wake[0], F_GETFL) | O_NONBLOCK);
+    fcntl(H.wake[1], F_SETFL, fcntl(H.wake[1], F_GETFL) | O_NONBLOCK);
     memset(&sa, 0, sizeof sa);
     sa.sa_handler = on_usr1;
     sigemptyset(&sa.sa_mask);
@@ -941,8 +969,8 @@ int main(int argc, char **argv) {
         fds[nfds].fd = H.wake[0];
         fds[nfds++].events = POLLIN;
         more = dbfw_poll(); /* lock-step: an on-board move's next samples */
-        pthread_mutex_lock(&H.core_mx);
         flush_tx();
+        pthread_mutex_lock(&H.core_mx);
         i = H.tx_len > 0;
         pthread_mutex_unlock(&H.core_mx);
         for (slot[0] = 0; slot[0] < MAX_CONNECTIONS; ++slot[0]) {
@@ -963,10 +991,11 @@ int main(int argc, char **argv) {
         if (fds[0].revents & POLLIN) {
             accept_conn();
         }
-        if (fds[1].revents & POLLIN) {
-            char sink[16];
+        if (fds[1].revents & POLLIN) { /* a signal, or frames the interrupt queued */
+            char sink[64];
             while (read(H.wake[0], sink, sizeof sink) > 0) {
             }
+            flush_tx();
         }
         for (i = 2; i < nfds; ++i) {
             int k = slot[i];
@@ -974,9 +1003,7 @@ int main(int argc, char **argv) {
                 continue; /* dropped meanwhile */
             }
             if (fds[i].revents & POLLOUT) {
-                pthread_mutex_lock(&H.core_mx);
                 flush_tx();
-                pthread_mutex_unlock(&H.core_mx);
             }
             if (fds[i].revents & (POLLIN | POLLHUP | POLLERR)) {
                 on_readable(k);
@@ -987,9 +1014,7 @@ int main(int argc, char **argv) {
 
     /* the end: command 0, close every connection, stop the timer */
     dbfw_shutdown();
-    pthread_mutex_lock(&H.core_mx);
     flush_tx();
-    pthread_mutex_unlock(&H.core_mx);
     for (i = 0; i < MAX_CONNECTIONS; ++i) {
         if (H.conns[i].fd >= 0) {
             drop_conn(i, "board-host stopped");
