@@ -5,8 +5,10 @@ compute time, and an on-board move against the Python closed loop on the same pl
    wall-clock mode) at 5 ms and 1 ms while a host exchanges with it at every tick
    (``SampleLoop``, command 0); ``board-host --timing`` records each timer interrupt's
    wake time; the error ``|period - dt|`` over N periods (default 10,000): median, 99th
-   percentile, max, and the periods lost (the timer thread held up past a whole period).
-   Baseline, same process, same periods: a bare C loop of
+   percentile, max, and the periods lost (the timer thread held up past a whole period);
+   with board-host's default (sleep to 150 us before the tick, poll the clock for the
+   rest) and with ``--spin-us 0`` (sleep only). Baseline, same process, same periods: a
+   bare C loop of
    ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` on the same schedule with nothing
    else running in it (the machine's own timer jitter), built here.
 2. **Compute time.** The interrupt's own time (``dbfw_timer_isr``: counters, watchdog,

@@ -14,6 +14,7 @@ from ._firmware import BoardFirmware, check_board_target, write_board
 from ._loop import LOG_COLUMNS, LoopResult, SampleLoop, TimingStats, timing_stats
 from ._onboard import (
     BOARD_CONTROLLERS,
+    OnBoardController,
     OnBoardSample,
     board_controller,
     controller_description,
@@ -43,6 +44,7 @@ from ._simrig import DEFAULT_SIMRIG_CONFIG, SimPlant, SimRig, SimRigConfig, load
 __all__ = [
     "BOARD_CONTROLLERS",
     "BoardFirmware",
+    "OnBoardController",
     "OnBoardSample",
     "board_controller",
     "check_board_target",

@@ -143,8 +143,13 @@ class _SigintGuard:
     """Turn Ctrl-C into a count the loop polls, so that a frame or a shutdown is never cut short.
 
     ``hits`` counts the Ctrl-Cs while the guard is on; the process's own handler is
-    back in place afterwards.
+    back in place afterwards. Guards nest: one entered while an enclosing guard has
+    already counted a Ctrl-C starts with it counted (the run stops at once), and the
+    Ctrl-Cs a guard counted are the enclosing one's too, so that a procedure that
+    keeps a guard on from its first loop to its close-out misses none in between.
     """
+
+    _active: list[_SigintGuard] = []  # the guards on, innermost last (main thread only)
 
     def __init__(self, enabled: bool = True):
         self.enabled = enabled and threading.current_thread() is threading.main_thread()
@@ -157,8 +162,11 @@ class _SigintGuard:
 
     def __enter__(self):
         if self.enabled:
+            if self._active and self._active[-1].hits:
+                self.hits = 1  # a Ctrl-C came before this guard: it counts here too
             self._previous = signal.getsignal(signal.SIGINT)
             signal.signal(signal.SIGINT, self._handler)
+            self._active.append(self)
         return self
 
     def _handler(self, signum, frame):  # noqa: ARG002
@@ -167,6 +175,10 @@ class _SigintGuard:
     def __exit__(self, *exc):
         if self.enabled:
             signal.signal(signal.SIGINT, self._previous)
+            if self in self._active:
+                self._active.remove(self)
+            if self.hits and self._active:
+                self._active[-1].hits += self.hits
 
 
 def who_stops(rig: Rig) -> str:

@@ -713,51 +713,55 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         writer.open()
     what = f"the {controller} move"
     stage = what
-    try:
-        if from_rest:
-            stage = f"the {controller} move's wait for the rig to come to rest"
-            wait_for_rest(rig, realtime=realtime)
-            stage = what
-        if zero:
-            rig.zero()
-        start = rig.read()
-        calm = 0
+    # one guard from the wait for rest to the close-out: a Ctrl-C that comes between the
+    # loop's end and the close-out (a second one, say) is counted, never raised mid-shutdown
+    with _SigintGuard() as guard:
+        try:
+            if from_rest:
+                stage = f"the {controller} move's wait for the rig to come to rest"
+                wait_for_rest(rig, realtime=realtime)
+                stage = what
+            if zero:
+                rig.zero()
+            start = rig.read()
+            calm = 0
 
-        def policy(k: int, x: np.ndarray):
-            nonlocal calm
-            if schedule is not None:
-                s, a = schedule
-                frac = float(a[s <= k].sum())
-                counts_ctrl.aim = start + frac * (target_arr - start)
-            u = counts_ctrl.step(x)
-            st = counts_ctrl.state
-            settled = (np.max(np.abs(x - target_arr)) <= tol and st is not None
-                       and np.max(np.abs(st[2:])) <= rate_tol)
-            calm = calm + 1 if settled else 0
-            if stop_when_settled and calm >= window:
-                return None
-            return u
+            def policy(k: int, x: np.ndarray):
+                nonlocal calm
+                if schedule is not None:
+                    s, a = schedule
+                    frac = float(a[s <= k].sum())
+                    counts_ctrl.aim = start + frac * (target_arr - start)
+                u = counts_ctrl.step(x)
+                st = counts_ctrl.state
+                settled = (np.max(np.abs(x - target_arr)) <= tol and st is not None
+                           and np.max(np.abs(st[2:])) <= rate_tol)
+                calm = calm + 1 if settled else 0
+                if stop_when_settled and calm >= window:
+                    return None
+                return u
 
-        if on_board:
-            from ._onboard import run_on_board
+            if on_board:
+                from ._onboard import run_on_board
 
-            loop = run_on_board(rig, target=target_arr, steps=steps, tol=tol, rate_tol=rate_tol,
-                                settle_samples=window if stop_when_settled else 0,
-                                travel=_travel(travel, start), log=writer)
-        else:
-            counts_ctrl.reset()
-            loop = SampleLoop(rig, log=writer, realtime=realtime, max_overruns=max_overruns,
-                              travel_limit=_travel(travel, start)).run(policy, steps=steps)
-    except BaseException as exc:
-        fault = _failed(exc, rig, writer, stage, log)
-        if fault is exc:
-            raise
-        raise fault from exc
+                loop = run_on_board(rig, target=target_arr, steps=steps, tol=tol,
+                                    rate_tol=rate_tol,
+                                    settle_samples=window if stop_when_settled else 0,
+                                    travel=_travel(travel, start), log=writer)
+            else:
+                counts_ctrl.reset()
+                loop = SampleLoop(rig, log=writer, realtime=realtime, max_overruns=max_overruns,
+                                  travel_limit=_travel(travel, start)).run(policy, steps=steps)
+        except BaseException as exc:
+            fault = _failed(exc, rig, writer, stage, log)
+            if fault is exc:
+                raise
+            raise fault from exc
+        if _close_out(rig, writer, what, log) or guard.hit or loop.reason == "interrupted":
+            raise MoveInterrupted(f"the {controller} move was interrupted by Ctrl-C after "
+                                  f"{loop.samples} samples (DAC at 0"
+                                  + (f"; log: {log})" if log is not None else ")"))
     tail = "" if log is None else f"; log: {log}"
-    if _close_out(rig, writer, what, log) or loop.reason == "interrupted":
-        raise MoveInterrupted(f"the {controller} move was interrupted by Ctrl-C after "
-                              f"{loop.samples} samples (DAC at 0"
-                              + (f"; log: {log})" if log is not None else ")"))
     if loop.reason not in ("done", "stopped"):
         # a stop for safety (travel limit, overruns, a watchdog trip): never judged settled
         raise RigError(f"{what} aborted at sample {loop.samples}: {loop.message}; DAC at 0{tail}")

@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from dataclasses import replace
 
 import numpy as np
 import serial
@@ -138,6 +139,7 @@ class SerialRig:
         self._busy_wait = float(busy_wait)
         self._latched_tick: int | None = None
         self._stream: deque[P.Frame] = deque()  # SAMPLE frames read while awaiting a reply
+        self._before_reply = 0  # of them, how many came before the last reply
         self._next_sample = 0
         self._early: dict[int, P.SampleFrame] = {}
         self._last_ack = 0.0
@@ -222,7 +224,8 @@ class SerialRig:
             if not data:
                 continue
             garbled = False
-            for f in self._decoder.feed(data):
+            frames = self._decoder.feed(data)
+            for i, f in enumerate(frames):
                 if f.crc_ok and f.type == P.MsgType.SAMPLE:
                     self._stream.append(f)  # an on-board move's stream: not a reply
                     continue
@@ -231,6 +234,10 @@ class SerialRig:
                     problems.append(f"bad CRC on the reply (computed 0x{f.crc_expected:04x}, "
                                     f"frame says 0x{f.crc_received:04x})")
                 elif f.seq == seq:
+                    # samples that came with the reply came after it (one link, in order)
+                    self._before_reply = len(self._stream)
+                    self._stream.extend(g for g in frames[i + 1 :]
+                                        if g.crc_ok and g.type == P.MsgType.SAMPLE)
                     return f  # (frames with another seq: late replies to earlier attempts)
             if garbled:
                 return None  # retry now: the board answers a retry from its cache
@@ -271,8 +278,6 @@ class SerialRig:
         self._dt = self._info.dt
         if version >= P.ON_BOARD_VERSION and info.flags & P.HelloReply.ON_BOARD and (
                 info.controller_hash):
-            from dataclasses import replace
-
             self._info = replace(self._info, controller_hash=info.controller_hash)
         self._width = P.counts_width(version)
         if version >= 2:
@@ -432,6 +437,8 @@ class SerialRig:
         self._next_sample = self._acked = 0
         self._last_ack = time.monotonic()
         reply = self._request(P.MsgType.ARM, frame.pack(), wait=0.0)
+        for _ in range(self._before_reply):  # samples of an earlier move, still on the line
+            self._stream.popleft()
         if len(reply.payload) != 4:
             raise RigError(f"the ARM reply must carry the tick (4 bytes), got "
                            f"{len(reply.payload)}")

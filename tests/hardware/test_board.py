@@ -519,3 +519,46 @@ def test_a_host_silent_during_an_on_board_move_trips_the_watchdog(boards):
     silent = (samples[-1].tick - began) * 0.005
     assert 0.1 - 0.005 <= silent < 0.4, silent
 
+
+
+@needs_cc
+def test_a_nonlinear_plant_is_board_hosts_hardware_too(tmp_path):
+    # the API can pair a counts controller with an energy model's plant step (same sizes):
+    # the board's glue then runs the casadi integrator of the mechanical model as hardware
+    from deadbeat.hardware import write_board
+    from deadbeat.models import library_path, load_energy_model
+    from deadbeat.synthesis import export_c
+
+    m = load_model("experiment")
+    out = tmp_path / "nl"
+    r = export_c(m, out_dir=out, mechanical=load_energy_model(library_path("belt-drive")))
+    write_board(r, m)
+    subprocess.run(["make", "-s", "-C", str(out), "board-host"], check=True, timeout=600,
+                   capture_output=True)
+    proc, port, _ = _start(out / "board-host", "--lockstep", tmp_path=tmp_path)
+    try:
+        with SerialRig(f"socket://127.0.0.1:{port}") as rig:
+            # (belt-drive's input is a torque in N m, its positions radians: 20 samples at
+            # 2000 N m turn the drive pulley a few radians, a few whole "counts")
+            counts = [rig.exchange(2000) for _ in range(20)][-1]
+        assert counts[0] > 0
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=10)
+    assert 'return "nonlinear";' in (out / "board" / "host_plant.c").read_text()
+
+
+def test_rig_session_runs_unchanged_against_board_host(_board_hosts, tmp_path):
+    # the operator's whole procedure over the wire: test run, identification, four moves
+    out = tmp_path / "session"
+    r = runner.invoke(app, ["rig", "session", "--port", _board_hosts["lockstep"].url, "-o",
+                            str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    assert set(data["moves"]) == {"pd", "deadbeat", "saturating", "shaped"}
+    # the rig-like plant's belt mode is 22.3 samples (0.1115 s): identified from 41 samples
+    assert data["belt_period"] == pytest.approx(22.3 * 0.005, rel=0.15)
+    assert data["moves"]["saturating"]["settled_step"] is not None
+    assert (out / "report.html").is_file() and read_log(out / "test-run.csv").rows == 41
+    with SerialRig(_board_hosts["lockstep"].url) as rig:
+        assert rig.status().command == (0,)

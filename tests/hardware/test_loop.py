@@ -144,3 +144,22 @@ def test_a_policy_command_that_is_not_whole_counts_is_an_error():
         with pytest.raises(RigError, match=r"must lie in -2048\.\.2047"):
             SampleLoop(rig).run(lambda k, x: 5000, steps=5)
         assert rig.command.tolist() == [0]
+
+
+def test_sigint_guards_nest_so_that_no_ctrl_c_falls_between_them():
+    import signal
+
+    from deadbeat.hardware._loop import _SigintGuard
+
+    before = signal.getsignal(signal.SIGINT)
+    with _SigintGuard() as outer:
+        with _SigintGuard() as inner:
+            signal.raise_signal(signal.SIGINT)
+        assert inner.hits == 1 and outer.hits == 1  # counted by the enclosing guard too
+        signal.raise_signal(signal.SIGINT)  # between two inner guards: the outer counts it
+        assert outer.hits == 2
+        with _SigintGuard() as later:
+            assert later.hit  # a loop started after a Ctrl-C stops at once
+    assert signal.getsignal(signal.SIGINT) is before
+    with _SigintGuard() as fresh:
+        assert not fresh.hit

@@ -6,7 +6,8 @@
  *              [--origin C1,C2,...] [--start C1,C2,...] [--spin-us US] [--allow-remote]
  *
  * The serial link is a loopback TCP socket; the timer is a thread that sleeps with
- * clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME) on an absolute schedule and runs
+ * clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME) on an absolute schedule (to 150 us
+ * before each tick, polling the clock for the rest: --spin-us) and runs
  * dbfw_timer_isr() as the interrupt; the hardware is the exported plant step (host_plant.c)
  * behind the 12-bit counters and the DAC. A mutex stands for masking the timer interrupt.
  * Like the Python emulator, it serves several TCP connections of which one holds the board
@@ -47,6 +48,10 @@
 #define TX_SIZE 65536u
 /* Ticks whose timing --timing keeps (the last ones). */
 #define TIMING_MAX 400000u
+/* A clocked board's timer sleeps until this long before each tick and polls the clock for
+ * the rest (--spin-us): a wake-up from clock_nanosleep on a loaded machine is late by tens
+ * to hundreds of us, the poll by a few (benchmarks/board.py measures both). */
+#define DEFAULT_SPIN_NS 150000LL
 /* The main loop wakes at least this often, ns (housekeeping). */
 #define MAIN_WAKE_NS 20000000LL
 
@@ -386,7 +391,7 @@ static void *timer_main(void *arg) {
     (void)arg;
     for (;;) {
         struct timespec ts;
-        int64_t wake, due;
+        int64_t wake, due, spin;
         int rc;
         pthread_mutex_lock(&H.timer_mx);
         while (!H.timer_started && !H.timer_stop) {
@@ -402,12 +407,13 @@ static void *timer_main(void *arg) {
             next = now_ns() + period;
         }
         pthread_mutex_unlock(&H.timer_mx);
-        ts = to_timespec(next - H.spin_ns);
+        spin = H.lockstep ? 0 : H.spin_ns; /* a lock-step board's timer is its watchdog's */
+        ts = to_timespec(next - spin);
         rc = clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL);
         if (rc == EINTR) {
             continue; /* a new period, or the end */
         }
-        while (H.spin_ns && now_ns() < next) {
+        while (spin && now_ns() < next) {
             /* --spin-us: the last stretch polled (a wake-up from sleep is late by tens of us) */
         }
         pthread_mutex_lock(&H.timer_mx);
@@ -757,6 +763,7 @@ int main(int argc, char **argv) {
     int n_faults = 0;
 
     memset(&H, 0, sizeof H);
+    H.spin_ns = DEFAULT_SPIN_NS;
     H.link = H.holder = -1;
     for (i = 0; i < MAX_CONNECTIONS; ++i) {
         H.conns[i].fd = -1;
