@@ -64,7 +64,22 @@ STREAM_RETRIES = 3
 
 
 def board_umax(model: DiscreteModel, umax) -> np.ndarray | None:
-    """The command limit an export uses: ``umax`` as given, else the model's recorded one."""
+    """The command limit an export uses: ``umax`` as given, else the model's recorded one.
+
+    ``inf`` for every input means no limit (None), as ``export-c --umax none``.
+
+    Raises
+    ------
+    ModelError
+        The model's recorded limit is malformed.
+
+    Examples
+    --------
+    >>> from deadbeat.models import load_model
+    >>> m = load_model("experiment")
+    >>> board_umax(m, None).tolist(), board_umax(m, 900).tolist(), board_umax(m, float("inf"))
+    ([1300.0], [900.0], None)
+    """
     if umax is None:
         return model.recorded_limits()
     arr = np.broadcast_to(np.asarray(umax, dtype=float), (model.m,)).copy()
@@ -121,7 +136,14 @@ def controller_fingerprint(model: DiscreteModel, *, controller: str, umax=None,
 
 def controller_description(model: DiscreteModel, *, controller: str, umax=None,
                            mode: str | None = "robust") -> str:
-    """The controller in a few words: ``"deadbeat on experiment, |u| <= 1300, dt 5 ms"``."""
+    """The controller in a few words, as a board's name says it.
+
+    Examples
+    --------
+    >>> from deadbeat.models import load_model
+    >>> controller_description(load_model("experiment"), controller="deadbeat", umax=[1300.0])
+    'deadbeat on experiment, |u| <= 1300, dt 5 ms'
+    """
     lim = "not limited" if umax is None else "|u| <= " + ",".join(
         f"{v:g}" for v in np.atleast_1d(umax))
     what = f"saturating ({mode})" if controller == "saturating" else controller
@@ -139,6 +161,13 @@ def board_controller(model: DiscreteModel, *, controller: str, umax=None,
     ------
     RigError
         A controller that does not run on a board, or a saturating one without umax.
+
+    Examples
+    --------
+    >>> from deadbeat.models import load_model
+    >>> c = board_controller(load_model("experiment"), controller="deadbeat", umax=[1300.0])
+    >>> c.make_step([-3000.0, -1000.0, 0.0, 0.0]).tolist()   # saturated at the limit
+    [-1300.0]
     """
     from ..synthesis import LinearFeedback, SaturatingController, deadbeat_gain
 
@@ -171,6 +200,13 @@ class OnBoardController:
     description : str
     dt : float
         The sample period it was designed for, s.
+
+    Examples
+    --------
+    >>> from deadbeat.models import load_model
+    >>> board = OnBoardController(load_model("experiment"), controller="deadbeat")
+    >>> board.umax.tolist(), board.begin([3000, 1000]).step([0, 0]).tolist()
+    ([1300.0], [-1300])
     """
 
     def __init__(self, model: DiscreteModel, *, controller: str, umax=None,
