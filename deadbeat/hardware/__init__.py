@@ -3,14 +3,17 @@
     Rig (protocol) <- SimRig (in-process) | SerialRig (pyserial: a board, or the
     emulator at socket://127.0.0.1:PORT serving a SimRig)
     SampleLoop: fixed period, timing statistics, safety, every sample logged
-    procedures: test_run (identification data), move (verification), session
+    procedures: test_run (identification data: the paper's run or a designed one),
+    move (verification), session
 """
 
 from ._demo import DemoResult, demo
 from ._emulator import run_emulator
+from ._excitation import EXCITATIONS, ExcitationDesign, OneWayExcitation, design_excitation
 from ._loop import LOG_COLUMNS, LoopResult, SampleLoop, TimingStats, timing_stats
 from ._procedures import (
     CONTROLLERS,
+    DEFAULT_UMAX,
     MoveInterrupted,
     MoveResult,
     SessionResult,
@@ -19,6 +22,7 @@ from ._procedures import (
     move,
     oscillation_period,
     rig_terminal_horizon,
+    rig_torque_limit,
     session,
     settling,
     test_run,
@@ -30,6 +34,12 @@ from ._simrig import DEFAULT_SIMRIG_CONFIG, SimPlant, SimRig, SimRigConfig, load
 
 __all__ = [
     "run_emulator",
+    "EXCITATIONS",
+    "ExcitationDesign",
+    "OneWayExcitation",
+    "design_excitation",
+    "DEFAULT_UMAX",
+    "rig_torque_limit",
     "DemoResult",
     "demo",
     "CONTROLLERS",

@@ -18,6 +18,7 @@ rounded (half away from zero) and limited to the DAC range.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from collections.abc import Sequence
@@ -55,6 +56,8 @@ __all__ = [
     "wait_for_rest",
     "rig_terminal_horizon",
     "TERMINAL_BELT_PERIODS",
+    "DEFAULT_UMAX",
+    "rig_torque_limit",
 ]
 
 class MoveInterrupted(RigError):
@@ -154,6 +157,12 @@ class TestRunResult:
     loop : LoopResult
     meta : dict
         The log's header metadata.
+    belt_mode : ModeEstimate or None
+        With ``assess``: the shortest-period oscillatory mode of the robust
+        least-squares fit of the log, with the standard errors of its period and
+        damping: how well the run knows the belt mode.
+    warnings : tuple of str
+        With ``assess``: what the fit says about the model (``identify``'s warnings).
     """
 
     __test__ = False  # not a pytest test class
@@ -162,14 +171,33 @@ class TestRunResult:
     rows: int
     loop: LoopResult
     meta: dict
+    belt_mode: Any = None
+    warnings: tuple[str, ...] = ()
+
+
+#: The torque limit of a rig that does not say (the paper's rig, Fig. 10), DAC counts.
+DEFAULT_UMAX = 1300.0
+
+
+def rig_torque_limit(rig: Rig) -> float:
+    """The command beyond which the rig's torque no longer grows, DAC counts: a simulated
+    rig's ``torque_limit_counts``, else ``DEFAULT_UMAX`` (the paper's rig), and never more
+    than the DAC range."""
+    info = rig.info()
+    config = getattr(rig, "config", None)
+    limit = float(getattr(config, "torque_limit_counts", DEFAULT_UMAX))
+    return min(limit, float(info.dac_max), float(-info.dac_min))
 
 
 def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
              premove_time: float = 10.0, override: int = 448, override_steps: int = 6,
              gains: tuple[float, float] = PAPER_PD_GAINS,
              target: Sequence[float] = (9000, 3000), samples: int = 41, force: bool = False,
-             realtime: bool | None = None, max_overruns: int = 5) -> TestRunResult:
-    """Run the paper's identification test and log it.
+             realtime: bool | None = None, max_overruns: int = 5,
+             excitation: str = "override", duration: float | None = None,
+             umax: float | None = None, travel: float = DEFAULT_TRAVEL,
+             assess: bool = True) -> TestRunResult:
+    """Run an identification test and log it: the paper's, or a designed one.
 
     Parameters
     ----------
@@ -177,8 +205,9 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     path : path-like
         The log file (not overwritten unless ``force``).
     premove : int, optional
-        Command held before the logged samples (the paper: -448 for about 10 s), so
-        that the run starts with a velocity; 0 with ``premove_time=0`` starts at rest.
+        ``override``: command held before the logged samples (the paper: -448 for
+        about 10 s), so that the run starts with a velocity; 0 with ``premove_time=0``
+        starts at rest.
     premove_time : float, optional
         How long, s.
     override : int, optional
@@ -190,11 +219,27 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     target : (float, float), optional
         The PD law's aim point, counts.
     samples : int, optional
-        Logged samples (the paper: 41 at 5 ms).
+        ``override``: logged samples (the paper: 41 at 5 ms).
     force : bool, optional
         Overwrite ``path``.
     realtime, max_overruns : optional
         Passed to :class:`SampleLoop`.
+    excitation : {"override", "prbs", "chirp"}, optional
+        The design (:mod:`deadbeat.hardware._excitation`): the paper's override and
+        PD law, or a one-directional PRBS or chirp on a slow speed loop.
+    duration : float, optional
+        Logged time, s: ``prbs`` and ``chirp`` (default 2 s); for ``override`` it
+        sets ``samples``.
+    umax : float, optional
+        The rig's torque limit, DAC counts: no command beyond it (default:
+        :func:`rig_torque_limit`; recorded as the log's ``umax``, where
+        ``identify`` clips).
+    travel : float, optional
+        Counts either side of the start the counters may move (designed runs:
+        the cruise speed is chosen to stay within it, and the run stops if not).
+    assess : bool, optional
+        Identify the log (robust mode) and report the belt mode's period and
+        damping with their standard errors.
 
     Returns
     -------
@@ -204,8 +249,10 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     ------
     RigError
         Fewer than 2 ``samples``, a negative ``override_steps`` or ``premove_time``,
-        a command outside the DAC range, a ``target`` of the wrong length; or the
-        rig failed (DAC at 0, the log keeps every sample taken).
+        a command outside the DAC range or beyond ``umax``, a ``target`` of the
+        wrong length, an unknown ``excitation`` or a bad ``duration``, ``umax`` or
+        ``travel``; or the rig failed or left the travel limit (DAC at 0, the log
+        keeps every sample taken).
     MoveInterrupted
         Ctrl-C (DAC at 0, the log intact).
     FileExistsError
@@ -218,14 +265,32 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     >>> from deadbeat.models import identify
     >>> path = os.path.join(tempfile.mkdtemp(), "test.csv")
     >>> with SimRig() as rig:
-    ...     run = test_run(rig, path)
-    >>> run.rows, identify(path).model.states
-    (41, ('motor', 'load', 'motor_diff', 'load_diff'))
+    ...     run = test_run(rig, path, assess=False)
+    >>> run.rows, run.meta["umax"], identify(path).model.states
+    (41, [1300.0], ('motor', 'load', 'motor_diff', 'load_diff'))
     """
     from ..models import LogWriter
     from ..synthesis import CountsController, LinearFeedback
+    from ._excitation import EXCITATIONS, OneWayExcitation, design_excitation
 
     info = rig.info()
+    if excitation not in EXCITATIONS:
+        raise RigError(f"excitation must be one of {', '.join(EXCITATIONS)}, got "
+                       f"'{excitation}'")
+    limit = rig_torque_limit(rig) if umax is None else float(umax)
+    if not (math.isfinite(limit) and limit > 0):
+        raise RigError(f"umax must be a positive number of DAC counts, got {umax!r}")
+    one_way = excitation != "override"
+    if duration is not None and not one_way:
+        if not (math.isfinite(duration) and duration > 0):
+            raise RigError(f"duration must be a positive number of seconds, got {duration}")
+        samples = max(2, int(round(duration / info.dt)) + 1)
+    design = design_excitation(excitation, dt=info.dt, duration=2.0 if duration is None
+                               else duration, umax=limit, travel=float(travel))
+    if one_way:
+        samples = design.samples
+    else:
+        design = dataclasses.replace(design, samples=int(samples))
     if samples < 2:
         raise RigError(f"a test run needs at least 2 samples, got {samples}")
     if override_steps < 0 or premove_time < 0:
@@ -233,44 +298,69 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     for name, v in (("premove", premove), ("override", override)):
         if not info.dac_min <= int(v) <= info.dac_max:
             raise RigError(f"{name} must lie in {info.dac_min}..{info.dac_max}, got {v}")
+        if not one_way and abs(int(v)) > limit:
+            raise RigError(f"{name} {v} is beyond the rig's torque limit {limit:g}")
     target = [float(t) for t in target]
     if len(target) != len(info.counter_channels):
         raise RigError(f"target needs {len(info.counter_channels)} counts, got {len(target)}")
+    lo, hi = max(info.dac_min, -math.floor(limit)), min(info.dac_max, math.floor(limit))
     pd = CountsController(LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), aim=target,
-                          dac_range=(info.dac_min, info.dac_max))
+                          dac_range=(lo, hi))
     meta = {
         "dt": info.dt,
         "inputs": ["dac"],
         "positions": ["motor", "load"],
-        "target": target,
         "procedure": "test-run",
-        "controller": "pd",
-        "gains": [[gains[0], 0.0, gains[1], 0.0]],
-        "premove": {"command": int(premove), "time": premove_time},
-        "override": {"command": int(override), "steps": override_steps},
+        "umax": [limit],
+        "excitation": design.to_meta(),
         "units": {"positions": "encoder counts", "inputs": "DAC counts", "time": "s"},
         **_rig_meta(rig),
     }
+    if one_way:
+        # one direction throughout: Coulomb friction is a constant the fit carries
+        meta["offset"] = True
+    else:
+        meta.update({
+            "target": target,
+            "controller": "pd",
+            "gains": [[gains[0], 0.0, gains[1], 0.0]],
+            "premove": {"command": int(premove), "time": premove_time},
+            "override": {"command": int(override), "steps": override_steps},
+        })
     log = LogWriter(path, LOG_COLUMNS, meta, force=force)
     log.open()  # fails now, before the rig moves, if the file exists
     try:
-        if premove_time > 0:
-            n = max(1, round(premove_time / info.dt))
-            pre = SampleLoop(rig, realtime=realtime).run(lambda k, x: int(premove), steps=n)
+        if one_way:
+            wait_for_rest(rig, realtime=realtime)
+            rig.zero()  # at rest: the belt relaxed at the counters' zero
+            ctrl = OneWayExcitation(design)
+            pre = SampleLoop(rig, realtime=realtime).run(lambda k, x: ctrl.premove(x),
+                                                         steps=design.premove_samples)
+            policy = ctrl.step
+            limits = [(-float(travel), float(travel))] * len(info.counter_channels)
+        else:
+            pre = None
+            if premove_time > 0:
+                n = max(1, round(premove_time / info.dt))
+                pre = SampleLoop(rig, realtime=realtime).run(lambda k, x: int(premove),
+                                                             steps=n)
+            limits = None
+        if pre is not None:
             if pre.reason == "interrupted":
                 raise MoveInterrupted("the test run was interrupted by Ctrl-C during the "
                                       "pre-move (DAC at 0; nothing logged)")
             if pre.reason != "done":
                 raise RigError(f"the test run's pre-move ended early: {pre.message} (DAC at 0)")
-        rig.zero()
-        pd.reset()
+        if not one_way:
+            rig.zero()
+            pd.reset()
 
-        def policy(k: int, x: np.ndarray):
-            u = pd.step(x)  # keep the differencing current through the override
-            return [int(override)] if k < override_steps else u
+            def policy(k: int, x: np.ndarray):
+                u = pd.step(x)  # keep the differencing current through the override
+                return [int(override)] if k < override_steps else u
 
-        loop = SampleLoop(rig, log=log, realtime=realtime, max_overruns=max_overruns).run(
-            policy, steps=samples - 1)
+        loop = SampleLoop(rig, log=log, realtime=realtime, max_overruns=max_overruns,
+                          travel_limit=limits).run(policy, steps=samples - 1)
     finally:
         log.close()
         rig.safe()
@@ -279,7 +369,27 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
                               f"samples (DAC at 0; log: {path})")
     if loop.reason != "done":
         raise RigError(f"the test run ended early: {loop.message} (DAC at 0; log: {path})")
-    return TestRunResult(Path(path), log.rows, loop, meta)
+    belt, notes = None, ()
+    if assess:
+        belt, notes = _assess(Path(path))
+    return TestRunResult(Path(path), log.rows, loop, meta, belt, notes)
+
+
+def _assess(path: Path):
+    """The belt mode (shortest-period oscillatory mode) of the log's robust fit, with its
+    standard errors, and the fit's warnings."""
+    import warnings as _warnings
+
+    from ..errors import IdentificationError
+    from ..models import IdentificationWarning, identify
+
+    try:
+        with _warnings.catch_warnings():
+            _warnings.simplefilter("ignore", IdentificationWarning)
+            res = identify(path, robust=True)
+    except IdentificationError as exc:
+        return None, (str(exc),)
+    return (res.modes[0] if res.modes else None), tuple(res.warnings)
 
 
 test_run.__test__ = False  # a procedure, not a pytest test, despite the name
@@ -769,8 +879,10 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     notes: list[str] = []
     run = test_run(rig, out / "test-run.csv", force=force, realtime=realtime,
                    **(test_run_options or {}))
-    ident = identify(run.path, robust=True, name="rig-identified")
+    # the rigid-body eigenvalue imposed: a short run leaves it a complex pair otherwise
+    ident = identify(run.path, robust=True, unit_eigenvalue=True, name="rig-identified")
     model = ident.model
+    notes += [f"identification: {w}" for w in ident.warnings]
     if ident.outliers:
         notes.append(f"identification skipped spurious test-run rows {list(ident.outliers)}")
     model_path = model.save(out / "model.json", force=force)

@@ -3,13 +3,16 @@
     energy model (TOML) --load_energy_model--> MechanicalModel
         --linearize()--> ContinuousModel --discretize(dt)--> DiscreteModel
     test-run log (CSV) --identify--> DiscreteModel
+    test-run log + energy model --identify_greybox--> fitted parameters, DiscreteModel
 
 ``load_model`` resolves any model argument (a JSON file, a TOML file, or a
 built-in name such as ``experiment``).
 """
 
 from ._energy import MechanicalModel, load_energy_model
+from ._greybox import GreyBoxResult, identify_greybox
 from ._identify import IdentificationResult, SpuriousSample, identify
+from ._identify_checks import IdentificationWarning, ModeEstimate
 from ._library import LibraryEntry, library_path, list_library, load_model
 from ._log import LOG_FORMAT, LogWriter, TestLog, read_log
 from ._test_signals import TestSignal, prbs, step_override
@@ -30,7 +33,11 @@ __all__ = [
     "TestLog",
     "read_log",
     "IdentificationResult",
+    "IdentificationWarning",
     "identify",
+    "identify_greybox",
+    "GreyBoxResult",
+    "ModeEstimate",
     "SpuriousSample",
     "TestSignal",
     "prbs",

@@ -2,29 +2,29 @@
 
 The paper fits ``[A B] = X1 [X0; U]^+`` to the samples of one test run. Here:
 
-* the fit works on the column-scaled stacked data ``[x(k)  u(k)  1  x(k+1)]``
-  (never a pseudoinverse of the badly scaled regressor: encoder counts, count
-  differences and DAC units differ by orders of magnitude): when the scaled
-  regressor is well conditioned, its R factor from the Cholesky factor of the
-  Gram matrix and the corrected seminormal equations (one pass over the data,
-  as accurate as QR there); otherwise one Householder QR, in place. Any number
-  of runs are stacked without pairing samples across a run boundary;
-* states are the measured positions plus their differences
-  ``p(k) - p(k-1)`` (the experiment's ``x3 = x1(k) - x1(k-1)``), or every state
-  as a column; the difference rows of ``[A B]`` are then exact by construction
-  (``row(p_diff) = row(p) - e_p``);
+* the data (``_identify_data``): column names and sample time from the log's
+  metadata; the inputs clipped at the actuator limit when one is known (the
+  log's ``umax``: the plant received the limit, not the logged command); states
+  are the measured positions plus their differences ``p(k) - p(k-1)`` (the
+  experiment's ``x3 = x1(k) - x1(k-1)``), or every state as a column; any number
+  of runs stacked without pairing samples across a run boundary;
+* the fit (``_identify_lsq``): column-scaled stacked data, the Gram/Cholesky
+  fast path or one Householder QR; the difference rows of ``[A B]`` exact by
+  construction (``row(p_diff) = row(p) - e_p``); the covariance of the fit;
 * bad data are named: too short, not finite (with the row numbers), constant
   columns, and the input that a feedback law drove throughout (the paper's
   excitation failure, with its remedy);
-* a robust mode finds spurious samples, reports their row numbers and skips
-  every equation that uses them;
-* the rigid-body eigenvalue at +1 can be imposed exactly (``A v = v``).
+* a robust mode (``_identify_robust``) finds spurious samples from a
+  high-breakdown start, reports them by row and column, and repairs them;
+* the rigid-body eigenvalue at +1 can be imposed exactly (``A v = v``);
+* every result says where the model is not physical or not supported by the
+  data (``_identify_checks``), as sentences in ``warnings``.
 """
 
 from __future__ import annotations
 
 import functools
-import os
+import math
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -34,7 +34,29 @@ import numpy as np
 import scipy.linalg
 
 from ..errors import IdentificationError
-from ._log import TestLog, read_log
+from ._identify_checks import (
+    IdentificationWarning,
+    ModeEstimate,
+    eigen_sensitivity,
+    excitation_warnings,
+    mode_estimates,
+    physical_warnings,
+)
+from ._identify_data import _Data, _prepare, _repaired, _row_list
+from ._identify_lsq import (
+    _assemble,
+    _derive_eigenvector,
+    _excitation,
+    _Fit,
+    _free_run,
+    _qr_fit,
+    _Regression,
+    _sorted_eigs,
+    _stack,
+    _theta_covariance,
+    _unit_eigen_fit,
+)
+from ._identify_robust import robust_fit
 from ._types import DiscreteModel
 
 __all__ = ["IdentificationResult", "SpuriousSample", "identify"]
@@ -44,49 +66,14 @@ __all__ = ["IdentificationResult", "SpuriousSample", "identify"]
 #: information of its own: the regressor is then rank deficient up to the
 #: measurement noise. A quantized PD law that ran throughout leaves ~3e-4 on the
 #: paper's run; six override steps out of forty leave ~0.7. 1% separates them
-#: with a wide margin on both sides.
+#: with a wide margin on both sides. (Above it, whether the rest is enough is judged
+#: by what the fit resolves: ``EXCITATION_RSE_WARN``.)
 EXCITATION_TOL = 1e-2
-
-#: A column whose range over the data is below this fraction of its magnitude
-#: is constant (to rounding): it carries no information about the dynamics.
-CONSTANT_RTOL = 1e-12
-
-#: Up to this condition number of the column-scaled regressor the fit takes the fast
-#: path (Gram matrix, Cholesky, one correction step: error ~ condition^2 eps before the
-#: correction, 1e-8 here, and QR-like after it); above it, Householder QR.
-GRAM_COND_LIMIT = 1e4
 
 #: Above this condition number (of the column-scaled regressor) the estimate is
 #: dominated by noise in some direction; identification warns. 1/sqrt(eps):
 #: half the digits of double precision are gone.
 CONDITION_WARN = 1.0 / np.sqrt(np.finfo(float).eps)
-
-#: Tukey bisquare tuning constant (95% efficiency at Gaussian noise): in the
-#: robust iterations an equation whose one-step residual exceeds this many
-#: robust standard deviations (MAD scale) in any state gets weight 0.
-BISQUARE_C = 4.685
-
-#: A sample is reported spurious (and every equation using it skipped) when it
-#: leaves a residual beyond this many robust standard deviations. Gaussian noise
-#: never gets there (P < 1e-50 per value, so a 10^6-sample log has no false
-#: alarm), while unmodelled dynamics do reach ~10: on the paper's simulated run
-#: the experiment model's own rounding (b3 != b1) leaves up to 10.4 at the switch
-#: from the override to the PD law (200 random runs). The paper's spurious points
-#: were "clearly spurious": hundreds of counts against a residual of ~0.7 count.
-SPURIOUS_Z = 15.0
-
-#: Residual scales below this fraction of the RMS of the predicted states are
-#: rounding, not noise: the robust scale is floored there so that noise-free
-#: data do not turn rounding errors into outliers.
-SCALE_FLOOR = 1e-9
-
-#: The robust iterations stop when no coefficient (column-scaled) changes by more than
-#: this fraction of the largest: they only decide which samples to skip.
-IRLS_TOL = 1e-7
-IRLS_MAX_ITER = 50
-#: Rounds of the robust mode's residual test with refit (skip the spurious rows, refit,
-#: test every equation again) before it settles for the last set.
-ROBUST_MAX_ROUNDS = 20
 
 _REMEDY = (
     "override the controller with an input unrelated to the state for a few steps of the test "
@@ -95,710 +82,6 @@ _REMEDY = (
 )
 
 
-# ----------------------------------------------------------------------------- data preparation
-@dataclass(frozen=True)
-class _Run:
-    X: np.ndarray  # (T, n) states
-    U: np.ndarray  # (T, m) inputs; U[k] acts from sample k to k + 1
-    rows: np.ndarray  # (T,) data-row number of each state sample
-
-
-@dataclass(frozen=True)
-class _Data:
-    runs: tuple[_Run, ...]
-    states: tuple[str, ...]
-    inputs: tuple[str, ...]
-    npos: int  # > 0: states are npos positions followed by their npos differences
-    dt: float
-    target: np.ndarray | None
-    source: str
-    meta: dict[str, Any]
-
-
-def _names_arg(value: Any, what: str) -> list[str] | None:
-    if value is None:
-        return None
-    if isinstance(value, str):
-        value = [v.strip() for v in value.split(",") if v.strip()]
-    names = [str(v) for v in value]
-    if not names:
-        raise IdentificationError(f"{what} must name at least one column")
-    if len(set(names)) != len(names):
-        raise IdentificationError(f"{what} must be distinct, got {names}")
-    return names
-
-
-def _split_runs(log: TestLog, run_column: str | None) -> list[np.ndarray]:
-    """Row numbers of each run (contiguous blocks of one value of the run column)."""
-    if run_column is None:
-        return [np.arange(log.rows)]
-    ids = log.column(run_column)
-    bad = np.flatnonzero(~np.isfinite(ids))
-    if bad.size:
-        raise IdentificationError(
-            f"{log.source or 'log'}: run column '{run_column}' is not finite in data row(s) "
-            f"{_row_list(bad)}"
-        )
-    starts = np.r_[0, np.flatnonzero(np.diff(ids) != 0) + 1]
-    ends = np.r_[starts[1:], log.rows]
-    seen: dict[float, int] = {}
-    for s in starts:
-        value = float(ids[s])
-        if value in seen:
-            raise IdentificationError(
-                f"{log.source or 'log'}: run column '{run_column}': run {value:g} comes back at "
-                f"data row {s} after other runs (first seen at row {seen[value]}); the rows of "
-                "a run must be consecutive"
-            )
-        seen[value] = int(s)
-    return [np.arange(s, e) for s, e in zip(starts, ends, strict=True)]
-
-
-def _row_list(rows: Sequence[int] | np.ndarray, limit: int = 12) -> str:
-    rows = [int(r) for r in rows]
-    text = ", ".join(str(r) for r in rows[:limit])
-    return text + (f", ... ({len(rows)} rows)" if len(rows) > limit else "")
-
-
-def _prepare(
-    data: Any,
-    *,
-    inputs: Any,
-    positions: Any,
-    states: Any,
-    dt: float | None,
-    run_column: str | None,
-    target: Any,
-) -> _Data:
-    inputs_n = _names_arg(inputs, "inputs")
-    positions_n = _names_arg(positions, "positions")
-    states_n = _names_arg(states, "states")
-    if positions_n is not None and states_n is not None:
-        raise IdentificationError("give positions (states are positions and their differences) "
-                                  "or states (every state a column), not both")
-
-    if isinstance(data, (str, os.PathLike)):
-        data = read_log(data)
-    if isinstance(data, TestLog):
-        log = data
-        source = log.source or "log"
-        meta = dict(log.meta)
-        if inputs_n is None:
-            inputs_n = _names_arg(meta.get("inputs"), "inputs")
-        if positions_n is None and states_n is None:
-            positions_n = _names_arg(meta.get("positions"), "positions")
-            states_n = _names_arg(meta.get("states"), "states")
-            if positions_n is not None and states_n is not None:
-                raise IdentificationError(f"{source}: the metadata name both 'positions' and "
-                                          "'states'; give one of them")
-        if inputs_n is None:
-            raise IdentificationError(
-                f"{source}: which columns are the inputs? The log's metadata have no 'inputs'; "
-                f"name them (inputs=..., --inputs; columns: {', '.join(log.columns)})"
-            )
-        if positions_n is None and states_n is None:
-            raise IdentificationError(
-                f"{source}: which columns are the states? The log's metadata have neither "
-                "'positions' nor 'states'; name them (positions=... / --positions, or "
-                f"states=... / --states; columns: {', '.join(log.columns)})"
-            )
-        if run_column is None:
-            run_column = meta.get("run_column")
-        xcols = positions_n if positions_n is not None else states_n
-        overlap = sorted(set(xcols) & set(inputs_n))
-        if overlap:
-            raise IdentificationError(f"{source}: column(s) {overlap} named as state and input")
-        if run_column is not None and run_column in set(xcols) | set(inputs_n):
-            raise IdentificationError(f"{source}: run column '{run_column}' is also a state "
-                                      "or an input")
-        Xall = log.select(xcols)
-        Uall = log.select(inputs_n)
-        row_blocks = _split_runs(log, run_column)
-        blocks = [(Xall[r], Uall[r], r) for r in row_blocks]
-        if dt is None:
-            dt = meta.get("dt")
-    else:
-        source = "data"
-        meta = {}
-        if run_column is not None:
-            raise IdentificationError("run_column applies to a log; give arrays as a list of "
-                                      "(X, U) runs instead")
-        if isinstance(data, tuple) and len(data) == 2 and not isinstance(data[0], tuple):
-            data = [data]
-        try:
-            pairs = [(np.asarray(X, dtype=float), np.asarray(U, dtype=float)) for X, U in data]
-        except (TypeError, ValueError):
-            raise IdentificationError(
-                "data must be a TestLog, a log file, an (X, U) pair of arrays, or a list of "
-                "(X, U) runs"
-            ) from None
-        blocks = []
-        offset = 0
-        for i, (X, U) in enumerate(pairs):
-            X = X.reshape(-1, 1) if X.ndim == 1 else X
-            if U.ndim == 1:
-                U = U.reshape(-1, 1)
-            if X.ndim != 2 or U.ndim != 2:
-                raise IdentificationError(f"run {i}: X and U must be 2-D (samples x columns)")
-            if U.shape[0] == X.shape[0] - 1:  # the last sample's input is not needed
-                U = np.vstack([U, np.full((1, U.shape[1]), np.nan)])
-            if U.shape[0] != X.shape[0]:
-                raise IdentificationError(
-                    f"run {i}: U must have one row per sample of X ({X.shape[0]}) or one less, "
-                    f"got {U.shape[0]}"
-                )
-            blocks.append((X, U, np.arange(offset, offset + X.shape[0])))
-            offset += X.shape[0]
-        if not blocks:
-            raise IdentificationError("no runs given")
-        ncol = {b[0].shape[1] for b in blocks}
-        mcol = {b[1].shape[1] for b in blocks}
-        if len(ncol) != 1 or len(mcol) != 1:
-            raise IdentificationError(
-                f"every run must have the same columns; got state columns {sorted(ncol)}, "
-                f"input columns {sorted(mcol)}"
-            )
-        nx, nu = ncol.pop(), mcol.pop()
-        xcols = positions_n if positions_n is not None else states_n
-        if xcols is None:
-            xcols = [f"x{i + 1}" for i in range(nx)]
-            states_n = xcols
-        if len(xcols) != nx:
-            kind = "positions" if positions_n is not None else "states"
-            raise IdentificationError(f"{kind} names {len(xcols)} columns, X has {nx}")
-        if inputs_n is None:
-            inputs_n = [f"u{i + 1}" for i in range(nu)]
-        if len(inputs_n) != nu:
-            raise IdentificationError(f"inputs names {len(inputs_n)} columns, U has {nu}")
-
-    if dt is None:
-        raise IdentificationError(
-            f"{source}: the sample time is not known: the log's metadata have no 'dt'; give "
-            "dt=... (--dt)"
-        )
-    try:
-        dt = float(dt)
-    except (TypeError, ValueError):
-        raise IdentificationError(f"{source}: dt must be a number of seconds, got {dt!r}") from None
-    if not np.isfinite(dt) or dt <= 0:
-        raise IdentificationError(f"{source}: dt must be a positive number of seconds, got {dt}")
-
-    # Non-finite values in the cells that are used (the last input of a run is not).
-    bad_rows: set[int] = set()
-    bad_cols: set[str] = set()
-    for X, U, rows in blocks:
-        with np.errstate(over="ignore", invalid="ignore"):  # a finite sum: all finite (fast)
-            if np.isfinite(np.sum(X)) and np.isfinite(np.sum(U[:-1])):
-                continue
-        bx = ~np.isfinite(X)
-        bu = ~np.isfinite(U[:-1]) if U.shape[0] else np.zeros((0, U.shape[1]), bool)
-        for b, names, rr in ((bx, xcols, rows), (bu, inputs_n, rows[:-1])):
-            r, c = np.nonzero(b)
-            bad_rows.update(int(v) for v in rr[r])
-            bad_cols.update(names[j] for j in np.unique(c))
-    if bad_rows:
-        raise IdentificationError(
-            f"{source}: values are not finite (NaN, inf or empty) in data row(s) "
-            f"{_row_list(sorted(bad_rows))} (column(s) {', '.join(sorted(bad_cols))}); "
-            "remove or repair those rows, or split the log into runs around them"
-        )
-
-    npos = len(xcols) if positions_n is not None else 0
-    if npos:
-        state_names = tuple(xcols) + tuple(f"{p}_diff" for p in xcols)
-    else:
-        state_names = tuple(xcols)
-    n = len(state_names)
-
-    # Aim point: subtract it (identification in error coordinates).
-    tvec = None
-    if target is not None:
-        if isinstance(target, str):
-            if target != "log":
-                raise IdentificationError(f"target must be numbers or 'log', got {target!r}")
-            if "target" not in meta:
-                raise IdentificationError(f"{source}: target 'log' asked for, but the log's "
-                                          "metadata have no 'target'")
-            target = meta["target"]
-        try:
-            tvec = np.asarray(target, dtype=float).reshape(-1)
-        except (TypeError, ValueError):
-            raise IdentificationError(f"{source}: target must be numbers, got {target!r}") from None
-        if tvec.size == npos and npos:
-            tvec = np.r_[tvec, np.zeros(npos)]
-        if tvec.size != n:
-            want = f"{npos} (one per position) or {n}" if npos else f"{n} (one per state)"
-            raise IdentificationError(f"{source}: target must have {want} numbers, got {tvec.size}")
-        if not np.all(np.isfinite(tvec)):
-            raise IdentificationError(f"{source}: target must be finite, got {tvec.tolist()}")
-
-    runs = []
-    for X, U, rows in blocks:
-        if npos:
-            if X.shape[0] < 1:
-                continue
-            Xs = np.hstack([X[1:], X[1:] - X[:-1]])
-            U, rows = U[1:], rows[1:]
-        else:
-            Xs = X
-        if tvec is not None:
-            Xs = Xs - tvec
-        runs.append(_Run(np.ascontiguousarray(Xs), np.ascontiguousarray(U), rows))
-    return _Data(tuple(runs), state_names, tuple(inputs_n), npos, dt, tvec, source, meta)
-
-
-# ----------------------------------------------------------------------------- the regression
-@dataclass(frozen=True)
-class _Regression:
-    Z: np.ndarray  # (N, p) regressor [x(k) u(k)]
-    Y: np.ndarray  # (N, q) fitted rows: x(k+1), positions only when states are differenced
-    eq_rows: np.ndarray  # (N,) data-row number of x(k) of each equation
-    scale: np.ndarray  # (p,) column scale of Z (RMS)
-    yscale: np.ndarray  # (q,)
-    ZtZ: np.ndarray | None = None  # Z^T Z and the column sums of Z (all equations), if known
-    zsum: np.ndarray | None = None
-
-
-def _stack(d: _Data) -> _Regression:
-    n = len(d.states)
-    q = d.npos if d.npos else n
-    Zs, Ys, rows = [], [], []
-    for run in d.runs:
-        if run.X.shape[0] < 2:
-            continue
-        Zs.append(np.hstack([run.X[:-1], run.U[:-1]]))
-        Ys.append(run.X[1:, :q])
-        rows.append(run.rows[:-1])
-    p = n + len(d.inputs)
-    N = sum(z.shape[0] for z in Zs)
-    if N < p:
-        first = " (the first sample of each run has no difference and is not a state)" if (
-            d.npos) else ""
-        raise IdentificationError(
-            f"{d.source}: too short: {n} states and {len(d.inputs)} input(s) need at least "
-            f"{p} transitions (pairs of consecutive samples in one run), got {N} from "
-            f"{len(d.runs)} run(s){first}; record a longer test run"
-        )
-    Z = np.concatenate(Zs) if len(Zs) > 1 else Zs[0]
-    Y = np.concatenate(Ys) if len(Ys) > 1 else Ys[0]
-    eq_rows = np.concatenate(rows)
-    names = d.states + d.inputs
-    ZtZ = Z.T @ Z  # reused by the fit
-    zsum = np.ones(N) @ Z
-    with np.errstate(over="ignore", invalid="ignore"):
-        mean = zsum / N
-        spread = np.diag(ZtZ) / N - mean * mean  # variance, up to rounding ~eps mean^2
-        # only columns whose variance is not clearly positive need the exact test
-        unsure = np.flatnonzero(~(spread > 1e-6 * mean * mean))
-    const = [j for j in unsure if np.ptp(Z[:, j]) <= CONSTANT_RTOL * np.max(np.abs(Z[:, j]))]
-    if const:
-        which = ", ".join(f"'{names[j]}' (= {Z[0, j]:g})" for j in const)
-        raise IdentificationError(
-            f"{d.source}: constant column(s) {which} over the {N} samples used: a constant "
-            "column says nothing about the dynamics; excite it in the test run or leave it out"
-        )
-    with np.errstate(over="ignore", invalid="ignore"):
-        scale = np.sqrt(np.diag(ZtZ) / N)
-    if not np.all(np.isfinite(scale)):  # squares overflow: rescale first, no Gram reuse
-        scale, ZtZ, zsum = _rms(Z), None, None
-    yscale = _rms(Y)
-    yscale[yscale == 0] = 1.0
-    return _Regression(Z, Y, eq_rows, scale, yscale, ZtZ, zsum)
-
-
-def _rms(M: np.ndarray) -> np.ndarray:
-    """Column RMS (one pass; rescaled first where the squares would overflow)."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        rms = np.sqrt(np.einsum("ij,ij->j", M, M) / M.shape[0])
-    if not np.all(np.isfinite(rms)):
-        big = np.max(np.abs(M), axis=0)
-        safe = np.where(big > 0, big, 1.0)
-        rms = safe * np.sqrt(np.mean((M / safe) ** 2, axis=0)) * (big > 0)
-    return rms
-
-
-@dataclass(frozen=True)
-class _Fit:
-    theta: np.ndarray  # (p, q) unscaled: Y ~ Z theta
-    R: np.ndarray  # (p, p) R factor of the scaled regressor
-    qty: np.ndarray  # (p, q) Q^T Y (scaled)
-    rss: np.ndarray  # (q,) residual sum of squares, data units
-    N: int
-
-
-def _qr_fit(reg: _Regression, keep: np.ndarray | None = None) -> tuple[_Fit, np.ndarray]:
-    """Least squares of ``Y`` on ``Z``; returns the fit and the R factor of ``[Z/s  1]``.
-
-    Fast path, when the column-scaled regressor is well conditioned (condition at most
-    ``GRAM_COND_LIMIT``): the Gram matrix of ``[Z/s  1  Y/sy]`` (BLAS, no copy of the
-    data), whose Cholesky factor is the R factor of that matrix; the seminormal equations
-    ``R^T R eta = Z^T Y`` are solved and corrected once with the residual computed from
-    the data (Bjorck's corrected seminormal equations: as accurate as Householder QR
-    while ``condition^2 eps << 1``). Otherwise, and whenever the Cholesky factorization
-    fails (rank deficiency, exact fits), one Householder QR (LAPACK ``dgeqrf``) of the
-    same matrix, in place.
-    """
-    Z, Y = reg.Z, reg.Y
-    if keep is not None:
-        Z, Y = Z[keep], Y[keep]
-    N, p = Z.shape
-    q = Y.shape[1]
-    k = p + 1 + q
-    fit = None
-    if N >= k:
-        ds = np.r_[reg.scale, 1.0]
-        G01 = np.empty((p + 1, p + 1))
-        known = keep is None and reg.ZtZ is not None
-        G01[:p, :p] = reg.ZtZ if known else Z.T @ Z
-        G01[:p, p] = G01[p, :p] = reg.zsum if known else Z.sum(axis=0)
-        G01[p, p] = N
-        G01 /= np.outer(ds, ds)
-        try:
-            R01 = scipy.linalg.cholesky(G01, lower=False, check_finite=False)
-            R = R01[:p, :p]
-            sv = np.linalg.svd(R, compute_uv=False)
-            fast = bool(sv[-1] > 0 and sv[0] / sv[-1] <= GRAM_COND_LIMIT)
-        except np.linalg.LinAlgError:
-            fast = False
-        if fast:
-            def solve(rhs: np.ndarray) -> np.ndarray:  # (Zs^T Zs)^-1 rhs
-                return scipy.linalg.cho_solve((R, False), rhs, check_finite=False)
-
-            ZtY = (Z.T @ Y) / np.outer(reg.scale, reg.yscale)
-            eta = solve(ZtY)
-            # (small factors C-contiguous: numpy's matmul leaves BLAS for strided operands)
-            resid = Y - Z @ np.ascontiguousarray(eta * reg.yscale / reg.scale[:, None])
-            ZtR = (Z.T @ resid) / np.outer(reg.scale, reg.yscale)
-            delta = solve(ZtR)  # one correction step
-            eta += delta
-            rss0 = np.einsum("ij,ij->j", resid, resid) / reg.yscale**2
-            # ||r0 - Zs delta||^2 = ||r0||^2 - delta^T Zs^T Zs delta, as Zs^T r0 = Zs^T Zs delta
-            rss = (rss0 - np.einsum("ij,ij->j", delta, R.T @ R @ delta)) * reg.yscale**2
-            fit = _Fit(np.ascontiguousarray(eta * reg.yscale / reg.scale[:, None]), R, R @ eta,
-                       rss, N)
-    if fit is None:
-        M = np.empty((N, k), order="F")  # column-major: LAPACK works in place
-        np.divide(Z, reg.scale, out=M[:, :p])
-        M[:, p] = 1.0
-        np.divide(Y, reg.yscale, out=M[:, p + 1 :])
-        qr, _, _, info = scipy.linalg.lapack.dgeqrf(M, overwrite_a=True)
-        if info != 0:  # pragma: no cover - LAPACK argument errors only
-            raise RuntimeError(f"LAPACK dgeqrf failed (info {info})")
-        Rfull = np.triu(qr[: min(N, k)])
-        if Rfull.shape[0] < k:  # fewer rows than columns: pad
-            Rfull = np.vstack([Rfull, np.zeros((k - Rfull.shape[0], k))])
-        R = Rfull[:p, :p]
-        qty = Rfull[:p, p + 1 :]
-        # Residual of Y on Z alone: everything below the first p rows (constant row included).
-        rss = np.sum(Rfull[p:, p + 1 :] ** 2, axis=0) * reg.yscale**2
-        with np.errstate(all="ignore"):
-            eta = scipy.linalg.solve_triangular(R, qty) if np.all(np.diag(R) != 0) else (
-                np.linalg.lstsq(R, qty, rcond=None)[0])
-        fit = _Fit(np.ascontiguousarray(eta * reg.yscale / reg.scale[:, None]), R, qty, rss, N)
-        R01 = Rfull[: p + 1, : p + 1]
-    return fit, R01
-
-
-def _excitation(Rfull: np.ndarray, n: int, m: int) -> np.ndarray:
-    """For each input: the part of its variation no affine function of the states and the
-    other inputs explains, as a fraction of its variation."""
-    p = n + m
-    const = p
-    out = np.empty(m)
-    for j in range(m):
-        col = n + j
-        others = [n + i for i in range(m) if i != j]
-        r = np.linalg.qr(Rfull[:, list(range(n)) + [const] + others + [col]], mode="r")
-        unexplained = abs(r[-1, -1]) if r.shape[0] >= r.shape[1] else 0.0
-        rc = np.linalg.qr(Rfull[:, [const, col]], mode="r")
-        variation = abs(rc[1, 1])
-        out[j] = unexplained / variation if variation > 0 else 0.0
-    return out
-
-
-#: Above this many equations the robust iterations run on an evenly strided subsample of
-#: this size (plenty to fix a robust fit and its scale: their relative errors are
-#: ~1/sqrt(size)); every equation is then judged against that fit.
-ROBUST_SAMPLE = 100_000
-
-
-def _robust_scale(R: np.ndarray, base: np.ndarray | None, floor: np.ndarray) -> np.ndarray:
-    """Per fitted state: 1.4826 MAD of the residuals of the equations in ``base`` (all when
-    None), floored at ``SCALE_FLOOR * floor``."""
-    Rb = R if base is None else R[base]
-    s = 1.4826 * np.median(np.abs(Rb - np.median(Rb, axis=0)), axis=0)
-    return np.maximum(s, SCALE_FLOOR * floor)
-
-
-def _robust_fit(reg: _Regression, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tukey-bisquare IRLS on the equations in ``keep`` (scale re-estimated each step).
-
-    The iterations only decide which samples to skip (the reported estimate is a
-    QR refit), so they use the weighted normal equations of the column-scaled data
-    ``[Z/s  Y/sy]``. Returns ``theta`` and the robust residual scale (per fitted
-    state, data units).
-    """
-    p = reg.Z.shape[1]
-    kept = np.flatnonzero(keep)
-    if kept.size > ROBUST_SAMPLE:  # iterate on an even subsample, then judge every sample
-        sub = kept[np.linspace(0, kept.size - 1, ROBUST_SAMPLE).astype(np.intp)]
-        part = _Regression(reg.Z[sub], reg.Y[sub], reg.eq_rows[sub], reg.scale, reg.yscale)
-        return _robust_fit(part, np.ones(sub.size, bool))
-    M = np.hstack([reg.Z / reg.scale, reg.Y / reg.yscale])
-    Zs, Ys = M[:, :p], M[:, p:]
-    unit = np.ones(Ys.shape[1])
-
-    def solve(w: np.ndarray) -> np.ndarray:
-        W = M * np.sqrt(w)[:, None]
-        G = W.T @ W
-        return np.ascontiguousarray(scipy.linalg.solve(G[:p, :p], G[:p, p:], assume_a="pos"))
-
-    w = keep.astype(float)
-    eta = solve(w)
-    for _ in range(IRLS_MAX_ITER):
-        R = Ys - Zs @ eta
-        s = _robust_scale(R, w > 0, unit)  # scaled units: every RMS is 1
-        np.abs(R, out=R)
-        R /= s
-        u = np.minimum(R.max(axis=1) / BISQUARE_C, 1.0)
-        w_new = (1.0 - u * u) ** 2
-        w_new[~keep] = 0.0
-        if np.count_nonzero(w_new) < p:
-            break
-        w = w_new
-        try:
-            eta_new = solve(w)
-        except (np.linalg.LinAlgError, ValueError):
-            break
-        change = np.max(np.abs(eta_new - eta)) / max(np.max(np.abs(eta)), 1e-300)
-        eta = eta_new
-        if change < IRLS_TOL:
-            break
-    theta = np.ascontiguousarray(eta * reg.yscale / reg.scale[:, None])
-    R = Ys - Zs @ eta
-    return theta, _robust_scale(R, keep & (w > 0), unit) * reg.yscale
-
-
-def _signatures(row: int, theta: np.ndarray, eq_at, n: int, npos: int, m: int):
-    """For each sample of data row ``row`` (each state or position column, each input): the
-    change of the one-step residuals per unit error in that sample, as a list of
-    ``(kind, column, [(equation, vector), ...])``."""
-    q = theta.shape[1]
-    out = []
-    e_now, e_next, e_prev = eq_at(row), eq_at(row + 1), eq_at(row - 1)
-    if npos:  # x(k) = [p(k), p(k) - p(k-1)]; fitted rows are the positions
-        for j in range(npos):
-            parts = []
-            if e_prev is not None:  # row is x(k+1) of equation row-1
-                v = np.zeros(q)
-                v[j] = 1.0
-                parts.append((e_prev, v))
-            if e_now is not None:  # row is x(k): position and difference
-                parts.append((e_now, -(theta[j] + theta[npos + j])))
-            if e_next is not None:  # row is p(k-1) in the difference of x(k) = row + 1
-                parts.append((e_next, theta[npos + j].copy()))
-            if parts:
-                out.append(("state", j, parts))
-    else:
-        for j in range(n):
-            parts = []
-            if e_prev is not None:
-                v = np.zeros(q)
-                v[j] = 1.0
-                parts.append((e_prev, v))
-            if e_now is not None:
-                parts.append((e_now, -theta[j]))
-            if parts:
-                out.append(("state", j, parts))
-    if e_now is not None:
-        for j in range(m):
-            out.append(("input", j, [(e_now, -theta[n + j])]))
-    return out
-
-
-def _attribute(
-    R: np.ndarray, s: np.ndarray, usable: np.ndarray, theta: np.ndarray, reg: _Regression,
-    n: int, npos: int, m: int, *, inputs: bool = True, weight: np.ndarray | None = None,
-) -> tuple[list[tuple[int, str, int, float]], bool]:
-    """The spurious samples that explain the flagged equations: ``(row, kind, column, size)``.
-
-    A wrong sample spoils the one-step residuals of the equations that use it with
-    a known pattern (a state sample: the equation it ends and the ones it starts;
-    a position with differenced states: three equations; an input: one equation,
-    along its column of ``B``). Orthogonal least squares on the standardized
-    residuals: add the sample whose pattern, fitted jointly with those already
-    taken, explains the most, until no usable equation exceeds ``SPURIOUS_Z``;
-    then drop any sample the others explain without it.
-    ``inputs=False`` considers state samples only; ``weight`` scales each equation
-    (studentization). Returns the samples and whether they explain every flagged
-    equation.
-    """
-    eq_rows = reg.eq_rows
-    N = eq_rows.size
-
-    def eq_at(row: int):
-        i = int(np.searchsorted(eq_rows, row))
-        if i < N and eq_rows[i] == row and usable[i]:
-            return i
-        return None
-
-    cw = np.ones(N) if weight is None else weight
-    R0 = np.where(usable[:, None], R, 0.0) / s * cw[:, None]
-
-    def joint(cells: list) -> tuple[np.ndarray, list[int], np.ndarray]:
-        """Errors of ``cells`` fitted jointly; the equations they touch and the residual
-        left there (adjacent samples share equations)."""
-        eqs = sorted({e for _, parts in cells for e, _ in parts})
-        where = {e: i for i, e in enumerate(eqs)}
-        S = np.zeros((len(eqs), R0.shape[1], len(cells)))
-        for j, (_, parts) in enumerate(cells):
-            for e, v in parts:
-                S[where[e], :, j] += cw[e] * v / s
-        S2 = S.reshape(-1, len(cells))
-        target = R0[eqs].reshape(-1)
-        deltas = np.linalg.lstsq(S2, target, rcond=None)[0]
-        return deltas, eqs, (target - S2 @ deltas).reshape(len(eqs), -1)
-
-    def residual(cells: list) -> np.ndarray:
-        out = R0.copy()
-        if cells:
-            _, eqs, left = joint(cells)
-            out[eqs] = left
-        return out
-
-    chosen: list = []  # [((row, kind, col), parts)]
-    Rn = R0
-    for _ in range(4 * int(np.count_nonzero(np.max(np.abs(R0), axis=1) > SPURIOUS_Z)) + 8):
-        active = np.flatnonzero(np.max(np.abs(Rn), axis=1) > SPURIOUS_Z)
-        if active.size == 0:
-            break
-        rows = set()
-        for e in active:
-            k = int(eq_rows[e])
-            rows.update(range(k - 1, k + 2) if npos else (k, k + 1))
-        have = {key for key, _ in chosen}
-        best = None
-        for row in sorted(rows):
-            for kind, col, parts in _signatures(row, theta, eq_at, n, npos, m):
-                key = (row, kind, col)
-                if key in have or (kind == "input" and not inputs):
-                    continue
-                # orthogonal least squares: the sample whose joint refit with the chosen
-                # ones leaves the least standardized residual
-                _, eqs, left = joint(chosen + [(key, parts)])
-                gain = float(np.sum(R0[eqs] ** 2) - np.sum(left**2))
-                if best is None or gain > best[0]:
-                    best = (gain, (key, parts))
-        if best is None:
-            break
-        chosen.append(best[1])
-        Rn = residual(chosen)
-    # prune: drop any sample the others explain without it
-    pruned = True
-    while pruned and len(chosen) > 1:
-        pruned = False
-        for i in range(len(chosen)):
-            rest = chosen[:i] + chosen[i + 1 :]
-            if not np.any(np.max(np.abs(residual(rest)), axis=1) > SPURIOUS_Z):
-                chosen = rest
-                pruned = True
-                break
-    Rn = residual(chosen)
-    deltas = joint(chosen)[0] if chosen else np.zeros(0)
-    found = [(row, kind, col, float(dv))
-             for ((row, kind, col), _), dv in zip(chosen, deltas, strict=True)]
-    return found, not bool(np.any(np.max(np.abs(Rn), axis=1) > SPURIOUS_Z))
-
-
-def _explain(
-    R: np.ndarray, s: np.ndarray, theta: np.ndarray, reg: _Regression, n: int, npos: int,
-    m: int, weight: np.ndarray | None = None,
-) -> list[tuple[int, str, int, float]]:
-    """The fewest spurious samples that explain the residuals beyond ``SPURIOUS_Z``.
-
-    Two pursuits: state (sensor) samples only, and all samples; the first wins when it
-    explains everything with no more samples than the second. Encoders glitch, the
-    logged command is what the program computed, and near the ends of a run or with a
-    small ``A`` a wrong state and a wrong input can leave the same pattern.
-    """
-    usable = np.ones(reg.eq_rows.size, bool)
-    w = np.ones(reg.eq_rows.size) if weight is None else weight
-    if not np.any(np.max(np.abs(R) / s, axis=1) * w > SPURIOUS_Z):
-        return []
-    states, ok_states = _attribute(R, s, usable, theta, reg, n, npos, m, inputs=False,
-                                   weight=w)
-    both, ok_both = _attribute(R, s, usable, theta, reg, n, npos, m, weight=w)
-    if ok_states and (not ok_both or len(states) <= len(both)):
-        return states
-    return both
-
-
-def _touched_rows(eq_rows: np.ndarray, differenced: bool) -> np.ndarray:
-    """Data rows whose state samples each equation uses, (N, 2 or 3)."""
-    if differenced:  # x(k) uses rows k-1, k; x(k+1) uses rows k, k+1
-        return np.c_[eq_rows - 1, eq_rows, eq_rows + 1]
-    return np.c_[eq_rows, eq_rows + 1]
-
-
-def _equations_using(rows: Sequence[int], reg: _Regression, differenced: bool) -> np.ndarray:
-    touched = _touched_rows(reg.eq_rows, differenced)
-    rows_arr = np.asarray(list(rows), dtype=int)
-    return np.isin(touched, rows_arr).any(axis=1) | np.isin(reg.eq_rows, rows_arr)
-
-
-# ----------------------------------------------------------------------------- assembling A, B
-def _assemble(theta: np.ndarray, npos: int, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
-    """[A B] from the fitted rows; difference rows exactly row(p) - e_p."""
-    AB = np.empty((n, n + m))
-    AB[: theta.shape[1]] = theta.T
-    if npos:
-        AB[npos:] = theta.T
-        AB[npos:, :npos] -= np.eye(npos)
-    return AB[:, :n], AB[:, n:]
-
-
-def _unit_eigen_fit(
-    fit: _Fit, reg: _Regression, v: np.ndarray, npos: int, n: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Least squares subject to ``A v = v`` (one equality per fitted row), from the QR.
-
-    For row i: minimize ||q_i - R eta||, c_s^T eta = v_i with c_s = D^-1 [v; 0]. With
-    w = R^-T c_s: eta = eta_u - R^-1 w (c_s^T eta_u - v_i) / ||w||^2; the residual sum of
-    squares grows by (c_s^T eta_u - v_i)^2 / ||w||^2 (in scaled units).
-    """
-    p = reg.Z.shape[1]
-    c = np.zeros(p)
-    c[:n] = v
-    cs = c / reg.scale
-    w = scipy.linalg.solve_triangular(fit.R, cs, trans="T")
-    ww = float(w @ w)
-    q = fit.theta.shape[1]
-    eta_u = fit.theta * reg.scale[:, None] / reg.yscale  # (p, q) scaled
-    vs = v[:q] / reg.yscale  # right-hand side in scaled units of each fitted row
-    gap = cs @ eta_u - vs  # (q,)
-    corr = scipy.linalg.solve_triangular(fit.R, w)
-    eta = eta_u - np.outer(corr, gap) / ww
-    theta = eta * reg.yscale / reg.scale[:, None]
-    rss = fit.rss + gap**2 / ww * reg.yscale**2
-    return theta, rss
-
-
-def _derive_eigenvector(A: np.ndarray, npos: int) -> np.ndarray:
-    """The direction v that (A - I) v is smallest on: the rigid-body motion. With differenced
-    states v has zero differences (constant positions)."""
-    n = A.shape[0]
-    M = A - np.eye(n)
-    if npos:
-        M = M[:, :npos]
-    _, _, vt = np.linalg.svd(M)
-    v = vt[-1]
-    v = v * np.sign(v[np.argmax(np.abs(v))])
-    if npos:
-        v = np.r_[v, np.zeros(npos)]
-    return v
-
-
-# ----------------------------------------------------------------------------- the result
 @dataclass(frozen=True)
 class SpuriousSample:
     """A sample the robust mode found wrong: data ``row``, ``column`` and the estimated
@@ -819,7 +102,8 @@ class IdentificationResult:
         The identified ``x(k+1) = A x(k) + B u(k)``. With differenced states
         the state is ``[positions, their differences]`` (``motor``, ...,
         ``motor_diff``, ...). ``meta`` records the source, the coordinates,
-        the target, the state definition and these diagnostics.
+        the target, the state definition, the actuator limit (``umax``) and
+        these diagnostics.
     residual_rms : (n,) ndarray
         One-step prediction residual, RMS per state, in data units.
     rank : int
@@ -837,14 +121,39 @@ class IdentificationResult:
         Per input, the fraction of its variation that no affine function of
         the states (and the other inputs) explains; below
         ``EXCITATION_TOL`` identification refuses.
+    input_rse : (m,) ndarray
+        Per input, the relative standard error of its column of ``B`` (how well
+        the data resolve the input's own effect); above
+        ``EXCITATION_RSE_WARN`` a warning says the run is not exciting enough.
     outliers : tuple of int
-        Data-row numbers found spurious by the robust mode (empty otherwise);
-        every equation using them was skipped.
+        Data-row numbers of the samples found spurious by the robust mode
+        (empty otherwise).
     spurious : tuple of SpuriousSample
-        The same, per sample: row, column and estimated error.
+        The same, per sample: row, column and estimated error. The fit uses
+        every equation, with these samples repaired.
     eigenvalues : (n,) complex ndarray
         Eigenvalues of ``A``, largest modulus first (with ``unit_eigenvalue``
         the imposed 1 is deflated exactly).
+    modes : tuple of ModeEstimate
+        The oscillatory modes (complex pairs), shortest period first, each with
+        the standard errors of its period and damping ratio.
+    warnings : tuple of str
+        Sentences: where the model is not physical or the data do not support
+        it (an unstable eigenvalue beyond its uncertainty, a complex pair where
+        the rigid-body eigenvalue should be, a mode outside the sampled band,
+        an input not excited enough, samples repeated while moving, a badly
+        conditioned regressor).
+    covariance : ndarray
+        Covariance of the fitted coefficients ``theta`` (the fitted rows of
+        ``[A B]``: ``Y = Z theta``), stacked column by column of ``theta``.
+    clipped : int
+        Input samples clipped at the actuator limit ``umax`` before the fit.
+    umax : (m,) ndarray or None
+        That limit (from the log's ``umax`` or the argument), or None.
+    duplicates : tuple of int
+        Rows that repeat the row before exactly while the plant moved.
+    offset : (n,) ndarray or None
+        With ``offset``: the fitted constant term ``c`` of every equation.
     fit : (n,) ndarray
         Per state, the free run's normalized RMS error against the data (0
         is perfect), as in the paper's Figs. 4-7; computed on first use
@@ -881,6 +190,14 @@ class IdentificationResult:
     unconstrained_residual_rms: np.ndarray | None = None
     eigenvector: np.ndarray | None = None
     spurious: tuple[SpuriousSample, ...] = ()
+    input_rse: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    modes: tuple[ModeEstimate, ...] = ()
+    warnings: tuple[str, ...] = ()
+    covariance: np.ndarray | None = field(default=None, repr=False)
+    clipped: int = 0
+    umax: np.ndarray | None = None
+    duplicates: tuple[int, ...] = ()
+    offset: np.ndarray | None = None
     _data: _Data | None = field(default=None, repr=False)
 
     @property
@@ -895,13 +212,22 @@ class IdentificationResult:
 
     def free_run(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per run: ``(data, simulated)`` states, the model run free from the run's first state
-        (the second sample with differenced states) under the logged inputs (Figs. 4-7)."""
+        (the second sample with differenced states) under the logged inputs (Figs. 4-7),
+        with the fitted ``offset`` if any. The data are as fitted: inputs clipped at
+        ``umax``, spurious samples repaired."""
         out = []
+        model = self.model
+        if self.offset is not None:  # the constant term as an input held at 1
+            model = model.replace(B=np.c_[model.B, self.offset], inputs=(
+                *model.inputs, "offset"))
         for run in self._data.runs if self._data is not None else ():
             if run.X.shape[0] < 1:
                 continue
+            U = run.U[:-1]
+            if self.offset is not None:
+                U = np.c_[U, np.ones(U.shape[0])]
             with np.errstate(over="ignore", invalid="ignore"):  # an unstable model diverges
-                sim = _free_run(self.model, run.X[0], run.U[:-1])
+                sim = _free_run(model, run.X[0], U)
             out.append((run.X, sim))
         return out
 
@@ -934,13 +260,20 @@ class IdentificationResult:
             "condition_unscaled": self.condition_unscaled,
             "singular_values": self.singular_values,
             "excitation": self.excitation,
+            "input_rse": self.input_rse,
             "outliers": list(self.outliers),
             "spurious": [{"row": c.row, "column": c.column, "error": c.error}
                          for c in self.spurious],
             "eigenvalues": self.eigenvalues,
+            "modes": [mode.as_dict() for mode in self.modes],
+            "warnings": list(self.warnings),
             "fit": self.fit,
             "samples": self.samples,
             "runs": self.runs,
+            "umax": None if self.umax is None else self.umax.tolist(),
+            "clipped_inputs": self.clipped,
+            "duplicated_rows": list(self.duplicates),
+            "offset": None if self.offset is None else self.offset.tolist(),
             "target": self.target,
             "coordinates": "error" if self.target is not None else "absolute",
         }
@@ -955,45 +288,6 @@ class IdentificationResult:
         return out
 
 
-#: The modal free run (below) is used while the eigenvector matrix is this well
-#: conditioned (its rounding then stays below ~1e-10 relative); else the plain loop.
-MODAL_COND_LIMIT = 1e6
-
-
-def _free_run(model: DiscreteModel, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
-    """``model.simulate(x0, U)``, fast for long runs: in modal coordinates each mode is a
-    first-order recursion that ``scipy.signal.lfilter`` runs in C. Near-defective
-    ``A`` (a rigid-body Jordan block) takes the plain loop."""
-    N = U.shape[0]
-    if N < 1000:
-        return model.simulate(x0, U)
-    lam, V = np.linalg.eig(model.A)
-    if np.linalg.cond(V) > MODAL_COND_LIMIT:
-        return model.simulate(x0, U)
-    import scipy.signal
-
-    drive = np.linalg.solve(V, np.c_[x0.astype(complex), (model.B @ U.T)])  # (n, N+1)
-    Zm = np.empty_like(drive)
-    for i, li in enumerate(lam):  # z(0) = z0, z(k+1) = lam z(k) + b(k)
-        Zm[i] = scipy.signal.lfilter([1.0], [1.0, -li], drive[i])
-    return np.real(V @ Zm).T
-
-
-def _sorted_eigs(A: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
-    """Eigenvalues of ``A``, largest modulus first. With ``A v = v`` imposed, 1 is deflated
-    exactly (a reflection with first column ``v`` makes ``Q^T A Q = [[1, *], [0, A22]]``):
-    the rigid-body eigenvalue is often double and defective (position and velocity), and
-    ``eigvals`` of a defective matrix is only accurate to ~sqrt(eps)."""
-    if v is None:
-        ev = np.linalg.eigvals(A)
-    else:
-        n = A.shape[0]
-        Q, _ = np.linalg.qr(np.reshape(v, (-1, 1)), mode="complete")  # Householder, Q e1 ~ v
-        T = Q.T @ A @ Q
-        ev = np.r_[1.0 + 0j, np.linalg.eigvals(T[1:, 1:])] if n > 1 else np.array([1.0 + 0j])
-    return ev[np.lexsort((ev.imag, -np.abs(ev)))]
-
-
 def identify(
     data: Any,
     *,
@@ -1005,6 +299,8 @@ def identify(
     target: Any = None,
     robust: bool = False,
     unit_eigenvalue: bool | Sequence[float] = False,
+    umax: float | Sequence[float] | None = None,
+    offset: bool | None = None,
     name: str | None = None,
 ) -> IdentificationResult:
     """Identify ``x(k+1) = A x(k) + B u(k)`` from test runs by least squares (paper eq. 3).
@@ -1040,13 +336,14 @@ def identify(
         in practice; they differ by ``(A - I) x_target`` unless ``A`` has the
         eigenvalue 1 in the target's direction.
     robust : bool, optional
-        Find spurious samples: a Tukey-bisquare iteratively reweighted fit
-        of the one-step residuals (MAD scale); the residuals beyond
-        ``SPURIOUS_Z`` robust standard deviations are explained by the
-        samples whose error pattern matches them (a wrong position spoils the
-        three equations that use it in a known way, a wrong input one), those
-        samples' rows are skipped with every equation that uses them, and the
-        fit is redone; repeated until the kept data have no outlier. Rows in
+        Find spurious samples (``_identify_robust``): from a high-breakdown
+        start (least trimmed squares from random elemental subsets with
+        concentration steps), the equations left with residuals beyond
+        ``SPURIOUS_Z`` robust standard deviations are explained by the fewest
+        samples whose error patterns match them (a wrong position spoils the
+        three equations that use it in a known way, a wrong input one); those
+        samples are repaired (their errors estimated jointly with ``[A B]``)
+        and the test repeated until the set no longer changes. Rows in
         ``outliers``, the samples and their errors in ``spurious``. Clean
         data give exactly the plain fit.
     unit_eigenvalue : bool or array_like, optional
@@ -1054,6 +351,17 @@ def identify(
         (the direction that ``A - I`` shrinks most; with differenced states
         constant positions, zero differences), an array gives ``v``. The
         plain fit is reported as ``unconstrained``.
+    umax : float or sequence of float, optional
+        The actuator limit, one number or one per input (default: the log's
+        ``umax``): the logged inputs are clipped at ``+-umax`` before the fit,
+        since a plant whose torque saturates received the limit, not the
+        command. ``math.inf`` clips nothing.
+    offset : bool, optional
+        Fit a constant term in every equation, ``x(k+1) = A x(k) + B u(k) + c``
+        (reported as ``offset``, not part of the model): Coulomb friction in a
+        one-directional run, or a belt stretched when the counters were zeroed,
+        acts as one. Default: the log's ``offset`` (a designed one-directional
+        run sets it), else no offset.
     name : str, optional
         Name of the model (default ``"identified"``).
 
@@ -1068,7 +376,9 @@ def identify(
         row numbers), too few samples for ``n + m`` unknowns, a constant
         column, an input that a feedback law drove throughout (with the
         remedy: override the controller for a few steps), states that are
-        linearly dependent over the data, a bad ``target`` or eigenvector.
+        linearly dependent over the data, a bad ``target``, ``umax`` or
+        eigenvector, or (robust mode) data of which no linear model fits
+        enough samples.
 
     Examples
     --------
@@ -1078,13 +388,18 @@ def identify(
     >>> U = prbs(50, amplitude=1.0).values
     >>> X = true.simulate([0.0, 0.0], U)
     >>> res = identify((X, U), dt=0.1)
-    >>> bool(np.allclose(res.A, true.A)), res.rank
-    (True, 3)
+    >>> bool(np.allclose(res.A, true.A)), res.rank, res.warnings
+    (True, 3, ())
     """
     d = _prepare(data, inputs=inputs, positions=positions, states=states, dt=dt,
-                 run_column=run_column, target=target)
+                 run_column=run_column, target=target, umax=umax)
     n, m = len(d.states), len(d.inputs)
-    reg = _stack(d)
+    if offset is None:
+        offset = d.meta.get("offset", False)
+        if not isinstance(offset, bool):
+            raise IdentificationError(f"{d.source}: field 'offset' of the log's metadata: "
+                                      f"expected true or false, got {offset!r}")
+    reg = _stack(d, offset)
     fit, R01 = _qr_fit(reg)
 
     sv = np.linalg.svd(fit.R, compute_uv=False)
@@ -1105,64 +420,42 @@ def identify(
         )
     if rank < p:
         raise IdentificationError(
-            f"{d.source}: the regressor [x u] has rank {rank} < {p} (n + m): the states are "
+            f"{d.source}: the regressor [x u{' 1' if offset else ''}] has rank {rank} < {p} "
+            f"(n + m{' + 1' if offset else ''}): the states are "
             f"linearly dependent over the data (singular values {np.array2string(sv, precision=3)}"
             "); excite every mode in the test run (a longer run, an override input such as a "
             "PRBS) or remove a redundant state column"
         )
+    notes: list[str] = []
     if condition > CONDITION_WARN:
-        warnings.warn(
-            f"{d.source}: the column-scaled regressor has condition number {condition:.3g}: "
-            "some combination of states and inputs is barely excited, and its part of the "
-            "estimate is mostly noise",
-            stacklevel=2,
+        notes.append(
+            f"the column-scaled regressor has condition number {condition:.3g}: some "
+            "combination of states and inputs is barely excited, and its part of the estimate "
+            "is mostly noise"
         )
     sv_raw = np.linalg.svd(fit.R * reg.scale, compute_uv=False)
     condition_unscaled = float(sv_raw[0] / sv_raw[-1]) if sv_raw[-1] > 0 else float("inf")
 
-    outliers: list[int] = []
-    details: list[SpuriousSample] = []
+    spurious: list[SpuriousSample] = []
+    fitted_reg, fitted_data = reg, d
+    cells: tuple = ()
     if robust:
-        # Start from a Tukey-bisquare fit; then the residual test with refit: skip the rows
-        # the spurious samples are in, refit by least squares on the rest, test every
-        # equation against that fit, until the set of rows no longer changes.
-        theta_r, scale_r = _robust_fit(reg, np.ones(N, bool))
-        cells = _explain(reg.Y - reg.Z @ theta_r, scale_r, theta_r, reg, n, d.npos, m)
-        seen: set[tuple[int, ...]] = set()
-        for _ in range(ROBUST_MAX_ROUNDS):
-            rows = tuple(sorted({c[0] for c in cells}))
-            if not rows or rows in seen:
-                break
-            seen.add(rows)
-            keep = ~_equations_using(rows, reg, d.npos > 0)
-            if np.count_nonzero(keep) < p:
-                break
-            refit, _ = _qr_fit(reg, keep)
-            R = reg.Y - reg.Z @ refit.theta
-            # studentize: a kept equation's residual by sqrt(1 - h), a skipped one's
-            # (a prediction) by sqrt(1 + h), h its leverage under the refit
-            Wl = scipy.linalg.solve_triangular(refit.R, (reg.Z / reg.scale).T, trans="T")
-            h = np.einsum("ij,ij->j", Wl, Wl)
-            weight = np.where(keep, 1 / np.sqrt(np.maximum(1 - h, 1e-12)), 1 / np.sqrt(1 + h))
-            cells = _explain(R, _robust_scale(R, keep, reg.yscale), refit.theta, reg, n,
-                             d.npos, m, weight)
-        outliers = sorted({c[0] for c in cells})
+        outcome = robust_fit(d, reg)
+        cells = outcome.cells
+        if cells:
+            fitted_reg = outcome.repaired
+            fitted_data = _repaired(d, cells)
+            fit, _ = _qr_fit(fitted_reg)
         names = d.states[: d.npos] if d.npos else d.states
         for row, kind, col, delta in cells:
             column = names[col] if kind == "state" else d.inputs[col]
-            details.append(SpuriousSample(int(row), column, float(delta)))
-        if outliers:
-            keep = ~_equations_using(outliers, reg, d.npos > 0)
-            if np.count_nonzero(keep) < p:
-                raise IdentificationError(
-                    f"{d.source}: robust mode rejected data rows {_row_list(outliers)}, which "
-                    f"leaves {np.count_nonzero(keep)} equations for {p} unknowns; the data do "
-                    "not follow one linear model; check the log"
-                )
-            fit, _ = _qr_fit(reg, keep)
+            spurious.append(SpuriousSample(row, column, delta))
+    outliers = sorted({s.row for s in spurious})
 
     samples = fit.N
+    dof = samples - p - len(cells)
     theta, rss = fit.theta, fit.rss
+    cov = _theta_covariance(fit, fitted_reg, dof)
     unconstrained = None
     unconstrained_rms = None
     v_used = None
@@ -1194,11 +487,34 @@ def identify(
                                       {**base_meta, "name": (name or "identified") +
                                        " (unconstrained)"})
         unconstrained_rms = rms_all(rss)
-        theta, rss = _unit_eigen_fit(fit, reg, v[:n], d.npos, n)
+        theta, rss = _unit_eigen_fit(fit, fitted_reg, v[:n], d.npos, n)
+        cov = _constrained_covariance(cov, fit, fitted_reg, v[:n], theta.shape[1])
         A, B = _assemble(theta, d.npos, n, m)
         v_used = v
 
     residual_rms = rms_all(rss)
+    c_fit = None
+    if offset:
+        c_fit = np.r_[theta[n + m], theta[n + m]] if d.npos else theta[n + m].copy()
+    dA = _coefficient_derivatives(p, theta.shape[1], d.npos, n)
+    lam, grad = eigen_sensitivity(A, dA)
+    modes = mode_estimates(A, d.dt, grad, cov, lam)
+    rse = _input_rse(theta, cov, n, m)
+    record = max(run.raw.shape[0] for run in d.runs) * d.dt
+    notes += physical_warnings(lam, grad, cov, dt=d.dt, record=record,
+                               rigid_body=d.npos > 0 or v_used is not None,
+                               imposed_one=v_used is not None)
+    notes += excitation_warnings(d.inputs, rse, excitation)
+    if d.duplicates:
+        notes.append(
+            f"data row(s) {_row_list(d.duplicates)} repeat the row before them exactly (every "
+            "column used) while the plant was moving: samples logged twice? Their transitions "
+            "say the plant stood still for one sample; check the logger"
+        )
+    notes = [f"{d.source}: {s}" for s in notes]
+    for sentence in notes:
+        warnings.warn(sentence, IdentificationWarning, stacklevel=2)
+
     meta = dict(base_meta)
     meta["identification"] = {
         **meta["identification"],
@@ -1206,6 +522,9 @@ def identify(
         "rank": rank,
         "condition": condition,
         "unit_eigenvector": None if v_used is None else v_used.tolist(),
+        "clipped_inputs": d.clipped,
+        "warnings": list(notes),
+        "offset": None if c_fit is None else c_fit.tolist(),
     }
     model = DiscreteModel(A, B, d.dt, d.states, d.inputs, meta)
     return IdentificationResult(
@@ -1225,9 +544,60 @@ def identify(
         unconstrained=unconstrained,
         unconstrained_residual_rms=unconstrained_rms,
         eigenvector=v_used,
-        spurious=tuple(sorted(details, key=lambda c: (c.row, c.column))),
-        _data=d,
+        spurious=tuple(spurious),
+        input_rse=rse,
+        modes=modes,
+        warnings=tuple(notes),
+        covariance=cov,
+        clipped=d.clipped,
+        umax=d.umax,
+        duplicates=d.duplicates,
+        offset=c_fit,
+        _data=fitted_data,
     )
+
+
+def _coefficient_derivatives(p: int, q: int, npos: int, n: int) -> np.ndarray:
+    """``dA / dtheta_k`` for every fitted coefficient, in the covariance's order (column
+    ``j`` of ``theta``, then its row ``c``): a position row's coefficient moves the
+    position row and its difference row alike."""
+    dA = np.zeros((p * q, n, n))
+    for j in range(q):
+        for c in range(min(p, n)):
+            k = j * p + c
+            dA[k, j, c] = 1.0
+            if npos:
+                dA[k, npos + j, c] = 1.0
+    return dA
+
+
+def _constrained_covariance(cov: np.ndarray, fit: _Fit, reg: _Regression, v: np.ndarray,
+                            q: int) -> np.ndarray:
+    """The covariance after imposing ``A v = v``: the constrained estimate is the linear map
+    ``eta_c = (I - R^-1 w c_s^T / |w|^2) eta_u`` of the unconstrained one (scaled units,
+    see ``_unit_eigen_fit``), the same for every fitted row."""
+    p = reg.Z.shape[1]
+    c = np.zeros(p)
+    c[: v.size] = v
+    cs = c / reg.scale
+    w = scipy.linalg.solve_triangular(fit.R, cs, trans="T")
+    corr = scipy.linalg.solve_triangular(fit.R, w)
+    P = np.eye(p) - np.outer(corr, cs) / float(w @ w)
+    T = P * reg.scale[None, :] / reg.scale[:, None]  # theta = eta * ys / scale
+    big = np.kron(np.eye(q), T)
+    return big @ cov @ big.T
+
+
+def _input_rse(theta: np.ndarray, cov: np.ndarray, n: int, m: int) -> np.ndarray:
+    """Per input: ``|se(B_j)| / |B_j|`` over the fitted rows."""
+    p, q = theta.shape
+    out = np.empty(m)
+    var = np.diag(cov).reshape(q, p)  # [fitted row, coefficient]
+    for j in range(m):
+        size = float(np.linalg.norm(theta[n + j]))
+        spread = math.sqrt(float(np.sum(var[:, n + j])))
+        out[j] = spread / size if size > 0 else math.inf
+    return out
 
 
 def _model_meta(d: _Data, robust: bool, outliers: list[int], samples: int,
@@ -1245,8 +615,11 @@ def _model_meta(d: _Data, robust: bool, outliers: list[int], samples: int,
         meta["coordinates"] = "absolute"
         if "target" in d.meta:
             meta["target"] = d.meta["target"]
+    if d.umax is not None:
+        meta["umax"] = d.umax.tolist()
     meta["identification"] = {
-        "method": "least squares, Householder QR of the column-scaled regressor",
+        "method": "least squares, Householder QR of the column-scaled regressor"
+                  + ("; robust: LTS start, spurious samples repaired" if robust else ""),
         "runs": len(d.runs),
         "samples": samples,
         "robust": robust,
@@ -1255,4 +628,3 @@ def _model_meta(d: _Data, robust: bool, outliers: list[int], samples: int,
     if isinstance(d.meta.get("units"), Mapping):
         meta["units"] = d.meta["units"]
     return meta
-

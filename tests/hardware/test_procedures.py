@@ -29,7 +29,9 @@ def test_run_log(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def identified(test_run_log):
-    return identify(test_run_log.path)
+    # the paper's run, clipped at the torque limit, leaves the rigid-body pole a complex pair
+    # (identify warns); imposing it, as the warning says, is the model the rig runs on
+    return identify(test_run_log.path, unit_eigenvalue=True)
 
 
 def test_test_run_log_is_what_identify_reads(test_run_log):
@@ -40,10 +42,13 @@ def test_test_run_log_is_what_identify_reads(test_run_log):
     assert log.meta["rig"]["counts_per_rev"] == 86400
     dac = log.column("dac")
     np.testing.assert_array_equal(dac[:6], 448)  # the override
-    # then the PD law u = 0.5 (x1 - 9000) + 3 (x1(k) - x1(k-1)), rounded, within the DAC range
+    # then the PD law u = 0.5 (x1 - 9000) + 3 (x1(k) - x1(k-1)), rounded, within the rig's
+    # torque limit (1300 counts on the simulated rig, not the DAC's 2048), which the log
+    # records for identify
+    assert log.meta["umax"] == [1300.0]
     x1 = log.column("motor")
     v = 0.5 * (x1[6:40] - 9000) + 3 * (x1[6:40] - x1[5:39])
-    pd = np.clip(np.sign(v) * np.floor(np.abs(v) + 0.5), -2048, 2047)  # half away from zero
+    pd = np.clip(np.sign(v) * np.floor(np.abs(v) + 0.5), -1300, 1300)  # half away from zero
     np.testing.assert_array_equal(dac[6:40], pd)
     assert dac[-1] == 0
     np.testing.assert_array_equal([log.column("motor")[0], log.column("load")[0]], [0, 0])

@@ -613,7 +613,7 @@ def test_random_systems_recovered_to_noise_level(system, sigma):
 # ---------------------------------------------------------------- numerics and large logs
 @pytest.mark.parametrize("kappa", [1e1, 1e3, 1e5, 1e7])
 def test_least_squares_matches_lstsq_on_either_path(kappa):
-    from deadbeat.models._identify import GRAM_COND_LIMIT
+    from deadbeat.models._identify_lsq import GRAM_COND_LIMIT
 
     """Below GRAM_COND_LIMIT the Gram/Cholesky path with one correction, above it
     Householder QR: both as accurate as LAPACK's lstsq on the scaled regressor."""
@@ -639,13 +639,13 @@ def test_least_squares_matches_lstsq_on_either_path(kappa):
 
 
 def test_robust_mode_on_a_large_log():
-    """Above ROBUST_SAMPLE equations the robust iterations run on a subsample; every
-    sample is still judged, and the glitches are found exactly."""
-    from deadbeat.models._identify import ROBUST_SAMPLE
+    """Above LTS_SAMPLE equations the robust start runs on a subsample; every sample is
+    still judged, and the glitches are found exactly."""
+    from deadbeat.models._identify_robust import LTS_SAMPLE
 
     rng = np.random.default_rng(11)
     true = DiscreteModel([[0.95, 0.1], [-0.1, 0.9]], [[0.0], [0.3]], 0.01)
-    N = ROBUST_SAMPLE + 30_000
+    N = 50 * LTS_SAMPLE
     U = rng.normal(size=(N, 1))
     X = np.zeros((N + 1, 2))
     for k in range(N):
@@ -732,7 +732,7 @@ def test_two_link_deadbeat_from_the_fit_kills_the_vibration(two_link_run):
 
 
 def test_free_run_of_long_logs():
-    from deadbeat.models._identify import _free_run
+    from deadbeat.models._identify_lsq import _free_run
 
     rng = np.random.default_rng(8)
     stable = DiscreteModel(EXPERIMENT.A * 0.97, EXPERIMENT.B, 0.005)
@@ -766,8 +766,7 @@ def test_robust_mode_finds_random_glitches(system, k):
         X[r, rng.integers(0, n)] += size * rng.choice([-1, 1])
     res = identify((X, U), dt=1.0, robust=True)
     assert list(res.outliers) == rows.tolist()
-    clean = np.delete(np.arange(N), [e for r in rows for e in (r - 1, r)])
-    assert res.samples == clean.size
+    assert res.samples == N  # every equation kept: the spurious samples are repaired
 
 
 @settings(max_examples=25, deadline=None)
