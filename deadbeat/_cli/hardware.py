@@ -140,6 +140,19 @@ def test_run_cmd(
     port: str = PORT_OPTION,
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
+    excitation: str = typer.Option(
+        "override", "--excitation",
+        help="override: the paper's run (pre-move, override steps, PD law); prbs or chirp: a "
+        "designed one-directional run (a speed loop and a PRBS or sine sweep on it) within "
+        "the torque and travel limits."),
+    duration: float = typer.Option(None, "--duration",
+                                   help="Logged time, s (prbs, chirp: default 2; override: "
+                                   "sets --samples)."),
+    umax: float = typer.Option(None, "--umax", help="The rig's torque limit, DAC counts: no "
+                               "command beyond it (default: the simulated rig's, else 1300)."),
+    travel: float = typer.Option(86400.0, "--travel",
+                                 help="Counts either side of the start the counters may move "
+                                 "(a designed run's cruise speed is chosen to stay within)."),
     premove: int = typer.Option(-448, "--premove", help="Command held before logging, DAC."),
     premove_time: float = typer.Option(10.0, "--premove-time", help="How long, s (0: none)."),
     override: int = typer.Option(448, "--override", help="Command of the first logged steps."),
@@ -147,7 +160,7 @@ def test_run_cmd(
     target: str = typer.Option("9000,3000", "--target", help="PD aim point 'motor,load', counts."),
     gains: str = typer.Option("0.5,3", "--gains",
                               help="PD gains on motor position error and motor difference."),
-    samples: int = typer.Option(41, "--samples", help="Logged samples."),
+    samples: int = typer.Option(41, "--samples", help="Logged samples (override)."),
     realtime: bool = REALTIME_OPTION,
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
@@ -155,13 +168,23 @@ def test_run_cmd(
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """The identification test run as the paper ran it; the log feeds 'deadbeat identify'."""
-    from ..hardware import MoveInterrupted, test_run
+    """An identification test run, the paper's or a designed one; the log feeds 'deadbeat
+    identify', and the summary says how well the run knows the belt mode."""
+    from ..hardware import EXCITATIONS, MoveInterrupted, test_run
 
     aim = _parse_target(target)
     pd_gains = _parse_gains(gains)
+    if excitation not in EXCITATIONS:
+        raise BadInput(f"--excitation must be one of {', '.join(EXCITATIONS)}, got "
+                       f"'{excitation}'")
     if samples < 2:
         raise BadInput(f"--samples must be at least 2, got {samples}")
+    if duration is not None and not duration > 0:
+        raise BadInput(f"--duration must be a positive number of seconds, got {duration}")
+    if umax is not None and not umax > 0:
+        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
+    if not travel > 0:
+        raise BadInput(f"--travel must be a positive number of counts, got {travel}")
     if override_steps < 0:
         raise BadInput(f"--override-steps must be 0 or more, got {override_steps}")
     if not premove_time >= 0:
@@ -176,17 +199,31 @@ def test_run_cmd(
                            override=override, override_steps=override_steps, target=aim,
                            gains=pd_gains,
                            samples=samples, force=force, realtime=realtime or None,
-                           max_overruns=max_overruns)
+                           max_overruns=max_overruns, excitation=excitation,
+                           duration=duration, umax=umax, travel=travel)
     except MoveInterrupted as exc:
         _interrupted(exc)
+    belt = run.belt_mode
     data = {"log": str(run.path), "rows": run.rows, "dt": run.meta["dt"],
+            "excitation": excitation, "umax": run.meta["umax"],
             "peak_command": int(abs(run.loop.commands).max()) if run.loop.samples else 0,
+            "belt_mode": None if belt is None else belt.as_dict(),
+            "warnings": list(run.warnings),
             "timing": run.loop.timing.as_dict()}
 
     def human(con):
-        con.print(f"test run: {run.rows} samples at {run.meta['dt'] * 1e3:g} ms logged to "
-                  f"{run.path}")
-        con.print(f"next: deadbeat identify {run.path}")
+        con.print(f"test run ({excitation}): {run.rows} samples at {run.meta['dt'] * 1e3:g} ms "
+                  f"logged to {run.path}; peak command {data['peak_command']} (limit "
+                  f"{run.meta['umax'][0]:g})", markup=False, highlight=False, soft_wrap=True)
+        if belt is not None:
+            con.print(f"belt mode from this run (robust least squares): period "
+                      f"{belt.period:.5g} s +- {belt.period_se:.2g}, damping ratio "
+                      f"{belt.damping:.3g} +- {belt.damping_se:.2g}", markup=False,
+                      highlight=False, soft_wrap=True)
+        for note in run.warnings:
+            con.print(f"warning: {note}", markup=False, highlight=False, soft_wrap=True)
+        con.print(f"next: deadbeat identify {run.path}", markup=False, highlight=False,
+                  soft_wrap=True)
 
     emit(data, human, as_json)
 

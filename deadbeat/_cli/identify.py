@@ -1,8 +1,10 @@
-"""``deadbeat identify LOG.csv``: the least-squares model of a test run."""
+"""``deadbeat identify LOG.csv``: the least-squares model of a test run, or (with
+``--model MODEL.toml --free ...``) the grey-box fit of an energy model's parameters."""
 
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +12,13 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from ..models import IdentificationResult, identify
+from ..models import (
+    GreyBoxResult,
+    IdentificationResult,
+    IdentificationWarning,
+    identify,
+    identify_greybox,
+)
 from .common import (
     FORCE_OPTION,
     JSON_OPTION,
@@ -92,10 +100,103 @@ def _summary(log: str, res: IdentificationResult, out: Path | None):
                 "A v = v imposed with v = " + ", ".join(f"{x:.6g}" for x in res.eigenvector)
                 + f"; residual at most {ratio:.4f} x the unconstrained fit "
                 f"(unconstrained eigenvalues: {ev})", markup=False, highlight=False, soft_wrap=True)
+        if res.clipped:
+            console.print(f"inputs clipped at the actuator limit +-{_numbers(res.umax)} "
+                          f"before the fit: {res.clipped} sample(s)", markup=False,
+                          highlight=False, soft_wrap=True)
+        if res.offset is not None:
+            console.print("fitted offset c of x(k+1) = A x(k) + B u(k) + c: "
+                          + ", ".join(f"{v:.4g}" for v in res.offset), markup=False,
+                          highlight=False, soft_wrap=True)
+        _modes(console, res.modes)
+        _warnings(console, res.warnings)
         if out is not None:
             console.print(f"wrote {out}", markup=False, highlight=False, soft_wrap=True)
 
     return human
+
+
+def _numbers(values) -> str:
+    return ", ".join(f"{float(v):g}" for v in values)
+
+
+def _modes(console: Console, modes) -> None:
+    for m in modes:
+        console.print(f"oscillatory mode: period {m.period:.5g} s +- {m.period_se:.2g}, "
+                      f"damping ratio {m.damping:.4g} +- {m.damping_se:.2g} (standard errors "
+                      "from the fit's covariance)", markup=False, highlight=False,
+                      soft_wrap=True)
+
+
+def _warnings(console: Console, notes) -> None:
+    for note in notes:
+        console.print(f"warning: {note}", markup=False, highlight=False, soft_wrap=True)
+
+
+def _greybox_summary(log: str, res: GreyBoxResult, out: Path | None):
+    def human(console: Console) -> None:
+        bb = res.blackbox
+        console.print(f"[bold]grey-box fit[/bold] of {', '.join(res.free)} from {log} "
+                      f"({res.iterations} evaluations, output error on "
+                      f"{', '.join(res.outputs)})", highlight=False, soft_wrap=True)
+        table = Table(box=None, pad_edge=False)
+        for col in ("parameter", "estimate", "std. error", "file value"):
+            table.add_column(col, justify="left" if col == "parameter" else "right")
+        for name, v, se, v0 in zip(res.free, res.estimates, res.standard_errors, res.initial,
+                                   strict=True):
+            table.add_row(name, f"{v:.6g}", f"{se:.3g}", f"{v0:.6g}")
+        console.print(table)
+        console.print(matrix_table("correlation", res.correlation, res.free, res.free))
+        model = res.physical
+        console.print(matrix_table("A (file's states)", model.A, model.states, model.states))
+        console.print(matrix_table("B (file's states)", model.B, model.states, model.inputs))
+        _modes(console, res.modes)
+        rms = ", ".join(f"{n} {g:.4g} (black box {b:.4g})" for n, g, b in zip(
+            res.outputs, res.residual_rms, res.blackbox_residual_rms, strict=True))
+        console.print(f"free-run residual RMS: {rms}", markup=False, highlight=False,
+                      soft_wrap=True)
+        bb_modes = ", ".join(f"{m.period:.5g} s +- {m.period_se:.2g}" for m in bb.modes)
+        console.print(f"black-box fit of the same data: oscillatory modes {bb_modes or 'none'}",
+                      markup=False, highlight=False, soft_wrap=True)
+        if res.offsets is not None:
+            console.print("fitted input offsets (file units): " + ", ".join(
+                _numbers(o) for o in res.offsets), markup=False, highlight=False,
+                soft_wrap=True)
+        _warnings(console, res.warnings)
+        if out is not None:
+            console.print(f"wrote {out} (the fitted model in the log's coordinates)",
+                          markup=False, highlight=False, soft_wrap=True)
+
+    return human
+
+
+def _scale_arg(text: str | None) -> dict[str, float] | None:
+    if text is None:
+        return None
+    out: dict[str, float] = {}
+    for part in text.split(","):
+        if not part.strip():
+            raise BadInput(f"--scale must be COLUMN=FACTOR pairs, comma-separated, got '{text}'")
+        name, sep, value = part.partition("=")
+        try:
+            factor = float(value)
+        except ValueError:
+            factor = math.nan
+        if not sep or not name.strip() or not math.isfinite(factor):
+            raise BadInput(f"--scale must be COLUMN=FACTOR pairs with finite factors, got "
+                           f"'{part.strip()}'")
+        out[name.strip()] = factor
+    return out
+
+
+def _options_arg(values: list[str]) -> dict[str, str]:
+    out = {}
+    for v in values:
+        name, sep, choice = v.partition("=")
+        if not sep or not name.strip() or not choice.strip():
+            raise BadInput(f"--option must be NAME=CHOICE, got '{v}'")
+        out[name.strip()] = choice.strip()
+    return out
 
 
 _LOG = typer.Argument(..., help="Test-run log (CSV; docs/log-format.md).")
@@ -118,6 +219,20 @@ _TARGET = typer.Option(None, "--target", help="Aim point subtracted before ident
                        "log's target.")
 _DT = typer.Option(None, "--dt", help="Sample time in s (default: the log's 'dt').")
 _OUTPUT = typer.Option(None, "-o", "--output", help="Write the model as JSON to this file.")
+_UMAX = typer.Option(None, "--umax", help="Actuator limit, one number or one per input: the "
+                     "logged inputs are clipped at +-UMAX before the fit (default: the log's "
+                     "'umax').")
+_OFFSET = typer.Option(None, "--offset/--no-offset", help="Fit a constant term in every "
+                       "equation (Coulomb friction of a one-directional run; default: the "
+                       "log's 'offset').")
+_MODEL = typer.Option(None, "--model", help="Energy-model file (.toml, or a built-in name such "
+                      "as rig-joint) whose parameters --free names: a grey-box fit.")
+_FREE = typer.Option(None, "--free", help="Parameters of --model to fit, comma-separated.")
+_SCALE = typer.Option(None, "--scale", help="Grey box: COLUMN=FACTOR per log column, the "
+                      "factor to the file's unit (file = FACTOR * log), for a file in radians "
+                      "and newton-metres; default 1.")
+_OPTION = typer.Option([], "--option", help="Grey box: NAME=CHOICE for the file's [options]. "
+                       "Repeatable.")
 
 
 @cli_errors
@@ -132,27 +247,66 @@ def identify_command(
     eigenvector: str = _EIGVEC,
     target: str = _TARGET,
     dt: float = _DT,
+    umax: str = _UMAX,
+    offset: bool = _OFFSET,
+    model: str = _MODEL,
+    free: str = _FREE,
+    scale: str = _SCALE,
+    option: list[str] = _OPTION,
     output: Path = _OUTPUT,
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """Identify x(k+1) = A x(k) + B u(k) from a test run by least squares (paper eq. 3)."""
+    """Identify x(k+1) = A x(k) + B u(k) from a test run by least squares (paper eq. 3), or
+    fit the --free parameters of an energy model (--model) to it (grey box)."""
     if output is not None and Path(output).exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
+    limit = None if umax is None else parse_vector(umax, "--umax")
+    if (model is None) != (free is None):
+        raise BadInput("--model and --free go together: the energy-model file and the "
+                       "parameters of it to fit")
+    if model is not None:
+        for flag, given in (("--states", states), ("--target", target),
+                            ("--unit-eigenvalue", unit_eigenvalue or eigenvector)):
+            if given:
+                raise BadInput(f"{flag} applies to the black-box fit, not to a grey-box fit "
+                               "(--model)")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", IdentificationWarning)  # they are in the summary
+            gb = identify_greybox(
+                log, model, free=free, scale=_scale_arg(scale), robust=robust,
+                offset=bool(offset), umax=limit, positions=_names(positions, "--positions"),
+                inputs=_names(inputs, "--inputs"), dt=dt, run_column=run_column,
+                options=_options_arg(option) or None,
+            )
+        meta = dict(gb.model.meta)
+        meta["physical"] = {"states": list(gb.physical.states), "A": gb.physical.A.tolist(),
+                            "B": gb.physical.B.tolist(), "dt": gb.physical.dt}
+        written = gb.model.replace(meta=meta).save(output, force=force) if output else None
+        data = gb.summary()
+        data["output"] = written
+        emit(data, _greybox_summary(str(log), gb, written), as_json)
+        return
+    if scale is not None or option:
+        raise BadInput("--scale and --option apply to a grey-box fit (--model, --free)")
     unit: bool | np.ndarray = unit_eigenvalue
     if eigenvector is not None:
         unit = parse_vector(eigenvector, "--eigenvector")
-    res = identify(
-        log,
-        inputs=_names(inputs, "--inputs"),
-        positions=_names(positions, "--positions"),
-        states=_names(states, "--states"),
-        dt=dt,
-        run_column=run_column,
-        target=_target(target),
-        robust=robust,
-        unit_eigenvalue=unit,
-    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentificationWarning)  # they are in the summary
+        res = identify(
+            log,
+            inputs=_names(inputs, "--inputs"),
+            positions=_names(positions, "--positions"),
+            states=_names(states, "--states"),
+            dt=dt,
+            run_column=run_column,
+            target=_target(target),
+            robust=robust,
+            unit_eigenvalue=unit,
+            umax=limit,
+            offset=offset,
+        )
     written = res.model.save(output, force=force) if output is not None else None
     data = res.summary()
     data["output"] = written

@@ -1,7 +1,10 @@
 """``deadbeat demo``: the operator's whole workflow on the built-in simulated rig.
 
-1. the identification test run (the paper's: pre-move, +448 override, PD);
-2. identification in robust mode, with the model-against-data plots (Figs. 4-7);
+1. the identification test runs: the paper's (pre-move, +448 override, PD) and a designed
+   one-directional PRBS run, every command within the torque limit;
+2. identification: robust least squares of both, and the grey-box fit of the rig joint's
+   energy model to the designed run, which the rest of the demo uses (the report says
+   why), with the model-against-data plot and every warning;
 3. the deadbeat gain and what saturation at the rig's real limit does to it
    (onset, describing-function candidates, the certified region);
 4. verification moves: PD, deadbeat, the saturation-aware controller and an
@@ -28,7 +31,6 @@ from ..errors import DeadbeatError
 from ._procedures import (
     CONTROLLERS,
     MoveResult,
-    _plot_fit,
     _plot_move,
     move,
     oscillation_period,
@@ -156,7 +158,6 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
         prepare_output_dir,
         saturated_deadbeat,
     )
-    from ..models import identify
     from ..synthesis import deadbeat_gain
 
     say = progress or (lambda _name: None)
@@ -181,30 +182,8 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
         info = rig.info()
         dt = info.dt
 
-        # 1-2. test run and identification
-        say("test run")
-        run = test_run(rig, out / "test-run.csv", force=True)
-        lap("test run")
-        say("identification")
-        ident = identify(run.path, robust=True, name="rig-identified")
-        model = ident.model
-        model.save(out / "model.json", force=True)
-        period = oscillation_period(model)
-        report.section("1-2. Test run and identification")
-        report.text(f"Test run: {run.rows} samples at {dt * 1e3:g} ms (`test-run.csv`): the "
-                    "paper's pre-move at -448 DAC counts, then +448 for six samples and the PD "
-                    "law. Identified in robust mode (spurious samples skipped: "
-                    f"{list(ident.outliers) or 'none'}); regressor condition "
-                    f"{ident.condition:.3g}. Belt mode period {period:.4f} s (the paper's rig: "
-                    "0.11 s). Model: `model.json`.")
-        report.table(["eigenvalue", "|z|", "period (s)"],
-                     [[f"{z.real:.4f}{z.imag:+.4f}i", f"{abs(z):.4f}",
-                       "-" if abs(z.imag) < 1e-12 else f"{2 * np.pi / abs(np.angle(z)) * dt:.4f}"]
-                      for z in ident.eigenvalues])
-        report.figure(_plot_fit(run.path, model), "fit.png",
-                      caption="Test-run data against the identified model's free run "
-                              "(the paper's Figs. 4-7)")
-        lap("identification")
+        # 1-2. test runs and identification
+        model, period = _identification(report, rig, out, dt, say, lap)
 
         # 3. gains and the saturation analysis at the real limit
         say("gains and saturation analysis")
@@ -290,11 +269,108 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
         lap("C export")
 
     report.section("Files")
-    report.text("`model.json` (identified model), `gains.json`, `test-run.csv` and "
-                "`move-*.csv` (every sample as taken), `c-*/` (generated C), the figures as PNG.")
+    report.text("`model.json` (identified model), `gains.json`, `test-run.csv` (the designed "
+                "run), `test-run-paper.csv` and `move-*.csv` (every sample as taken), `c-*/` "
+                "(generated C), the figures as PNG.")
     path = report.write(out, force=True)
     return DemoResult(out, path, period, np.asarray(G), onset.onset, moves, export_checks,
                       timings)
+
+
+#: The energy-model file of the rig's joint and the parameters the demo fits to the designed
+#: run: belt stiffness and damping, load inertia, the viscous frictions (the motor side's
+#: inertia and the torque constant are the data sheet's: with all seven free the fit is
+#: rank deficient, a common scale of inertias, stiffness, damping and torque).
+DEMO_MODEL_FILE = "rig-joint"
+DEMO_FREE = ("k", "c", "J2", "b1", "b2")
+
+
+def _identification(report, rig: Rig, out: Path, dt: float, say, lap):
+    """The paper's test run and a designed one; the black-box fit of each and the grey-box
+    fit of the designed run, which the rest of the demo uses (the report says why)."""
+    import warnings
+
+    from ..models import IdentificationWarning, identify, identify_greybox
+
+    say("test run")
+    paper = test_run(rig, out / "test-run-paper.csv", force=True, assess=False)
+    designed = test_run(rig, out / "test-run.csv", force=True, excitation="prbs",
+                        assess=False)
+    lap("test run")
+    say("identification")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentificationWarning)  # they go in the report
+        bb_paper = identify(paper.path, robust=True, name="rig-identified (paper's run)")
+        bb = identify(designed.path, robust=True, name="rig-identified (black box)")
+        gb = identify_greybox(designed.path, DEMO_MODEL_FILE, free=DEMO_FREE, robust=True,
+                              offset=True, name="rig-identified")
+    model = gb.model
+    model.save(out / "model.json", force=True)
+    period = oscillation_period(model)
+
+    def mode(res) -> str:
+        if not res.modes:
+            return "none"
+        m = res.modes[0]
+        return f"{m.period:.4f} s +- {m.period_se:.2g}, damping {m.damping:.3f} +- " \
+               f"{m.damping_se:.2g}"
+
+    report.section("1-2. Test run and identification")
+    report.text(
+        f"Two test runs at {dt * 1e3:g} ms, every command within the rig's torque limit "
+        f"({paper.meta['umax'][0]:g} DAC counts). The paper's (`test-run-paper.csv`, "
+        f"{paper.rows} samples): a pre-move at -448, +448 for six samples, then the PD law. "
+        f"A designed one (`test-run.csv`, {designed.rows} samples, "
+        f"{(designed.rows - 1) * dt:g} s): a slow speed loop holds the motor at "
+        f"{designed.meta['excitation']['cruise_speed']:.0f} counts per sample in one "
+        "direction and a PRBS of a third of its command rides on it, so Coulomb friction is "
+        "a constant and the gearhead backlash stays closed on one side.")
+    report.table(["fit", "run", "belt mode (period, damping, standard errors)", "warnings"], [
+        ["least squares (robust)", "paper's", mode(bb_paper), len(bb_paper.warnings)],
+        ["least squares (robust, offset)", "designed", mode(bb), len(bb.warnings)],
+        ["grey box: " + ", ".join(gb.free), "designed", mode(gb), len(gb.warnings)],
+    ], caption="the simulated rig's linear model has its belt mode at 0.110 s, damping 0.20")
+    report.text(
+        "The demo uses the grey-box fit of the designed run (`model.json`, in the log's "
+        "coordinates: positions and their differences): the energy model of the joint "
+        f"(`{DEMO_MODEL_FILE}`) has five free physical parameters where the black box has 20 "
+        "free numbers, the one-directional run keeps the rig's friction and backlash from "
+        "biasing it, and its output-error fit is what the samples resolve best (the smallest "
+        "standard error of the belt period above).")
+    report.table(["parameter", "estimate", "standard error", "file value"],
+                 [[n, f"{v:.5g}", f"{e:.2g}", f"{v0:.5g}"] for n, v, e, v0 in zip(
+                     gb.free, gb.estimates, gb.standard_errors, gb.initial, strict=True)])
+    for label, res in (("the paper's run", bb_paper), ("the designed run, black box", bb),
+                       ("the designed run, grey box", gb)):
+        for note in res.warnings:
+            report.text(f"Warning ({label}): {note}")
+    if bb.outliers or bb_paper.outliers:
+        report.text(f"Spurious samples repaired: paper's run {list(bb_paper.outliers)}, "
+                    f"designed run {list(bb.outliers)}.")
+    report.table(["eigenvalue", "|z|", "period (s)"],
+                 [[f"{z.real:.4f}{z.imag:+.4f}i", f"{abs(z):.4f}",
+                   "-" if abs(z.imag) < 1e-12 else f"{2 * np.pi / abs(np.angle(z)) * dt:.4f}"]
+                  for z in model.eigenvalues()], caption="the model's eigenvalues")
+    report.figure(_plot_greybox_fit(gb), "fit.png",
+                  caption="Designed test run against the grey-box model's free run")
+    lap("identification")
+    return model, period
+
+
+def _plot_greybox_fit(gb):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.5, 4.0))
+    axes = fig.subplots(1, len(gb.outputs), squeeze=False).ravel()
+    for (data, sim) in gb.free_runs:
+        t = np.arange(data.shape[0])
+        for i, ax in enumerate(axes):
+            ax.plot(t, data[:, i], ".", ms=2, label="data")
+            ax.plot(t, sim[:, i], "-", lw=1, label="grey-box model")
+            ax.set_title(gb.outputs[i], fontsize=9)
+            ax.set_xlabel("sample")
+    axes[0].legend(fontsize=8)
+    return fig
 
 
 def _rig_saturating(model):

@@ -30,6 +30,7 @@ file's unit (a file written in encoder and DAC counts needs none).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import warnings
@@ -76,6 +77,9 @@ NLS_TOL = 1e-12
 #: scales weight the columns against each other; two passes settle them (the second
 #: changes the estimate by a small fraction of its standard error).
 NOISE_PASSES = 2
+
+#: The segments of the first fit have at least this many measured values per unknown.
+SEGMENT_MIN_SHARE = 3.0
 
 #: The fitted model must balance at its endpoint: the equations' residual there, relative
 #: to the forces, below this (as for energy-model files: ``EQUILIBRIUM_RTOL`` in _energy).
@@ -126,6 +130,10 @@ class GreyBoxResult:
         Function evaluations of the last pass.
     source : str
         The log.
+    free_runs : tuple of (data, simulated)
+        Per run, the measured columns and the fitted model's response to the
+        logged inputs from its fitted initial state (log units), as the fit saw
+        them (spurious samples of the robust mode included in ``data``).
     """
 
     free: tuple[str, ...]
@@ -146,6 +154,7 @@ class GreyBoxResult:
     iterations: int = 0
     source: str = ""
     covariance: np.ndarray | None = field(default=None, repr=False)
+    free_runs: tuple = field(default=(), repr=False)
 
     def summary(self) -> dict[str, Any]:
         """The numbers a report shows (JSON-ready apart from numpy arrays)."""
@@ -297,19 +306,31 @@ class _Parametric:
 
 
 def _discretize(Ac, Bc, dAc, dBc, dt):
-    """Exact ZOH ``Ad, Bd`` and their derivatives (Frechet derivative of expm)."""
+    """Exact ZOH ``Ad, Bd`` and their derivatives, from one matrix exponential.
+
+    With ``M = [[Ac, Bc], [0, 0]] dt`` and ``E_i`` its derivative along parameter ``i``,
+    the exponential of the block matrix with ``M`` on the diagonal and ``E_1 .. E_k`` in
+    its first block row holds ``expm(M)`` and every Frechet derivative ``L(M, E_i)`` in
+    that row (Van Loan 1978)."""
     n, m = Bc.shape
-    aug = np.zeros((n + m, n + m))
-    aug[:n, :n], aug[:n, n:] = Ac, Bc
-    dAd = np.empty((dAc.shape[0], n, n))
-    dBd = np.empty((dAc.shape[0], n, m))
-    phi = scipy.linalg.expm(aug * dt)
-    for i in range(dAc.shape[0]):
-        E = np.zeros_like(aug)
-        E[:n, :n], E[:n, n:] = dAc[i], dBc[i]
-        _, L = scipy.linalg.expm_frechet(aug * dt, E * dt)
-        dAd[i], dBd[i] = L[:n, :n], L[:n, n:]
-    return phi[:n, :n], phi[:n, n:], dAd, dBd
+    s = n + m
+    k = dAc.shape[0]
+    big = np.zeros(((k + 1) * s, (k + 1) * s))
+    for i in range(k + 1):
+        big[i * s: i * s + n, i * s: i * s + n] = Ac * dt
+        big[i * s: i * s + n, i * s + n: (i + 1) * s] = Bc * dt
+    # L is linear in E: each E_i scaled to the size of M, so that none of them sets the
+    # exponential's scaling (and so its accuracy) for the others
+    size = max(np.abs(big[:s, :s]).max(), 1e-300)
+    gain = np.empty(k)
+    for i in range(k):
+        e = max(np.abs(dAc[i]).max(), np.abs(dBc[i]).max()) * dt
+        gain[i] = size / e if e > 0 else 1.0
+        big[:n, (i + 1) * s: (i + 1) * s + n] = dAc[i] * dt * gain[i]
+        big[:n, (i + 1) * s + n: (i + 2) * s] = dBc[i] * dt * gain[i]
+    phi = scipy.linalg.expm(big)
+    L = phi[:n, s:].reshape(n, k, s).transpose(1, 0, 2) / gain[:, None, None]  # (k, n, s)
+    return phi[:n, :n], phi[:n, n:s], L[:, :, :n].copy(), L[:, :, n:].copy()
 
 
 # ------------------------------------------------------------------ the fit
@@ -556,41 +577,62 @@ def identify_greybox(
     x[: problem.npar] = p0
     for r, (Y, _, _) in enumerate(runs):
         s_x0, s_b, _ = problem.slots(r)
-        x0 = np.zeros(n)
-        if Y.shape[0] > 1:
-            vel = (Y[1] - Y[0]) / dt_s
-            x0[1::2] = np.linalg.lstsq(C[:, 0::2], vel, rcond=None)[0]
-        x[s_x0] = x0
+        x[s_x0] = _initial_state(Y, C, n, dt_s)
         x[s_b] = Y[0]
     sigma = np.array([max(np.std(np.diff(np.concatenate([Y[:, j] for Y, _, _ in runs]))),
                           1e-300) for j in range(C.shape[0])])
-    xs = np.maximum(np.abs(x), 1.0)
-    xs[: problem.npar] = np.maximum(np.abs(p0), 1e-300)
 
     import scipy.optimize
 
-    sol = None
-    for _ in range(NOISE_PASSES):
-        def fun(z, sigma=sigma):
-            return _simulate(problem, model_at(z[: problem.npar]), z, sigma, jac=False)[0]
+    def solve(prob: _Problem, start: np.ndarray, sig: np.ndarray, final: bool = True):
+        def fun(z):
+            return _simulate(prob, model_at(z[: prob.npar]), z, sig, jac=False)[0]
 
-        def jac(z, sigma=sigma):
-            return _simulate(problem, model_at(z[: problem.npar]), z, sigma, jac=True)[1]
+        def jac(z):
+            return _simulate(prob, model_at(z[: prob.npar]), z, sig, jac=True)[1]
 
         with np.errstate(over="ignore", invalid="ignore"):
             try:
-                sol = scipy.optimize.least_squares(fun, x, jac=jac, x_scale=xs,
+                xs = np.maximum(np.abs(start), 1.0)
+                xs[: prob.npar] = np.maximum(np.abs(p0), 1e-300)
+                out = scipy.optimize.least_squares(fun, start, jac=jac, x_scale=xs,
                                                    method="trf", ftol=NLS_TOL, xtol=NLS_TOL,
                                                    gtol=NLS_TOL, max_nfev=NLS_MAX_NFEV)
             except (ValueError, np.linalg.LinAlgError) as exc:
                 raise SolverError(f"{d.source}: the grey-box fit of {', '.join(free_names)} "
                                   f"failed ({exc})") from None
-        if not np.all(np.isfinite(sol.x)) or not np.isfinite(sol.cost) or sol.status <= 0:
+        if not np.all(np.isfinite(out.x)) or not np.isfinite(out.cost) or (
+                final and out.status <= 0):
             raise SolverError(
                 f"{d.source}: the grey-box fit of {', '.join(free_names)} did not converge "
-                f"({sol.message}; {sol.nfev} evaluations); start nearer (edit the file's "
+                f"({out.message}; {out.nfev} evaluations); start nearer (edit the file's "
                 "values) or free fewer parameters"
             )
+        return out
+
+    # Segments first: an output-error fit started from a wrong frequency sees the phase
+    # error grow over the run and has a local minimum per cycle slipped. Cut every run into
+    # pieces of about one period of the file's model, each with its own initial state,
+    # origins and offsets (where a start 50% off in frequency slips at most a quarter
+    # cycle), fit the parameters on all of them, then the whole runs from there.
+    length = _segment_length(model_at(p0), problem)
+    pieces = []
+    for Y, V, W in runs:
+        for a in range(0, Y.shape[0] - length // 2, length):
+            b = min(a + length, Y.shape[0])
+            if b - a >= 2:
+                pieces.append((Y[a:b], V[a: b - 1], W[a:b]))
+    if len(pieces) > len(runs):
+        seg = dataclasses.replace(problem, runs=pieces)
+        z = np.zeros(seg.size)
+        z[: seg.npar] = x[: problem.npar]
+        for r, (Y, _, _) in enumerate(pieces):
+            z[seg.slots(r)[0]] = _initial_state(Y, C, n, dt_s)
+            z[seg.slots(r)[1]] = Y[0]
+        x[: problem.npar] = solve(seg, z, sigma, final=False).x[: problem.npar]
+    sol = None
+    for _ in range(NOISE_PASSES):
+        sol = solve(problem, x, sigma)
         x = sol.x
         res_std = _per_output(problem, sol.fun)
         sigma = sigma * np.where(res_std > 0, res_std, 1.0)
@@ -646,13 +688,51 @@ def identify_greybox(
     offsets = None
     if offset:
         offsets = np.array([x[problem.slots(r)[2]] for r in range(len(runs))])
+    sims = _simulated(problem, fitted_model, x)
+    free_runs = tuple(((Y + C @ q_star) / ys, (S + C @ q_star) / ys)
+                      for (Y, _, _), S in zip(runs, sims, strict=True))
     return GreyBoxResult(
         free=tuple(free_names), estimates=p_hat.copy(), standard_errors=se,
         initial=p0, correlation=corr, parameters=values, physical=physical, model=counts,
         blackbox=bb, residual_rms=rms / ys, blackbox_residual_rms=bb_rms,
         outputs=tuple(out_cols), modes=modes, warnings=tuple(notes), offsets=offsets,
-        iterations=int(sol.nfev), source=d.source, covariance=cov,
+        iterations=int(sol.nfev), source=d.source, covariance=cov, free_runs=free_runs,
     )
+
+
+def _simulated(problem: _Problem, mdl: _Discrete, x: np.ndarray) -> list[np.ndarray]:
+    """The fitted model's measured columns per run (file units, deviations)."""
+    out = []
+    for r, (_, V, _) in enumerate(problem.runs):
+        s_x0, s_b, s_d = problem.slots(r)
+        d = x[s_d] if problem.offset else np.zeros(problem.m)
+        xi = x[s_x0].copy()
+        sim = [xi]
+        for t in range(V.shape[0]):
+            xi = mdl.Ad @ xi + mdl.Bd @ (V[t] - mdl.u_star + d)
+            sim.append(xi)
+        out.append(np.array(sim) @ problem.C.T + x[s_b])
+    return out
+
+
+def _segment_length(mdl: _Discrete, problem: _Problem) -> int:
+    """Samples per segment of the first fit: one period of the file's slowest oscillatory
+    mode, and at least ``SEGMENT_MIN_SHARE`` measured values per unknown of a segment."""
+    periods = [2 * math.pi / abs(np.angle(z)) for z in np.linalg.eigvals(mdl.Ad)
+               if z.imag > 0]
+    cycle = int(math.ceil(max(periods))) if periods else 0
+    per_segment = problem.per_run + problem.npar
+    need = int(math.ceil(SEGMENT_MIN_SHARE * per_segment / max(problem.C.shape[0], 1)))
+    return max(cycle, need, 4)
+
+
+def _initial_state(Y: np.ndarray, C: np.ndarray, n: int, dt: float) -> np.ndarray:
+    """A start for a run's initial state: positions at the endpoint (the measured ones are
+    the origins), velocities from the first difference."""
+    x0 = np.zeros(n)
+    if Y.shape[0] > 1:
+        x0[1::2] = np.linalg.lstsq(C[:, 0::2], (Y[1] - Y[0]) / dt, rcond=None)[0]
+    return x0
 
 
 def _per_output(problem: _Problem, res: np.ndarray) -> np.ndarray:

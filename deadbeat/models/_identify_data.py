@@ -274,7 +274,8 @@ def _prepare(
     for X, U, rows in blocks:
         if limits is not None:
             used = U[:-1]  # the last input of a run is not used (and may be missing)
-            clipped += int(np.count_nonzero(np.abs(used) > limits))
+            # counted where an equation uses it (not the first row's with differences)
+            clipped += int(np.count_nonzero(np.abs(used[1 if npos else 0:]) > limits))
             U = np.r_[np.clip(used, -limits, limits), U[-1:]]
         duplicates += _repeated_rows(X, U, rows)
         if npos and X.shape[0] < 1:

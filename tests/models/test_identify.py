@@ -120,22 +120,46 @@ def test_experiment_fit_gain_settles_true_model_without_quantization():
     assert k is not None and k <= 40
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "acceptance line not met (reported): from 41 whole-count samples the load row is "
-        "known only to ~18% (A[1,0] = 0.00184 +/- 0.00032, b2 = -0.00065 +/- 0.00013), while "
-        "the deadbeat gain (load gains ~1e4) needs ~1%; the fit's gain gives the true loop "
-        "spectral radius 1.41 here, < 1 for 12-17% of random initial states and for 6% of "
-        "draws from the estimate's own LS distribution"
-    ),
-)
-def test_experiment_fit_gain_settles_true_model(paper_fit):
+def test_black_box_of_the_papers_run_does_not_settle_the_true_model(paper_fit):
+    """The finding of issue 3, kept as a measurement (it was a strict xfail of the test
+    below): from 41 whole-count samples the load row is known only to ~18% (A[1,0] =
+    0.00184 +/- 0.00032, b2 = -0.00065 +/- 0.00013), while the deadbeat gain (load gains
+    ~1e4) needs ~1%; the fit's gain gives the true loop spectral radius 1.41 here, < 1 for
+    12-17% of random initial states and for 6% of draws from the estimate's own LS
+    distribution. The fit's own covariance says how little it knows that row."""
     from deadbeat.synthesis import deadbeat_gain
 
     G = deadbeat_gain(paper_fit.A, paper_fit.B).G
     Acl = EXPERIMENT.A + EXPERIMENT.B @ G
-    assert settled_step(Acl, [-30, -10, 0, 0]) is not None
+    assert max(abs(np.linalg.eigvals(Acl))) == pytest.approx(1.41, abs=0.02)
+    assert settled_step(Acl, [-30, -10, 0, 0]) is None
+    se = np.sqrt(np.diag(paper_fit.covariance)).reshape(2, 5)  # [fitted row, coefficient]
+    assert se[1, 0] / abs(paper_fit.A[1, 0]) == pytest.approx(0.18, abs=0.03)
+    assert se[1, 4] / abs(paper_fit.B[1, 0]) == pytest.approx(0.2, abs=0.04)
+
+
+def test_experiment_fit_gain_settles_true_model(tmp_path):
+    """The acceptance line the black-box fit above misses, met by the grey-box path (issue
+    18, item 3): a designed 2 s run on the simulated rig, the rig joint's energy model
+    fitted to it (five physical parameters, not 20 numbers), and the deadbeat gain of that
+    model on the rig's true linear model settles a 30/10-count error."""
+    import math
+
+    from deadbeat.hardware import SimRig, load_simrig_config, test_run
+    from deadbeat.models import ContinuousModel, identify_greybox
+    from deadbeat.synthesis import deadbeat_gain
+
+    rig = load_simrig_config()
+    with SimRig(rig) as sim:
+        run = test_run(sim, tmp_path / "designed.csv", excitation="prbs", assess=False)
+    fit = identify_greybox(run.path, "rig-joint", free="k,c,J2,b1,b2", offset=True)
+    true = ContinuousModel(*rig.linear_model()).discretize(fit.physical.dt)
+    rad = rig.encoder_sign * 2 * math.pi / rig.counts_per_rev  # the file is in counts
+    K = deadbeat_gain(fit.physical.A, fit.physical.B).G / rad
+    Acl = true.A + true.B @ K
+    assert max(abs(np.linalg.eigvals(Acl))) < 0.5
+    k = settled_step(Acl, np.array([-30, 0, -10, 0]) * rad, tol=0.5 * abs(rad))
+    assert k is not None and k <= 40
 
 
 def test_pd_only_run_is_the_excitation_error():
