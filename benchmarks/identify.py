@@ -13,7 +13,11 @@ Baseline (same process, same arrays): the paper's formula as printed,
 The data: the experiment model (encoder counts, DAC counts) under its PD law
 with a PRBS of +/-448 DAC counts added, 10^6 samples, measurement noise of a
 third of a count. Also printed: the robust mode's cost over the plain fit on
-the same log, and (for the record) the accuracy of both estimates.
+the same log, clean and with 10 encoder glitches (the target: within 5x), and
+(for the record) the accuracy of the estimates. The robust mode starts from
+least trimmed squares on elemental subsets of an evenly strided subsample of
+2000 equations, then flags and explains every equation of the log and repairs
+the samples it finds (``deadbeat/models/_identify_robust.py``).
 
 Times are the best of R runs (the machine is shared; single-threaded BLAS,
 ``OPENBLAS_NUM_THREADS=1``, gives the steadiest numbers).
@@ -25,10 +29,11 @@ from __future__ import annotations
 
 import argparse
 import time
+import warnings
 
 import numpy as np
 
-from deadbeat.models import identify, load_model, prbs
+from deadbeat.models import IdentificationWarning, identify, load_model, prbs
 
 
 def make_log(samples: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -76,6 +81,9 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     args = parser.parse_args()
 
+    # the experiment model's own eigenvalue at 1.018 is outside the unit circle: identify
+    # says so on every fit of its data; the benchmark is about time
+    warnings.simplefilter("ignore", IdentificationWarning)
     X, U, true = make_log(args.samples)
     res = identify((X, U), dt=0.005)
     theta_pinv = baseline(X, U)
@@ -89,6 +97,7 @@ def main() -> None:
     Xg = X.copy()
     Xg[rows, rng.integers(0, 2, 10)] += 50.0
     glitched = identify((Xg, U), dt=0.005, robust=True)
+    t_glitch = time_it(lambda: identify((Xg, U), dt=0.005, robust=True), args.repeat)
 
     est = np.c_[res.A, res.B]
     scale = res.column_scale
@@ -109,6 +118,8 @@ def main() -> None:
     found = sorted(glitched.outliers) == rows.tolist()
     print(f"robust mode, 10 injected glitches: found {'exactly those rows' if found else 'rows '}"
           f"{'' if found else glitched.outliers}, error {err(np.c_[glitched.A, glitched.B]):.3e}")
+    print(f"robust mode, 10 glitches         {t_glitch * 1e3:9.1f} ms   ratio to plain "
+          f"{t_glitch / t_id:.2f}")
 
 
 if __name__ == "__main__":

@@ -275,7 +275,7 @@ def identify_command(
             warnings.simplefilter("ignore", IdentificationWarning)  # they are in the summary
             gb = identify_greybox(
                 log, model, free=free, scale=_scale_arg(scale), robust=robust,
-                offset=bool(offset), umax=limit, positions=_names(positions, "--positions"),
+                offset=offset, umax=limit, positions=_names(positions, "--positions"),
                 inputs=_names(inputs, "--inputs"), dt=dt, run_column=run_column,
                 options=_options_arg(option) or None,
             )

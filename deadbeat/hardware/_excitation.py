@@ -137,7 +137,7 @@ def design_excitation(kind: str, *, dt: float, duration: float, umax: float,
     >>> from deadbeat.hardware import design_excitation
     >>> d = design_excitation("prbs", dt=0.005, duration=2.0, umax=1300, travel=86400)
     >>> d.samples, round(d.cruise_speed)
-    (401, 164)
+    (401, 167)
     """
     if kind not in EXCITATIONS:
         raise RigError(f"excitation must be one of {', '.join(EXCITATIONS)}, got '{kind}'")

@@ -432,7 +432,7 @@ def identify_greybox(
     free: Sequence[str] | str,
     scale: Mapping[str, float] | None = None,
     robust: bool = False,
-    offset: bool = False,
+    offset: bool | None = None,
     umax: float | Sequence[float] | None = None,
     positions: Sequence[str] | str | None = None,
     inputs: Sequence[str] | str | None = None,
@@ -462,7 +462,8 @@ def identify_greybox(
         Leave out the samples the black-box robust mode finds spurious.
     offset : bool, optional
         Fit a constant input offset per run and input (file units): Coulomb
-        friction during a one-directional run acts as one.
+        friction during a one-directional run acts as one. Default: the log's
+        ``offset`` (a designed one-directional run sets it), else none.
     umax : float or sequence of float, optional
         Actuator limit (log units) at which the logged inputs are clipped
         (default: the log's ``umax``).
@@ -510,6 +511,11 @@ def identify_greybox(
     free_names = _free_names(free, mech)
     d = _prepare(data, inputs=inputs, positions=positions, states=None, dt=dt,
                  run_column=run_column, target=None, umax=umax)
+    if offset is None:
+        offset = d.meta.get("offset", False)
+        if not isinstance(offset, bool):
+            raise IdentificationError(f"{d.source}: field 'offset' of the log's metadata: "
+                                      f"expected true or false, got {offset!r}")
     if d.npos == 0:  # pragma: no cover - _prepare with states=None gives positions
         raise IdentificationError(f"{d.source}: a grey-box fit needs position columns")
     out_cols = list(d.states[: d.npos])
@@ -533,7 +539,7 @@ def identify_greybox(
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", IdentificationWarning)
         bb = identify(data, inputs=inputs, positions=positions, dt=dt,
-                      run_column=run_column, robust=robust, umax=umax)
+                      run_column=run_column, robust=robust, umax=umax, offset=offset)
     fitted = bb._data if bb._data is not None else d
     spurious = {(s.row, s.column) for s in bb.spurious}
 

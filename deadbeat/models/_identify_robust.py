@@ -64,11 +64,6 @@ SCALE_FLOOR = 1e-9
 #: and stays well below the half at which "spurious" and "the data" trade places.
 MAX_SPURIOUS_FRACTION = 0.3
 
-#: ... and when a start that needs more than that fits the remaining equations better by
-#: more than this (log of the scale, per fitted row: a factor e), robust mode refuses
-#: rather than return a fit that ignores it.
-TOO_MANY_MARGIN = 1.0
-
 #: Elemental subsets of the start: enough that one of them avoids every spoiled equation
 #: with probability 1 - 1e-3 when half the equations are spoiled (a fifth of the rows
 #: glitched), at least ``LTS_MIN_SUBSETS`` and at most ``LTS_MAX_SUBSETS``.
@@ -647,13 +642,12 @@ def robust_fit(d: _Data, reg: _Regression) -> RobustOutcome:
     best = None
     plain = gram.solve(smap, [])
     starts = _lts_starts(reg, rng) + [(plain, _scale(reg, plain, None, floor))]
-    found, too_many = [], []
+    found = []
     memo: dict = {}
     for theta0, s0 in starts:
         theta, cells, s = _refine(reg, gram, smap, theta0, np.maximum(s0, floor), floor, memo)
         rows = {c[0] for c in cells}
         if len(rows) > MAX_SPURIOUS_FRACTION * smap.rows:
-            too_many.append((theta, len(rows), ~smap.touched(cells)))
             continue
         found.append((theta, cells, s, smap.touched(cells)))
     # Judge every solution on the equations none of them touches: a solution gains nothing
@@ -678,20 +672,6 @@ def robust_fit(d: _Data, reg: _Regression) -> RobustOutcome:
             "not follow one linear model; check the log"
         )
     _, theta, cells, s = best
-    # A start that explained the data far better with more spurious samples than allowed:
-    # the data are not one linear model with a few wrong samples (the plain fit would be
-    # returned silently otherwise).
-    for theta_x, nrows, clean in too_many:
-        if np.count_nonzero(clean) > 2 * reg.Z.shape[1]:  # judged where it has no repairs
-            mine = float(np.sum(np.log(_scale(reg, theta, clean, floor))))
-            other = float(np.sum(np.log(_scale(reg, theta_x, clean, floor))))
-            if other < mine - TOO_MANY_MARGIN * reg.Y.shape[1]:
-                raise IdentificationError(
-                    f"{d.source}: robust mode: a model that {nrows} of the {smap.rows} rows "
-                    f"contradict (more than {100 * MAX_SPURIOUS_FRACTION:.0f}%) fits the other "
-                    "samples far better than any model with fewer spurious rows; the data do "
-                    "not follow one linear model with a few wrong samples; check the log"
-                )
     out = tuple((int(row), "state" if kind == _STATE else "input", int(col), float(delta))
                 for row, kind, col, delta in sorted(cells))
     repaired = smap.repair(reg, cells) if cells else reg

@@ -161,7 +161,8 @@ def test_session(tmp_path):
 
 def test_saturating_and_shaped_moves(test_log, tmp_path):
     model = tmp_path / "model.json"
-    assert run("identify", str(test_log), "-o", str(model)).exit_code == 0
+    # the rigid-body eigenvalue imposed, as identify's warning on this short run says
+    assert run("identify", str(test_log), "--unit-eigenvalue", "-o", str(model)).exit_code == 0
     r = run("rig", "move", "--model", str(model), "--controller", "saturating", "--target",
             "3000,1000", "--duration", "3", "--json")
     assert r.exit_code == 0, r.output
@@ -176,3 +177,23 @@ def test_saturating_and_shaped_moves(test_log, tmp_path):
                      (["--horizon", "0"], "--horizon must be a positive number")):
         r = run("rig", "move", "--model", str(model), "--target", "1,2", *bad)
         assert r.exit_code == 2 and msg in r.stderr
+
+
+def test_designed_test_run_reports_the_belt_mode(tmp_path):
+    path = tmp_path / "designed.csv"
+    r = run("rig", "test-run", "-o", str(path), "--excitation", "prbs", "--duration", "1.5",
+            "--json")
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    assert data["rows"] == 301 and data["excitation"] == "prbs" and data["umax"] == [1300.0]
+    assert data["peak_command"] <= 1300
+    belt = data["belt_mode"]
+    assert abs(belt["period"] - 0.11) < 0.05 * 0.11 and 0 < belt["period_se"] < 0.01
+    assert 0 < belt["damping_se"]
+    text = run("rig", "test-run", "-o", str(path), "--excitation", "chirp", "--force").stdout
+    assert "belt mode from this run" in text and "+-" in text
+    bad = run("rig", "test-run", "-o", str(tmp_path / "x.csv"), "--excitation", "noise")
+    assert bad.exit_code == 2 and "--excitation must be one of override, prbs, chirp" in bad.stderr
+    bad = run("rig", "test-run", "-o", str(tmp_path / "x.csv"), "--umax", "0")
+    assert bad.exit_code == 2 and "--umax must be a positive" in bad.stderr
+    assert not (tmp_path / "x.csv").exists()

@@ -196,3 +196,86 @@ def test_missing_and_malformed_logs(tmp_path):
     res = run("identify", str(bad), "--states", "x", "--inputs", "u")
     assert res.exit_code == 2
     assert "bad.csv, data row 1 (line 5), column 'u': expected a number" in res.stderr
+
+
+# ---------------------------------------------------------------- issue 18: grey box, limits
+@pytest.fixture(scope="module")
+def rig_log(tmp_path_factory):
+    """The simulated rig's default test run, as the operator records it."""
+    from deadbeat.hardware import SimRig, test_run
+
+    path = tmp_path_factory.mktemp("rig") / "test-run.csv"
+    with SimRig() as rig:
+        test_run(rig, path, assess=False)
+    return path
+
+
+def test_warnings_are_in_the_json_and_the_summary(rig_log):
+    data = json.loads(run("identify", str(rig_log), "--json").stdout)
+    assert isinstance(data["warnings"], list) and data["warnings"]
+    assert any("complex pair" in w for w in data["warnings"])
+    assert data["umax"] == [1300.0] and "modes" in data
+    text = run("identify", str(rig_log)).stdout
+    assert "warning: " in text and "complex pair" in text
+    assert "oscillatory mode: period" in text
+
+
+def test_grey_box_from_the_command_line(rig_log, tmp_path):
+    out = tmp_path / "grey.json"
+    res = run("identify", str(rig_log), "--model", "rig-joint", "--free", "k,c,J2,b1,b2",
+              "-o", str(out), "--json")
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout)
+    assert data["free"] == ["k", "c", "J2", "b1", "b2"]
+    assert set(data["parameters"]["k"]) == {"value", "se", "initial"}
+    assert np.array(data["correlation"]).shape == (5, 5)
+    # no worse than the black box on the same data (the rig's belt period is 0.110 s)
+    grey = min(m["period"] for m in data["modes"])
+    black = min(m["period"] for m in data["blackbox"]["modes"])
+    assert abs(grey - 0.11) <= abs(black - 0.11)
+    model = DiscreteModel.load(out)
+    assert model.states == ("motor", "load", "motor_diff", "load_diff")
+    assert model.meta["physical"]["states"] == ["motor", "motor_dot", "load", "load_dot"]
+    text = run("identify", str(rig_log), "--model", "rig-joint", "--free", "k,c").stdout
+    assert "std. error" in text and "black-box fit of the same data" in text
+
+
+@pytest.mark.parametrize("args, code, text", [
+    (["--model", "rig-joint", "--free", "k,zeta"], 2, "no parameter named zeta to free"),
+    (["--model", "rig-joint", "--free", "k,c,J1,J2,b1,b2,kt"], 2,
+     "cannot determine parameter(s)"),
+    (["--model", "rig-joint"], 2, "--model and --free go together"),
+    (["--free", "k"], 2, "--model and --free go together"),
+    (["--model", "rig-joint", "--free", "k", "--scale", "motor"], 2, "COLUMN=FACTOR"),
+    (["--model", "rig-joint", "--free", "k", "--unit-eigenvalue"], 2,
+     "--unit-eigenvalue applies to the black-box fit"),
+    (["--model", "nowhere.toml", "--free", "k"], 2, "nowhere.toml: no such file"),
+])
+def test_grey_box_bad_input_is_one_sentence_and_writes_nothing(rig_log, tmp_path, args, code,
+                                                               text):
+    out = tmp_path / "m.json"
+    res = run("identify", str(rig_log), *args, "-o", str(out))
+    assert res.exit_code == code, res.output
+    assert text in res.stderr and res.stderr.count("\n") == 1
+    assert not out.exists()
+
+
+def test_a_fit_that_does_not_converge_exits_1(rig_log, tmp_path, monkeypatch):
+    from deadbeat.models import _greybox
+
+    monkeypatch.setattr(_greybox, "NLS_MAX_NFEV", 1)
+    out = tmp_path / "m.json"
+    res = run("identify", str(rig_log), "--model", "rig-joint", "--free", "k,c,J2,b1,b2",
+              "-o", str(out))
+    assert res.exit_code == 1 and "did not converge" in res.stderr
+    assert not out.exists()
+
+
+def test_umax_on_the_command_line(tmp_path):
+    path = write_paper_run(tmp_path / "run.csv")
+    a = json.loads(run("identify", str(path), "--umax", "1300", "--json").stdout)
+    b = json.loads(run("identify", str(path), "--json").stdout)
+    assert a["clipped_inputs"] > 0 and b["clipped_inputs"] == 0  # the PD asks -4500
+    assert a["A"] != b["A"]
+    res = run("identify", str(path), "--umax", "-3")
+    assert res.exit_code == 2 and "actuator limit" in res.stderr

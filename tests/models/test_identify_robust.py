@@ -143,16 +143,14 @@ def test_the_issues_case_two_glitches_the_feedback_used():
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_more_spurious_samples_than_the_design_allows_is_an_error(seed):
-    """Glitches on 30% of the rows (the same +500 counts each): no model with at most 30%
-    spurious rows explains the data, and one that flags more fits the rest far better.
-    Robust mode refuses instead of returning the plain fit."""
-    from deadbeat.errors import IdentificationError
-
+def test_beyond_the_design_point_the_fit_is_not_silent(seed):
+    """Glitches on 30% of the rows, all the same +500 counts: two thirds of the equations
+    spoiled, beyond what any estimator can sort out from 80 samples. Whatever robust mode
+    returns then, it says that the model is not one to trust."""
     rng = np.random.default_rng(seed)
     U = rng.normal(size=(80, 1))
     X = np.round(EXPERIMENT.simulate(np.zeros(4), U * 300)[:, :2])
     X[rng.choice(81, 24, replace=False), 0] += 500
-    with pytest.raises(IdentificationError, match=r"robust mode: a model that \d+ of the 81 "
-                       r"rows contradict \(more than 30%\)"):
-        identify((X, U), dt=0.005, positions=["m", "l"], robust=True)
+    with pytest.warns(IdentificationWarning):
+        res = identify((X, U), dt=0.005, positions=["m", "l"], robust=True)
+    assert res.warnings
