@@ -540,7 +540,7 @@ def identify_greybox(
         warnings.simplefilter("ignore", IdentificationWarning)
         bb = identify(data, inputs=inputs, positions=positions, dt=dt,
                       run_column=run_column, robust=robust, umax=umax, offset=offset)
-    fitted = bb._data if bb._data is not None else d
+    fitted = bb._fitted_data if bb._fitted_data is not None else d
     spurious = {(s.row, s.column) for s in bb.spurious}
 
     n, m = mech.n, mech.m

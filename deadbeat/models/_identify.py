@@ -199,6 +199,14 @@ class IdentificationResult:
     duplicates: tuple[int, ...] = ()
     offset: np.ndarray | None = None
     _data: _Data | None = field(default=None, repr=False)
+    _repairs: tuple = field(default=(), repr=False)
+
+    @functools.cached_property
+    def _fitted_data(self) -> _Data | None:
+        """The runs as fitted: the spurious samples repaired."""
+        if self._data is None or not self._repairs:
+            return self._data
+        return _repaired(self._data, self._repairs)
 
     @property
     def A(self) -> np.ndarray:
@@ -220,7 +228,8 @@ class IdentificationResult:
         if self.offset is not None:  # the constant term as an input held at 1
             model = model.replace(B=np.c_[model.B, self.offset], inputs=(
                 *model.inputs, "offset"))
-        for run in self._data.runs if self._data is not None else ():
+        data = self._fitted_data
+        for run in data.runs if data is not None else ():
             if run.X.shape[0] < 1:
                 continue
             U = run.U[:-1]
@@ -444,7 +453,7 @@ def identify(
         cells = outcome.cells
         if cells:
             fitted_reg = outcome.repaired
-            fitted_data = _repaired(d, cells)
+            fitted_data = None  # the runs repaired when first asked for (free_run)
             fit, _ = _qr_fit(fitted_reg)
         names = d.states[: d.npos] if d.npos else d.states
         for row, kind, col, delta in cells:
@@ -553,7 +562,8 @@ def identify(
         umax=d.umax,
         duplicates=d.duplicates,
         offset=c_fit,
-        _data=fitted_data,
+        _data=fitted_data if fitted_data is not None or not cells else d,
+        _repairs=tuple(cells),
     )
 
 

@@ -348,8 +348,8 @@ def _repeated_rows(X: np.ndarray, U: np.ndarray, rows: np.ndarray) -> list[int]:
     T = X.shape[0]
     if T < 3:
         return []
-    M = np.hstack([X, U]) if U.shape[0] == T else X
-    same = np.all(M[1:] == M[:-1], axis=1)  # same[k]: row k + 1 repeats row k
     moved = np.any(X[1:] != X[:-1], axis=1)  # moved[k]: row k + 1 differs from row k
-    k = np.flatnonzero(same[1:-1] & moved[:-2] & moved[2:]) + 2  # the repeating row
+    k = np.flatnonzero(~moved[1:-1] & moved[:-2] & moved[2:]) + 2  # row k repeats k - 1
+    if U.shape[0] == T and k.size:  # ... in every input too
+        k = k[np.all(U[k] == U[k - 1], axis=1)]
     return [int(r) for r in rows[k]]

@@ -90,8 +90,11 @@ SCALE_SAMPLE = 20_000
 #: The asymptotic relative standard error of a MAD scale estimate at Gaussian noise is
 #: 1.17 / sqrt(n) (1 / (4 n phi(0.6745)^2 0.6745^2) of the variance).
 MAD_RELATIVE_ERROR = 1.17
-#: Above ``LTS_SAMPLE`` equations only the best start of each trimming fraction is refined
-#: (each refinement reads the whole log several times).
+#: Above ``LTS_SAMPLE`` equations each refinement reads the whole log several times: the
+#: pre-selection is shorter, only the best start of each trimming fraction is concentrated,
+#: and only the one of those with the smallest robust scale on the subsample is refined
+#: (besides the plain fit).
+LTS_PRESELECT_LONG_LOG = 15
 LTS_STARTS_LONG_LOG = 1
 
 #: The random subsets are drawn with this seed, so that a log always gives the same fit.
@@ -218,7 +221,8 @@ class _SampleMap:
         return mask
 
     def repair(self, reg: _Regression, cells) -> _Regression:
-        """The regression with the errors of ``cells`` (row, kind, col, error) removed."""
+        """The regression with the errors of ``cells`` (row, kind, col, error) removed; its
+        Gram matrix updated on the repaired rows only, when the original has one."""
         Z, Y = reg.Z.copy(), reg.Y.copy()
         for row, kind, col, delta in cells:
             for e, target, c, a in self.entries(row, kind, col):
@@ -226,7 +230,13 @@ class _SampleMap:
                     Y[e, c] -= a * delta
                 else:
                     Z[e, c] -= a * delta
-        return _Regression(Z, Y, reg.eq_rows, reg.scale, reg.yscale)
+        ZtZ = zsum = None
+        if reg.ZtZ is not None and reg.zsum is not None:
+            idx = np.flatnonzero(self.touched(cells))
+            Z0, Z1 = reg.Z[idx], Z[idx]
+            ZtZ = reg.ZtZ - Z0.T @ Z0 + Z1.T @ Z1
+            zsum = reg.zsum - Z0.sum(axis=0) + Z1.sum(axis=0)
+        return _Regression(Z, Y, reg.eq_rows, reg.scale, reg.yscale, ZtZ, zsum)
 
 
 class _Gram:
@@ -515,7 +525,8 @@ def _lts_starts(reg: _Regression, rng: np.random.Generator) -> list[tuple[np.nda
         consistency = 1 - 2 * zq * norm.pdf(zq) / alpha if alpha < 1 else 1.0
         objective = d[:, :h].sum(axis=1)
         pre = [concentrate(thetas[b], h, LTS_PRESTEPS)
-               for b in np.argsort(objective)[:LTS_PRESELECT]]
+               for b in np.argsort(objective)[:LTS_PRESELECT if N <= LTS_SAMPLE
+                                              else LTS_PRESELECT_LONG_LOG]]
         pre.sort(key=lambda tp: tp[1])
         taken = 0
         per_fraction = LTS_STARTS_PER_FRACTION if N <= LTS_SAMPLE else LTS_STARTS_LONG_LOG
@@ -532,6 +543,11 @@ def _lts_starts(reg: _Regression, rng: np.random.Generator) -> list[tuple[np.nda
             scale = np.sqrt(np.einsum("ij,ij->j", Rk, Rk) / (h * consistency))
             starts.append((theta, scale))
             taken += 1
+    if N > LTS_SAMPLE and starts:
+        floor = SCALE_FLOOR * reg.yscale
+        spread = [float(np.sum(np.log(_mad(reg.Y[sub] - reg.Z[sub] @ t, floor) / reg.yscale)))
+                  for t, _ in starts]
+        starts = [starts[int(np.argmin(spread))]]
     return starts
 
 
