@@ -871,16 +871,21 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
         The test run failed, the link to the rig was lost, or every verification
         move failed (a single failed move is recorded in ``notes`` instead).
     """
+    import warnings
+
     from ..analysis import Report, prepare_output_dir
-    from ..models import identify
+    from ..models import IdentificationWarning, identify
     from ..synthesis import deadbeat_gain
 
     out = prepare_output_dir(out_dir, default_stem="rig-session", force=force)
     notes: list[str] = []
     run = test_run(rig, out / "test-run.csv", force=force, realtime=realtime,
                    **(test_run_options or {}))
-    # the rigid-body eigenvalue imposed: a short run leaves it a complex pair otherwise
-    ident = identify(run.path, robust=True, unit_eigenvalue=True, name="rig-identified")
+    # the rigid-body eigenvalue imposed: a short run leaves it a complex pair otherwise; the
+    # fit's warnings go into the notes (and the report)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentificationWarning)
+        ident = identify(run.path, robust=True, unit_eigenvalue=True, name="rig-identified")
     model = ident.model
     notes += [f"identification: {w}" for w in ident.warnings]
     if ident.outliers:

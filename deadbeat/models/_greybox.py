@@ -12,9 +12,14 @@ its endpoint and discretized at the log's sample time (exact zero-order hold):
   free parameter; the Frechet derivative of the matrix exponential
   (``scipy.linalg.expm_frechet``) carries them through the discretization, and
   a sensitivity recursion through the simulation: the Jacobian is exact;
-* the unknown initial state of every run (and, with ``offset``, a constant
-  input offset per run: the Coulomb friction of a one-directional run) are
-  fitted with the parameters;
+* the unknown initial state of every run, the origin of each measured column
+  (counters are zeroed wherever a run starts: a belt stretched then is a state)
+  and, with ``offset``, a constant input offset per run (the Coulomb friction of
+  a one-directional run) are fitted with the parameters;
+* an output-error fit started from a wrong frequency slips cycles over a long
+  run (a local minimum per cycle), so the parameters are first fitted on pieces
+  of about one period of the file's model, each with its own initial state,
+  then on the whole runs;
 * a wrong sample spoils one residual of an output-error fit, not three; with
   ``robust`` the samples the black-box robust mode finds spurious are left out
   (weight 0) and its repaired inputs used;

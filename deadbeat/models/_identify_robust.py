@@ -21,11 +21,16 @@ point of any estimator that judges equations. This module judges samples:
    than their equations dropped (a repaired sample costs one unknown, a dropped
    one three equations); the scale is re-estimated from the equations no repair
    touches; until the set of samples stops changing.
-3. **Choose** the refined start whose untouched equations have the smallest
-   residual scale; a start that needs more than ``MAX_SPURIOUS_FRACTION`` of the
-   rows is not a solution.
+3. **Choose** among the refined starts (and the plain fit, refined the same way)
+   the one with the smallest residual scale on the equations that none of them
+   touches (so that calling one more sample spurious buys nothing); scales that
+   agree within a MAD's own sampling error go to the fewer spurious samples. A
+   start that needs more than ``MAX_SPURIOUS_FRACTION`` of the rows is not a
+   solution.
 
-Clean data flag nothing, and the caller then returns the plain fit unchanged.
+Clean data flag nothing, and the caller then returns the plain fit unchanged. On a
+long log the start runs on an evenly strided subsample of ``LTS_SAMPLE``
+equations and only its best start is refined; every equation is still judged.
 """
 
 from __future__ import annotations
