@@ -90,7 +90,7 @@ def _summary(log: str, res: IdentificationResult, out: Path | None):
         if res.outliers:
             items = ", ".join(f"row {c.row} ({c.column} off by {c.error:.4g})"
                               for c in res.spurious)
-            console.print(f"spurious samples skipped: {items}", markup=False, highlight=False,
+            console.print(f"spurious samples repaired: {items}", markup=False, highlight=False,
                           soft_wrap=True)
         if res.unconstrained is not None:
             ratio = np.max(res.residual_rms / res.unconstrained_residual_rms)
@@ -206,8 +206,9 @@ _POSITIONS = typer.Option(None, "--positions", help="Position columns, comma-sep
                           "states are these and their differences p(k) - p(k-1) (default: the "
                           "log's metadata).")
 _STATES = typer.Option(None, "--states", help="Or every state as a column, comma-separated.")
-_ROBUST = typer.Option(False, "--robust", help="Find spurious samples, report their rows and "
-                       "skip them.")
+_ROBUST = typer.Option(False, "--robust", help="Find spurious samples (from a high-breakdown "
+                       "start), report them by row and column, and repair them (grey box: "
+                       "leave them out).")
 _RUN_COLUMN = typer.Option(None, "--run-column", help="Column numbering the runs stacked in "
                            "the log; no transition crosses a run boundary.")
 _UNIT = typer.Option(False, "--unit-eigenvalue", help="Impose the rigid-body eigenvalue: A v = "

@@ -889,7 +889,7 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     model = ident.model
     notes += [f"identification: {w}" for w in ident.warnings]
     if ident.outliers:
-        notes.append(f"identification skipped spurious test-run rows {list(ident.outliers)}")
+        notes.append(f"identification repaired spurious test-run rows {list(ident.outliers)}")
     model_path = model.save(out / "model.json", force=force)
     period = oscillation_period(model)
     gain = deadbeat_gain(model.A, model.B)
@@ -911,7 +911,7 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     dt = rig.info().dt
     rep = Report("Rig session", intro=(
         "The paper's operator workflow on this rig: an identification test run, a model by "
-        "least squares (spurious samples skipped), the deadbeat gain, and verification moves."))
+        "least squares (spurious samples repaired), the deadbeat gain, and verification moves."))
     rep.section("Identification")
     rep.text(f"Test run: {run.rows} samples at {dt * 1e3:g} ms (`{run.path.name}`). "
              f"Identified oscillatory mode: period {period:.4f} s. Model: `{model_path.name}`.")
