@@ -3,13 +3,15 @@
     Rig (protocol) <- SimRig (in-process) | SerialRig (pyserial: a board, or the
     emulator at socket://127.0.0.1:PORT serving a SimRig)
     SampleLoop: fixed period, timing statistics, safety, every sample logged
-    procedures: test_run (identification data), move (verification), session
+    procedures: test_run (identification data: the paper's run or a designed one),
+    move (verification), session
     board firmware: write_board (the C core, its interface and the POSIX host build,
     generated with an exported controller); run_on_board (the controller on the board)
 """
 
 from ._demo import DemoResult, demo
 from ._emulator import run_emulator
+from ._excitation import EXCITATIONS, ExcitationDesign, OneWayExcitation, design_excitation
 from ._firmware import BoardFirmware, check_board_target, write_board
 from ._loop import (
     LOG_COLUMNS,
@@ -30,6 +32,7 @@ from ._onboard import (
 )
 from ._procedures import (
     CONTROLLERS,
+    DEFAULT_UMAX,
     MoveAborted,
     MoveInterrupted,
     MoveResult,
@@ -39,6 +42,7 @@ from ._procedures import (
     move,
     oscillation_period,
     rig_terminal_horizon,
+    rig_torque_limit,
     session,
     settling,
     test_run,
@@ -60,6 +64,12 @@ __all__ = [
     "run_on_board",
     "write_board",
     "run_emulator",
+    "EXCITATIONS",
+    "ExcitationDesign",
+    "OneWayExcitation",
+    "design_excitation",
+    "DEFAULT_UMAX",
+    "rig_torque_limit",
     "DemoResult",
     "demo",
     "CONTROLLERS",

@@ -120,22 +120,46 @@ def test_experiment_fit_gain_settles_true_model_without_quantization():
     assert k is not None and k <= 40
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "acceptance line not met (reported): from 41 whole-count samples the load row is "
-        "known only to ~18% (A[1,0] = 0.00184 +/- 0.00032, b2 = -0.00065 +/- 0.00013), while "
-        "the deadbeat gain (load gains ~1e4) needs ~1%; the fit's gain gives the true loop "
-        "spectral radius 1.41 here, < 1 for 12-17% of random initial states and for 6% of "
-        "draws from the estimate's own LS distribution"
-    ),
-)
-def test_experiment_fit_gain_settles_true_model(paper_fit):
+def test_black_box_of_the_papers_run_does_not_settle_the_true_model(paper_fit):
+    """The finding of issue 3, kept as a measurement (it was a strict xfail of the test
+    below): from 41 whole-count samples the load row is known only to ~18% (A[1,0] =
+    0.00184 +/- 0.00032, b2 = -0.00065 +/- 0.00013), while the deadbeat gain (load gains
+    ~1e4) needs ~1%; the fit's gain gives the true loop spectral radius 1.41 here, < 1 for
+    12-17% of random initial states and for 6% of draws from the estimate's own LS
+    distribution. The fit's own covariance says how little it knows that row."""
     from deadbeat.synthesis import deadbeat_gain
 
     G = deadbeat_gain(paper_fit.A, paper_fit.B).G
     Acl = EXPERIMENT.A + EXPERIMENT.B @ G
-    assert settled_step(Acl, [-30, -10, 0, 0]) is not None
+    assert max(abs(np.linalg.eigvals(Acl))) == pytest.approx(1.41, abs=0.02)
+    assert settled_step(Acl, [-30, -10, 0, 0]) is None
+    se = np.sqrt(np.diag(paper_fit.covariance)).reshape(2, 5)  # [fitted row, coefficient]
+    assert se[1, 0] / abs(paper_fit.A[1, 0]) == pytest.approx(0.18, abs=0.03)
+    assert se[1, 4] / abs(paper_fit.B[1, 0]) == pytest.approx(0.2, abs=0.04)
+
+
+def test_experiment_fit_gain_settles_true_model(tmp_path):
+    """The acceptance line the black-box fit above misses, met by the grey-box path (issue
+    18, item 3): a designed 2 s run on the simulated rig, the rig joint's energy model
+    fitted to it (five physical parameters, not 20 numbers), and the deadbeat gain of that
+    model on the rig's true linear model settles a 30/10-count error."""
+    import math
+
+    from deadbeat.hardware import SimRig, load_simrig_config, test_run
+    from deadbeat.models import ContinuousModel, identify_greybox
+    from deadbeat.synthesis import deadbeat_gain
+
+    rig = load_simrig_config()
+    with SimRig(rig) as sim:
+        run = test_run(sim, tmp_path / "designed.csv", excitation="prbs", assess=False)
+    fit = identify_greybox(run.path, "rig-joint", free="k,c,J2,b1,b2", offset=True)
+    true = ContinuousModel(*rig.linear_model()).discretize(fit.physical.dt)
+    rad = rig.encoder_sign * 2 * math.pi / rig.counts_per_rev  # the file is in counts
+    K = deadbeat_gain(fit.physical.A, fit.physical.B).G / rad
+    Acl = true.A + true.B @ K
+    assert max(abs(np.linalg.eigvals(Acl))) < 0.5
+    k = settled_step(Acl, np.array([-30, 0, -10, 0]) * rad, tol=0.5 * abs(rad))
+    assert k is not None and k <= 40
 
 
 def test_pd_only_run_is_the_excitation_error():
@@ -613,7 +637,7 @@ def test_random_systems_recovered_to_noise_level(system, sigma):
 # ---------------------------------------------------------------- numerics and large logs
 @pytest.mark.parametrize("kappa", [1e1, 1e3, 1e5, 1e7])
 def test_least_squares_matches_lstsq_on_either_path(kappa):
-    from deadbeat.models._identify import GRAM_COND_LIMIT
+    from deadbeat.models._identify_lsq import GRAM_COND_LIMIT
 
     """Below GRAM_COND_LIMIT the Gram/Cholesky path with one correction, above it
     Householder QR: both as accurate as LAPACK's lstsq on the scaled regressor."""
@@ -639,13 +663,13 @@ def test_least_squares_matches_lstsq_on_either_path(kappa):
 
 
 def test_robust_mode_on_a_large_log():
-    """Above ROBUST_SAMPLE equations the robust iterations run on a subsample; every
-    sample is still judged, and the glitches are found exactly."""
-    from deadbeat.models._identify import ROBUST_SAMPLE
+    """Above LTS_SAMPLE equations the robust start runs on a subsample; every sample is
+    still judged, and the glitches are found exactly."""
+    from deadbeat.models._identify_robust import LTS_SAMPLE
 
     rng = np.random.default_rng(11)
     true = DiscreteModel([[0.95, 0.1], [-0.1, 0.9]], [[0.0], [0.3]], 0.01)
-    N = ROBUST_SAMPLE + 30_000
+    N = 50 * LTS_SAMPLE
     U = rng.normal(size=(N, 1))
     X = np.zeros((N + 1, 2))
     for k in range(N):
@@ -732,7 +756,7 @@ def test_two_link_deadbeat_from_the_fit_kills_the_vibration(two_link_run):
 
 
 def test_free_run_of_long_logs():
-    from deadbeat.models._identify import _free_run
+    from deadbeat.models._identify_lsq import _free_run
 
     rng = np.random.default_rng(8)
     stable = DiscreteModel(EXPERIMENT.A * 0.97, EXPERIMENT.B, 0.005)
@@ -766,8 +790,7 @@ def test_robust_mode_finds_random_glitches(system, k):
         X[r, rng.integers(0, n)] += size * rng.choice([-1, 1])
     res = identify((X, U), dt=1.0, robust=True)
     assert list(res.outliers) == rows.tolist()
-    clean = np.delete(np.arange(N), [e for r in rows for e in (r - 1, r)])
-    assert res.samples == clean.size
+    assert res.samples == N  # every equation kept: the spurious samples are repaired
 
 
 @settings(max_examples=25, deadline=None)
