@@ -10,6 +10,7 @@ from __future__ import annotations
 __all__ = [
     "DeadbeatError",
     "ModelError",
+    "ArgumentError",
     "ModelFileError",
     "NotControllableError",
     "IdentificationError",
@@ -27,6 +28,18 @@ class DeadbeatError(Exception):
 
 class ModelError(DeadbeatError, ValueError):
     """A model is malformed: wrong shapes, non-finite entries, not an equilibrium."""
+
+
+class ArgumentError(ModelError):
+    """An argument is wrong: its shape, type, range or choice (``x0`` of 3 entries for 4 states,
+    a negative ``umax``, an unknown ``method``).
+
+    python-control keeps a bad option (``ControlArgument``) apart from a bad system
+    (``ControlDimension``); so does deadbeat. It is a ``DeadbeatError`` and a
+    ``ValueError`` (the command line exits 2), and a :class:`ModelError`, because
+    these checks raised ``ModelError`` before there was an ``ArgumentError``: code
+    that catches ``ModelError`` for a bad argument keeps working.
+    """
 
 
 class ModelFileError(ModelError):
