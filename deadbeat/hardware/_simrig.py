@@ -36,6 +36,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
+from .._linear import lightly_damped_modes
 from ..errors import ModelFileError, RigError
 from ._rig import CounterUnwrapper, RigInfo, check_command
 
@@ -223,10 +224,13 @@ class SimRigConfig:
         return Ac, Bc
 
     def belt_mode(self) -> tuple[float, float]:
-        """Period (s) and damping ratio of the belt mode of :meth:`linear_model`."""
-        ev = np.linalg.eigvals(self.linear_model()[0])
-        lam = ev[np.argmax(np.abs(ev.imag))]
-        return float(2.0 * math.pi / abs(lam.imag)), float(-lam.real / abs(lam))
+        """Period (s) and damping ratio of the belt mode of :meth:`linear_model` (none: inf, 1)."""
+        # any oscillatory pair (damping ratio below 1), the highest-frequency one
+        modes = lightly_damped_modes(self.linear_model()[0], discrete=False, max_damping=1.0)
+        if not modes:
+            return math.inf, 1.0
+        belt = modes[-1]
+        return belt.period, belt.damping
 
 
 def _read_toml(path: Path) -> dict:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from .. import _linear
 from ..errors import IdentificationError
 from ._identify_data import _Data
 from ._types import DiscreteModel
@@ -269,28 +270,10 @@ def _derive_eigenvector(A: np.ndarray, npos: int) -> np.ndarray:
     return v
 
 
-#: The modal free run (below) is used while the eigenvector matrix is this well
-#: conditioned (its rounding then stays below ~1e-10 relative); else the plain loop.
-MODAL_COND_LIMIT = 1e6
-
-
 def _free_run(model: DiscreteModel, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
-    """``model.simulate(x0, U)``, fast for long runs: in modal coordinates each mode is a
-    first-order recursion that ``scipy.signal.lfilter`` runs in C. Near-defective
-    ``A`` (a rigid-body Jordan block) takes the plain loop."""
-    N = U.shape[0]
-    if N < 1000:
-        return model.simulate(x0, U)
-    lam, V = np.linalg.eig(model.A)
-    if np.linalg.cond(V) > MODAL_COND_LIMIT:
-        return model.simulate(x0, U)
-    import scipy.signal
-
-    drive = np.linalg.solve(V, np.c_[x0.astype(complex), (model.B @ U.T)])  # (n, N+1)
-    Zm = np.empty_like(drive)
-    for i, li in enumerate(lam):  # z(0) = z0, z(k+1) = lam z(k) + b(k)
-        Zm[i] = scipy.signal.lfilter([1.0], [1.0, -li], drive[i])
-    return np.real(V @ Zm).T
+    """``model.simulate(x0, U)``, fast for long runs (:func:`deadbeat._linear.simulate`:
+    the modal recursion where the eigenvectors are well conditioned, else the loop)."""
+    return _linear.simulate(model.A, model.B, x0, U)
 
 
 def _sorted_eigs(A: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:

@@ -10,12 +10,12 @@ excites every frequency evenly.
 
 from __future__ import annotations
 
-import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from .._checks import as_count
 from ..errors import IdentificationError
 
 __all__ = ["TestSignal", "prbs", "step_override"]
@@ -92,13 +92,7 @@ class TestSignal:
 
 
 def _count(value: object, name: str, *, minimum: int) -> int:
-    try:
-        v = operator.index(value)  # rejects floats like 6.5
-    except TypeError:
-        raise IdentificationError(f"{name} must be a whole number, got {value!r}") from None
-    if v < minimum:
-        raise IdentificationError(f"{name} must be at least {minimum}, got {v}")
-    return v
+    return as_count(value, name, minimum=minimum, error=IdentificationError)
 
 
 def _window(steps: int, start: int, duration: int | None) -> tuple[int, int]:

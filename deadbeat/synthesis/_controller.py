@@ -12,7 +12,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ..errors import ModelError
+from .._checks import as_limits, as_matrix
 
 __all__ = ["Controller", "LinearFeedback", "saturate"]
 
@@ -66,15 +66,9 @@ class LinearFeedback:
     """
 
     def __init__(self, G, *, umax=None):
-        G = np.atleast_2d(np.asarray(G, dtype=float))
-        if not np.all(np.isfinite(G)):
-            raise ModelError("G must be finite")
+        G = as_matrix(np.atleast_2d(np.asarray(G, dtype=float)), "G")
         self.G = G
-        self.umax = None if umax is None else np.broadcast_to(
-            np.asarray(umax, dtype=float), (G.shape[0],)
-        ).copy()
-        if self.umax is not None and np.any(self.umax <= 0):
-            raise ModelError(f"umax must be positive, got {self.umax.tolist()}")
+        self.umax = as_limits(umax, G.shape[0], "umax", infinite="channel")
         self.status = "ok"
 
     def reset(self) -> None:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import _linear
 from ..errors import ExportError
 from ._controller import Controller, LinearFeedback
 
@@ -31,8 +32,9 @@ COMMAND_RTOL = 1e-9
 #: With ``--float`` the C computes in single precision: commands agree to float precision.
 COMMAND_RTOL_FLOAT = 1e-4
 #: The closed loops settle when every error stays within this fraction of the largest
-#: initial error; C and Python must settle on the same step.
-SETTLE_TOL = 1e-3
+#: initial error (the shared definition, :data:`deadbeat._linear.SETTLE_FRACTION`); C and
+#: Python must settle on the same step.
+SETTLE_TOL = _linear.SETTLE_FRACTION
 
 
 @dataclass(frozen=True)
@@ -91,15 +93,7 @@ def find_c_compiler() -> str | None:
 
 def _python_run(model, controller: Controller, x0: np.ndarray, steps: int):
     controller.reset()
-    X = [x0]
-    U = []
-    x = x0
-    for _ in range(steps):
-        u = np.asarray(controller.make_step(x), dtype=float).reshape(-1)
-        U.append(u)
-        x = model.A @ x + model.B @ u
-        X.append(x)
-    return np.array(X), np.array(U)
+    return _linear.run_feedback(model.A, model.B, controller.make_step, x0, steps)
 
 
 _HARNESS = r"""
@@ -123,13 +117,6 @@ int main(void) {
     }
 }
 """
-
-
-def _settled_step(X: np.ndarray, tol: float) -> int | None:
-    bad = np.nonzero(np.max(np.abs(X), axis=1) > tol)[0]
-    if bad.size == 0:
-        return 0
-    return None if bad[-1] == X.shape[0] - 1 else int(bad[-1] + 1)
 
 
 def check_export(result, model, *, reference: Controller | None = None, steps: int = 80,
@@ -255,7 +242,8 @@ def check_export(result, model, *, reference: Controller | None = None, steps: i
                            f"commands differ by {err:.2e} of the command scale ({diff:.3g} "
                            f"in command units; allowed {rtol:g})", max_abs_difference=diff)
     tol = SETTLE_TOL * float(np.max(np.abs(x0)))
-    k_py, k_c = _settled_step(X_py, tol), _settled_step(X_c[:steps + 1], tol)
+    k_py = _linear.settled_step(X_py, tol)
+    k_c = _linear.settled_step(X_c[:steps + 1], tol)
     if k_py != k_c:
         return ExportCheck(True, False, len(U_c), err, cc,
                            f"the C closed loop settles at step {k_c}, Python's at {k_py}",

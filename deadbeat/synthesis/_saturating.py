@@ -33,7 +33,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import ModelError
+from .. import _linear
+from .._checks import as_count, as_limits, one_of
+from ..errors import ArgumentError, ModelError
 from ._controller import saturate
 from ._dual import NEWTON_ITERATIONS, SaturatingDual
 
@@ -107,29 +109,11 @@ def _umax(model, umax) -> np.ndarray:
                 f"umax is needed: model '{model.name}' records no input limits "
                 "(meta 'umax' or 'dac_limit')"
             )
-    try:
-        arr = np.broadcast_to(np.asarray(umax, dtype=float), (model.m,)).copy()
-    except ValueError:
-        raise ModelError(
-            f"umax must be one number or {model.m} (one per input), got {umax!r}"
-        ) from None
-    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ModelError(f"umax must be positive finite numbers, got {arr.tolist()}")
-    return arr
+    return as_limits(umax, model.m, "umax").copy()
 
 
 def _horizon(value, name: str, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ModelError(f"{name} must be an integer number of steps, got {value!r}")
-    if value < low:
-        raise ModelError(f"{name} must be at least {low} steps, got {value}")
-    return int(value)
-
-
-def _controllability_index(A: np.ndarray, B: np.ndarray) -> int:
-    from ._deadbeat import deadbeat_gain
-
-    return deadbeat_gain(A, B).index
+    return as_count(value, name, minimum=low, what="steps")
 
 
 def minimum_norm_gain(A, B, horizon: int, *, umax=None) -> np.ndarray:
@@ -159,8 +143,9 @@ def minimum_norm_gain(A, B, horizon: int, *, umax=None) -> np.ndarray:
 
     Raises
     ------
-    ModelError
-        ``horizon`` is not a positive integer, or too short to reach zero.
+    ArgumentError
+        ``horizon`` is not a positive integer, or too short to reach zero (an
+        ``ArgumentError`` is a ``ModelError``).
 
     Examples
     --------
@@ -179,14 +164,9 @@ def minimum_norm_gain(A, B, horizon: int, *, umax=None) -> np.ndarray:
     scale = np.ones(m) if umax is None else np.broadcast_to(np.asarray(umax, float), (m,))
     Bs = B * scale
     # C = [A^(H-1) B, ..., A B, B] (u(0) first), target  C v = -A^H e
-    blocks = []
-    P = np.eye(n)
-    for _ in range(horizon):
-        blocks.append(P @ Bs)
-        P = A @ P
-    C = np.hstack(blocks[::-1])
+    C, P = _linear.reachability_matrix(A, Bs, horizon)
     if np.linalg.matrix_rank(C) < n:
-        raise ModelError(
+        raise ArgumentError(
             f"horizon {horizon} is too short: {horizon} steps do not reach every state "
             f"(reachability rank {np.linalg.matrix_rank(C)} of {n})"
         )
@@ -203,38 +183,17 @@ def _mode_family(model, frequency: float, decay: float) -> np.ndarray:
     Sylvester equation split the pair off, which also works for a defective rigid body).
     Returns ``(k, n, n)``; ``k = 1`` (the model) when there is no lightly damped mode.
     """
-    import scipy.linalg
-
-    from ._shaping import MAX_DAMPING, RIGID_TOL
-
     A, dt = model.A, model.dt
-
-    def light(re, im):
-        lam = complex(re, im)
-        if abs(im) < RIGID_TOL or abs(lam - 1) < RIGID_TOL or lam == 0:
-            return False
-        s = np.log(lam) / dt
-        return -s.real / abs(s) < MAX_DAMPING
-
-    T, Z, r = scipy.linalg.schur(A, output="real", sort=lambda re, im: not light(re, im))
-    n = A.shape[0]
-    if r == n:
+    split = _linear.modal_split(A, lambda lam: _linear.is_lightly_damped(lam, dt))
+    if split.r == A.shape[0]:
         return A[None].copy()
-    X = scipy.linalg.solve_sylvester(T[:r, :r], -T[r:, r:], -T[:r, r:])
-    S = np.eye(n)
-    S[:r, r:] = X
-    left = Z @ S
-    right = np.linalg.solve(S, Z.T)
-    lam, W = np.linalg.eig(T[r:, r:])
+    lam, W = np.linalg.eig(split.split)
     s0 = np.log(lam.astype(complex)) / dt
     family = []
     for f in (-frequency, 0.0, frequency):
         for d in (-decay, 0.0, decay):
             s = s0.real * (1 + d) + 1j * s0.imag * (1 + f)
-            D = np.zeros((n, n))
-            D[:r, :r] = T[:r, :r]
-            D[r:, r:] = (W @ np.diag(np.exp(s * dt)) @ np.linalg.inv(W)).real
-            family.append(left @ D @ right)
+            family.append(split.rebuild((W @ np.diag(np.exp(s * dt)) @ np.linalg.inv(W)).real))
     return np.array(family)
 
 
@@ -242,11 +201,11 @@ def _uncertainty(value) -> tuple[float, float]:
     try:
         frequency, decay = (float(v) for v in value)
     except (TypeError, ValueError):
-        raise ModelError(
+        raise ArgumentError(
             f"uncertainty must be (frequency, decay) fractions, got {value!r}"
         ) from None
     if not (0 <= frequency < 1 and 0 <= decay < 1):
-        raise ModelError(f"uncertainty fractions must be in [0, 1), got {value!r}")
+        raise ArgumentError(f"uncertainty fractions must be in [0, 1), got {value!r}")
     return frequency, decay
 
 
@@ -278,7 +237,7 @@ def robust_terminal_gain(model, *, horizon: int, uncertainty=(0.10, 0.20), umax=
 
     Raises
     ------
-    ModelError
+    ArgumentError
         ``uncertainty`` is not two fractions in ``[0, 1)``, or ``horizon`` is not
         a positive integer or too short to reach zero.
 
@@ -448,8 +407,10 @@ class SaturatingController:
 
     Raises
     ------
+    ArgumentError
+        Unknown ``mode``, bad horizons, ``uncertainty`` or ``umax`` (a ``ModelError``).
     ModelError
-        Unknown ``mode``, bad horizons, ``uncertainty`` or ``umax``.
+        No ``umax`` given and the model records none.
     NotControllableError
         The model is not controllable.
 
@@ -478,8 +439,7 @@ class SaturatingController:
     def __init__(self, model, *, umax=None, mode: str = "robust",
                  terminal_horizon: int | None = None, max_horizon: int | None = None,
                  uncertainty=DEFAULT_UNCERTAINTY):
-        if mode not in MODES:
-            raise ModelError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+        one_of(mode, MODES, "mode")
         self.model = model
         self.mode = mode
         self.umax = _umax(model, umax)
@@ -574,7 +534,7 @@ class SaturatingController:
         """
         e = np.asarray(e, dtype=float).reshape(-1)
         if e.size != self.n:
-            raise ModelError(f"e must have {self.n} entries, got {e.size}")
+            raise ArgumentError(f"e must have {self.n} entries, got {e.size}")
         self.solves = 0
         self.iterations = 0
         if not np.all(np.isfinite(e)):

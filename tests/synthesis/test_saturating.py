@@ -302,7 +302,7 @@ def test_default_umax_from_the_model(experiment):
     [
         ({"umax": UMAX, "mode": "fast"}, ValueError, "mode must be one of robust, time-optimal"),
         ({"umax": UMAX, "terminal_horizon": 2}, ValueError, "terminal_horizon must be at least 4"),
-        ({"umax": UMAX, "terminal_horizon": 8.5}, ValueError, "must be an integer"),
+        ({"umax": UMAX, "terminal_horizon": 8.5}, ValueError, "must be a whole number"),
         ({"umax": UMAX, "max_horizon": 3}, ValueError, "max_horizon must be at least 4"),
         ({"umax": -1.0}, ModelError, "umax must be positive"),
         ({"umax": [1.0, 2.0]}, ModelError, "umax must be one number or 1"),
