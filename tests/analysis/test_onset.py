@@ -26,11 +26,39 @@ def onset(experiment):
 
 
 def test_onset_between_paper_levels(onset):
+    # the paper brackets the onset between 183,550 (oscillates) and 184,000 (settles)
     assert 183_550 < onset.lower < onset.upper < 184_000
     assert (onset.upper - onset.lower) <= DEFAULT_ONSET_RTOL * onset.upper
-    # This reconstruction: about 183,930.
-    assert onset.onset == pytest.approx(183_930, rel=1e-4)
+    assert onset.lower <= onset.onset <= onset.upper
     assert onset.monotone and onset.note == ""
+
+
+def _independent_run(m, level, steps):
+    """``e+ = A e + B sat(g e)`` by a plain loop, with the gain from python-control's
+    Ackermann formula (all poles at 0): no deadbeat code but the model's numbers."""
+    import control
+
+    g = -np.asarray(control.acker(m.A, m.B, np.zeros(m.n))).reshape(1, -1)
+    e = E0.copy()
+    E = np.empty((steps + 1, m.n))
+    E[0] = e
+    for k in range(steps):
+        e = m.A @ e + m.B @ np.clip(g @ e, -level, level)
+        E[k + 1] = e
+    return E
+
+
+def test_reported_bracket_ends_by_an_independent_simulation(experiment, onset):
+    m, _ = experiment
+    steps = 6000
+    above = _independent_run(m, onset.upper, steps)
+    assert np.abs(above[-200:]).max() <= 1e-3 * np.abs(E0).max()  # settled, stays settled
+    below = _independent_run(m, onset.lower, steps)
+    late = np.abs(below[-1000:, 0]).max()
+    earlier = np.abs(below[2000:3000, 0]).max()
+    # sustained: thousands of samples later the swing is as wide (not decaying toward 0)
+    # and far outside any settling band
+    assert late >= 0.5 * earlier and late > 1e3 * np.abs(E0).max()
 
 
 def test_bracket_ends_behave_as_reported(experiment, onset):

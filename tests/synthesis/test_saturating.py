@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import scipy.linalg
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from deadbeat._linear import modal_split
 from deadbeat.analysis import simulate_closed_loop
 from deadbeat.errors import ModelError
 from deadbeat.models import DiscreteModel, load_model
@@ -61,17 +61,12 @@ def belt_mode_changed(model: DiscreteModel, frequency: float, decay: float) -> D
     eigendecomposition of the whole ``A`` would be ill-conditioned); the other block and
     every eigenvector stay as they are.
     """
-    A = model.A
-    T, Z, r = scipy.linalg.schur(A, output="real", sort=lambda re, im: abs(im) < 1e-6)
-    T11, T12, T22 = T[:r, :r], T[:r, r:], T[r:, r:]
-    X = scipy.linalg.solve_sylvester(T11, -T22, -T12)
-    S = np.block([[np.eye(r), X], [np.zeros((A.shape[0] - r, r)), np.eye(A.shape[0] - r)]])
-    lam, W = np.linalg.eig(T22)
+    split = modal_split(model.A, lambda lam: abs(lam.imag) >= 1e-6)
+    lam, W = np.linalg.eig(split.split)
     s = np.log(lam.astype(complex)) / model.dt
     s = s.real * (1 + decay) + 1j * s.imag * (1 + frequency)
-    T22_new = (W @ np.diag(np.exp(s * model.dt)) @ np.linalg.inv(W)).real
-    D = scipy.linalg.block_diag(T11, T22_new)
-    return model.replace(A=Z @ S @ D @ np.linalg.inv(S) @ Z.T)
+    moved = (W @ np.diag(np.exp(s * model.dt)) @ np.linalg.inv(W)).real
+    return model.replace(A=split.rebuild(moved))
 
 
 def test_belt_mode_change_keeps_eigenvectors(experiment):
