@@ -10,6 +10,9 @@ import importlib
 
 import typer
 
+from . import __version__
+from ._cli.common import DeadbeatGroup
+
 __all__ = ["app", "main"]
 
 app = typer.Typer(
@@ -22,7 +25,22 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    cls=DeadbeatGroup,
 )
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"deadbeat {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
+                                 help="Print the version and exit."),
+) -> None:
+    """Terminal vibration control of fast, light robots."""
 
 # Command modules, in the order of the pipeline.
 _COMMAND_MODULES = (

@@ -1,26 +1,36 @@
-"""What every command shares: model arguments, vectors, output and error handling.
+"""What every command shares: model arguments, vectors, output, progress and error handling.
 
 The contract (``DESIGN.md``): a readable summary by default, one JSON object
 with ``--json``; errors to stderr as one sentence, exit 2 for bad input and 1
 for a failure.
+
+Numbers: tables print at least :data:`TABLE_DIGITS` significant digits and
+never cut a number (a table wider than the terminal, or than ``COLUMNS`` when
+piped, is printed stacked, one ``column: value`` line per cell); ``--json``
+prints every float ``repr``-exact (it reads back to the same double).
+
+Long work shows a rich progress bar on stderr when stderr is a terminal, and
+nothing with ``--json`` or when piped (:func:`progress`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import inspect
 import json
 import math
 import re
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
 import typer
-from rich.console import Console
-from rich.table import Table
+from rich.console import Console, ConsoleOptions, RenderResult
+from rich.measure import Measurement
+from rich.text import Text
 
 from ..errors import DeadbeatError
 from ..models import DiscreteModel, load_model
@@ -30,8 +40,19 @@ __all__ = [
     "err_console",
     "jsonable",
     "matrix_table",
+    "number_table",
+    "NumberTable",
+    "fmt_number",
+    "TABLE_DIGITS",
+    "progress",
+    "Progress",
+    "write_trajectory_csv",
+    "CSV_OPTION",
+    "TRAJECTORY_OPTION",
     "emit",
     "cli_errors",
+    "DeadbeatGroup",
+    "usage_error_sentence",
     "parse_vector",
     "resolve_model",
     "BadInput",
@@ -52,6 +73,18 @@ DT_OPTION = typer.Option(
     "file normalizes time, as flexible-arm does); default: the file's own."
 )
 FORCE_OPTION = typer.Option(False, "--force", help="Overwrite existing output files.")
+CSV_OPTION = typer.Option(
+    None, "--csv", help="Write the trajectory (step, time, every state, every command, the "
+    "status) to this CSV file."
+)
+TRAJECTORY_OPTION = typer.Option(
+    False, "--trajectory", help="With --json: include the trajectory (states, commands, "
+    "statuses per step)."
+)
+
+#: Significant digits of every number in a table (a gain copied from a table is exact to
+#: 1 part in 10^6; ``--json`` gives the full double).
+TABLE_DIGITS = 6
 
 
 class BadInput(DeadbeatError, ValueError):
@@ -134,15 +167,230 @@ def jsonable(value: Any) -> Any:
     return value
 
 
-def matrix_table(title: str, M: np.ndarray, rows, cols) -> Table:
-    """A titled table of ``M`` with named rows and columns, 6 significant digits."""
-    table = Table(title=title, title_justify="left", box=None, pad_edge=False)
-    table.add_column("")
-    for c in cols:
-        table.add_column(c, justify="right")
-    for name, row in zip(rows, M, strict=True):
-        table.add_row(name, *(f"{v:.6g}" for v in row))
-    return table
+def fmt_number(value: Any, digits: int = TABLE_DIGITS) -> str:
+    """A number for a table: ``digits`` significant digits (``-`` for None).
+
+    Examples
+    --------
+    >>> from deadbeat._cli.common import fmt_number
+    >>> fmt_number(-633.01234567), fmt_number(12760.4), fmt_number(None)
+    ('-633.012', '12760.4', '-')
+    """
+    if value is None:
+        return "-"
+    if isinstance(value, (bool, np.bool_)):
+        return "yes" if value else "no"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (complex, np.complexfloating)):
+        z = complex(value)
+        return f"{z.real:.{digits}g}{z.imag:+.{digits}g}j" if z.imag else f"{z.real:.{digits}g}"
+    return f"{float(value):.{digits}g}"
+
+
+class NumberTable:
+    """A table of numbers that never cuts a cell.
+
+    When its natural width fits the console it prints as a plain aligned
+    table; otherwise (a narrow terminal, or ``COLUMNS`` when piped) it prints
+    stacked: the row's label, then one ``column: value`` line per cell. Rich
+    tables shrink columns that do not fit and end them with an ellipsis, which
+    turns ``-633.012`` into ``-633.0...``: this one never does.
+
+    Parameters
+    ----------
+    header : sequence of str
+        Column names; the first names the row labels (may be empty).
+    rows : sequence of sequence of str
+        Formatted cells, the first of each row its label.
+    title : str, optional
+
+    Examples
+    --------
+    >>> from rich.console import Console
+    >>> from deadbeat._cli.common import NumberTable
+    >>> t = NumberTable(["", "motor", "load"], [["u", "-104.7", "8942"]])
+    >>> Console(width=80).print(t)
+       motor load
+    u -104.7 8942
+    >>> Console(width=12).print(t)
+    u
+      motor: -104.7
+      load: 8942
+    """
+
+    def __init__(self, header: Sequence[str], rows: Sequence[Sequence[str]], *,
+                 title: str | None = None) -> None:
+        self.header = [str(h) for h in header]
+        self.rows = [[str(c) for c in r] for r in rows]
+        self.title = title
+        for r in self.rows:
+            if len(r) != len(self.header):
+                raise ValueError(f"a table row has {len(r)} cells, the header {len(self.header)}")
+
+    def natural_width(self) -> int:
+        """Width of the plain layout: every column as wide as its widest cell, one space apart."""
+        widths = [max([len(h)] + [len(r[j]) for r in self.rows])
+                  for j, h in enumerate(self.header)]
+        return sum(widths) + max(len(widths) - 1, 0)
+
+    def _plain_lines(self) -> list[str]:
+        widths = [max([len(h)] + [len(r[j]) for r in self.rows])
+                  for j, h in enumerate(self.header)]
+
+        def line(cells: Sequence[str]) -> str:
+            first = cells[0].ljust(widths[0])
+            rest = [c.rjust(w) for c, w in zip(cells[1:], widths[1:], strict=True)]
+            return " ".join([first, *rest]).rstrip()
+
+        return [line(self.header)] + [line(r) for r in self.rows]
+
+    def __rich_console__(self, console: Console, options: ConsoleOptions) -> RenderResult:
+        if self.title:
+            yield Text(self.title, style="bold")
+        if self.natural_width() <= options.max_width:
+            for text in self._plain_lines():
+                yield Text(text, no_wrap=True, overflow="ignore")
+            return
+        for r in self.rows:
+            yield Text(r[0] or "-", style="bold")
+            for h, c in zip(self.header[1:], r[1:], strict=True):
+                yield Text(f"  {h}: {c}")
+
+    def __rich_measure__(self, console: Console, options: ConsoleOptions) -> Measurement:
+        w = min(self.natural_width(), options.max_width)
+        return Measurement(w, w)
+
+
+def number_table(header: Sequence[str], rows: Sequence[Sequence[Any]], *,
+                 title: str | None = None, digits: int = TABLE_DIGITS) -> NumberTable:
+    """A :class:`NumberTable`; numbers are formatted by :func:`fmt_number`, strings kept."""
+    return NumberTable(header, [[c if isinstance(c, str) else fmt_number(c, digits)
+                                 for c in r] for r in rows], title=title)
+
+
+def matrix_table(title: str, M: np.ndarray, rows, cols) -> NumberTable:
+    """A titled table of ``M`` with named rows and columns, :data:`TABLE_DIGITS` digits."""
+    return number_table([""] + [str(c) for c in cols],
+                        [[str(name)] + list(map(float, row))
+                         for name, row in zip(rows, M, strict=True)], title=title)
+
+
+class Progress:
+    """What :func:`progress` yields: ``advance()`` after each unit of work."""
+
+    def __init__(self, bar: Any = None, task: Any = None) -> None:
+        self._bar, self._task = bar, task
+
+    @property
+    def shown(self) -> bool:
+        """Whether a progress bar is on the terminal."""
+        return self._bar is not None
+
+    def advance(self, steps: float = 1, *, description: str | None = None) -> None:
+        """Count ``steps`` more units done (and optionally say what runs now)."""
+        if self._bar is not None:
+            kw = {} if description is None else {"description": description}
+            self._bar.update(self._task, advance=steps, **kw)
+
+    def update(self, *, done: float | None = None, total: float | None = None,
+               description: str | None = None) -> None:
+        """Set the units done, the total or the description."""
+        if self._bar is not None:
+            kw: dict[str, Any] = {}
+            if done is not None:
+                kw["completed"] = done
+            if total is not None:
+                kw["total"] = total
+            if description is not None:
+                kw["description"] = description
+            self._bar.update(self._task, **kw)
+
+    def callback(self, done: int, total: int) -> None:
+        """A ``progress(done, total)`` callback for the library's long functions."""
+        self.update(done=done, total=total)
+
+
+@contextlib.contextmanager
+def progress(description: str, *, total: float | None = None,
+             quiet: bool = False) -> Iterator[Progress]:
+    """A rich progress bar on stderr for work that can take more than a couple of seconds.
+
+    Shown only when stderr is a terminal and ``quiet`` is false (pass the
+    command's ``--json``): piped or in ``--json`` nothing is printed. The bar
+    is transient: it disappears when the work ends.
+
+    Parameters
+    ----------
+    description : str
+        What runs ("robustness study").
+    total : float, optional
+        Units of work; None shows a spinner and the elapsed time only.
+    quiet : bool
+        Never show anything.
+
+    Examples
+    --------
+    >>> from deadbeat._cli.common import progress
+    >>> with progress("work", total=3, quiet=True) as bar:
+    ...     for _ in range(3):
+    ...         bar.advance()
+    >>> bar.shown
+    False
+    """
+    if quiet or not err_console.is_terminal:
+        yield Progress()
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, SpinnerColumn, TextColumn
+    from rich.progress import Progress as RichProgress
+    from rich.progress import TimeElapsedColumn
+
+    columns = [SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+               MofNCompleteColumn(), TimeElapsedColumn()]
+    with RichProgress(*columns, console=err_console, transient=True) as bar:
+        yield Progress(bar, bar.add_task(description, total=total))
+
+
+def write_trajectory_csv(path: str | Path, *, states: np.ndarray, commands: np.ndarray,
+                         dt: float, state_names: Sequence[str], input_names: Sequence[str],
+                         statuses: Sequence[str] | None = None, force: bool = False,
+                         meta: Mapping[str, Any] | None = None) -> Path:
+    """Write a trajectory as CSV: ``step, time, <states>, <commands>, status``.
+
+    One row per step ``k = 0 .. K``: the state ``x(k)`` and the command
+    ``u(k)`` applied from it (empty on the last row, which has no command);
+    floats are written ``repr``-exact. ``meta`` goes first as ``# key: JSON``
+    lines, so that :func:`deadbeat.models.read_log` reads the file back.
+
+    Raises
+    ------
+    FileExistsError
+        ``path`` exists and ``force`` is false.
+    OutputPathError
+        ``path`` cannot be written.
+    """
+    from .._files import write_atomic
+
+    X = np.asarray(states, dtype=float)
+    U = np.asarray(commands, dtype=float).reshape(X.shape[0] - 1, -1) if X.shape[0] > 1 \
+        else np.zeros((0, len(input_names)))
+    names = [str(n) for n in state_names]
+    inputs = [str(n) for n in input_names]
+    clash = set(names) & set(inputs) | ({"step", "time", "status"} & set(names + inputs))
+    if clash:  # a model whose input is named like a state: prefix the commands
+        inputs = [f"u_{n}" for n in inputs]
+    lines = []
+    for key, value in (meta or {}).items():
+        lines.append(f"# {key}: {json.dumps(jsonable(value))}")
+    lines.append(",".join(["step", "time", *names, *inputs]
+                          + (["status"] if statuses is not None else [])))
+    for k in range(X.shape[0]):
+        cells = [str(k), repr(float(k * dt)), *(repr(float(v)) for v in X[k])]
+        cells += ([repr(float(v)) for v in U[k]] if k < U.shape[0] else [""] * len(inputs))
+        if statuses is not None:
+            cells.append(str(statuses[k]) if k < len(statuses) else "")
+        lines.append(",".join(cells))
+    return write_atomic(path, "\n".join(lines) + "\n", force=force)
 
 
 def emit(data: Mapping[str, Any], human: Callable[[Console], None] | None, as_json: bool) -> None:
@@ -233,3 +481,101 @@ def parse_vector(text: str | None, name: str, n: int | None = None) -> np.ndarra
 def resolve_model(spec: str, dt: float | None = None) -> DiscreteModel:
     """A model argument (JSON, TOML or built-in name) to a discrete model."""
     return load_model(spec, dt=dt)
+
+
+# ----------------------------------------------------------------------------- the parser
+def _plain_flags(command: Any, seen: set[int] | None = None) -> None:
+    """Help texts that say what to type: a flag is ``--json``, not ``--json <bool>``.
+
+    typer shows every boolean flag's type as ``<bool>``, which reads as if it
+    took a value (``--json true``); an argument shows as ``{model}``. Give
+    flags an empty type and arguments their upper-case name, once, for the
+    whole command tree (the help option included).
+    """
+    from typer.core import TyperArgument, TyperOption
+
+    seen = set() if seen is None else seen
+    if id(command) in seen:
+        return
+    seen.add(id(command))
+    params = list(getattr(command, "params", ()))
+    try:
+        import typer._click as tclick
+
+        help_option = command.get_help_option(tclick.Context(command))
+    except Exception:  # pragma: no cover - the help option is typer's business
+        help_option = None
+    if help_option is not None:
+        params.append(help_option)
+    for param in params:
+        if isinstance(param, TyperOption) and param.is_flag and param.metavar is None:
+            param.metavar = ""
+        elif isinstance(param, TyperArgument) and param.metavar is None:
+            param.metavar = param.name.upper()
+    for sub in getattr(command, "commands", {}).values():
+        _plain_flags(sub, seen)
+
+
+def usage_error_sentence(exc: Any) -> str:
+    """The one sentence for a command-line parser error (typer/click ``UsageError``).
+
+    Bad choices say what was expected (``--method must be one of default,
+    paper, got 'foo'``) without the validator's ``Value error,`` prefix; every
+    message ends by naming the command's ``--help``.
+    """
+    ctx = getattr(exc, "ctx", None)
+    where = ctx.command_path if ctx is not None else "deadbeat"
+    param = getattr(exc, "param", None)
+    message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+    choices = getattr(getattr(param, "type_descriptor", None), "choices", None)
+    if param is not None and choices:
+        flag = next((o for o in getattr(param, "opts", ()) if o.startswith("--")), None)
+        name = flag or param.name.upper()
+        given = re.search(r"'([^']*)' is not one of", message)
+        shown = [getattr(c, "value", c) for c in choices]
+        message = (f"{name} must be one of {', '.join(map(str, shown))}"
+                   + (f", got '{given.group(1)}'" if given else ""))
+    message = re.sub(r"\bValue error, ", "", message).strip()
+    message = " ".join(message.split())  # one line
+    message = message[:1].lower() + message[1:] if message[:2] != message[:2].upper() \
+        else message
+    return f"{where}: {message.rstrip('.')} (see '{where} --help')"
+
+
+def _group_class() -> type:
+    from typer.core import TyperGroup
+
+    class DeadbeatGroup(TyperGroup):
+        """The ``deadbeat`` command group: parser errors as one sentence, plain flag help."""
+
+        def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True,
+                 **extra):
+            import typer._click as tclick
+            from typer._click.exceptions import NoArgsIsHelpError
+
+            _plain_flags(self)
+            if not standalone_mode:
+                return super().main(args, prog_name, complete_var, standalone_mode, **extra)
+            try:
+                code = super().main(args, prog_name, complete_var, False, **extra)
+            except NoArgsIsHelpError as exc:
+                exc.show()
+                sys.exit(exc.exit_code)
+            except tclick.exceptions.UsageError as exc:
+                err_console.print(f"error: {usage_error_sentence(exc)}", markup=False,
+                                  highlight=False, soft_wrap=True)
+                sys.exit(2)
+            except tclick.exceptions.ClickException as exc:
+                err_console.print(f"error: {' '.join(exc.format_message().split())}",
+                                  markup=False, highlight=False, soft_wrap=True)
+                sys.exit(exc.exit_code)
+            except typer.Abort:
+                err_console.print("aborted", highlight=False)
+                sys.exit(1)
+            # not standalone, typer returns the exit code of a typer.Exit (None: success)
+            sys.exit(code if isinstance(code, int) else 0)
+
+    return DeadbeatGroup
+
+
+DeadbeatGroup = _group_class()

@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from ..models import IdentificationResult, identify
 from .common import (
@@ -18,6 +17,7 @@ from .common import (
     cli_errors,
     emit,
     matrix_table,
+    number_table,
     parse_vector,
 )
 
@@ -66,13 +66,10 @@ def _summary(log: str, res: IdentificationResult, out: Path | None):
         console.print(matrix_table("B", model.B, model.states, model.inputs))
         eig = [_eig_text(complex(z), model.dt) for z in res.eigenvalues if z.imag >= 0]
         console.print("eigenvalues of A: " + ", ".join(eig), highlight=False, soft_wrap=True)
-        diag = Table(box=None, pad_edge=False)
-        diag.add_column("state")
-        diag.add_column("one-step residual RMS", justify="right")
-        diag.add_column("free-run NRMS error", justify="right")
-        for name, r, f in zip(model.states, res.residual_rms, res.fit, strict=True):
-            diag.add_row(name, f"{r:.4g}", f"{f:.4g}")
-        console.print(diag)
+        console.print(number_table(
+            ["state", "one-step residual RMS", "free-run NRMS error"],
+            [[name, r, f] for name, r, f in zip(model.states, res.residual_rms, res.fit,
+                                                strict=True)]))
         exc = ", ".join(f"{n} {100 * e:.3g}%" for n, e in zip(model.inputs, res.excitation,
                                                               strict=True))
         console.print(f"regressor rank {res.rank} of {len(res.singular_values)}, condition "

@@ -7,10 +7,18 @@ from enum import Enum
 import numpy as np
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from ..synthesis import input_shaper, shaped_move
-from .common import DT_OPTION, JSON_OPTION, BadInput, cli_errors, emit, parse_vector, resolve_model
+from .common import (
+    DT_OPTION,
+    JSON_OPTION,
+    BadInput,
+    cli_errors,
+    emit,
+    number_table,
+    parse_vector,
+    resolve_model,
+)
 
 __all__ = ["register"]
 
@@ -95,15 +103,13 @@ def shaper(
         for md in s.modes:
             console.print(f"  mode {md.frequency:.6g} rad/s, damping {md.damping:.4g}, "
                           f"period {md.period:.6g} s")
-        table = Table("impulse", "time (s)", "amplitude")
-        for i, (t, a) in enumerate(zip(s.times, s.amplitudes, strict=True)):
-            table.add_row(str(i), f"{t:.6g}", f"{a:.6g}")
-        console.print(table)
+        console.print(number_table(["impulse", "time (s)", "amplitude"],
+                                   [[str(i), t, a] for i, (t, a) in
+                                    enumerate(zip(s.times, s.amplitudes, strict=True))]))
         if curve:
-            sens = Table("w / w_design", "residual vibration")
-            for r, v in zip(ratios[::10], vibration[::10], strict=True):
-                sens.add_row(f"{r:.2f}", f"{v:.4f}")
-            console.print(sens)
+            console.print(number_table(["w / w_design", "residual vibration"],
+                                       [[r, v] for r, v in zip(ratios[::10], vibration[::10],
+                                                               strict=True)]))
         if band is not None:
             console.print(f"  5% insensitivity: {band[0]:.4f} to {band[1]:.4f} of the frequency")
         if move is not None:

@@ -7,7 +7,6 @@ from enum import Enum
 import numpy as np
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from ..synthesis import (
     MAX_SEQUENCE_STEPS,
@@ -29,6 +28,8 @@ from .common import (
     at_most,
     cli_errors,
     emit,
+    fmt_number,
+    number_table,
     parse_vector,
     resolve_model,
 )
@@ -65,7 +66,11 @@ _X0 = typer.Option(..., "--x0", help="Initial state (the error x - x_target), co
 
 
 def _fmt(v: float) -> str:
-    return f"{v:.6g}"
+    return fmt_number(v)
+
+
+def _vec(values) -> str:
+    return " ".join(fmt_number(v) for v in np.ravel(values))
 
 
 def _eig_text(z: complex) -> str:
@@ -122,13 +127,9 @@ def gains(
     def human(console: Console) -> None:
         console.print(f"[bold]{m.name}[/bold]: deadbeat gain u = G e ({dg.method} method), "
                       f"dt {m.dt:g}")
-        table = Table(box=None, pad_edge=False)
-        table.add_column("")
-        for s in m.states:
-            table.add_column(s, justify="right")
-        for name, row in zip(m.inputs, dg.G, strict=True):
-            table.add_row(name, *(f"{v:.6g}" for v in row))
-        console.print(table)
+        console.print(number_table(["", *m.states],
+                                   [[name, *row] for name, row in zip(m.inputs, dg.G,
+                                                                      strict=True)]))
         console.print(f"error gone in {dg.index} steps (controllability indices "
                       f"{', '.join(map(str, dg.controllability_indices))}); "
                       f"nilpotency residual {dg.nilpotency_residual:.2e}")
@@ -206,13 +207,8 @@ def sequence(
     def human(console: Console) -> None:
         console.print(f"[bold]{m.name}[/bold]: {seq.method} sequence, {seq.steps} steps of "
                       f"{seq.dt:g} ({seq.duration:g} in all)")
-        table = Table(box=None, pad_edge=False)
-        table.add_column("k", justify="right")
-        for name_ in m.inputs:
-            table.add_column(name_, justify="right")
-        for k, row in enumerate(seq.U):
-            table.add_row(str(k), *(_fmt(v) for v in row))
-        console.print(table)
+        console.print(number_table(["k", *m.inputs],
+                                   [[str(k), *row] for k, row in enumerate(seq.U)]))
         peak = f"peak |u| {seq.peak:.6g}"
         if seq.umax is not None:
             peak += f" ({seq.peak_ratio:.4g} x umax {', '.join(_fmt(v) for v in seq.umax)})"
@@ -258,12 +254,7 @@ _STEPS_N = typer.Option(None, "--steps", help="Use N-step minimum-norm sequences
 
 
 def _table(console: Console, title: str, header: list[str], rows: list[list[str]]) -> None:
-    table = Table(title=title, title_justify="left", box=None, pad_edge=False)
-    for h in header:
-        table.add_column(h, justify="right")
-    for r in rows:
-        table.add_row(*r)
-    console.print(table)
+    console.print(number_table(header, rows, title=title))
 
 
 @sweep_app.command("dt")
@@ -294,8 +285,7 @@ def sweep_dt(
                + (f" (period {period:.4g})" if period else ""),
                ["dt", "dt/period", "peak |u|", "U"],
                [[_fmt(r["dt"]),
-                 "-" if r["dt_over_period"] is None else f"{r['dt_over_period']:.3f}",
-                 _fmt(r["peak"]), " ".join(f"{v:.4g}" for v in np.ravel(r["U"]))]
+                 _fmt(r["dt_over_period"]), _fmt(r["peak"]), _vec(r["U"])]
                 for r in rows])
         console.print(f"smallest peak {s.min_peak:.4g} at dt {s.best_dt:.4g}")
 
@@ -377,7 +367,7 @@ def sweep_switch_on(
                       f"{-bb.level:.4g} until {bb.duration:g}, then 0")
         _table(console, "peak terminal control against switch-on time",
                ["t_on", "peak |u|", "error at t_on"],
-               [[_fmt(r["t_on"]), _fmt(r["peak"]), " ".join(f"{v:.3g}" for v in r["error"])]
+               [[_fmt(r["t_on"]), _fmt(r["peak"]), _vec(r["error"])]
                 for r in rows])
 
     emit(data, human, as_json)

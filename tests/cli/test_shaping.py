@@ -59,7 +59,7 @@ def test_shaper_summary_and_move():
 @pytest.mark.parametrize(
     ("args", "match"),
     [
-        (["experiment", "--type", "zvx"], "Invalid value for '--type'"),
+        (["experiment", "--type", "zvx"], "--type must be one of zv, zvd, ei, got 'zvx'"),
         (["experiment", "--x0", "1,2"], "--x0 must have 4 numbers"),
         (["experiment", "--x0", "1,2,3,4", "--umax", "-3"], "--umax must be positive"),
         (["no-such-model"], "no model file or built-in model named 'no-such-model'"),
