@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import typer
@@ -10,15 +11,21 @@ import typer
 from ..analysis import MAX_DRAWS, MAX_STEPS
 from ..synthesis import MAX_SEQUENCE_STEPS
 from .common import (
+    CSV_OPTION,
     DT_OPTION,
+    FORCE_OPTION,
     JSON_OPTION,
+    TRAJECTORY_OPTION,
     BadInput,
     at_most,
     choice,
     cli_errors,
     emit,
+    progress,
     parse_vector,
     resolve_model,
+    trajectory_json,
+    write_trajectory_csv,
 )
 
 __all__ = ["register", "make_saturating_controller"]
@@ -62,6 +69,39 @@ def _model_limit(model):
             "(meta 'umax' or 'dac_limit')"
         )
     return arr if model.m > 1 else float(arr[0])
+
+
+def bracket_digits(lower: float, upper: float) -> int:
+    """Significant digits that tell ``lower`` from ``upper`` apart (at least 6).
+
+    Examples
+    --------
+    >>> from deadbeat._cli.analysis import bracket_digits
+    >>> bracket_digits(4.7299990, 4.7300037)
+    8
+    >>> f"{4.7299990:.8g} {4.7300037:.8g}"
+    '4.729999 4.7300037'
+    """
+    width = abs(upper - lower)
+    scale = max(abs(upper), abs(lower))
+    if width == 0 or scale == 0:
+        return 6
+    return max(6, math.ceil(math.log10(scale / width)) + 2)
+
+
+def _run_csv(path, run, model, *, force: bool, meta: dict):
+    """Write a :class:`SaturationRun`'s trajectory (``--csv``)."""
+    return write_trajectory_csv(path, [(run.states, run.commands, run.statuses)], dt=run.dt,
+                                state_names=model.states, input_names=model.inputs,
+                                force=force, meta=meta)
+
+
+def _check_csv(path, force: bool) -> None:
+    """Refuse an existing ``--csv`` file before any work (not after a long run)."""
+    from pathlib import Path
+
+    if path is not None and Path(path).exists() and not force:
+        raise FileExistsError(f"{path} exists; pass --force to overwrite it")
 
 
 def _positive(value, name: str):
@@ -125,6 +165,9 @@ def saturate(
         help="Also prove convergence: the largest alpha with alpha * x0 in a Hu-Lin ellipsoid.",
     ),
     dt: float = DT_OPTION,
+    csv: Path = CSV_OPTION,
+    trajectory: bool = TRAJECTORY_OPTION,
+    force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Run the saturated closed loop: settling step, limit cycle, its period and amplitude."""
@@ -151,6 +194,10 @@ def saturate(
     if find_onset_ and (limit is not None or certify):
         raise BadInput("--find-onset searches the level itself; --limit and --certify do not "
                        "apply to it")
+    if find_onset_ and (csv is not None or trajectory):
+        raise BadInput("--csv and --trajectory give one run's trajectory; --find-onset runs "
+                       "many (give the level it finds as --limit to see that run)")
+    _check_csv(csv, force)
     m = resolve_model(model, dt)
     e0 = parse_vector(x0, "--x0", m.n)
     p = resolve_model(plant, dt) if plant is not None else None
@@ -158,20 +205,31 @@ def saturate(
 
     if find_onset_:
         if controller == "deadbeat":
-            r = find_onset(m, G, e0, rtol=rtol, steps=steps, tol=tol, plant=p)
+            with progress("onset search (deadbeat)", quiet=as_json) as bar:
+                r = find_onset(m, G, e0, rtol=rtol, steps=steps, tol=tol, plant=p,
+                               progress=bar.callback)
         else:
             peak = saturated_deadbeat(m, G, e0, steps=steps, tol=tol, plant=p).peak_command
+            with progress("onset search (saturating controller)", quiet=as_json) as bar:
+                done = 0
 
-            def settles(level: float) -> bool:
-                c = make_saturating_controller(m, limit=level, mode=mode, horizon=horizon)
-                return simulate_closed_loop(m, c, e0, steps=steps, tol=tol, plant=p).settled
+                def settles(level: float) -> bool:
+                    nonlocal done
+                    c = make_saturating_controller(m, limit=level, mode=mode, horizon=horizon)
+                    bar.update(description=f"onset search (saturating): S = {level:,.6g}")
+                    run = simulate_closed_loop(
+                        m, c, e0, steps=steps, tol=tol, plant=p,
+                        progress=lambda k, n: bar.update(done=done + k / n))
+                    done += 1
+                    return run.settled
 
-            lo, hi = peak * 1e-6, peak * (1 + 1e-12)
-            if settles(lo):
-                r = None
-                note = f"the loop settles at every level down to {lo:g}"
-            else:
-                r = bisect_onset(settles, lo, hi, rtol=rtol)
+                lo, hi = peak * 1e-6, peak * (1 + 1e-12)
+                if settles(lo):
+                    r = None
+                    note = f"the loop settles at every level down to {lo:g}"
+                else:
+                    r = bisect_onset(settles, lo, hi, rtol=rtol,
+                                     progress=lambda k, n: bar.update(total=n))
         if controller == "deadbeat" or r is not None:
             data = {"onset": r.onset, "lower": r.lower, "upper": r.upper, "rtol": r.rtol,
                     "evaluations": r.evaluations, "monotone": r.monotone, "note": r.note}
@@ -184,9 +242,10 @@ def saturate(
             if data["onset"] is None:
                 con.print(f"no onset: {data['note']}")
             else:
+                d = bracket_digits(data["lower"], data["upper"])
                 con.print(
-                    f"onset of sustained oscillation: S = {data['onset']:,.2f} "
-                    f"(settles at {data['upper']:,.2f}, not at {data['lower']:,.2f}; "
+                    f"onset of sustained oscillation: S = {data['onset']:,.{d}g} "
+                    f"(settles at {data['upper']:,.{d}g}, not at {data['lower']:,.{d}g}; "
                     f"{data['evaluations']} runs)"
                 )
 
@@ -201,9 +260,17 @@ def saturate(
         run = saturated_deadbeat(m, G, e0, limit=limit, steps=steps, tol=tol, plant=p)
     else:
         c = make_saturating_controller(m, limit=limit, mode=mode, horizon=horizon)
-        run = simulate_closed_loop(m, c, e0, steps=steps, tol=tol, plant=p)
+        with progress("saturating controller", total=steps, quiet=as_json) as bar:
+            run = simulate_closed_loop(m, c, e0, steps=steps, tol=tol, plant=p,
+                                       progress=bar.callback)
     data = _run_json(run)
     data["controller"] = controller
+    if trajectory:
+        data["trajectory"] = trajectory_json(run.states, run.commands, run.dt, run.statuses)
+    if csv is not None:
+        data["csv"] = _run_csv(csv, run, m, force=force, meta={
+            "procedure": "saturate", "model": m.name, "controller": controller,
+            "limit": np.atleast_1d(limit).tolist(), "coordinates": "error x - x_target"})
     if certify:
         region = certified_region(m, G, e0, limit=limit)
         data["certified_alpha"] = region.alpha
@@ -230,6 +297,8 @@ def saturate(
             verdict = "x0 is certified" if data["certified"] else "x0 is not certified"
             con.print(f"  certified region: alpha * x0 converges for alpha <= "
                       f"{data['certified_alpha']:.4g} ({verdict})")
+        if csv is not None:
+            con.print(f"  trajectory: {data['csv']}", markup=False, highlight=False)
 
     emit(data, human, as_json)
 
@@ -255,6 +324,12 @@ def robustness(
         "designed on each perturbed model drives the nominal one (the paper's wording).",
     ),
     dt: float = DT_OPTION,
+    csv: Path = typer.Option(
+        None, "--csv", help="Write two trajectories to this CSV file (a 'run' column): 0 the "
+        "nominal loop, 1 the slowest or failed draw."),
+    trajectory: bool = typer.Option(
+        False, "--trajectory", help="With --json: include those two trajectories."),
+    force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Deadbeat feedback with a wrong model: extra steps to settle, fraction that fail."""
@@ -273,10 +348,14 @@ def robustness(
     at_most(steps, "--steps", MAX_STEPS, "MAX_STEPS")
     if seed < 0:
         raise BadInput(f"--seed must be 0 or more, got {seed}")
+    _check_csv(csv, force)
     m = resolve_model(model, dt)
     e0 = parse_vector(x0, "--x0", m.n)
-    r = robustness_study(m, _gain(m), e0, perturb=perturb, draws=draws, seed=seed,
-                         limit=limit, steps=steps, tol=tol, design=design)
+    G = _gain(m)
+    with progress(f"robustness study, {draws:,} draws", total=draws, quiet=as_json) as bar:
+        r = robustness_study(m, G, e0, perturb=perturb, draws=draws, seed=seed,
+                             limit=limit, steps=steps, tol=tol, design=design,
+                             progress=bar.callback)
     data = {
         "extra_steps": r.extra_steps,
         "failed_fraction": r.failed_fraction,
@@ -289,17 +368,62 @@ def robustness(
         "seed": r.seed,
         "tol": r.tol,
     }
+    if csv is not None or trajectory:
+        worst, runs = _robustness_runs(m, G, e0, r, limit=limit, steps=steps, design=design)
+        if trajectory:
+            data["trajectory"] = {
+                "nominal": trajectory_json(runs[0].states, runs[0].commands, m.dt),
+                "worst": {"draw": worst, **trajectory_json(runs[1].states, runs[1].commands,
+                                                           m.dt)},
+            }
+        if csv is not None:
+            data["csv"] = write_trajectory_csv(
+                csv, [(run.states, run.commands) for run in runs], dt=m.dt,
+                state_names=m.states, input_names=m.inputs, force=force,
+                meta={"procedure": "robustness", "model": m.name, "runs": {
+                    "0": "nominal", "1": f"draw {worst} (the slowest or failed)"},
+                    "perturb": perturb, "seed": seed, "design": design})
 
     def human(con):
+        nominal = ("nominal settles at step " + str(r.nominal_settled_step)
+                   if r.nominal_settled_step is not None else
+                   f"the nominal loop does not settle within {steps} steps, so no draw's extra "
+                   "steps are counted")
         con.print(f"{draws} models with every entry of A, B changed by up to {perturb:.0%} "
-                  f"(seed {seed}); nominal settles at step {r.nominal_settled_step}")
+                  f"(seed {seed}); {nominal}")
         con.print(f"  failed to settle: {r.failed_fraction:.1%}")
         if r.extra_steps.size:
             q = np.percentile(r.extra_steps, [50, 90])
             con.print(f"  extra steps: median {q[0]:g}, 90th percentile {q[1]:g}, "
                       f"max {r.max_extra_steps}")
+        if csv is not None:
+            con.print(f"  trajectories: {data['csv']}", markup=False, highlight=False)
 
     emit(data, human, as_json)
+
+
+def _robustness_runs(m, G, e0, r, *, limit, steps: int, design: str):
+    """The nominal run and the slowest (or a failed) draw's run, re-simulated."""
+    from ..analysis import perturbed_models, saturated_deadbeat
+    from ..synthesis import deadbeat_gain
+
+    tol = r.tol
+    nominal = saturated_deadbeat(m, G, e0, limit=limit, steps=steps, tol=tol)
+    settled = np.asarray(r.settled_steps)
+    worst = int(np.argmax(np.where(settled < 0, np.iinfo(int).max, settled)))
+    Ap, Bp = perturbed_models(m, perturb=r.perturb, draws=r.draws, seed=r.seed)
+    if design == "nominal":
+        plant = m.replace(A=Ap[worst], B=Bp[worst])
+        run = saturated_deadbeat(m, G, e0, limit=limit, steps=steps, tol=tol, plant=plant)
+    else:
+        from ..errors import NotControllableError
+
+        try:
+            Gw = deadbeat_gain(Ap[worst], Bp[worst]).G
+        except NotControllableError:
+            Gw = np.zeros_like(G)
+        run = saturated_deadbeat(m, Gw, e0, limit=limit, steps=steps, tol=tol)
+    return worst, (nominal, run)
 
 
 @cli_errors

@@ -47,6 +47,7 @@ __all__ = [
     "progress",
     "Progress",
     "write_trajectory_csv",
+    "trajectory_json",
     "CSV_OPTION",
     "TRAJECTORY_OPTION",
     "emit",
@@ -209,14 +210,14 @@ class NumberTable:
     --------
     >>> from rich.console import Console
     >>> from deadbeat._cli.common import NumberTable
-    >>> t = NumberTable(["", "motor", "load"], [["u", "-104.7", "8942"]])
+    >>> t = NumberTable(["", "motor", "load"], [["u", "-104.7", "8942.01"]])
     >>> Console(width=80).print(t)
-       motor load
-    u -104.7 8942
-    >>> Console(width=12).print(t)
+       motor    load
+    u -104.7 8942.01
+    >>> Console(width=15).print(t)
     u
       motor: -104.7
-      load: 8942
+      load: 8942.01
     """
 
     def __init__(self, header: Sequence[str], rows: Sequence[Sequence[str]], *,
@@ -351,16 +352,46 @@ def progress(description: str, *, total: float | None = None,
         yield Progress(bar, bar.add_task(description, total=total))
 
 
-def write_trajectory_csv(path: str | Path, *, states: np.ndarray, commands: np.ndarray,
-                         dt: float, state_names: Sequence[str], input_names: Sequence[str],
-                         statuses: Sequence[str] | None = None, force: bool = False,
-                         meta: Mapping[str, Any] | None = None) -> Path:
-    """Write a trajectory as CSV: ``step, time, <states>, <commands>, status``.
+def trajectory_json(states: np.ndarray, commands: np.ndarray, dt: float,
+                    statuses: Sequence[str] | None = None) -> dict[str, Any]:
+    """A trajectory for ``--json --trajectory``: ``time``, ``states``, ``commands``, ``statuses``.
 
-    One row per step ``k = 0 .. K``: the state ``x(k)`` and the command
-    ``u(k)`` applied from it (empty on the last row, which has no command);
-    floats are written ``repr``-exact. ``meta`` goes first as ``# key: JSON``
-    lines, so that :func:`deadbeat.models.read_log` reads the file back.
+    ``states`` has one row per step ``k = 0 .. K``, ``commands`` one per step
+    ``k = 0 .. K-1`` (the command applied from ``x(k)``), ``time`` is ``k dt``.
+    """
+    X = np.asarray(states, dtype=float)
+    out: dict[str, Any] = {"time": (np.arange(X.shape[0]) * float(dt)).tolist(),
+                           "states": X, "commands": np.asarray(commands, dtype=float)}
+    if statuses is not None:
+        out["statuses"] = [str(v) for v in statuses]
+    return out
+
+
+def write_trajectory_csv(path: str | Path, runs: Sequence[Sequence[Any]], *, dt: float,
+                         state_names: Sequence[str], input_names: Sequence[str],
+                         force: bool = False, meta: Mapping[str, Any] | None = None) -> Path:
+    """Write trajectories as CSV: ``[run,] step, time, <states>, <commands>[, status]``.
+
+    Parameters
+    ----------
+    path : path-like
+    runs : sequence of (states, commands) or (states, commands, statuses)
+        ``states`` ``(K+1, n)``, ``commands`` ``(K, m)`` (the command applied
+        from ``x(k)``; the last row has none and its cells are empty),
+        ``statuses`` one string per command. Several runs get a ``run``
+        column (0, 1, ...), named in the metadata as the log's ``run_column``.
+    dt : float
+        Sample time, s (``time = k dt``).
+    state_names, input_names : sequence of str
+        Column names (commands named like a state get a ``u_`` prefix).
+    force : bool
+        Replace an existing file.
+    meta : mapping, optional
+        Written first as ``# key: JSON`` lines (after ``dt``, ``states`` and
+        ``inputs``), as in a test-run log; ``pandas.read_csv(path,
+        comment="#")`` reads the table.
+
+    Floats are written ``repr``-exact (they read back to the same doubles).
 
     Raises
     ------
@@ -368,28 +399,49 @@ def write_trajectory_csv(path: str | Path, *, states: np.ndarray, commands: np.n
         ``path`` exists and ``force`` is false.
     OutputPathError
         ``path`` cannot be written.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from deadbeat._cli.common import write_trajectory_csv
+    >>> path = os.path.join(tempfile.mkdtemp(), "run.csv")
+    >>> _ = write_trajectory_csv(path, [([[1.0], [0.5]], [[-0.5]], ["ok"])], dt=0.01,
+    ...                          state_names=["x"], input_names=["u"])
+    >>> print(open(path).read().strip())
+    # dt: 0.01
+    # states: ["x"]
+    # inputs: ["u"]
+    step,time,x,u,status
+    0,0.0,1.0,-0.5,ok
+    1,0.01,0.5,,
     """
     from .._files import write_atomic
 
-    X = np.asarray(states, dtype=float)
-    U = np.asarray(commands, dtype=float).reshape(X.shape[0] - 1, -1) if X.shape[0] > 1 \
-        else np.zeros((0, len(input_names)))
     names = [str(n) for n in state_names]
     inputs = [str(n) for n in input_names]
-    clash = set(names) & set(inputs) | ({"step", "time", "status"} & set(names + inputs))
-    if clash:  # a model whose input is named like a state: prefix the commands
+    if set(names) & set(inputs) or {"run", "step", "time", "status"} & set(names + inputs):
         inputs = [f"u_{n}" for n in inputs]
-    lines = []
-    for key, value in (meta or {}).items():
-        lines.append(f"# {key}: {json.dumps(jsonable(value))}")
-    lines.append(",".join(["step", "time", *names, *inputs]
-                          + (["status"] if statuses is not None else [])))
-    for k in range(X.shape[0]):
-        cells = [str(k), repr(float(k * dt)), *(repr(float(v)) for v in X[k])]
-        cells += ([repr(float(v)) for v in U[k]] if k < U.shape[0] else [""] * len(inputs))
-        if statuses is not None:
-            cells.append(str(statuses[k]) if k < len(statuses) else "")
-        lines.append(",".join(cells))
+    several = len(runs) > 1
+    has_status = any(len(r) > 2 and r[2] is not None for r in runs)
+    header = {"dt": float(dt), "states": names, "inputs": inputs, **(meta or {})}
+    if several:
+        header["run_column"] = "run"
+    lines = [f"# {key}: {json.dumps(jsonable(value))}" for key, value in header.items()]
+    lines.append(",".join((["run"] if several else []) + ["step", "time", *names, *inputs]
+                          + (["status"] if has_status else [])))
+    for r, run in enumerate(runs):
+        X = np.atleast_2d(np.asarray(run[0], dtype=float))
+        U = np.asarray(run[1], dtype=float).reshape(-1, len(inputs)) if len(inputs) else \
+            np.zeros((0, 0))
+        statuses = run[2] if len(run) > 2 and run[2] is not None else None
+        for k in range(X.shape[0]):
+            cells = ([str(r)] if several else []) + [str(k), repr(float(k * dt))]
+            cells += [repr(float(v)) for v in X[k]]
+            cells += ([repr(float(v)) for v in U[k]] if k < U.shape[0] else [""] * len(inputs))
+            if has_status:
+                cells.append(str(statuses[k]) if statuses is not None and k < len(statuses)
+                             else "")
+            lines.append(",".join(cells))
     return write_atomic(path, "\n".join(lines) + "\n", force=force)
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from .common import FORCE_OPTION, JSON_OPTION, cli_errors, emit, err_console
+from .common import FORCE_OPTION, JSON_OPTION, cli_errors, emit, err_console, progress
 
 __all__ = ["register"]
 
@@ -37,15 +37,11 @@ def register(app: typer.Typer) -> None:
         saturating, input-shaped), the C controller exported and checked, and
         report.html / report.md in the output folder.
         """
-        from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
-
         from ..hardware import demo
 
-        with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
-                      console=err_console, transient=True, disable=as_json) as bar:
-            task = bar.add_task("demo", total=None)
+        with progress("demo", quiet=as_json) as bar:
             result = demo(out, force=force, port=port, export=export,
-                          progress=lambda name: bar.update(task, description=f"demo: {name}"))
+                          progress=lambda name: bar.update(description=f"demo: {name}"))
 
         def human(con):
             con.print(f"identified belt period {result.belt_period:.4f} s; deadbeat gain "
@@ -80,9 +76,16 @@ def register(app: typer.Typer) -> None:
         """
         from ..analysis import reproduce
 
-        with err_console.status("reproducing the paper") as status:
-            result = reproduce(out, force=force,
-                               progress=lambda name: status.update(f"reproducing: {name}"))
+        from ..analysis._reproduce import SECTION_COUNT
+
+        with progress("reproducing the paper", total=SECTION_COUNT, quiet=as_json) as bar:
+            seen = []
+
+            def step(name: str) -> None:
+                bar.update(done=len(seen), description=f"reproducing: {name}")
+                seen.append(name)
+
+            result = reproduce(out, force=force, progress=step)
         data = {
             "report": str(result.path),
             "all_ok": result.all_ok,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from enum import Enum
+from pathlib import Path
 
 import numpy as np
 import typer
@@ -22,8 +23,11 @@ from ..synthesis import (
     switch_on_sweep,
 )
 from .common import (
+    CSV_OPTION,
     DT_OPTION,
+    FORCE_OPTION,
     JSON_OPTION,
+    TRAJECTORY_OPTION,
     BadInput,
     at_most,
     cli_errors,
@@ -31,7 +35,10 @@ from .common import (
     fmt_number,
     number_table,
     parse_vector,
+    progress,
     resolve_model,
+    trajectory_json,
+    write_trajectory_csv,
 )
 
 __all__ = ["register", "MAX_SWEEP_POINTS"]
@@ -158,9 +165,14 @@ def sequence(
     max_steps: int = typer.Option(1000, "--max-steps", help="Largest N min-time tries (at "
                                   f"most {MAX_SEQUENCE_STEPS})."),
     dt: float = DT_OPTION,
+    csv: Path = CSV_OPTION,
+    trajectory: bool = TRAJECTORY_OPTION,
+    force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Open-loop N-step control sequence that takes x0 to the target."""
+    if csv is not None and Path(csv).exists() and not force:
+        raise FileExistsError(f"{csv} exists; pass --force to overwrite it")
     at_most(steps, "--steps", MAX_SEQUENCE_STEPS, _SEQ)
     at_most(max_steps, "--max-steps", MAX_SEQUENCE_STEPS, _SEQ)
     m = resolve_model(model, dt)
@@ -203,6 +215,18 @@ def sequence(
         "final_error_norm": seq.final_error_norm,
         "inputs": list(m.inputs),
     }
+    if csv is not None or trajectory:
+        states = m.simulate(x, seq.U)  # open loop from x0, in error coordinates (x - target)
+        if tgt is not None:
+            states = states - tgt
+        if trajectory:
+            data["trajectory"] = trajectory_json(states, seq.U, m.dt)
+        if csv is not None:
+            data["csv"] = write_trajectory_csv(
+                csv, [(states, seq.U)], dt=m.dt, state_names=m.states, input_names=m.inputs,
+                force=force, meta={"procedure": "sequence", "model": m.name,
+                                   "method": seq.method, "status": seq.status,
+                                   "coordinates": "error x - x_target"})
 
     def human(console: Console) -> None:
         console.print(f"[bold]{m.name}[/bold]: {seq.method} sequence, {seq.steps} steps of "
@@ -217,6 +241,8 @@ def sequence(
         if seq.status != "ok":
             console.print(f"[yellow]status {seq.status}[/yellow]: no sequence of {seq.steps} "
                           "steps stays within umax; this is the smallest peak possible")
+        if csv is not None:
+            console.print(f"trajectory: {data['csv']}", markup=False, highlight=False)
 
     emit(data, human, as_json)
 
@@ -274,7 +300,8 @@ def sweep_dt(
     at_most(steps, "--steps", MAX_SEQUENCE_STEPS, _SEQ)
     values = _values(dts, start, stop, count, "dts")
     x = parse_vector(x0, "--x0")
-    s = dt_sweep(model, x, values, steps=steps)
+    with progress("sweep over dt", total=values.size, quiet=as_json) as bar:
+        s = dt_sweep(model, x, values, steps=steps, progress=bar.callback)
     rows = s.rows()
     data = {"rows": rows, "steps": s.steps, "periods": list(s.periods), "best_dt": s.best_dt,
             "min_peak": s.min_peak}
@@ -315,8 +342,9 @@ def sweep_steps(
     at_most(ns.size, "the number of --steps", MAX_SWEEP_POINTS, "MAX_SWEEP_POINTS")
     at_most(grid, "--grid", MAX_SWEEP_POINTS, "MAX_SWEEP_POINTS")
     x = parse_vector(x0, "--x0")
-    s = steps_sweep(model, x, [int(n) for n in ns], level=level, dt_range=(dt_min, dt_max),
-                    grid=grid)
+    with progress("sweep over the number of steps", total=ns.size, quiet=as_json) as bar:
+        s = steps_sweep(model, x, [int(n) for n in ns], level=level,
+                        dt_range=(dt_min, dt_max), grid=grid, progress=bar.callback)
     rows = s.rows()
     data = {"rows": rows, "level": s.level, "spread": s.spread}
 
@@ -357,7 +385,9 @@ def sweep_switch_on(
     values = _values(times, start, stop, count, "times")
     bb = bang_bang_torque(distance, duration, inertia=inertia, switch_time=switch_time)
     xs = parse_vector(x_start, "--x-start")
-    s = switch_on_sweep(model, bb, values, dt=dt, x_start=xs, steps=steps)
+    with progress("sweep over the switch-on time", total=values.size, quiet=as_json) as bar:
+        s = switch_on_sweep(model, bb, values, dt=dt, x_start=xs, steps=steps,
+                            progress=bar.callback)
     rows = s.rows()
     data = {"rows": rows, "level": bb.level, "switch_time": bb.switch_time,
             "duration": bb.duration, "dt": s.dt}

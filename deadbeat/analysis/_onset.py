@@ -96,6 +96,7 @@ def find_onset(
     plant: DiscreteModel | None = None,
     weights=None,
     levels_per_round: int = 31,
+    progress: Callable[[int, int], None] | None = None,
 ) -> OnsetResult:
     """The saturation level below which ``u = sat(G e)`` from ``x0`` no longer settles.
 
@@ -120,6 +121,9 @@ def find_onset(
         Per-input levels are ``S * weights`` (default: the same ``S`` on every input).
     levels_per_round : int
         Levels simulated at once per round.
+    progress : callable, optional
+        Called as ``progress(round, rounds)`` after each round, ``rounds`` the
+        number the bracket needs to reach ``rtol`` (the command line's progress bar).
 
     Returns
     -------
@@ -189,6 +193,11 @@ def find_onset(
             levels = grid[:-1]
         good = settle(levels)
         evaluations += levels.size
+        if progress is not None:
+            # each round shrinks the bracket (in log) by levels_per_round + 1
+            need = math.log(max(upper / lower, 1 + rtol)) / math.log1p(rtol)
+            left = math.ceil(math.log(max(need, 1.0)) / math.log(levels_per_round + 1))
+            progress(rounds + 1, rounds + 1 + max(left - 1, 0))
         if rounds == 0:
             if good[0]:
                 return OnsetResult(None, None, lower, rtol, evaluations, 0,
@@ -220,12 +229,15 @@ def bisect_onset(
     upper: float,
     *,
     rtol: float = DEFAULT_ONSET_RTOL,
+    progress: Callable[[int, int], None] | None = None,
 ) -> OnsetResult:
     """Plain bisection for the onset with any predicate ``settles(level) -> bool``.
 
     ``settles(lower)`` must be False and ``settles(upper)`` True; each step
     halves the bracket at its geometric midpoint. Use it for controllers the
     vectorized path does not cover (``SaturatingController`` rebuilt per level).
+    ``progress(done, total)``, if given, is called after each evaluation of
+    ``settles`` (``total``: the evaluations the bracket needs to reach ``rtol``).
 
     Raises
     ------
@@ -244,11 +256,20 @@ def bisect_onset(
     lower, upper = float(lower), float(upper)
     if not (0 < lower < upper) or not math.isfinite(upper):
         raise ModelError(f"the bracket must satisfy 0 < lower < upper, got [{lower}, {upper}]")
+    # bisecting log(upper / lower) down to about rtol takes this many midpoints
+    total = 2 + max(0, math.ceil(math.log2(math.log(upper / lower) / math.log1p(rtol))))
+
+    def tell(done: int) -> None:
+        if progress is not None:
+            progress(done, max(total, done))
+
     if settles(lower):
         raise ModelError(f"the loop settles at the lower level {lower:g}: no onset above it")
+    tell(1)
     if not settles(upper):
         raise ModelError(f"the loop does not settle at the upper level {upper:g}")
     evaluations, rounds = 2, 0
+    tell(evaluations)
     while (upper - lower) > rtol * upper:
         mid = math.sqrt(lower * upper)
         if settles(mid):
@@ -257,4 +278,5 @@ def bisect_onset(
             lower = mid
         evaluations += 1
         rounds += 1
+        tell(evaluations)
     return OnsetResult(0.5 * (lower + upper), lower, upper, rtol, evaluations, rounds)

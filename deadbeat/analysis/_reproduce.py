@@ -556,6 +556,8 @@ def _beyond(report: Report) -> list[Comparison]:
 _SECTIONS: tuple[Callable[[Report], list[Comparison]], ...] = (
     _belt_drive, _table1, _desaturation, _fig2, _fig3, _robustness, _experiment, _beyond,
 )
+#: How many times :func:`reproduce` calls its ``progress`` (once per section, then "report").
+SECTION_COUNT = len(_SECTIONS) + 1
 
 
 def reproduce(out_dir: str | os.PathLike | None = None, *, force: bool = False,
@@ -593,6 +595,8 @@ def reproduce(out_dir: str | os.PathLike | None = None, *, force: bool = False,
     if bad:
         report.table(_HEADER, _comparison_rows(bad), caption="outside tolerance")
     path = None
+    if progress is not None:
+        progress("report")
     if write:
         out = prepare_output_dir(out_dir, default_stem="deadbeat-reproduce", force=force)
         path = report.write(out, force=True)

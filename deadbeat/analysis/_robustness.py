@@ -15,6 +15,7 @@ seeded generator, and all draws are simulated at once. Two readings:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -151,6 +152,7 @@ def robustness_study(
     steps: int = DEFAULT_STEPS,
     tol: float | None = None,
     design: str = "nominal",
+    progress: Callable[[int, int], None] | None = None,
 ) -> RobustnessResult:
     """Deadbeat feedback over ``draws`` randomly perturbed models.
 
@@ -178,6 +180,9 @@ def robustness_study(
         drives the nominal model (``G`` is then the nominal loop's gain, used
         for ``nominal_settled_step``); a draw whose model is not controllable
         counts as failed.
+    progress : callable, optional
+        Called as ``progress(done, total)`` as the draws are designed (with
+        ``design="perturbed"``) and simulated (the command line's progress bar).
 
     Returns
     -------
@@ -229,6 +234,8 @@ def robustness_study(
             except NotControllableError:
                 Gs[i] = 0.0
                 designable[i] = False
+            if progress is not None and (i + 1) % _CHUNK == 0:
+                progress(i + 1, 2 * draws)
         A, B = model.A, model.B
     steps_out = np.empty(draws, dtype=int)
     for i in range(0, draws, _CHUNK):
@@ -240,6 +247,9 @@ def robustness_study(
             np.broadcast_to(lim_row, (P, model.m)), K,
         )
         steps_out[sl] = settled_steps(states, t)
+        if progress is not None:
+            done = sl.stop + (draws if design == "perturbed" else 0)
+            progress(done, 2 * draws if design == "perturbed" else draws)
     steps_out[~designable] = -1
     radius = np.max(np.abs(np.linalg.eigvals(A + B @ Gs)), axis=-1)
     radius = np.broadcast_to(radius, (draws,)).copy()

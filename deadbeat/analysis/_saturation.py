@@ -30,6 +30,7 @@ A run is classified from its states, not from "did not settle in K steps":
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,6 +72,9 @@ _FLUSH_EVERY = 4
 OFFSET_RTOL = 1e-9
 #: Fewest full periods the tail must hold before a period is reported.
 MIN_PERIODS = 2
+#: Steps between two progress reports of a step-by-step run (a call costs ~1 us; a
+#: saturating step ~50 us, so a report every 50 steps is ~400 a second at most).
+PROGRESS_EVERY = 50
 
 
 @dataclass(frozen=True, eq=False)
@@ -491,6 +495,7 @@ def simulate_closed_loop(
     steps: int = DEFAULT_STEPS,
     tol: float | None = None,
     plant: DiscreteModel | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> SaturationRun:
     """Run any :class:`deadbeat.synthesis.Controller` in closed loop, one step at a time.
 
@@ -512,6 +517,9 @@ def simulate_closed_loop(
         Settling tolerance; default ``1e-3 * max|x0_i|``.
     plant : DiscreteModel, optional
         Another model to drive (model error).
+    progress : callable, optional
+        Called as ``progress(done, steps)`` every :data:`PROGRESS_EVERY` steps
+        and at the end (the command line's progress bar).
 
     Returns
     -------
@@ -567,6 +575,8 @@ def simulate_closed_loop(
             statuses.append(str(getattr(controller, "status", "ok")))
             x = A @ x + B @ u
             states[k + 1] = x
+            if progress is not None and ((k + 1) % PROGRESS_EVERY == 0 or k + 1 == K):
+                progress(k + 1, K)
     if umax is None:
         saturated = np.zeros((K, model.m), dtype=np.int8)
     else:

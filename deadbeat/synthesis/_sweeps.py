@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -146,7 +146,8 @@ class DtSweep:
         ]
 
 
-def dt_sweep(model, x0, dts, *, steps: int | None = None, target=None) -> DtSweep:
+def dt_sweep(model, x0, dts, *, steps: int | None = None, target=None,
+             progress: Callable[[int, int], None] | None = None) -> DtSweep:
     """The peak of the deadbeat (or ``N``-step minimum-norm) sequence as a function of ``dt``.
 
     Parameters
@@ -160,6 +161,9 @@ def dt_sweep(model, x0, dts, *, steps: int | None = None, target=None) -> DtSwee
     steps : int, optional
         ``N`` for minimum-norm sequences; default the open-loop deadbeat sequence.
     target : (n,) array_like, optional
+    progress : callable, optional
+        Called as ``progress(done, total)`` after each sample time (the command
+        line's progress bar).
 
     Returns
     -------
@@ -174,7 +178,12 @@ def dt_sweep(model, x0, dts, *, steps: int | None = None, target=None) -> DtSwee
     """
     cm = continuous_model(model)
     dts = _positive_dts(dts)
-    seqs = tuple(_sequence(cm.discretize(dt), x0, steps, target) for dt in dts)
+    seqs = []
+    for i, dt in enumerate(dts):
+        seqs.append(_sequence(cm.discretize(dt), x0, steps, target))
+        if progress is not None:
+            progress(i + 1, dts.size)
+    seqs = tuple(seqs)
     peaks = np.array([s.peak for s in seqs])
     return DtSweep(dts, peaks, seqs[0].steps, seqs, _periods(cm))
 
@@ -224,7 +233,8 @@ DT_XTOL = 1e-12
 
 
 def steps_sweep(model, x0, steps: Sequence[int], *, level: float,
-                dt_range: tuple[float, float], grid: int = 200, target=None) -> StepsSweep:
+                dt_range: tuple[float, float], grid: int = 200, target=None,
+                progress: Callable[[int, int], None] | None = None) -> StepsSweep:
     """For each ``N``, find the ``dt`` that brings the ``N``-step minimum-norm peak to ``level``.
 
     The peak falls steeply as ``dt`` grows from small values, has local bumps,
@@ -246,6 +256,9 @@ def steps_sweep(model, x0, steps: Sequence[int], *, level: float,
         Where to look; the peak at ``dt_range[0]`` must exceed ``level``.
     grid : int
         Points of the scan.
+    progress : callable, optional
+        Called as ``progress(done, total)`` after each number of steps is tuned (the command
+        line's progress bar).
 
     Returns
     -------
@@ -307,6 +320,8 @@ def steps_sweep(model, x0, steps: Sequence[int], *, level: float,
         found_dt.append(root)
         found_seq.append(min_norm_sequence(cm.discretize(root), x0, steps=int(N),
                                            target=target))
+        if progress is not None:
+            progress(len(found_dt), steps_arr.size)
     dts = np.array(found_dt)
     return StepsSweep(steps_arr, dts, steps_arr * dts, np.array([s.peak for s in found_seq]),
                       level, tuple(found_seq))
@@ -435,7 +450,8 @@ class SwitchOnSweep:
 
 
 def switch_on_sweep(model, torque: BangBang, times, *, dt: float, x_start=None, target=None,
-                    steps: int | None = None) -> SwitchOnSweep:
+                    steps: int | None = None,
+                    progress: Callable[[int, int], None] | None = None) -> SwitchOnSweep:
     """Peak terminal control as a function of when the terminal controller starts.
 
     The manoeuvre applies ``torque`` from ``x_start`` (exactly: the continuous
@@ -461,6 +477,9 @@ def switch_on_sweep(model, torque: BangBang, times, *, dt: float, x_start=None, 
         Default the origin (the endpoint).
     steps : int, optional
         ``N`` for minimum-norm sequences; default deadbeat.
+    progress : callable, optional
+        Called as ``progress(done, total)`` after each switch-on time (the command
+        line's progress bar).
 
     Examples
     --------
@@ -491,5 +510,7 @@ def switch_on_sweep(model, torque: BangBang, times, *, dt: float, x_start=None, 
             x = piece.A @ x + piece.B[:, 0] * value  # the torque drives the first input
         errors.append(x - tgt)
         seqs.append(_sequence(terminal, x, steps, tgt))
+        if progress is not None:
+            progress(len(seqs), times.size)
     return SwitchOnSweep(times, np.array([s.peak for s in seqs]), np.array(errors), tuple(seqs),
                          float(dt))
