@@ -75,7 +75,6 @@ def register(app: typer.Typer) -> None:
         exits 1 if any reproduced value falls outside its tolerance.
         """
         from ..analysis import reproduce
-
         from ..analysis._reproduce import SECTION_COUNT
 
         with progress("reproducing the paper", total=SECTION_COUNT, quiet=as_json) as bar:
