@@ -14,7 +14,12 @@ from ._describing import (
     real_crossings,
 )
 from ._onset import DEFAULT_ONSET_RTOL, OnsetResult, bisect_onset, find_onset
-from ._plots import plot_crossing_function, plot_describing_function, plot_saturation_run
+from ._plots import (
+    plot_crossing_function,
+    plot_describing_function,
+    plot_model_against_data,
+    plot_saturation_run,
+)
 from ._report import Report, ReportFigure, ReportTable, prepare_output_dir
 from ._reproduce import Comparison, Reproduction, reproduce
 from ._robustness import (
@@ -74,4 +79,5 @@ __all__: list[str] = [
     "plot_describing_function",
     "plot_crossing_function",
     "plot_saturation_run",
+    "plot_model_against_data",
 ]

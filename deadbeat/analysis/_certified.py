@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._repr import short_repr
 from ..errors import ModelError, SolverError
 from ..models import DiscreteModel
 from ._saturation import _gain, _limit, _vector
@@ -66,6 +67,9 @@ class CertifiedRegion:
     solver : str
         The SDP solver that produced it.
     """
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     alpha: float
     x0: np.ndarray

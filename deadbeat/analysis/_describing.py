@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize
 
+from .._repr import short_repr
 from ..errors import ModelError
 from ..models import DiscreteModel
 
@@ -210,6 +211,9 @@ class LoopTransfer:
     denominator : (n+1,) ndarray
         ``d_0 = 1 .. d_n``.
     """
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     A: np.ndarray
     b: np.ndarray

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._plotting import new_figure, style_axes
+from .._repr import short_repr
 from ..models import identify, library_path, load_energy_model, load_model, prbs
 from ..synthesis import (
     bang_bang_torque,
@@ -86,6 +88,9 @@ class Comparison:
 @dataclass(frozen=True)
 class Reproduction:
     """What :func:`reproduce` produced: the comparisons, the report and where it went."""
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     comparisons: tuple[Comparison, ...]
     report: Report
@@ -197,11 +202,7 @@ def _table1(report: Report) -> list[Comparison]:
 
 
 def _new_axes(rows: int = 1, size=(7.0, 4.0)):
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(size[0], size[1] * rows), layout="constrained")
-    axes = [fig.add_subplot(rows, 1, k + 1) for k in range(rows)]
-    return fig, axes
+    return new_figure((size[0], size[1] * rows), rows=rows)
 
 
 def _desaturation(report: Report) -> list[Comparison]:
@@ -221,10 +222,10 @@ def _desaturation(report: Report) -> list[Comparison]:
         "claim holds only as 'falls steeply'.")
     fig, (ax,) = _new_axes()
     ax.semilogy(arm.dts / period, arm.peaks, "o-", ms=3)
-    ax.set_xlabel("sample time / period")
-    ax.set_ylabel("peak |u| (normalized)")
-    ax.set_title("Flexible arm: peak deadbeat control against sample time")
-    ax.grid(True, which="both", alpha=0.3)
+    style_axes(ax, xlabel="sample time / belt period (dimensionless)",
+               ylabel="peak |u| (normalized control tf^2 u / I)",
+               title="Flexible arm: peak of the 4-step deadbeat control against sample time",
+               log=True)
     report.figure(fig, "table1_dt_sweep.png", caption="Table 1's trend on the flexible arm")
 
     x0_two = [-2.18e-3, 3.49e-4, 1.79e-3, -1.24e-3, -1.12e-4, -4.11e-4, 8.86e-4, -3.13e-3]
@@ -236,14 +237,11 @@ def _desaturation(report: Report) -> list[Comparison]:
         + ", ".join(f"{p:.4g} s" for p in two.periods if p < 1) + "), and is smallest at "
         f"T = {two.best_dt:.3g} s (peak {two.min_peak:.3g} N m), between the two periods.")
     fig, (ax,) = _new_axes()
-    ax.semilogy(two.dts, two.peaks, "o-", ms=3)
-    for p in two.periods:
-        if p < 0.11:
-            ax.axvline(p, color="C3", lw=0.8, ls="--")
-    ax.set_xlabel("sample time (s)")
-    ax.set_ylabel("peak |u| (N m)")
-    ax.set_title("Two-link belt drive: peak deadbeat torque against sample time")
-    ax.grid(True, which="both", alpha=0.3)
+    ax.semilogy(two.dts, two.peaks, "o-", ms=3, label="peak torque")
+    for i, p in enumerate(p for p in two.periods if p < 0.11):
+        ax.axvline(p, color="C3", lw=0.8, ls="--", label="belt-mode period" if i == 0 else None)
+    style_axes(ax, xlabel="sample time (s)", ylabel="peak |u| (N m)",
+               title="Two-link belt drive: peak deadbeat torque against sample time", log=True)
     report.figure(fig, "table1_two_link.png", caption="Table 1's two-link trend; dashed: "
                                                       "belt-mode periods")
 
@@ -303,16 +301,13 @@ def _fig2(report: Report) -> list[Comparison]:
         x_free.append(free.copy())
     X, XF = np.array(x_hist), np.array(x_free)
     fig, (ax1, ax2) = _new_axes(2, size=(7.0, 3.0))
-    ax1.plot(t_hist, u_hist, color="C0")
-    ax1.set_ylabel("torque (N m)")
-    ax1.set_title("Fig. 2: bang-bang to t = 0.5 s, then deadbeat (T = 0.01471 s)")
-    ax1.grid(True, alpha=0.3)
+    ax1.plot(t_hist, u_hist, color="C0", label="motor torque")
+    style_axes(ax1, xlabel="time (s)", ylabel="torque (N m)", legend=True,
+               title="Fig. 2: bang-bang to t = 0.5 s, then deadbeat (T = 0.01471 s)")
     ax2.plot(t_hist, (r3 / r4) * X[:, 0] - X[:, 2], color="C0", label="deadbeat from 0.5 s")
     ax2.plot(t_free, (r3 / r4) * XF[:, 0] - XF[:, 2], "--", color="C1", label="free decay")
-    ax2.set_xlabel("time (s)")
-    ax2.set_ylabel("(r3/r4) theta3 - theta4 (rad)")
-    ax2.legend(fontsize=8)
-    ax2.grid(True, alpha=0.3)
+    style_axes(ax2, xlabel="time (s)", ylabel="belt stretch (r3/r4) theta3 - theta4 (rad)",
+               title="Belt stretch: deadbeat against the free vibration")
     ax1.set_xlim(ax2.get_xlim())
     report.figure(fig, "fig2.png", caption="Fig. 2: belt stretch, deadbeat against free decay")
     report.text(f"A load move of {d4} rad in 0.5 s (bang-bang {bb.level:.3g} N m, within the "
@@ -399,16 +394,17 @@ def _fig3(report: Report) -> list[Comparison]:
     fig, axes = _new_axes(4, size=(7.0, 2.2))
     for j, (ax_u, ax_v, num, den, qa, qb) in enumerate(
             ((axes[0], axes[1], "r1", "r2", 0, 2), (axes[2], axes[3], "r3", "r4", 4, 6))):
-        ax_u.step(t_hist, U_hist[:, j], where="post", color="C0")
-        ax_u.set_ylabel(f"tau{j + 1} (N m)")
-        ax_u.set_title(("Fig. 3a: inner link" if j == 0 else "Fig. 3b: outer link")
-                       + ", bang-bang then deadbeat from the identified model")
-        ax_v.plot(t_hist, r[num] / r[den] * X_hist[:, qa] - X_hist[:, qb], color="C1")
-        ax_v.set_ylabel(f"({num}/{den})th{qa // 2 + 1} - th{qb // 2 + 1}")
+        ax_u.step(t_hist, U_hist[:, j], where="post", color="C0", label=f"tau{j + 1}")
+        ax_v.plot(t_hist, r[num] / r[den] * X_hist[:, qa] - X_hist[:, qb], color="C1",
+                  label="belt stretch")
         for ax in (ax_u, ax_v):
-            ax.axvline(FIG3_SWITCH_ON, color="k", lw=0.6, ls="--")
-            ax.grid(True, alpha=0.3)
-    axes[-1].set_xlabel("time (s)")
+            ax.axvline(FIG3_SWITCH_ON, color="k", lw=0.6, ls="--", label="switch-on")
+        style_axes(ax_u, xlabel="", ylabel=f"tau{j + 1} (N m)", legend=True,
+                   title=("Fig. 3a: inner link" if j == 0 else "Fig. 3b: outer link")
+                   + ", bang-bang then deadbeat from the identified model")
+        style_axes(ax_v, xlabel="time (s)" if j == 1 else "",
+                   ylabel=f"({num}/{den})th{qa // 2 + 1} - th{qb // 2 + 1} (rad)",
+                   legend=True)
     report.figure(fig, "fig3.png", caption="Fig. 3: belt vibrations of both links, killed by "
                                            "deadbeat from the model identified on the nonlinear "
                                            "simulation")

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._repr import short_repr
 from ..errors import ModelError
 from ..models import DiscreteModel
 from ._saturation import (
@@ -71,6 +72,9 @@ class RobustnessResult:
     tol : float
         Settling tolerance used.
     """
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     perturb: float
     draws: int

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._repr import short_repr
 from ..errors import ModelError
 from ..models import DiscreteModel
 
@@ -117,7 +118,16 @@ class SaturationRun:
         Saturation levels (None: none).
     saturated : (K, m) ndarray of int
         ``+1``/``-1`` where a command sat at its upper/lower limit, else 0.
+    state_names, input_names : tuple of str
+        The model's names (for tables and figures).
+    state_units, input_units : tuple of str
+        The model's units (``DiscreteModel.state_units``; "" where unknown).
+    time_unit : str
+        The unit of ``dt`` (``"s"``, or a normalized time unit).
     """
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     states: np.ndarray
     commands: np.ndarray
@@ -134,6 +144,11 @@ class SaturationRun:
     dt: float
     limit: np.ndarray | None
     saturated: np.ndarray
+    state_names: tuple[str, ...] = ()
+    input_names: tuple[str, ...] = ()
+    state_units: tuple[str, ...] = ()
+    input_units: tuple[str, ...] = ()
+    time_unit: str = "s"
 
     @property
     def settled(self) -> bool:
@@ -144,6 +159,15 @@ class SaturationRun:
     def steps(self) -> int:
         """Number of steps run."""
         return self.commands.shape[0]
+
+    def plot(self, *, title: str | None = None):
+        """The errors (top) and the commands with their limits (bottom) against time.
+
+        See :func:`deadbeat.analysis.plot_saturation_run`; returns the figure.
+        """
+        from ._plots import plot_saturation_run
+
+        return plot_saturation_run(self, title=title)
 
 
 # --------------------------------------------------------------------- checks
@@ -394,7 +418,8 @@ def _classify(states, saturated, tol):
     return None, "limit-cycle", float(period), slice(start, None)
 
 
-def _make_run(states, applied, requested, saturated, statuses, tol, dt, limit) -> SaturationRun:
+def _make_run(states, applied, requested, saturated, statuses, tol, model: DiscreteModel,
+              limit) -> SaturationRun:
     settled_step, outcome, period, tail = _classify(states, saturated, tol)
     lc = outcome == "limit-cycle"
     amplitude = command_amplitude = None
@@ -409,10 +434,12 @@ def _make_run(states, applied, requested, saturated, statuses, tol, dt, limit) -
         arr.setflags(write=False)
     return SaturationRun(
         states=states, commands=applied, settled_step=settled_step, limit_cycle=lc,
-        period_samples=period if lc else None, period_s=period * dt if lc else None,
+        period_samples=period if lc else None, period_s=period * model.dt if lc else None,
         amplitude=amplitude, command_amplitude=command_amplitude, peak_command=peak,
-        statuses=tuple(statuses), tol=float(tol), outcome=outcome, dt=float(dt),
-        limit=limit, saturated=saturated,
+        statuses=tuple(statuses), tol=float(tol), outcome=outcome, dt=float(model.dt),
+        limit=limit, saturated=saturated, state_names=tuple(model.states),
+        input_names=tuple(model.inputs), state_units=model.state_units,
+        input_units=model.input_units, time_unit=model.time_unit,
     )
 
 
@@ -482,9 +509,7 @@ def saturated_deadbeat(
     with np.errstate(invalid="ignore"):  # NaN after an overflow counts as not saturated
         saturated = np.where(np.abs(requested) > lim_row, np.sign(requested), 0.0)
     saturated = np.nan_to_num(saturated).astype(np.int8)
-    return _make_run(
-        states, applied, requested, saturated, ("ok",) * K, t, model.dt, lim
-    )
+    return _make_run(states, applied, requested, saturated, ("ok",) * K, t, model, lim)
 
 
 def simulate_closed_loop(
@@ -582,5 +607,5 @@ def simulate_closed_loop(
     else:
         at = np.abs(applied) >= umax * (1 - SATURATION_RTOL)
         saturated = (np.sign(applied) * at).astype(np.int8)
-    return _make_run(states, applied, None, saturated, statuses, t, model.dt,
+    return _make_run(states, applied, None, saturated, statuses, t, model,
                      None if umax is None else np.array(umax, dtype=float))

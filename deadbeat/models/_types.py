@@ -427,6 +427,70 @@ class DiscreteModel:
             return arr
         return None
 
+    # ---------------------------------------------------------------- units
+    def _unit_table(self) -> Mapping[str, Any]:
+        units = self.meta.get("units")
+        return units if isinstance(units, Mapping) else {}
+
+    @property
+    def state_units(self) -> tuple[str, ...]:
+        """The unit of each state, from ``meta['units']`` ("" where none is recorded).
+
+        ``meta['units']`` may give ``states`` (one unit for all, a list, or a
+        mapping by name), a unit per state name, or ``positions`` (a rig log's:
+        the positions' unit; their differences, named in ``meta['differences']``,
+        are that unit per sample).
+
+        Examples
+        --------
+        >>> from deadbeat.models import load_model
+        >>> load_model("experiment").state_units[::2]
+        ('encoder counts', 'encoder counts per sample')
+        """
+        return self._units("states", self.states, positions=True)
+
+    @property
+    def input_units(self) -> tuple[str, ...]:
+        """The unit of each input, from ``meta['units']`` ("" where none is recorded).
+
+        Examples
+        --------
+        >>> from deadbeat.models import load_model
+        >>> load_model("experiment").input_units
+        ('DAC counts',)
+        """
+        return self._units("inputs", self.inputs)
+
+    @property
+    def time_unit(self) -> str:
+        """The unit of ``dt``: ``"s"``, or ``"units of T s"`` for a model in normalized time."""
+        scale = self.meta.get("time_scale", 1.0)
+        if _is_number(scale) and float(scale) != 1.0:
+            return f"units of {float(scale):g} s"
+        return "s"
+
+    def _units(self, kind: str, names: Sequence[str], positions: bool = False) -> tuple[str, ...]:
+        table = self._unit_table()
+        given = table.get(kind)
+        out = []
+        diffs = self.meta.get("differences") if isinstance(self.meta.get("differences"),
+                                                             Mapping) else {}
+        for i, name in enumerate(names):
+            unit: Any = None
+            if isinstance(given, str):
+                unit = given
+            elif isinstance(given, (list, tuple)) and i < len(given):
+                unit = given[i]
+            elif isinstance(given, Mapping):
+                unit = given.get(name)
+            if unit is None:
+                unit = table.get(name)
+            if unit is None and positions and isinstance(table.get("positions"), str):
+                unit = (f"{table['positions']} per sample" if name in diffs
+                        else table["positions"])
+            out.append(unit if isinstance(unit, str) else "")
+        return tuple(out)
+
     def replace(self, **changes: Any) -> DiscreteModel:
         """A copy with some fields changed (``A``, ``B``, ``dt``, ``meta``, ...)."""
         fields = {k: getattr(self, k) for k in ("A", "B", "dt", "states", "inputs", "meta")}
@@ -477,6 +541,196 @@ class DiscreteModel:
             states=list(self.states), inputs=list(self.inputs), outputs=list(self.states),
             name=self.name,
         )
+
+    @classmethod
+    def from_control(cls, sys: Any, *, name: str | None = None,
+                     meta: Mapping[str, Any] | None = None) -> DiscreteModel:
+        """The model of a discrete python-control ``StateSpace`` (its ``A``, ``B``, ``dt``).
+
+        The inverse of :meth:`to_control`: the state and input names come from
+        the system's labels; its ``C`` and ``D`` are not part of a deadbeat
+        model and are dropped.
+
+        Parameters
+        ----------
+        sys : control.StateSpace
+            Discrete time (``dt`` a positive number: ``True``, "unspecified",
+            is refused, as is a continuous system).
+        name : str, optional
+            Default the system's name.
+        meta : mapping, optional
+
+        Raises
+        ------
+        ModelError
+            ``sys`` is not a state-space system, is continuous, or has no
+            numeric sample time.
+
+        Examples
+        --------
+        >>> import control
+        >>> from deadbeat.models import DiscreteModel, load_model
+        >>> m = load_model("experiment")
+        >>> back = DiscreteModel.from_control(m.to_control())
+        >>> bool((back.A == m.A).all()), back.states == m.states, back.dt
+        (True, True, 0.005)
+        """
+        for attr in ("A", "B", "dt"):
+            if not hasattr(sys, attr):
+                raise ModelError(f"expected a python-control StateSpace (with A, B and dt), "
+                                 f"got {type(sys).__name__}")
+        dt = sys.dt
+        if dt is None or dt is True or isinstance(dt, bool) or not _is_number(dt) or dt <= 0:
+            raise ModelError(f"the system must be discrete with a sample time in seconds, got "
+                             f"dt = {dt!r} (discretize a continuous one first: "
+                             "control.sample_system(sys, T))")
+        states = tuple(getattr(sys, "state_labels", ()) or ())
+        inputs = tuple(getattr(sys, "input_labels", ()) or ())
+        info = dict(meta or {})
+        sys_name = getattr(sys, "name", None)
+        info.setdefault("name", name or (sys_name if isinstance(sys_name, str) else "model"))
+        info.setdefault("source", "python-control StateSpace")
+        return cls(np.asarray(sys.A), np.asarray(sys.B), float(dt), states, inputs, info)
+
+    def to_dlti(self):
+        """The model as a ``scipy.signal.dlti`` state space (``C = I``, ``D = 0``, ``dt``).
+
+        Examples
+        --------
+        >>> from deadbeat.models import load_model
+        >>> sys = load_model("experiment").to_dlti()
+        >>> sys.dt, sys.A.shape
+        (0.005, (4, 4))
+        """
+        import scipy.signal
+
+        return scipy.signal.dlti(self.A, self.B, np.eye(self.n), np.zeros((self.n, self.m)),
+                                 dt=self.dt)
+
+    @classmethod
+    def from_dlti(cls, sys: Any, *, states: Sequence[str] | None = None,
+                  inputs: Sequence[str] | None = None, name: str | None = None,
+                  meta: Mapping[str, Any] | None = None) -> DiscreteModel:
+        """The model of a ``scipy.signal.dlti`` (state space, or converted to it).
+
+        Raises
+        ------
+        ModelError
+            ``sys`` is not a discrete LTI system with a numeric sample time.
+
+        Examples
+        --------
+        >>> from deadbeat.models import DiscreteModel, load_model
+        >>> m = load_model("experiment")
+        >>> bool((DiscreteModel.from_dlti(m.to_dlti()).B == m.B).all())
+        True
+        """
+        if not hasattr(sys, "to_ss") or not hasattr(sys, "dt"):
+            raise ModelError(f"expected a scipy.signal.dlti, got {type(sys).__name__}")
+        dt = sys.dt
+        if dt is None or isinstance(dt, bool) or not _is_number(dt) or dt <= 0:
+            raise ModelError(f"the system must be discrete with a sample time in seconds, got "
+                             f"dt = {dt!r}")
+        ss = sys.to_ss()
+        info = dict(meta or {})
+        info.setdefault("name", name or "model")
+        info.setdefault("source", "scipy.signal.dlti")
+        return cls(np.asarray(ss.A), np.asarray(ss.B), float(dt), states or (), inputs or (),
+                   info)
+
+    def save_mat(self, path: str | os.PathLike, *, force: bool = False) -> Path:
+        """Write ``A``, ``B``, ``dt`` (and the names) as a MATLAB ``.mat`` file (scipy.io).
+
+        MATLAB reads it with ``load('model.mat')``; ``ss(A, B, eye(n), 0, dt)``
+        is the model there. Written atomically; an existing file needs ``force``.
+
+        Raises
+        ------
+        FileExistsError, OutputPathError
+            As for every output file.
+
+        Examples
+        --------
+        >>> import os, tempfile
+        >>> from deadbeat.models import DiscreteModel, load_model
+        >>> path = os.path.join(tempfile.mkdtemp(), "experiment.mat")
+        >>> m = load_model("experiment")
+        >>> back = DiscreteModel.load_mat(m.save_mat(path))
+        >>> bool((back.A == m.A).all()), back.states, back.dt
+        (True, ('motor', 'load', 'motor_diff', 'load_diff'), 0.005)
+        """
+        import io as _io
+
+        import scipy.io
+
+        buf = _io.BytesIO()
+        scipy.io.savemat(buf, {
+            "A": self.A, "B": self.B, "dt": self.dt, "name": self.name,
+            "states": np.array(self.states, dtype=object),
+            "inputs": np.array(self.inputs, dtype=object),
+        }, do_compression=True, oned_as="column")
+        return write_atomic(path, buf.getvalue(), force=force)
+
+    @classmethod
+    def load_mat(cls, path: str | os.PathLike) -> DiscreteModel:
+        """Read ``A``, ``B`` and ``dt`` (``Ts`` also accepted) from a MATLAB ``.mat`` file.
+
+        ``states`` and ``inputs`` (cell arrays of names) and ``name`` are read
+        when present.
+
+        Raises
+        ------
+        ModelFileError
+            The file cannot be read as a ``.mat`` file, or ``A``, ``B`` or the
+            sample time is missing or wrong (the message names the file and the
+            variable).
+        """
+        import scipy.io
+
+        path = Path(path)
+        try:
+            size = path.stat().st_size
+        except OSError as exc:
+            raise ModelFileError(f"cannot read the MATLAB file: {exc.strerror or exc}",
+                                 path=str(path)) from None
+        if size > MAX_MODEL_FILE_BYTES:
+            raise ModelFileError(f"larger than {MAX_MODEL_FILE_BYTES // 2**20} MiB (the largest "
+                                 "model file read)", path=str(path))
+        try:
+            data = scipy.io.loadmat(path, squeeze_me=True, chars_as_strings=True)
+        except (ValueError, TypeError, OSError, NotImplementedError) as exc:
+            raise ModelFileError(f"not a MATLAB .mat file scipy.io can read ({exc})",
+                                 path=str(path)) from None
+        for key in ("A", "B"):
+            if key not in data:
+                raise ModelFileError("missing (the file must hold variables A, B and dt)",
+                                     path=str(path), field=key)
+        dt_key = "dt" if "dt" in data else "Ts" if "Ts" in data else None
+        if dt_key is None:
+            raise ModelFileError("missing: the sample time, as dt or Ts", path=str(path),
+                                 field="dt")
+
+        def names(key: str) -> tuple[str, ...]:
+            v = data.get(key)
+            if v is None:
+                return ()
+            items = [v] if isinstance(v, str) else list(np.ravel(v))
+            if not all(isinstance(x, str) for x in items):
+                raise ModelFileError("expected a cell array of names", path=str(path),
+                                     field=key)
+            return tuple(items)
+
+        name = data.get("name")
+        meta = {"name": name if isinstance(name, str) else path.stem, "source": str(path)}
+        A = np.atleast_2d(np.asarray(data["A"], dtype=float))
+        B = np.asarray(data["B"], dtype=float)
+        B = B.reshape(A.shape[0], -1) if B.ndim < 2 else B
+        try:
+            dt = float(np.asarray(data[dt_key], dtype=float).reshape(-1)[0])
+            return cls(A, B, dt, names("states"), names("inputs"), meta)
+        except (TypeError, ValueError, IndexError) as exc:
+            text = str(exc)
+            raise ModelFileError(text, path=str(path), field=text.split(" ", 1)[0]) from None
 
     # ---------------------------------------------------------------- files
     def to_dict(self) -> dict[str, Any]:

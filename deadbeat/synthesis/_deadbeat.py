@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from .._repr import short_repr
 from ..errors import ModelError, NotControllableError, SolverError
 
 __all__ = ["DeadbeatGain", "deadbeat_gain", "controllability_staircase", "Staircase"]
@@ -58,6 +59,9 @@ class DeadbeatGain:
     method : str
         ``"default"`` or ``"paper"``.
     """
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     G: np.ndarray
     index: int
@@ -103,6 +107,9 @@ class Staircase:
         the controllability index and ``sum(blocks)`` the dimension of the
         controllable subspace.
     """
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     Q: np.ndarray
     H: np.ndarray

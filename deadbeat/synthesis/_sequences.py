@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
+from .._repr import short_repr
 from ..errors import InfeasibleError, ModelError, SolverError
 from ._deadbeat import controllability_staircase
 
@@ -87,6 +88,9 @@ class ControlSequence:
     umax : (m,) ndarray or None
         The bounds the sequence was designed for.
     """
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     U: np.ndarray
     steps: int

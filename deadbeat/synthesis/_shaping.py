@@ -30,6 +30,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
+from .._repr import short_repr
 from ..errors import ModelError, SolverError
 
 __all__ = [
@@ -227,6 +228,9 @@ class Shaper:
     tolerance : float
         The EI shaper's vibration level at the design frequency (0 for ZV, ZVD).
     """
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     kind: str
     times: np.ndarray
@@ -438,6 +442,9 @@ class ShapedMove:
         on a model with an unstable or decaying non-vibrating mode (the
         identified ``experiment`` has 1.018 and 0.967) it drifts.
     """
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     unshaped: np.ndarray
     commands: np.ndarray

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import scipy.optimize
 
+from .._repr import short_repr
 from ..errors import InfeasibleError, ModelError
 from ..models import ContinuousModel, DiscreteModel, load_energy_model, load_model
 from ._sequences import ControlSequence, deadbeat_sequence, min_norm_sequence
@@ -120,6 +121,9 @@ class DtSweep:
         ``dts`` as fractions of a period.
     """
 
+    def __repr__(self) -> str:
+        return short_repr(self)
+
     dts: np.ndarray
     peaks: np.ndarray
     steps: int
@@ -205,6 +209,9 @@ class StepsSweep:
     level : float
     sequences : tuple of ControlSequence
     """
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     steps: np.ndarray
     dts: np.ndarray
@@ -433,6 +440,9 @@ class SwitchOnSweep:
     sequences : tuple of ControlSequence
     dt : float
     """
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     times: np.ndarray
     peaks: np.ndarray
