@@ -61,7 +61,7 @@ PERIOD_MATCH_RTOL = 0.10
 
 # --------------------------------------------------------------------- describing function
 def describing_function(M, S: float = 1.0):
-    """Describing function of a unit-slope saturation at level ``S`` (eq. 24, ERRATA sign).
+    """Describing function of a unit-slope saturation at level ``S`` (eq. 24, paper-notes sign).
 
     ``DF(M) = (2/pi) [asin(S/M) + (S/M) sqrt(1 - (S/M)^2)]`` for ``M > S``, else 1.
 
@@ -625,3 +625,67 @@ def matching_candidate(candidates, run, *, rtol: float = PERIOD_MATCH_RTOL):
         if err <= rtol and (best is None or err < best[0]):
             best = (err, c)
     return None if best is None else best[1]
+
+
+def describing_function_table(model: DiscreteModel, G, *, channel: int | None = None,
+                              candidates: list[LimitCycleCandidate] | None = None
+                              ) -> tuple[list[str], list[list[str]]]:
+    """Every real crossing of the describing-function condition, each with its verdict.
+
+    One row per crossing of ``Im L = 0`` (the Nyquist point included), per
+    saturating channel: the limit-cycle candidates (``L >= 1``) with their
+    period, amplitude ratio, Loeb stability and whether the simulation settles
+    into them, and the crossings with ``L < 1``, which no saturation level can
+    turn into a limit cycle (the describing function is at most 1), said so.
+    For a report's table (``Report.table(*describing_function_table(m, G))``).
+
+    Parameters
+    ----------
+    model : DiscreteModel
+    G : (m, n) array_like
+    channel : int, optional
+        One saturating input (default: each in turn).
+    candidates : list of LimitCycleCandidate, optional
+        Already computed by :func:`limit_cycle_candidates` (else computed here).
+
+    Returns
+    -------
+    header, rows : list of str, list of list of str
+
+    Examples
+    --------
+    >>> from deadbeat.models import load_model
+    >>> from deadbeat.synthesis import deadbeat_gain
+    >>> from deadbeat.analysis import describing_function_table
+    >>> m = load_model("experiment")
+    >>> header, rows = describing_function_table(m, deadbeat_gain(m.A, m.B).G)
+    >>> [r[-1] for r in rows]
+    ['yes: stable (Loeb), the simulation settles into it', 'yes: unstable (Loeb)', 'no: L < 1']
+    """
+    G = np.atleast_2d(np.asarray(G, dtype=float))
+    cands = (limit_cycle_candidates(model, G, channel=channel) if candidates is None
+             else candidates)
+    channels = range(model.m) if channel is None else (channel,)
+    header = ["channel", "w_N", "w (rad/s)", "period (s)", "period (samples)", "Re L", "DF",
+              "M/S", "limit cycle possible"]
+    rows = []
+    for ch in channels:
+        loop = loop_transfer(model, G, channel=ch)
+        for c in real_crossings(loop):
+            match = next((k for k in cands if k.channel == ch and k.nyquist == c.nyquist
+                          and math.isclose(k.omega, c.omega, rel_tol=1e-9)), None)
+            period_s = 2 * math.pi / c.omega if c.omega > 0 else math.inf
+            name = model.inputs[ch]
+            wn = "inf (z = -1)" if c.nyquist else f"{c.omega_N:.6g}"
+            if match is None:
+                rows.append([name, wn, f"{c.omega:.6g}", f"{period_s:.6g}",
+                             f"{period_s / model.dt:.4g}", f"{c.re_L:.6g}", "-", "-",
+                             "no: L < 1" if c.re_L < 1 else "no"])
+                continue
+            verdict = "yes: " + ("stable (Loeb)" if match.stable else "unstable (Loeb)")
+            if match.attracting:
+                verdict += ", the simulation settles into it"
+            rows.append([name, wn, f"{match.omega:.6g}", f"{match.period_s:.6g}",
+                         f"{match.period_samples:.4g}", f"{match.re_L:.6g}", f"{match.DF:.4g}",
+                         f"{match.amplitude_ratio:.6g}", verdict])
+    return header, rows

@@ -2,7 +2,7 @@
 
 ``reproduce(out_dir)`` rebuilds the paper's matrices, tables and figures from
 the library models and writes a report. Where a printed value is a misprint,
-the comparison cites the reading of ``paper/ERRATA.md`` it is held to, and
+the comparison cites the reading of ``docs/paper-notes.md`` it is held to, and
 every comparison says whether it is within its tolerance.
 """
 
@@ -28,7 +28,7 @@ from ..synthesis import (
     steps_sweep,
 )
 from ._certified import certified_region
-from ._describing import limit_cycle_candidates, loop_transfer
+from ._describing import describing_function_table, limit_cycle_candidates, loop_transfer
 from ._onset import find_onset
 from ._plots import plot_crossing_function, plot_describing_function, plot_saturation_run
 from ._report import Report, prepare_output_dir
@@ -50,7 +50,7 @@ class Comparison:
         As printed (None where the paper prints none).
     target : float
         The value the reproduction is held to (the printed value, or the
-        ``ERRATA.md`` reading where the print is a misprint).
+        ``docs/paper-notes.md`` reading where the print is a misprint).
     derived : float
         What the toolkit computes.
     rtol : float
@@ -106,7 +106,7 @@ class Reproduction:
         return [c for c in self.comparisons if not c.ok]
 
 
-#: The paper's printed numbers used below (misprints as printed; see ERRATA.md).
+#: The paper's printed numbers used below (misprints as printed; see paper-notes.md).
 PAPER = {
     "belt_A": [[0.8958, 0.01350, 0.2084, 0.02411],
                [-12.194, 0.8184, 24.388, 0.3612],
@@ -123,12 +123,12 @@ PAPER = {
                           183_550: None, 150_000: None},
 }
 
-#: ERRATA.md's corrected readings of the belt-drive misprints: (row, col) -> value (0-based).
+#: paper-notes.md's corrected readings of the belt-drive misprints: (row, col) -> value (0-based).
 BELT_ERRATA = {("A", 0, 3): 0.002411, ("A", 3, 0): 16.246, ("B", 1, 0): 0.013505,
                ("B", 2, 0): 7.37e-6}
-#: ERRATA.md's derived Table 1 rows the reproduction holds within 1%.
+#: paper-notes.md's derived Table 1 rows the reproduction holds within 1%.
 TABLE1_DERIVED = {0.08: [-7.887, -10.627, -0.376, 4.039], 0.1: [-9.71, -0.829, -6.513, 5.172]}
-#: ERRATA.md: the printed row 4 is reproduced at this sample time.
+#: paper-notes.md: the printed row 4 is reproduced at this sample time.
 TABLE1_ROW4_DT = 0.13697
 EXPERIMENT_X0 = np.array([-30.0, -10.0, 0.0, 0.0])
 EXPERIMENT_DAC_LIMIT = 1300.0
@@ -162,8 +162,8 @@ def _belt_drive(report: Report) -> list[Comparison]:
             target, note = p, ""
             if key in BELT_ERRATA:
                 target = BELT_ERRATA[key]
-                note = ("printed with one digit; ERRATA.md" if key == ("B", 2, 0)
-                        else "misprint; ERRATA.md reading")
+                note = ("printed with one digit; paper-notes.md" if key == ("B", 2, 0)
+                        else "misprint; paper-notes.md reading")
             label = f"{name}[{i + 1},{j + 1}]" if name == "A" else f"B[{i + 1}]"
             rows.append(Comparison(f"belt-drive {label}", float(p), float(target),
                                    float(M[i, j]), 0.005, note))
@@ -174,7 +174,7 @@ def _belt_drive(report: Report) -> list[Comparison]:
     pair = z[np.argmax(z.imag)]
     s = np.log(pair) / m.dt
     report.text(f"Belt mode: {abs(s) / (2 * np.pi):.3f} Hz, damping ratio "
-                f"{-s.real / abs(s):.3f} (ERRATA.md: 0.209, not the 0.3 quoted for Fig. 2).")
+                f"{-s.real / abs(s):.3f} (paper-notes.md: 0.209, not the 0.3 quoted for Fig. 2).")
     return rows
 
 
@@ -189,13 +189,13 @@ def _table1(report: Report) -> list[Comparison]:
         if dt in TABLE1_DERIVED:
             for k, (p, t, u) in enumerate(zip(printed, TABLE1_DERIVED[dt], U, strict=True)):
                 rows.append(Comparison(f"Table 1, T={dt:g}, u({k})", p, t, float(u), 0.01,
-                                       "ERRATA.md derived value"))
+                                       "paper-notes.md derived value"))
     U4 = deadbeat_sequence(load_model("flexible-arm", dt=TABLE1_ROW4_DT), x0).U.ravel()
-    table.append([f"{TABLE1_ROW4_DT:g} (ERRATA)", " ".join(f"{p:g}" for p in
+    table.append([f"{TABLE1_ROW4_DT:g} (paper notes)", " ".join(f"{p:g}" for p in
                   PAPER["table1"][0.1358]), " ".join(f"{u:.4g}" for u in U4)])
     report.text("Normalized time (t / 0.5 s) and control (tf^2 u / I), x0 = [-0.0389, 1.08, 0, "
                 "0]. Rows 1-2 are held within 1%; near the period the sequence is hypersensitive "
-                "to T, and the printed row 4 is reproduced at T = 0.13697 (ERRATA.md).")
+                "to T, and the printed row 4 is reproduced at T = 0.13697 (paper-notes.md).")
     report.table(["sample time", "paper", "derived"], table)
     report.table(_HEADER, _comparison_rows(rows))
     return rows
@@ -232,7 +232,7 @@ def _desaturation(report: Report) -> list[Comparison]:
     two = dt_sweep("two-link-belt", x0_two, np.linspace(0.005, 0.11, 106))
     report.text(
         "Two-link belt drive (Table 1, lower half; the printed rows do not reproduce, see "
-        "ERRATA.md): from the printed switch-on error the peak falls steeply with T, rises "
+        "paper-notes.md): from the printed switch-on error the peak falls steeply with T, rises "
         "sharply near the periods of the belt modes ("
         + ", ".join(f"{p:.4g} s" for p in two.periods if p < 1) + "), and is smallest at "
         f"T = {two.best_dt:.3g} s (peak {two.min_peak:.3g} N m), between the two periods.")
@@ -477,7 +477,7 @@ def _experiment(report: Report) -> list[Comparison]:
     report.section("Saturation series (Figs. 11-14)")
     free = saturated_deadbeat(m, G, EXPERIMENT_X0)
     rows_sat = [Comparison("unsaturated peak command", PAPER["experiment_peak"], 240_979.0,
-                           free.peak_command, 0.001, "ERRATA.md reconstruction (paper 241,001)")]
+                           free.peak_command, 0.001, "paper-notes.md (paper 241,001)")]
     table = []
     runs = {}
     for level, printed in PAPER["saturation_series"].items():
@@ -506,12 +506,9 @@ def _experiment(report: Report) -> list[Comparison]:
     report.section("Describing-function prediction (Figs. 15-16)")
     cands = limit_cycle_candidates(m, G)
     cyc = runs[150_000]
-    report.table(["w_N", "w (rad/s)", "period (s)", "period (samples)", "Re L", "DF", "M/S",
-                  "Loeb stable", "simulation settles into it"],
-                 [[f"{c.omega_N:.4g}", f"{c.omega:.4g}", f"{c.period_s:.4g}",
-                   f"{c.period_samples:.3g}", f"{c.re_L:.4g}", f"{c.DF:.3g}",
-                   f"{c.amplitude_ratio:.4g}", "yes" if c.stable else "no",
-                   _fmt(c.attracting)] for c in cands])
+    report.table(*describing_function_table(m, G, candidates=cands),
+                 caption="every real crossing of Im L = 0: the candidates (L >= 1) and the "
+                         "crossings no saturation level can make a limit cycle")
     report.text(f"The simulation at S = 150,000 oscillates with a period of "
                 f"{cyc.period_samples:.3g} samples ({cyc.period_s:.3f} s). The paper found its "
                 "prediction 'significantly shorter' than the simulated period: that is the "
@@ -533,7 +530,7 @@ def _beyond(report: Report) -> list[Comparison]:
         table.append([str(x0.tolist()), seq.steps, f"{seq.peak:.5g}",
                       f"{seq.steps * m.dt:.3f}"])
         rows.append(Comparison(f"minimum time from {x0[:2].tolist()} at |u| <= 1300", None,
-                               float(target_steps), float(seq.steps), 0.0, "ERRATA.md"))
+                               float(target_steps), float(seq.steps), 0.0, "paper-notes.md"))
     report.table(["error", "minimum steps", "minimax peak", "time (s)"], table,
                  caption="the physical limit with the real DAC limit of 1300 counts")
     G = deadbeat_gain(m.A, m.B).G
@@ -579,7 +576,11 @@ def reproduce(out_dir: str | os.PathLike | None = None, *, force: bool = False,
     report = Report("deadbeat: the paper reproduced",
                     intro="Each value is computed by the toolkit from the library models and "
                           "held to the paper's printed value, or to the reading of "
-                          "paper/ERRATA.md where the print is a misprint.")
+                          "`docs/paper-notes.md` where the print is a misprint.",
+                    inputs={"paper": "A Study of Deadbeat Terminal Control for High Speed Low "
+                                     "Vibration Robots (the printed values in PAPER)",
+                            "models": "the library models belt-drive, flexible-arm, "
+                                      "two-link-belt (energy models) and experiment (eq. 19-20)"})
     rows: list[Comparison] = []
     for section in _SECTIONS:
         if progress is not None:

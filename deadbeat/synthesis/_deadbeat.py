@@ -3,7 +3,7 @@
 Two constructions:
 
 ``method="paper"``
-    The paper's eq. (5)-(6), read as in ``ERRATA.md``: the inverse-power
+    The paper's eq. (5)-(6), read as in ``docs/paper-notes.md``: the inverse-power
     matrix ``F = [A^-1 B, A^-2 B, ...]`` scanned from the left with dependent
     columns deleted, and ``g^T F_sel = [-I_m 0 ... 0]``. Needs ``A``
     invertible, and forms powers of ``A^-1`` explicitly, so it loses accuracy
@@ -369,7 +369,7 @@ def deadbeat_gain(A, B, *, method: str = "default", tol: float | None = None) ->
     B : (n, m) array_like
         A vector is read as a single input column.
     method : {"default", "paper"}
-        ``"paper"``: the paper's eq. (5)-(6) as read in ``ERRATA.md`` (inverse
+        ``"paper"``: the paper's eq. (5)-(6) as read in ``docs/paper-notes.md`` (inverse
         powers of ``A``, columns scanned from the left, ``g^T F_sel = [-I 0]``);
         needs ``A`` invertible. ``"default"``: balancing, the controllability
         staircase by orthogonal transformations and a block back-substitution on

@@ -5,7 +5,7 @@ Every sequence solves the forward form of eq. (7)
     x(N) = A^N x(0) + sum_k A^(N-1-k) B u(k) = C_N vec(U) + A^N x(0),
 
 with ``C_N = [A^(N-1) B, ..., A B, B]`` and ``vec(U) = [u(0); ...; u(N-1)]``
-(``ERRATA.md``: the same minimum-norm solution as the paper's inverse-power
+(``docs/paper-notes.md``: the same minimum-norm solution as the paper's inverse-power
 form, without inverting ``A``).
 
 Scaling: on the paper's experiment the inputs are ~1e3 DAC counts and the

@@ -30,7 +30,7 @@ def result(tmp_path_factory):
 def test_every_reproduced_value_within_tolerance(result):
     assert result.failed() == []
     items = {c.item for c in result.comparisons}
-    # the ERRATA.md targets are all there
+    # the paper-notes.md targets are all there
     for must in ("belt-drive A[1,4]", "belt-drive A[4,1]", "belt-drive B[2]",
                  "Table 1, T=0.08, u(0)", "Table 1, T=0.1, u(3)", "g[4]",
                  "unsaturated peak command", "onset inside the paper's bracket"):
@@ -52,7 +52,7 @@ def test_every_section_and_figure_is_in_the_report(result):
     for name in names:
         assert (result.path.parent / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (result.path.parent / "report.md").read_text()
-    assert "ERRATA.md" in md
+    assert "paper-notes.md" in md
 
 
 def test_comparison_deviation_and_verdict():

@@ -1,4 +1,4 @@
-"""Saturated closed loop: the paper's saturation study (ERRATA.md) and the run classification."""
+"""Saturated closed loop: the saturation study (docs/paper-notes.md) and the run classification."""
 
 from __future__ import annotations
 
@@ -57,7 +57,7 @@ def test_limit_cycle_period_and_swing_at_150000(experiment):
     run = saturated_deadbeat(m, G, E0, limit=150_000)
     assert 29 <= run.period_samples <= 33
     assert run.period_s == pytest.approx(run.period_samples * m.dt)
-    # ERRATA: g^T x swings to about 730 S.
+    # paper-notes.md: g^T x swings to about 730 S.
     assert run.command_amplitude[0] / 150_000 == pytest.approx(730, rel=0.1)
     assert run.amplitude.shape == (4,) and np.all(run.amplitude > 0)
 

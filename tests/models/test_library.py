@@ -1,4 +1,4 @@
-"""The paper's models from the library files: ERRATA.md's numbers are the targets."""
+"""The paper's models from the library files: paper-notes.md's numbers are the targets."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from deadbeat.models import (
 )
 
 # --------------------------------------------------------------------------- belt drive
-# ERRATA.md: the printed A and B of eq. (17), with its three misprints read as corrected
+# paper-notes.md: the printed A and B of eq. (17), with its three misprints read as corrected
 # there (A[1,4] 0.002411, A[4,1] +16.246, B[2] 0.013505; 1-based indices).
 BELT_A = np.array([
     [0.8958, 0.01350, 0.2084, 0.002411],
@@ -27,7 +27,7 @@ BELT_A = np.array([
     [16.246, 0.2418, -32.47, 0.5164],
 ])
 BELT_B = np.array([0.000103, 0.013505, 7.37e-6, 0.001605])
-BELT_RTOL = 0.005  # ERRATA.md: every entry within 0.5%
+BELT_RTOL = 0.005  # paper-notes.md: every entry within 0.5%
 
 
 def test_belt_drive_matches_the_papers_table_entry_by_entry():
@@ -46,7 +46,7 @@ def test_belt_drive_defaults_limit_and_damping():
     lin = load_energy_model(library_path("belt-drive")).linearize()
     osc = [s for s in lin.eigenvalues() if abs(s.imag) > 1]
     zeta = -osc[0].real / abs(osc[0])
-    assert zeta == pytest.approx(0.209, abs=0.0005)  # ERRATA: 0.209, not the quoted 0.3
+    assert zeta == pytest.approx(0.209, abs=0.0005)  # paper-notes.md: 0.209, not the quoted 0.3
 
 
 # ------------------------------------------------------------------------- flexible arm
@@ -105,7 +105,7 @@ ARM_X0 = np.array([-0.0389, 1.08, 0.0, 0.0])
 @pytest.mark.parametrize(
     ("dt", "expected", "decimals"),
     [
-        # ERRATA.md's derived rows, each entry to the digits printed there.
+        # paper-notes.md's derived rows, each entry to the digits printed there.
         (0.08, [-7.887, -10.627, -0.376, 4.039], [3, 3, 3, 3]),
         (0.1, [-9.71, -0.829, -6.513, 5.172], [2, 3, 3, 3]),
         (0.1169, [-19.07, 26.25, -27.71, 10.37], [2, 2, 2, 2]),
@@ -121,7 +121,7 @@ def test_flexible_arm_table1_deadbeat_sequences(dt, expected, decimals):
 
 
 def test_flexible_arm_printed_row4_is_reproduced_near_t_0_13697():
-    # ERRATA.md: the printed row 4 (-290.9 723.3 -601.9 160.9) comes out at T = 0.13697.
+    # paper-notes.md: the printed row 4 (-290.9 723.3 -601.9 160.9) comes out at T = 0.13697.
     # Near the period dU/dT is about 1e5, so the printed digits of T matter: every entry
     # of the printed row lies between the sequences at T = 0.13697 -+ 5e-6 (T's rounding).
     printed = np.array([-290.9, 723.3, -601.9, 160.9])

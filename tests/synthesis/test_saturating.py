@@ -30,7 +30,7 @@ from deadbeat.synthesis import (
 
 UMAX = 1300.0
 TOL = 0.5  # counts
-MOVES = {  # error -> minimum time (ERRATA.md, LP feasibility)
+MOVES = {  # error -> minimum time (paper-notes.md, LP feasibility)
     "30/10": ([-30.0, -10.0, 0.0, 0.0], 13),
     "3000/1000": ([-3000.0, -1000.0, 0.0, 0.0], 55),
 }

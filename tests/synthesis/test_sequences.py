@@ -24,7 +24,7 @@ from deadbeat.synthesis import (
 )
 
 ARM_X0 = [-0.0389, 1.08, 0.0, 0.0]
-#: ERRATA.md, Table 1 upper half, "derived" column (rows held to 1%).
+#: paper-notes.md, Table 1 upper half, "derived" column (rows held to 1%).
 ARM_ROWS = {
     0.08: [-7.887, -10.627, -0.376, 4.039],
     0.1: [-9.71, -0.829, -6.513, 5.172],
@@ -60,7 +60,7 @@ def test_flexible_arm_four_step_deadbeat_matches_table_1(dt):
     ],
 )
 def test_flexible_arm_rows_near_the_period_match_errata_derivation(dt, row):
-    # ERRATA: the printed rows 3-4 are at rounded sample times; its derived values hold
+    # paper-notes.md: the printed rows 3-4 are at rounded sample times; its derived values hold
     seq = deadbeat_sequence(load_model("flexible-arm", dt=dt), ARM_X0)
     np.testing.assert_allclose(seq.U.ravel(), row, rtol=0.01)
 

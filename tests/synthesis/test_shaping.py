@@ -103,9 +103,9 @@ def test_insensitivity_grows_zv_zvd_ei():
 
 def test_modes_from_the_discrete_eigenvalues():
     (belt,) = lightly_damped_modes(load_model("experiment"))
-    assert belt.period == pytest.approx(0.109, abs=0.0005)  # ERRATA: period 0.109 s
+    assert belt.period == pytest.approx(0.109, abs=0.0005)  # paper-notes.md: period 0.109 s
     (belt,) = lightly_damped_modes(load_model("belt-drive"))
-    assert belt.damping == pytest.approx(0.209, abs=0.0005)  # ERRATA: derived 0.209
+    assert belt.damping == pytest.approx(0.209, abs=0.0005)  # paper-notes.md: derived 0.209
     assert lightly_damped_modes(load_model("belt-drive"), max_damping=0.2) == ()
 
 
