@@ -33,8 +33,27 @@ def output_error(path: str | os.PathLike, exc: OSError, step: str = "") -> Outpu
     return OutputPathError(f"cannot write {os.fspath(path)}: {step}{reason}")
 
 
+def _umask() -> int:
+    """The process's umask: from ``/proc/self/status`` where it is (Linux), else by
+    setting it and putting it back (which other threads could see for an instant)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_atomic(path: str | os.PathLike, data: str | bytes, *, force: bool = False) -> Path:
     """Write ``data`` to ``path`` atomically (temporary file, then rename).
+
+    The file gets the mode any new file of the user's gets (``0o666`` less the
+    umask: ``rw-r--r--`` under the usual ``022``), not the private ``0o600``
+    of the temporary file it is written as.
 
     Parameters
     ----------
@@ -72,6 +91,7 @@ def write_atomic(path: str | os.PathLike, data: str | bytes, *, force: bool = Fa
         with os.fdopen(fd, mode) as fh:
             fh.write(data)
             fh.flush()
+            os.fchmod(fh.fileno(), 0o666 & ~_umask())
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException as exc:

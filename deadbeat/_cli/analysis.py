@@ -480,6 +480,9 @@ def limit_cycle(
                 f"[{i}] {where}: w = {c.omega:.4g} rad/s, period {c.period_s:.4g} s "
                 f"({c.period_samples:.2f} samples), L = {c.re_L:.6g}, DF = {c.DF:.4g}, "
                 f"M/S = {c.amplitude_ratio:.4g}, {'stable' if c.stable else 'unstable'} (Loeb)"
+                + ("" if c.attracting is None else
+                   "; a simulation started on it settles into it" if c.attracting else
+                   "; a simulation started on it leaves it")
             )
         if "simulation" in data:
             s = data["simulation"]

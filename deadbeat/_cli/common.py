@@ -56,6 +56,7 @@ __all__ = [
     "usage_error_sentence",
     "parse_vector",
     "resolve_model",
+    "save_model",
     "BadInput",
     "choice",
     "at_most",
@@ -536,8 +537,19 @@ def parse_vector(text: str | None, name: str, n: int | None = None) -> np.ndarra
 
 
 def resolve_model(spec: str, dt: float | None = None) -> DiscreteModel:
-    """A model argument (JSON, TOML or built-in name) to a discrete model."""
+    """A model argument (JSON, TOML, MATLAB ``.mat`` or built-in name) to a discrete model."""
+    if str(spec).lower().endswith(".mat"):
+        if dt is not None:
+            raise BadInput("--dt applies to an energy model (.toml); a .mat model has its own dt")
+        return DiscreteModel.load_mat(spec)
     return load_model(spec, dt=dt)
+
+
+def save_model(model: DiscreteModel, path: str | Path, *, force: bool = False) -> Path:
+    """Write ``model`` as JSON, or as MATLAB ``A, B, dt`` when ``path`` ends in ``.mat``."""
+    if str(path).lower().endswith(".mat"):
+        return model.save_mat(path, force=force)
+    return model.save(path, force=force)
 
 
 # ----------------------------------------------------------------------------- the parser

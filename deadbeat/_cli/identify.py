@@ -19,6 +19,7 @@ from .common import (
     matrix_table,
     number_table,
     parse_vector,
+    save_model,
 )
 
 __all__ = ["register"]
@@ -114,7 +115,8 @@ _TARGET = typer.Option(None, "--target", help="Aim point subtracted before ident
                        "coordinates): numbers per position or per state, or 'log' for the "
                        "log's target.")
 _DT = typer.Option(None, "--dt", help="Sample time in s (default: the log's 'dt').")
-_OUTPUT = typer.Option(None, "-o", "--output", help="Write the model as JSON to this file.")
+_OUTPUT = typer.Option(None, "-o", "--output", help="Write the model to this file: JSON, or "
+                       "MATLAB A, B, dt when it ends in .mat.")
 
 
 @cli_errors
@@ -150,7 +152,7 @@ def identify_command(
         robust=robust,
         unit_eigenvalue=unit,
     )
-    written = res.model.save(output, force=force) if output is not None else None
+    written = save_model(res.model, output, force=force) if output is not None else None
     data = res.summary()
     data["output"] = written
     emit(data, _summary(str(log), res, written), as_json)

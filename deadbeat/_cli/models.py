@@ -17,6 +17,7 @@ from .common import (
     cli_errors,
     emit,
     matrix_table,
+    save_model,
 )
 
 __all__ = ["register"]
@@ -75,7 +76,8 @@ _MODEL_ARGUMENT = typer.Argument(
     "two-link-belt)."
 )
 _OUTPUT_OPTION = typer.Option(None, "-o", "--output",
-                              help="Write the discrete model as JSON to this file.")
+                              help="Write the discrete model to this file: JSON, or MATLAB "
+                              "A, B, dt when it ends in .mat.")
 _MODEL_OPTION = typer.Option(
     [], "--option", help="Choose a model option, NAME=CHOICE (repeatable), e.g. motor3=base."
 )
@@ -94,7 +96,7 @@ def derive(
     mech = load_energy_model(_energy_file(model), options=_options(option))
     lin = mech.linearize()
     disc = mech.to_discrete(dt)  # errors name the file (and discretization.dt when it is its)
-    written = disc.save(output, force=force) if output is not None else None
+    written = save_model(disc, output, force=force) if output is not None else None
     data = {
         "name": mech.name,
         "states": list(disc.states),

@@ -44,11 +44,18 @@ def register(app: typer.Typer) -> None:
                           progress=lambda name: bar.update(description=f"demo: {name}"))
 
         def human(con):
+            from ..hardware._demo import DEMO_UMAX
+
             con.print(f"identified belt period {result.belt_period:.4f} s; deadbeat gain "
-                      + ", ".join(f"{g:.5g}" for g in result.gain.ravel()))
+                      + ", ".join(f"{g:.6g}" for g in result.gain.ravel()))
             if result.onset is not None:
-                con.print(f"deadbeat stops settling below a limit of {result.onset:,.0f} DAC "
-                          "counts (the rig's real limit is 1300)")
+                con.print(f"on the identified model, deadbeat from the verification error "
+                          f"stops settling below a saturation level of {result.onset:,.0f} DAC "
+                          f"counts; the rig's motor saturates at {DEMO_UMAX:,.0f} (the "
+                          "paper's Fig. 10)")
+            con.print(f"verification moves (peak commands in DAC counts: the saturating "
+                      f"controller is limited to the rig's {DEMO_UMAX:,.0f}, the others only "
+                      "by the DAC's range):")
             for name, mv in result.moves.items():
                 settled = ("settled in " + f"{mv.settled_step * mv.timing.dt:.3f} s"
                            if mv.settled_step is not None else

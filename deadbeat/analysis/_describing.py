@@ -327,7 +327,7 @@ def loop_transfer(model: DiscreteModel, G, *, channel: int = 0) -> LoopTransfer:
 
 
 def _gain(model: DiscreteModel, G) -> np.ndarray:
-    G = np.atleast_2d(np.asarray(G, dtype=float))
+    G = np.atleast_2d(np.asarray(getattr(G, "G", G), dtype=float))  # or a DeadbeatGain
     if G.shape != (model.m, model.n):
         raise ModelError(f"G must be {model.m}x{model.n} (inputs x states), got {G.shape}")
     if not np.all(np.isfinite(G)):
@@ -662,7 +662,7 @@ def describing_function_table(model: DiscreteModel, G, *, channel: int | None = 
     >>> [r[-1] for r in rows]
     ['yes: stable (Loeb), the simulation settles into it', 'yes: unstable (Loeb)', 'no: L < 1']
     """
-    G = np.atleast_2d(np.asarray(G, dtype=float))
+    G = np.atleast_2d(np.asarray(getattr(G, "G", G), dtype=float))  # or a DeadbeatGain
     cands = (limit_cycle_candidates(model, G, channel=channel) if candidates is None
              else candidates)
     channels = range(model.m) if channel is None else (channel,)

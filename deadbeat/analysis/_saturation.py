@@ -242,7 +242,7 @@ def _tol(tol, x0) -> float:
 
 
 def _gain(model: DiscreteModel, G) -> np.ndarray:
-    G = np.atleast_2d(np.asarray(G, dtype=float))
+    G = np.atleast_2d(np.asarray(getattr(G, "G", G), dtype=float))  # or a DeadbeatGain
     if G.shape != (model.m, model.n):
         raise ModelError(f"G must be {model.m}x{model.n} (inputs x states), got {G.shape}")
     if not np.all(np.isfinite(G)):

@@ -1254,5 +1254,30 @@ def _model_meta(d: _Data, robust: bool, outliers: list[int], samples: int,
     }
     if isinstance(d.meta.get("units"), Mapping):
         meta["units"] = d.meta["units"]
+    limit = _log_input_limit(d.meta)
+    if limit is not None:  # the rig's command limit, so that --limit need not be given again
+        meta["dac_limit"] = limit
     return meta
+
+
+def _log_input_limit(log_meta: Mapping[str, Any]) -> float | list[float] | None:
+    """The input limit a log records: ``umax`` / ``dac_limit``, or its rig's DAC range.
+
+    A rig's DAC spans ``dac_min .. dac_max`` (-2048 .. 2047 for 12 bits): the
+    limit is the smaller magnitude, so that ``|u| <= limit`` is always sendable.
+    """
+    for key in ("umax", "dac_limit"):
+        value = log_meta.get(key)
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0:
+            return float(value)
+        if isinstance(value, list) and value and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in value):
+            return [float(v) for v in value]
+    rig = log_meta.get("rig")
+    if isinstance(rig, Mapping):
+        lo, hi = rig.get("dac_min"), rig.get("dac_max")
+        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (lo, hi)) \
+                and lo < 0 < hi:
+            return float(min(-lo, hi))
+    return None
 

@@ -43,7 +43,8 @@ from ._types import (
     read_text_file,
 )
 
-__all__ = ["LOG_FORMAT", "TestLog", "read_log", "LogWriter", "MAX_LOG_FILE_BYTES"]
+__all__ = ["LOG_FORMAT", "TestLog", "read_log", "LogWriter", "MAX_LOG_FILE_BYTES",
+           "TIME_COLUMNS", "TIME_STEP_RTOL"]
 
 #: The first line of a log file.
 LOG_FORMAT = "deadbeat-log/1"
@@ -57,6 +58,19 @@ _NAME_LIST_LIMITS = {"inputs": MAX_MODEL_INPUTS, "positions": MAX_MODEL_STATES /
                      "states": MAX_MODEL_STATES}
 
 _KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]*\Z")
+
+#: Names of a time column (seconds) from which a log without ``dt`` metadata gets its
+#: sample time.
+TIME_COLUMNS = ("time", "t", "time_s")
+#: Largest relative deviation of one step of a time column from the mean step. A time
+#: written with 4 significant digits (1/300 s as 0.003333) is off by 1.5e-4 relative;
+#: a log whose steps differ by more is sampled irregularly, and x(k+1) = A x(k) + B u(k)
+#: with one A does not describe it.
+TIME_STEP_RTOL = 1e-3
+#: The name given to pandas' unnamed index column (``DataFrame.to_csv``'s first column).
+INDEX_COLUMN = "index"
+#: Separators a spreadsheet writes instead of commas, and how to say them.
+_OTHER_SEPARATORS = {";": "semicolons (';')", "\t": "tabs"}
 _NAME_LIST_KEYS = ("inputs", "positions", "states")
 
 
@@ -263,6 +277,13 @@ def read_log(path: str | os.PathLike) -> TestLog:
     columns to use are named by the caller). An empty cell reads as NaN (a
     sample that is missing), which ``identify`` reports by row number.
 
+    A file written by ``pandas.DataFrame.to_csv`` reads as it is: its unnamed
+    first column (the index) is dropped when it holds the row numbers 0..N-1
+    and kept as column ``index`` otherwise. Without ``dt`` metadata, a column
+    named ``time`` (or ``t``, ``time_s``), in seconds and evenly spaced within
+    :data:`TIME_STEP_RTOL`, gives the sample time (``meta['dt']``, and
+    ``meta['time_column']`` names the column).
+
     Parameters
     ----------
     path : path-like
@@ -341,7 +362,19 @@ def _parse(text: str, source: str) -> TestLog:
             )
     if i >= len(lines):
         raise IdentificationError(f"{source}: expected a header row of column names, got none")
-    columns = [c.strip() for c in lines[i].rstrip("\r\n").split(",")]
+    header_text = lines[i].rstrip("\r\n")
+    for sep, said in _OTHER_SEPARATORS.items():
+        if sep in header_text and header_text.count(sep) >= header_text.count(","):
+            raise IdentificationError(
+                f"{source}, line {i + 1}: the columns are separated by {said}, as a spreadsheet "
+                "set to a decimal-comma language writes them; deadbeat reads comma-separated "
+                "values with '.' decimals: save the file as CSV with ',' between columns "
+                f"(header read: {header_text[:60]!r})"
+            )
+    columns = [c.strip() for c in header_text.split(",")]
+    pandas_index = len(columns) > 1 and not columns[0] and all(columns[1:])
+    if pandas_index:  # DataFrame.to_csv writes its index first, under an empty name
+        columns[0] = INDEX_COLUMN if INDEX_COLUMN not in columns else "_" + INDEX_COLUMN
     if any(not c for c in columns):
         raise IdentificationError(
             f"{source}, line {i + 1}: header row has an empty column name: {lines[i].strip()!r}"
@@ -362,7 +395,51 @@ def _parse(text: str, source: str) -> TestLog:
         )
         body.pop()
     data = _parse_rows(body, columns, source, header_line)
+    if pandas_index and data.shape[0] and np.array_equal(data[:, 0], np.arange(data.shape[0])):
+        # row numbers 0, 1, ... carry nothing: drop them (any other index is kept as a column)
+        columns, data = columns[1:], data[:, 1:]
+        meta.setdefault("index_column", "dropped: pandas row numbers 0..N-1")
+    if "dt" not in meta:
+        _dt_from_time_column(meta, columns, data, source)
     return TestLog(tuple(columns), data, meta, source=source)
+
+
+def _dt_from_time_column(meta: dict[str, Any], columns: Sequence[str], data: np.ndarray,
+                         source: str) -> None:
+    """Set ``meta['dt']`` from a uniform time column (seconds), if the log has one.
+
+    Raises
+    ------
+    IdentificationError
+        The time column is not finite, not increasing, or not uniform within
+        :data:`TIME_STEP_RTOL` (the message names the first bad row).
+    """
+    name = next((c for c in TIME_COLUMNS if c in columns), None)
+    if name is None or data.shape[0] < 2:
+        return
+    t = data[:, list(columns).index(name)]
+    where = f"{source}, column '{name}'"
+    if not np.all(np.isfinite(t)):
+        bad = int(np.nonzero(~np.isfinite(t))[0][0])
+        raise IdentificationError(f"{where}: the time at data row {bad} is not a number; "
+                                  "the sample time is read from this column (no 'dt' metadata)")
+    steps = np.diff(t)
+    dt = float((t[-1] - t[0]) / (t.size - 1))
+    if not dt > 0 or np.any(steps <= 0):
+        bad = int(np.nonzero(steps <= 0)[0][0]) + 1 if np.any(steps <= 0) else 1
+        raise IdentificationError(f"{where}: time must increase from row to row, but data row "
+                                  f"{bad} is at {t[bad]!r} s after {t[bad - 1]!r} s")
+    off = np.abs(steps - dt) > TIME_STEP_RTOL * dt
+    if np.any(off):
+        bad = int(np.nonzero(off)[0][0]) + 1
+        raise IdentificationError(
+            f"{where}: the samples are not evenly spaced: data row {bad} comes "
+            f"{steps[bad - 1]:.6g} s after the one before, the mean step is {dt:.6g} s "
+            f"(allowed: within {TIME_STEP_RTOL:g} of it, TIME_STEP_RTOL); identification "
+            "needs one sample time: resample the log, or give dt"
+        )
+    meta["dt"] = dt
+    meta["time_column"] = name
 
 
 def _parse_rows(body: list[str], columns: list[str], source: str, header_line: int) -> np.ndarray:

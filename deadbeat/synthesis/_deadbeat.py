@@ -130,6 +130,13 @@ def _default_tol(A: np.ndarray, B: np.ndarray) -> float:
 
 
 def _check_pair(A, B) -> tuple[np.ndarray, np.ndarray]:
+    if B is None:  # a model: anything with A and B (DiscreteModel, python-control StateSpace)
+        if not (hasattr(A, "A") and hasattr(A, "B")):
+            raise ModelError(f"give the pair A, B or a model with A and B (a DiscreteModel), "
+                             f"got only {type(A).__name__}")
+        A, B = A.A, A.B
+    elif hasattr(A, "A") and hasattr(A, "B") and not isinstance(A, np.ndarray):
+        raise ModelError("give a model alone, or the matrices A and B, not a model and B")
     A = np.array(A, dtype=float)
     if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape[0] == 0:
         raise ModelError(f"A must be a square matrix, got shape {A.shape}")
@@ -146,13 +153,14 @@ def _check_pair(A, B) -> tuple[np.ndarray, np.ndarray]:
     return A, B
 
 
-def controllability_staircase(A, B, *, tol: float | None = None) -> Staircase:
+def controllability_staircase(A, B=None, *, tol: float | None = None) -> Staircase:
     """Reduce ``(A, B)`` to controllability staircase form by orthogonal similarity.
 
     Parameters
     ----------
-    A : (n, n) array_like
-    B : (n, m) array_like
+    A : (n, n) array_like, or DiscreteModel
+        The state matrix, or a model (then ``B`` is left out).
+    B : (n, m) array_like, optional
     tol : float, optional
         Singular values at or below ``tol`` count as zero in the rank
         decisions (default SLICOT's ``n^2 eps max(||A||_F, ||B||_F)``).
@@ -360,13 +368,15 @@ def _staircase_gain(st: Staircase) -> np.ndarray:
     return F
 
 
-def deadbeat_gain(A, B, *, method: str = "default", tol: float | None = None) -> DeadbeatGain:
+def deadbeat_gain(A, B=None, *, method: str = "default",
+                  tol: float | None = None) -> DeadbeatGain:
     """Deadbeat state feedback ``u = G x``: ``A + B G`` nilpotent of the controllability index.
 
     Parameters
     ----------
-    A : (n, n) array_like
-    B : (n, m) array_like
+    A : (n, n) array_like, or DiscreteModel
+        The state matrix, or a model (then ``B`` is left out): ``deadbeat_gain(model)``.
+    B : (n, m) array_like, optional
         A vector is read as a single input column.
     method : {"default", "paper"}
         ``"paper"``: the paper's eq. (5)-(6) as read in ``docs/paper-notes.md`` (inverse
@@ -405,7 +415,10 @@ def deadbeat_gain(A, B, *, method: str = "default", tol: float | None = None) ->
     >>> dg = deadbeat_gain([[1, 1], [0, 1]], [[0.5], [1]])
     >>> dg.G.round(6).tolist(), dg.index
     ([[-1.0, -1.5]], 2)
-    """
+        >>> from deadbeat.models import load_model
+    >>> deadbeat_gain(load_model("experiment")).G.round(1).tolist()   # a model: its A and B
+    [[-104.7, 8942.0, -184.5, 12760.4]]
+"""
     if method not in _METHODS:
         raise ModelError(f"method must be one of {list(_METHODS)}, got {method!r}")
     A, B = _check_pair(A, B)
