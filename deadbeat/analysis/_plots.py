@@ -98,7 +98,8 @@ def plot_saturation_run(run, *, states=None, title: str | None = None):
         Its ``state_names``, ``state_units``, ``input_names`` and
         ``input_units`` label the curves and axes (the model's).
     states : sequence of str, optional
-        Other names for the legend (default: the run's, else ``e1..en``).
+        Names for the legend, used as given (default: the run's, each with its
+        unit where the units differ, else ``e1..en``).
     title : str, optional
 
     The horizontal axis is the time ``k dt`` in the model's time unit.
@@ -123,9 +124,14 @@ def plot_saturation_run(run, *, states=None, title: str | None = None):
     names = (list(states) if states is not None else list(run.state_names)
              or [f"e{i + 1}" for i in range(n)])
     common = _common_unit(run.state_units)
+    per_curve = states is None and common is None  # the run's own names: "motor (counts)"
     for i, name in enumerate(names):
-        unit = None if common is not None else unit_of(run.state_units, i)
+        unit = unit_of(run.state_units, i) if per_curve else None
         ax1.plot(t, run.states[:, i], label=axis_label(name, unit))
+    ylabel = axis_label("error", common)
+    distinct = list(dict.fromkeys(u for u in run.state_units if u))
+    if not per_curve and common is None and distinct:  # names given: the units on the axis
+        ylabel = "error\n(" + ";\n".join(distinct) + ")"
     inputs = list(run.input_names) or [f"u{j + 1}" for j in range(run.commands.shape[1])]
     for j in range(run.commands.shape[1]):
         ax2.step(t[:-1], run.commands[:, j], where="post", label=inputs[j])
@@ -133,7 +139,7 @@ def plot_saturation_run(run, *, states=None, title: str | None = None):
             ax2.axhline(run.limit[j], color="k", ls="--", lw=0.7,
                         label="limit" if j == 0 else None)
             ax2.axhline(-run.limit[j], color="k", ls="--", lw=0.7)
-    style_axes(ax1, xlabel="", ylabel=axis_label("error", common), legend=True)
+    style_axes(ax1, xlabel="", ylabel=ylabel, legend=True)
     style_axes(ax2, xlabel=time_label(run.time_unit),
                ylabel=axis_label("command", _common_unit(run.input_units)), legend=True)
     if title is None:

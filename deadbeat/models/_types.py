@@ -696,9 +696,11 @@ class DiscreteModel:
         if size > MAX_MODEL_FILE_BYTES:
             raise ModelFileError(f"larger than {MAX_MODEL_FILE_BYTES // 2**20} MiB (the largest "
                                  "model file read)", path=str(path))
+        from scipy.io.matlab import MatReadError
+
         try:
             data = scipy.io.loadmat(path, squeeze_me=True, chars_as_strings=True)
-        except (ValueError, TypeError, OSError, NotImplementedError) as exc:
+        except (MatReadError, ValueError, TypeError, OSError, NotImplementedError) as exc:
             raise ModelFileError(f"not a MATLAB .mat file scipy.io can read ({exc})",
                                  path=str(path)) from None
         for key in ("A", "B"):
@@ -722,10 +724,10 @@ class DiscreteModel:
 
         name = data.get("name")
         meta = {"name": name if isinstance(name, str) else path.stem, "source": str(path)}
-        A = np.atleast_2d(np.asarray(data["A"], dtype=float))
-        B = np.asarray(data["B"], dtype=float)
-        B = B.reshape(A.shape[0], -1) if B.ndim < 2 else B
         try:
+            A = np.atleast_2d(np.asarray(data["A"], dtype=float))
+            B = np.asarray(data["B"], dtype=float)
+            B = B.reshape(-1, 1) if B.ndim < 2 else B  # squeezed: a single input column
             dt = float(np.asarray(data[dt_key], dtype=float).reshape(-1)[0])
             return cls(A, B, dt, names("states"), names("inputs"), meta)
         except (TypeError, ValueError, IndexError) as exc:

@@ -59,6 +59,25 @@ def test_demo_shows_the_papers_findings_on_the_rig(demo_run):
         assert check.startswith("compiled with") or check.startswith("not compiled: no C"), name
 
 
+def test_demo_files_share_one_mode_and_the_report_says_what_it_holds(demo_run):
+    out, _ = demo_run
+    # report, PNG and C files get the mode the logs get (the user's umask), not 0600
+    expected = (out / "test-run.csv").stat().st_mode & 0o777
+    for name in ("report.html", "report.md", "fit.png", "model.json", "gains.json",
+                 "c-deadbeat/Makefile", "c-saturating/Makefile"):
+        assert (out / name).stat().st_mode & 0o777 == expected, name
+    md = (out / "report.md").read_text()
+    page = (out / "report.html").read_text()
+    assert "## Provenance" in md and "deadbeat 0.1.0" in md
+    for name in ("model.json", "test-run.csv", "move-pd.csv", "c-deadbeat/"):
+        assert f'<a href="{name}"' in page, name  # the files beside it, linked
+    assert "`" not in re.sub(r"<(style|code)\b.*?</\1>", "", page, flags=re.S)
+    from deadbeat.models import DiscreteModel
+
+    rho = max(abs(DiscreteModel.load(out / "model.json").eigenvalues()))
+    assert ("is unstable" in md) == (rho > 1 + 1e-9)
+
+
 def test_demo_never_overwrites_without_force(demo_run):
     out, _ = demo_run
     result = runner.invoke(app, ["demo", "-o", str(out), "--no-export"])
