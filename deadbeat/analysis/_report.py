@@ -23,6 +23,7 @@ import json
 import os
 import re
 import sys
+import urllib.parse
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -307,7 +308,8 @@ class Report:
             size = (_size(sum(p.stat().st_size for p in path.rglob("*") if p.is_file()))
                     if path.is_dir() else _size(path.stat().st_size))
             name = path.name + ("/" if path.is_dir() else "")
-            rows.append({"name": name, "href": name, "size": size, "note": note})
+            rows.append({"name": name, "href": urllib.parse.quote(name), "size": size,
+                         "note": note})
         return rows, warnings
 
     def _context(self, out: Path | None) -> dict[str, Any]:

@@ -22,7 +22,6 @@ from deadbeat.analysis import (
     robustness_study,
     saturated_deadbeat,
 )
-from deadbeat.models import load_model
 from deadbeat.synthesis import deadbeat_gain, dt_sweep, min_time_sequence
 
 E0 = [-30.0, -10.0, 0.0, 0.0]

@@ -185,8 +185,8 @@ def test_onset_printed_with_digits_that_tell_its_bracket_apart():
     # the experiment's onset scales with the error: from 2.57e-5 of the paper's move it is
     # about 4.73, where two decimals print the bracket as "4.73 .. 4.73"
     x0 = np.array([-30.0, -10.0, 0.0, 0.0]) * (4.73 / 183_929.55)
-    res = runner.invoke(app, ["saturate", "experiment", "--x0", ",".join(repr(float(v)) for v in x0),
-                              "--find-onset"])
+    text = ",".join(repr(float(v)) for v in x0)
+    res = runner.invoke(app, ["saturate", "experiment", "--x0", text, "--find-onset"])
     assert res.exit_code == 0, res.output
     m = re.search(r"S = ([\d.,]+) \(settles at ([\d.,]+), not at ([\d.,]+);",
                   " ".join(res.stdout.split()))
