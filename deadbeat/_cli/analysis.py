@@ -74,12 +74,15 @@ def _model_limit(model):
 def bracket_digits(lower: float, upper: float) -> int:
     """Significant digits that tell ``lower`` from ``upper`` apart (at least 6).
 
+    One more than the bracket's relative width needs, so that rounding never
+    prints both ends alike.
+
     Examples
     --------
     >>> from deadbeat._cli.analysis import bracket_digits
     >>> bracket_digits(4.7299990, 4.7300037)
-    8
-    >>> f"{4.7299990:.8g} {4.7300037:.8g}"
+    9
+    >>> f"{4.7299990:.9g} {4.7300037:.9g}"
     '4.729999 4.7300037'
     """
     width = abs(upper - lower)
