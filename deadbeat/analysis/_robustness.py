@@ -91,6 +91,29 @@ class RobustnessResult:
         """The most extra steps any settling draw took (None if none settled)."""
         return int(self.extra_steps.max()) if self.extra_steps.size else None
 
+    def plot(self, *, title: str | None = None):
+        """The number of draws against their extra steps to settle (failures apart).
+
+        Examples
+        --------
+        >>> from deadbeat.models import load_model
+        >>> from deadbeat.synthesis import deadbeat_gain
+        >>> from deadbeat.analysis import robustness_study
+        >>> m = load_model("experiment")
+        >>> r = robustness_study(m, deadbeat_gain(m), [-30, -10, 0, 0], perturb=0.01, draws=50)
+        >>> r.plot().axes[0].get_xlabel()
+        'extra steps to settle (samples)'
+        """
+        from .._plotting import new_figure, style_axes
+
+        fig, (ax,) = new_figure(rows=1)
+        hist = self.histogram()
+        ax.bar(list(hist), list(hist.values()), width=0.8, label="settled draws")
+        style_axes(ax, xlabel="extra steps to settle (samples)", ylabel="draws", legend=True,
+                   title=title or f"{self.draws} models within {self.perturb:.0%}: "
+                   f"{self.failed_fraction:.1%} never settle")
+        return fig
+
     def histogram(self) -> dict[int, int]:
         """Extra steps to the number of draws that took them."""
         values, counts = np.unique(self.extra_steps, return_counts=True)

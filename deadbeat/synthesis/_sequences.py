@@ -109,6 +109,37 @@ class ControlSequence:
         """Largest ``|u|`` over all inputs and steps."""
         return float(np.max(self.max_abs_u)) if self.U.size else 0.0
 
+    def plot(self, *, title: str | None = None):
+        """The commands (with their bounds) and the states' error against time.
+
+        Examples
+        --------
+        >>> from deadbeat.models import load_model
+        >>> from deadbeat.synthesis import min_time_sequence
+        >>> seq = min_time_sequence(load_model("experiment"), [-30, -10, 0, 0], umax=1300)
+        >>> [ax.get_ylabel() for ax in seq.plot().axes]
+        ['command (model input unit)', 'error x - target (model unit)']
+        """
+        from .._plotting import new_figure, style_axes
+
+        fig, (ax1, ax2) = new_figure((7.0, 5.0), rows=2, sharex=True)
+        t = np.arange(self.steps + 1) * self.dt
+        for j in range(self.U.shape[1]):
+            ax1.step(t[:-1], self.U[:, j], where="post", label=f"u{j + 1}")
+            if self.umax is not None:
+                ax1.axhline(self.umax[j], color="k", ls="--", lw=0.7,
+                            label="bound" if j == 0 else None)
+                ax1.axhline(-self.umax[j], color="k", ls="--", lw=0.7)
+        err = self.states - self.target
+        for i in range(err.shape[1]):
+            ax2.plot(t, err[:, i], "o-", ms=3, label=f"x{i + 1}")
+        style_axes(ax1, xlabel="", ylabel="command (model input unit)", legend=True)
+        style_axes(ax2, xlabel="time (model time unit)", ylabel="error x - target (model unit)",
+                   legend=True)
+        fig.suptitle(title or f"{self.method} sequence: {self.steps} steps, peak "
+                     f"{self.peak:.6g}", fontsize=10)
+        return fig
+
     @property
     def peak_ratio(self) -> float | None:
         """Largest ``|u_i(k)| / umax_i`` (``None`` without bounds)."""

@@ -140,6 +140,28 @@ class DtSweep:
         """The smallest peak."""
         return float(np.min(self.peaks))
 
+    def plot(self, *, title: str | None = None):
+        """The peak control against the sample time (log scale), the modes' periods marked.
+
+        Examples
+        --------
+        >>> from deadbeat.synthesis import dt_sweep
+        >>> fig = dt_sweep("flexible-arm", [-0.0389, 1.08, 0, 0], [0.05, 0.08, 0.1]).plot()
+        >>> fig.axes[0].get_xlabel()
+        'sample time (model time unit)'
+        """
+        from .._plotting import new_figure, style_axes
+
+        fig, (ax,) = new_figure(rows=1)
+        ax.semilogy(self.dts, self.peaks, "o-", ms=3, label="peak |u|")
+        for i, period in enumerate(p for p in self.periods if p <= float(np.max(self.dts))):
+            ax.axvline(period, color="C3", lw=0.8, ls="--",
+                       label="period of a mode" if i == 0 else None)
+        style_axes(ax, xlabel="sample time (model time unit)",
+                   ylabel="peak |u| (model input unit)", log=True,
+                   title=title or f"Peak of the {self.steps}-step sequence against dt")
+        return fig
+
     def rows(self) -> list[dict]:
         """One dict per sample time (``dt``, ``dt_over_period``, ``peak``, ``U``)."""
         period = self.periods[0] if self.periods else None

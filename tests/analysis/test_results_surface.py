@@ -81,7 +81,10 @@ def test_every_figure_is_labelled_titled_and_its_legend_covers_no_data(experimen
     U = np.full((30, 1), 448.0)
     figures = [plot_describing_function(), plot_crossing_function(loop_transfer(m, G)),
                plot_model_against_data(m, m.simulate(np.zeros(4), U), U),
-               saturated_deadbeat(m, G, E0, limit=150_000).plot()]
+               saturated_deadbeat(m, G, E0, limit=150_000).plot(),
+               min_time_sequence(m, E0, umax=1300).plot(),
+               robustness_study(m, G, E0, perturb=0.05, draws=200).plot(),
+               dt_sweep("flexible-arm", [-0.0389, 1.08, 0, 0], np.linspace(0.02, 0.16, 30)).plot()]
     for fig in figures:
         assert figure_problems(fig) == [], fig
     # and every figure of the paper's reproduction
