@@ -28,8 +28,14 @@ def output_error(path: str | os.PathLike, exc: OSError, step: str = "") -> Outpu
     >>> from deadbeat._files import output_error
     >>> str(output_error("/sys/x.json", PermissionError(errno.EACCES, "Permission denied")))
     'cannot write /sys/x.json: Permission denied'
+    >>> str(output_error("/dev/null/x", NotADirectoryError(errno.ENOTDIR, "Not a directory")))
+    'cannot write /dev/null/x: /dev/null is a file, not a folder'
     """
     reason = exc.strerror or str(exc)
+    if isinstance(exc, NotADirectoryError):  # say which part of the path is a file
+        blocker = next((p for p in Path(path).parents if p.exists() and not p.is_dir()), None)
+        if blocker is not None:
+            reason = f"{blocker} is a file, not a folder"
     return OutputPathError(f"cannot write {os.fspath(path)}: {step}{reason}")
 
 

@@ -68,9 +68,6 @@ class CertifiedRegion:
         The SDP solver that produced it.
     """
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     alpha: float
     x0: np.ndarray
     P: np.ndarray
@@ -78,6 +75,9 @@ class CertifiedRegion:
     limit: np.ndarray
     contraction: float
     solver: str
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     def contains(self, x) -> bool:
         """Whether ``x`` lies in the certified ellipsoid."""

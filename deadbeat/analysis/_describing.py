@@ -212,9 +212,6 @@ class LoopTransfer:
         ``d_0 = 1 .. d_n``.
     """
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     A: np.ndarray
     b: np.ndarray
     g: np.ndarray
@@ -222,6 +219,9 @@ class LoopTransfer:
     channel: int
     numerator: np.ndarray
     denominator: np.ndarray
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def n(self) -> int:

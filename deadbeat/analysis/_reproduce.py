@@ -89,12 +89,12 @@ class Comparison:
 class Reproduction:
     """What :func:`reproduce` produced: the comparisons, the report and where it went."""
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     comparisons: tuple[Comparison, ...]
     report: Report
     path: Path | None
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def all_ok(self) -> bool:

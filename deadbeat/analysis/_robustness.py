@@ -73,9 +73,6 @@ class RobustnessResult:
         Settling tolerance used.
     """
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     perturb: float
     draws: int
     seed: int
@@ -85,6 +82,9 @@ class RobustnessResult:
     failed_fraction: float
     spectral_radius: np.ndarray
     tol: float
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def max_extra_steps(self) -> int | None:

@@ -126,9 +126,6 @@ class SaturationRun:
         The unit of ``dt`` (``"s"``, or a normalized time unit).
     """
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     states: np.ndarray
     commands: np.ndarray
     settled_step: int | None
@@ -149,6 +146,9 @@ class SaturationRun:
     state_units: tuple[str, ...] = ()
     input_units: tuple[str, ...] = ()
     time_unit: str = "s"
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def settled(self) -> bool:

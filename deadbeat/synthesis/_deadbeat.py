@@ -60,15 +60,15 @@ class DeadbeatGain:
         ``"default"`` or ``"paper"``.
     """
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     G: np.ndarray
     index: int
     controllability_indices: tuple[int, ...]
     closed_loop_eigenvalues: np.ndarray
     nilpotency_residual: float
     method: str
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def K(self) -> np.ndarray:
@@ -108,13 +108,13 @@ class Staircase:
         controllable subspace.
     """
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     Q: np.ndarray
     H: np.ndarray
     B: np.ndarray
     blocks: tuple[int, ...]
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def controllable_dimension(self) -> int:

@@ -89,9 +89,6 @@ class ControlSequence:
         The bounds the sequence was designed for.
     """
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     U: np.ndarray
     steps: int
     max_abs_u: np.ndarray
@@ -103,6 +100,9 @@ class ControlSequence:
     target: np.ndarray = field(repr=False)
     states: np.ndarray = field(repr=False)
     umax: np.ndarray | None = None
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def peak(self) -> float:

@@ -229,14 +229,14 @@ class Shaper:
         The EI shaper's vibration level at the design frequency (0 for ZV, ZVD).
     """
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     kind: str
     times: np.ndarray
     amplitudes: np.ndarray
     modes: tuple[VibrationMode, ...]
     tolerance: float = 0.0
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def duration(self) -> float:
@@ -443,9 +443,6 @@ class ShapedMove:
         identified ``experiment`` has 1.018 and 0.967) it drifts.
     """
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     unshaped: np.ndarray
     commands: np.ndarray
     states: np.ndarray
@@ -456,6 +453,9 @@ class ShapedMove:
     tol: float
     dt: float
     holds_start: bool = True
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def settle_time(self) -> float | None:

@@ -121,14 +121,14 @@ class DtSweep:
         ``dts`` as fractions of a period.
     """
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     dts: np.ndarray
     peaks: np.ndarray
     steps: int
     sequences: tuple[ControlSequence, ...]
     periods: tuple[float, ...]
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def best_dt(self) -> float:
@@ -232,15 +232,15 @@ class StepsSweep:
     sequences : tuple of ControlSequence
     """
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     steps: np.ndarray
     dts: np.ndarray
     totals: np.ndarray
     peaks: np.ndarray
     level: float
     sequences: tuple[ControlSequence, ...]
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def spread(self) -> float:
@@ -463,14 +463,14 @@ class SwitchOnSweep:
     dt : float
     """
 
-    def __repr__(self) -> str:
-        return short_repr(self)
-
     times: np.ndarray
     peaks: np.ndarray
     errors: np.ndarray
     sequences: tuple[ControlSequence, ...]
     dt: float
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     def rows(self) -> list[dict]:
         """One dict per switch-on time (``t_on``, ``peak``, ``error``, ``U``)."""

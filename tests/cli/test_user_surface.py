@@ -201,3 +201,11 @@ def test_robustness_says_when_the_nominal_loop_does_not_settle():
     assert res.exit_code == 0, res.output
     assert "None" not in res.stdout
     assert "the nominal loop does not settle within 40 steps" in " ".join(res.stdout.split())
+
+
+@pytest.mark.parametrize("command", ["demo", "reproduce"])
+def test_report_folder_that_cannot_be_made_is_one_sentence(command):
+    res = _deadbeat(command, "-o", "/dev/null/x")
+    assert res.returncode == 2 and res.stdout == ""
+    assert res.stderr == ("error: cannot write /dev/null/x: /dev/null is a file, not a "
+                          "folder\n")
