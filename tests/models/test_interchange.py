@@ -166,7 +166,11 @@ def test_identified_model_keeps_the_rigs_limit_and_units(tmp_path):
     with SimRig() as rig:
         run = test_run(rig, tmp_path / "run.csv")
     model = identify(run.path, robust=True).model
-    assert model.recorded_limits().tolist() == [2047.0]  # the 12-bit DAC's -2048..2047
+    log = read_log(run.path)
+    rig = log.meta["rig"]
+    # the actuator limit the log records, else the range of the rig's DAC (-2048..2047)
+    expected = log.meta.get("umax", min(-rig["dac_min"], rig["dac_max"]))
+    assert model.recorded_limits().tolist() == np.atleast_1d(expected).astype(float).tolist()
     assert model.input_units == ("DAC counts",)
     assert model.state_units[0] == "encoder counts"
     assert model.state_units[2] == "encoder counts per sample"
