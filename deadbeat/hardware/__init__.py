@@ -3,11 +3,16 @@
     Rig (protocol) <- SimRig (in-process) | SerialRig (pyserial: a board, or the
     emulator at socket://127.0.0.1:PORT serving a SimRig)
     SampleLoop: fixed period, timing statistics, safety, every sample logged
-    procedures: test_run (identification data), move (verification), session
+    procedures: test_run (identification data: the paper's run or a designed one),
+    move (verification), session
+    board firmware: write_board (the C core, its interface and the POSIX host build,
+    generated with an exported controller); run_on_board (the controller on the board)
 """
 
 from ._demo import DemoResult, demo
 from ._emulator import run_emulator
+from ._excitation import EXCITATIONS, ExcitationDesign, OneWayExcitation, design_excitation
+from ._firmware import BoardFirmware, check_board_target, write_board
 from ._loop import (
     LOG_COLUMNS,
     MAX_RUN_SAMPLES,
@@ -16,8 +21,18 @@ from ._loop import (
     TimingStats,
     timing_stats,
 )
+from ._onboard import (
+    BOARD_CONTROLLERS,
+    OnBoardController,
+    OnBoardSample,
+    board_controller,
+    controller_description,
+    controller_fingerprint,
+    run_on_board,
+)
 from ._procedures import (
     CONTROLLERS,
+    DEFAULT_UMAX,
     MoveAborted,
     MoveInterrupted,
     MoveResult,
@@ -27,6 +42,7 @@ from ._procedures import (
     move,
     oscillation_period,
     rig_terminal_horizon,
+    rig_torque_limit,
     session,
     settling,
     test_run,
@@ -37,7 +53,23 @@ from ._serial import SerialRig
 from ._simrig import DEFAULT_SIMRIG_CONFIG, SimPlant, SimRig, SimRigConfig, load_simrig_config
 
 __all__ = [
+    "BOARD_CONTROLLERS",
+    "BoardFirmware",
+    "OnBoardController",
+    "OnBoardSample",
+    "board_controller",
+    "check_board_target",
+    "controller_description",
+    "controller_fingerprint",
+    "run_on_board",
+    "write_board",
     "run_emulator",
+    "EXCITATIONS",
+    "ExcitationDesign",
+    "OneWayExcitation",
+    "design_excitation",
+    "DEFAULT_UMAX",
+    "rig_torque_limit",
     "DemoResult",
     "demo",
     "CONTROLLERS",

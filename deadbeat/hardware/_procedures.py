@@ -18,6 +18,7 @@ rounded (half away from zero) and limited to the DAC range.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from collections.abc import Sequence
@@ -64,6 +65,8 @@ __all__ = [
     "wait_for_rest",
     "rig_terminal_horizon",
     "TERMINAL_BELT_PERIODS",
+    "DEFAULT_UMAX",
+    "rig_torque_limit",
 ]
 
 class MoveInterrupted(RigError):
@@ -139,6 +142,9 @@ def _close_out(rig: Rig, writer, what: str, log) -> bool:
 PAPER_PD_GAINS = (0.5, 3.0)
 #: Controllers a move can run.
 CONTROLLERS = ("pd", "deadbeat", "saturating", "shaped")
+#: The saturating controller's command limit on a host-run move when none is given: the
+#: paper's rig's torque saturation (Fig. 10), DAC counts.
+RIG_UMAX = 1300.0
 #: Settled: every position error within this many counts. Stiction holds the rig still
 #: wherever the command is below ~350 DAC counts, and the gearhead backlash is 120 counts
 #: at the motor pulley, so a few tens of counts is as close as a fixed-gain loop can hold.
@@ -230,6 +236,12 @@ class TestRunResult:
     loop : LoopResult
     meta : dict
         The log's header metadata.
+    belt_mode : ModeEstimate or None
+        With ``assess``: the shortest-period oscillatory mode of the robust
+        least-squares fit of the log, with the standard errors of its period and
+        damping: how well the run knows the belt mode.
+    warnings : tuple of str
+        With ``assess``: what the fit says about the model (``identify``'s warnings).
     """
 
     __test__ = False  # not a pytest test class
@@ -238,14 +250,33 @@ class TestRunResult:
     rows: int
     loop: LoopResult
     meta: dict
+    belt_mode: Any = None
+    warnings: tuple[str, ...] = ()
+
+
+#: The torque limit of a rig that does not say (the paper's rig, Fig. 10), DAC counts.
+DEFAULT_UMAX = 1300.0
+
+
+def rig_torque_limit(rig: Rig) -> float:
+    """The command beyond which the rig's torque no longer grows, DAC counts: a simulated
+    rig's ``torque_limit_counts``, else ``DEFAULT_UMAX`` (the paper's rig), and never more
+    than the DAC range."""
+    info = rig.info()
+    config = getattr(rig, "config", None)
+    limit = float(getattr(config, "torque_limit_counts", DEFAULT_UMAX))
+    return min(limit, float(info.dac_max), float(-info.dac_min))
 
 
 def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
              premove_time: float = 10.0, override: int = 448, override_steps: int = 6,
              gains: tuple[float, float] = PAPER_PD_GAINS,
              target: Sequence[float] = (9000, 3000), samples: int = 41, force: bool = False,
-             realtime: bool | None = None, max_overruns: int = 5) -> TestRunResult:
-    """Run the paper's identification test and log it.
+             realtime: bool | None = None, max_overruns: int = 5,
+             excitation: str = "override", duration: float | None = None,
+             umax: float | None = None, travel: float = DEFAULT_TRAVEL,
+             assess: bool = True) -> TestRunResult:
+    """Run an identification test and log it: the paper's, or a designed one.
 
     Parameters
     ----------
@@ -253,8 +284,9 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     path : path-like
         The log file (not overwritten unless ``force``).
     premove : int, optional
-        Command held before the logged samples (the paper: -448 for about 10 s), so
-        that the run starts with a velocity; 0 with ``premove_time=0`` starts at rest.
+        ``override``: command held before the logged samples (the paper: -448 for
+        about 10 s), so that the run starts with a velocity; 0 with ``premove_time=0``
+        starts at rest.
     premove_time : float, optional
         How long, s.
     override : int, optional
@@ -266,11 +298,27 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     target : (float, float), optional
         The PD law's aim point, counts.
     samples : int, optional
-        Logged samples (the paper: 41 at 5 ms).
+        ``override``: logged samples (the paper: 41 at 5 ms).
     force : bool, optional
         Overwrite ``path``.
     realtime, max_overruns : optional
         Passed to :class:`SampleLoop`.
+    excitation : {"override", "prbs", "chirp"}, optional
+        The design (:mod:`deadbeat.hardware._excitation`): the paper's override and
+        PD law, or a one-directional PRBS or chirp on a slow speed loop.
+    duration : float, optional
+        Logged time, s: ``prbs`` and ``chirp`` (default 2 s); for ``override`` it
+        sets ``samples``.
+    umax : float, optional
+        The rig's torque limit, DAC counts: no command beyond it (default:
+        :func:`rig_torque_limit`; recorded as the log's ``umax``, where
+        ``identify`` clips).
+    travel : float, optional
+        Counts either side of the start the counters may move (designed runs:
+        the cruise speed is chosen to stay within it, and the run stops if not).
+    assess : bool, optional
+        Identify the log (robust mode) and report the belt mode's period and
+        damping with their standard errors.
 
     Returns
     -------
@@ -280,10 +328,11 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     ------
     RigError
         Fewer than 2 ``samples``, a negative ``override_steps`` or ``premove_time``,
-        a command outside the DAC range, a ``target`` of the wrong length; or the
-        run aborted: "the test run aborted at sample K: " the cause (the rig's
-        fault first), what commanding 0 did, and the log, which keeps every sample
-        taken.
+        a command outside the DAC range or beyond ``umax``, a ``target`` of the
+        wrong length, an unknown ``excitation`` or a bad ``duration``, ``umax`` or
+        ``travel``; or the run aborted (the rig failed or left the travel limit):
+        "the test run aborted at sample K: " the cause (the rig's fault first),
+        what commanding 0 did, and the log, which keeps every sample taken.
     MoveInterrupted
         Ctrl-C (DAC at 0, the log intact).
     FileExistsError
@@ -296,14 +345,32 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     >>> from deadbeat.models import identify
     >>> path = os.path.join(tempfile.mkdtemp(), "test.csv")
     >>> with SimRig() as rig:
-    ...     run = test_run(rig, path)
-    >>> run.rows, identify(path).model.states
-    (41, ('motor', 'load', 'motor_diff', 'load_diff'))
+    ...     run = test_run(rig, path, assess=False)
+    >>> run.rows, run.meta["umax"], identify(path).model.states
+    (41, [1300.0], ('motor', 'load', 'motor_diff', 'load_diff'))
     """
     from ..models import LogWriter
     from ..synthesis import CountsController, LinearFeedback
+    from ._excitation import EXCITATIONS, OneWayExcitation, design_excitation
 
     info = rig.info()
+    if excitation not in EXCITATIONS:
+        raise RigError(f"excitation must be one of {', '.join(EXCITATIONS)}, got "
+                       f"'{excitation}'")
+    limit = rig_torque_limit(rig) if umax is None else float(umax)
+    if not (math.isfinite(limit) and limit > 0):
+        raise RigError(f"umax must be a positive number of DAC counts, got {umax!r}")
+    one_way = excitation != "override"
+    if duration is not None and not one_way:
+        if not (math.isfinite(duration) and duration > 0):
+            raise RigError(f"duration must be a positive number of seconds, got {duration}")
+        samples = max(2, int(round(duration / info.dt)) + 1)
+    design = design_excitation(excitation, dt=info.dt, duration=2.0 if duration is None
+                               else duration, umax=limit, travel=float(travel))
+    if one_way:
+        samples = design.samples
+    else:
+        design = dataclasses.replace(design, samples=int(samples))
     if samples < 2:
         raise RigError(f"a test run needs at least 2 samples, got {samples}")
     if override_steps < 0 or premove_time < 0:
@@ -311,46 +378,71 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     for name, v in (("premove", premove), ("override", override)):
         if not info.dac_min <= int(v) <= info.dac_max:
             raise RigError(f"{name} must lie in {info.dac_min}..{info.dac_max}, got {v}")
+        if not one_way and abs(int(v)) > limit:
+            raise RigError(f"{name} {v} is beyond the rig's torque limit {limit:g}")
     target = [float(t) for t in target]
     if len(target) != len(info.counter_channels):
         raise RigError(f"target needs {len(info.counter_channels)} counts, got {len(target)}")
+    lo, hi = max(info.dac_min, -math.floor(limit)), min(info.dac_max, math.floor(limit))
     pd = CountsController(LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), aim=target,
-                          dac_range=(info.dac_min, info.dac_max))
+                          dac_range=(lo, hi))
     meta = {
         "dt": info.dt,
         "inputs": ["dac"],
         "positions": ["motor", "load"],
-        "target": target,
         "procedure": "test-run",
-        "controller": "pd",
-        "gains": [[gains[0], 0.0, gains[1], 0.0]],
-        "premove": {"command": int(premove), "time": premove_time},
-        "override": {"command": int(override), "steps": override_steps},
+        "umax": [limit],
+        "excitation": design.to_meta(),
         "units": {"positions": "encoder counts", "inputs": "DAC counts", "time": "s"},
         **_rig_meta(rig),
     }
+    if one_way:
+        # one direction throughout: Coulomb friction is a constant the fit carries
+        meta["offset"] = True
+    else:
+        meta.update({
+            "target": target,
+            "controller": "pd",
+            "gains": [[gains[0], 0.0, gains[1], 0.0]],
+            "premove": {"command": int(premove), "time": premove_time},
+            "override": {"command": int(override), "steps": override_steps},
+        })
     log = LogWriter(path, LOG_COLUMNS, meta, force=force)
     log.open()  # fails now, before the rig moves, if the file exists
     stage = "the test run's pre-move"
     try:
-        if premove_time > 0:
-            n = max(1, round(premove_time / info.dt))
-            pre = SampleLoop(rig, realtime=realtime).run(lambda k, x: int(premove), steps=n)
+        if one_way:
+            wait_for_rest(rig, realtime=realtime)
+            rig.zero()  # at rest: the belt relaxed at the counters' zero
+            ctrl = OneWayExcitation(design)
+            pre = SampleLoop(rig, realtime=realtime).run(lambda k, x: ctrl.premove(x),
+                                                         steps=design.premove_samples)
+            policy = ctrl.step
+            limits = [(-float(travel), float(travel))] * len(info.counter_channels)
+        else:
+            pre = None
+            if premove_time > 0:
+                n = max(1, round(premove_time / info.dt))
+                pre = SampleLoop(rig, realtime=realtime).run(lambda k, x: int(premove),
+                                                             steps=n)
+            limits = None
+        if pre is not None:
             if pre.reason == "interrupted":
                 raise MoveInterrupted("the test run was interrupted by Ctrl-C during the "
                                       "pre-move (DAC at 0; nothing logged)")
             if pre.reason != "done":
                 raise RigError(f"at sample {pre.samples}: {pre.message}")
         stage = "the test run"
-        rig.zero()
-        pd.reset()
+        if not one_way:
+            rig.zero()
+            pd.reset()
 
-        def policy(k: int, x: np.ndarray):
-            u = pd.step(x)  # keep the differencing current through the override
-            return [int(override)] if k < override_steps else u
+            def policy(k: int, x: np.ndarray):
+                u = pd.step(x)  # keep the differencing current through the override
+                return [int(override)] if k < override_steps else u
 
-        loop = SampleLoop(rig, log=log, realtime=realtime, max_overruns=max_overruns).run(
-            policy, steps=samples - 1)
+        loop = SampleLoop(rig, log=log, realtime=realtime, max_overruns=max_overruns,
+                          travel_limit=limits).run(policy, steps=samples - 1)
     except BaseException as exc:
         fault = _failed(exc, rig, log, stage, path)
         if fault is exc:
@@ -362,7 +454,27 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     if loop.reason != "done":
         raise RigError(f"the test run aborted at sample {loop.samples}: {loop.message}; DAC at 0; "
                        f"log: {path}")
-    return TestRunResult(Path(path), log.rows, loop, meta)
+    belt, notes = None, ()
+    if assess:
+        belt, notes = _assess(Path(path))
+    return TestRunResult(Path(path), log.rows, loop, meta, belt, notes)
+
+
+def _assess(path: Path):
+    """The belt mode (shortest-period oscillatory mode) of the log's robust fit, with its
+    standard errors, and the fit's warnings."""
+    import warnings as _warnings
+
+    from ..errors import IdentificationError
+    from ..models import IdentificationWarning, identify
+
+    try:
+        with _warnings.catch_warnings():
+            _warnings.simplefilter("ignore", IdentificationWarning)
+            res = identify(path, robust=True)
+    except IdentificationError as exc:
+        return None, (str(exc),)
+    return (res.modes[0] if res.modes else None), tuple(res.warnings)
 
 
 test_run.__test__ = False  # a procedure, not a pytest test, despite the name
@@ -437,6 +549,7 @@ class MoveResult:
             "samples": int(self.commands.shape[0]),
             "reason": self.reason,
             "tol": self.tol,
+            "on_board": bool(self.meta.get("on_board", False)),
             "timing": self.timing.as_dict(),
             "log": None if self.log is None else str(self.log),
         }
@@ -539,6 +652,41 @@ def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_k
     raise RigError(f"controller must be one of {', '.join(CONTROLLERS)}, got '{kind}'")
 
 
+def _check_on_board(rig: Rig, model, controller: str, umax, mode: str, target) -> dict:
+    """Refuse an on-board move the board cannot run as asked; the log's controller metadata."""
+    from ._onboard import BOARD_CONTROLLERS, board_umax, controller_description
+    from ._onboard import controller_fingerprint as fingerprint
+
+    info = rig.info()
+    if controller not in BOARD_CONTROLLERS:
+        raise RigError(f"an on-board move runs the board's own controller, one of "
+                       f"{', '.join(BOARD_CONTROLLERS)}; got '{controller}'")
+    if model is None:
+        raise RigError(f"an on-board {controller} move needs the model the board's controller "
+                       "was exported from (its hash is checked against the board's)")
+    if np.any(target != np.round(target)):
+        raise RigError(f"an on-board move's target must be whole counts, got {target.tolist()}")
+    limit = board_umax(model, umax)
+    kind_mode = mode if controller == "saturating" else None
+    expected = fingerprint(model, controller=controller, umax=limit, mode=kind_mode,
+                           dac_range=(info.dac_min, info.dac_max))
+    what = controller_description(model, controller=controller, umax=limit, mode=kind_mode)
+    url = getattr(rig, "url", "the rig")
+    if not getattr(info, "controller_hash", None):
+        raise RigError(f"the rig at {url} runs no on-board controller (a board exported with "
+                       "'deadbeat export-c MODEL --controller ... --board' speaking protocol "
+                       "version 3 does)")
+    if info.controller_hash != expected:
+        raise RigError(
+            f"the board at {url} runs another controller than this host expects: the board's "
+            f"hash is {info.controller_hash:016x} ('{info.name}'), the host's "
+            f"{expected:016x} ({what}); re-export (deadbeat export-c MODEL --controller "
+            f"{controller} --board) and reflash the board, or give the host the model and "
+            "options the board was exported with")
+    return {"on_board": True, "controller_hash": f"{expected:016x}", "board": info.name,
+            "umax": None if limit is None else limit.tolist(), "mode": kind_mode}
+
+
 def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
          controller: str = "pd", duration: float = 10.0, log: str | os.PathLike | None = None,
          force: bool = False, tol: float = DEFAULT_TOL, rate_tol: float = DEFAULT_RATE_TOL,
@@ -547,7 +695,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
          travel: float | Sequence[tuple[float, float]] | None = DEFAULT_TRAVEL,
          realtime: bool | None = None, stop_when_settled: bool = True,
          from_rest: bool = True, max_overruns: int = 5, horizon: int | None = None,
-         mode: str = "robust") -> MoveResult:
+         mode: str = "robust", on_board: bool = False) -> MoveResult:
     """Move to ``target`` under one of :data:`CONTROLLERS` and judge the result.
 
     Parameters
@@ -574,7 +722,9 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         PD gains (``pd`` and ``shaped``).
     umax : float, optional
         Command limit of the saturating controller (the rig's torque saturation,
-        1300 DAC counts on the paper's rig).
+        1300 DAC counts on the paper's rig); with ``on_board``, the limit the board's
+        controller was exported with (None: the model's recorded limit, as
+        ``export-c``).
     horizon : int, optional
         The saturating controller's terminal horizon, samples (default
         :func:`rig_terminal_horizon`: 1.1 belt periods, gentle enough for the
@@ -594,6 +744,12 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     from_rest : bool, optional
         First hold 0 until the rig is at rest (:func:`wait_for_rest`), so that the
         move starts from a rest position as the paper's Figs. 8-9 did.
+    on_board : bool, optional
+        Run the board's own controller in its sample interrupt (protocol version 3,
+        :func:`run_on_board`) instead of the host's: ``controller`` (deadbeat or
+        saturating), ``model``, ``umax`` and ``mode`` must be those the board was
+        exported with (their hash is checked against the board's). The samples are
+        logged and the move judged exactly as a host-run move.
 
     Returns
     -------
@@ -602,7 +758,9 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     Raises
     ------
     RigError
-        A model that does not fit the rig; or the move aborted: "the CONTROLLER
+        A model that does not fit the rig; on-board, a board that runs no controller
+        or another one than ``model`` and the options say (a stale firmware), or a
+        target that is not whole counts; or the move aborted: "the CONTROLLER
         move aborted at sample K: " the cause (a rig fault first, or a safety stop:
         the travel limit, overruns in a row, a trip of the board's watchdog), what
         commanding 0 did, and the log, which keeps every sample taken. A move that
@@ -633,10 +791,16 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
                        f"{list(target)}")
     if not duration > 0:
         raise RigError(f"duration must be positive, got {duration}")
-    ctrl, schedule, ctrl_meta = _controller(controller, model, gains=gains, umax=float(umax),
-                                            shaper_kind=shaper, dt=dt, horizon=horizon,
-                                            mode=mode)
-    counts_ctrl = CountsController(ctrl, aim=target_arr, dac_range=(info.dac_min, info.dac_max))
+    if on_board:
+        schedule, ctrl_meta = None, _check_on_board(rig, model, controller, umax, mode,
+                                                    target_arr)
+        counts_ctrl = None
+    else:
+        ctrl, schedule, ctrl_meta = _controller(
+            controller, model, gains=gains, umax=float(RIG_UMAX if umax is None else umax),
+            shaper_kind=shaper, dt=dt, horizon=horizon, mode=mode)
+        counts_ctrl = CountsController(ctrl, aim=target_arr,
+                                       dac_range=(info.dac_min, info.dac_max))
     steps = max(1, math.ceil(duration / dt - 1e-9))
     window = max(2, math.ceil(settle_time / dt))
     meta = {
@@ -658,44 +822,55 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         writer.open()
     what = f"the {controller} move"
     stage = what
-    try:
-        if from_rest:
-            stage = f"the {controller} move's wait for the rig to come to rest"
-            wait_for_rest(rig, realtime=realtime)
-            stage = what
-        if zero:
-            rig.zero()
-        start = rig.read()
-        counts_ctrl.reset()
-        calm = 0
+    # one guard from the wait for rest to the close-out: a Ctrl-C that comes between the
+    # loop's end and the close-out (a second one, say) is counted, never raised mid-shutdown
+    with _SigintGuard() as guard:
+        try:
+            if from_rest:
+                stage = f"the {controller} move's wait for the rig to come to rest"
+                wait_for_rest(rig, realtime=realtime)
+                stage = what
+            if zero:
+                rig.zero()
+            start = rig.read()
+            calm = 0
 
-        def policy(k: int, x: np.ndarray):
-            nonlocal calm
-            if schedule is not None:
-                s, a = schedule
-                frac = float(a[s <= k].sum())
-                counts_ctrl.aim = start + frac * (target_arr - start)
-            u = counts_ctrl.step(x)
-            st = counts_ctrl.state
-            settled = (np.max(np.abs(x - target_arr)) <= tol and st is not None
-                       and np.max(np.abs(st[2:])) <= rate_tol)
-            calm = calm + 1 if settled else 0
-            if stop_when_settled and calm >= window:
-                return None
-            return u
+            def policy(k: int, x: np.ndarray):
+                nonlocal calm
+                if schedule is not None:
+                    s, a = schedule
+                    frac = float(a[s <= k].sum())
+                    counts_ctrl.aim = start + frac * (target_arr - start)
+                u = counts_ctrl.step(x)
+                st = counts_ctrl.state
+                settled = (np.max(np.abs(x - target_arr)) <= tol and st is not None
+                           and np.max(np.abs(st[2:])) <= rate_tol)
+                calm = calm + 1 if settled else 0
+                if stop_when_settled and calm >= window:
+                    return None
+                return u
 
-        loop = SampleLoop(rig, log=writer, realtime=realtime, max_overruns=max_overruns,
-                          travel_limit=_travel(travel, start)).run(policy, steps=steps)
-    except BaseException as exc:
-        fault = _failed(exc, rig, writer, stage, log)
-        if fault is exc:
-            raise
-        raise fault from exc
+            if on_board:
+                from ._onboard import run_on_board
+
+                loop = run_on_board(rig, target=target_arr, steps=steps, tol=tol,
+                                    rate_tol=rate_tol,
+                                    settle_samples=window if stop_when_settled else 0,
+                                    travel=_travel(travel, start), log=writer)
+            else:
+                counts_ctrl.reset()
+                loop = SampleLoop(rig, log=writer, realtime=realtime, max_overruns=max_overruns,
+                                  travel_limit=_travel(travel, start)).run(policy, steps=steps)
+        except BaseException as exc:
+            fault = _failed(exc, rig, writer, stage, log)
+            if fault is exc:
+                raise
+            raise fault from exc
+        if _close_out(rig, writer, what, log) or guard.hit or loop.reason == "interrupted":
+            raise MoveInterrupted(f"the {controller} move was interrupted by Ctrl-C after "
+                                  f"{loop.samples} samples (DAC at 0"
+                                  + (f"; log: {log})" if log is not None else ")"))
     tail = "" if log is None else f"; log: {log}"
-    if _close_out(rig, writer, what, log) or loop.reason == "interrupted":
-        raise MoveInterrupted(f"the {controller} move was interrupted by Ctrl-C after "
-                              f"{loop.samples} samples (DAC at 0"
-                              + (f"; log: {log})" if log is not None else ")"))
     if loop.reason not in ("done", "stopped"):
         # a stop for safety (travel limit, overruns, a watchdog trip): never judged settled
         raise RigError(f"{what} aborted at sample {loop.samples}: {loop.message}; DAC at 0{tail}")
@@ -865,18 +1040,25 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
         The test run failed, or the link to the rig was lost (the message names the
         move, the cause and what the shutdown did).
     """
+    import warnings
+
     from ..analysis import Report, prepare_output_dir
-    from ..models import identify
+    from ..models import IdentificationWarning, identify
     from ..synthesis import deadbeat_gain
 
     out = prepare_output_dir(out_dir, default_stem="rig-session", force=force)
     notes: list[str] = []
     run = test_run(rig, out / "test-run.csv", force=force, realtime=realtime,
                    **(test_run_options or {}))
-    ident = identify(run.path, robust=True, name="rig-identified")
+    # the rigid-body eigenvalue imposed: a short run leaves it a complex pair otherwise; the
+    # fit's warnings go into the notes (and the report)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentificationWarning)
+        ident = identify(run.path, robust=True, unit_eigenvalue=True, name="rig-identified")
     model = ident.model
+    notes += [f"identification: {w}" for w in ident.warnings]
     if ident.outliers:
-        notes.append(f"identification skipped spurious test-run rows {list(ident.outliers)}")
+        notes.append(f"identification repaired spurious test-run rows {list(ident.outliers)}")
     model_path = model.save(out / "model.json", force=force)
     period = oscillation_period(model)
     gain = deadbeat_gain(model.A, model.B)
@@ -900,7 +1082,7 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     dt = rig.info().dt
     rep = Report("Rig session", intro=(
         "The paper's operator workflow on this rig: an identification test run, a model by "
-        "least squares (spurious samples skipped), the deadbeat gain, and verification moves."))
+        "least squares (spurious samples repaired), the deadbeat gain, and verification moves."))
     rep.section("Identification")
     rep.text(f"Test run: {run.rows} samples at {dt * 1e3:g} ms (`{run.path.name}`). "
              f"Identified oscillatory mode: period {period:.4f} s. Model: `{model_path.name}`.")
