@@ -44,6 +44,22 @@ def _browser(tmp_path: Path, page: Path, *args: str) -> subprocess.CompletedProc
                           timeout=BROWSER_TIMEOUT)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _chromium_starts(tmp_path_factory):
+    """Skip, with chromium's own words, where the installed browser cannot start headless
+    (a broken install, a snap shim without snapd): that is the machine, not the report."""
+    blank = tmp_path_factory.mktemp("blank") / "blank.html"
+    blank.write_text("<!doctype html><title>t</title><p>ok</p>")
+    try:
+        res = _browser(blank.parent, blank, "--dump-dom")
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        pytest.skip(f"chromium at {CHROMIUM} does not start: {exc}")
+    if res.returncode != 0 or "<p>ok</p>" not in res.stdout:
+        said = (res.stderr.strip().splitlines() or ["no output"])[-1]
+        pytest.skip(f"chromium at {CHROMIUM} does not start headless (exit {res.returncode}): "
+                    f"{said}")
+
+
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
     """A report like the demo's: inline code, a figure, a table, an unstable model beside it."""
