@@ -378,18 +378,20 @@ def _identification(report, rig: Rig, out: Path, dt: float, say, lap):
 
 
 def _plot_greybox_fit(gb):
-    from matplotlib.figure import Figure
+    from .._plotting import axis_label, new_figure, style_axes, unit_of
 
-    fig = Figure(figsize=(7.5, 4.0))
-    axes = fig.subplots(1, len(gb.outputs), squeeze=False).ravel()
-    for (data, sim) in gb.free_runs:
+    fig, axes = new_figure((7.5, 4.0), rows=1, cols=len(gb.outputs))
+    units, states = gb.model.state_units, list(gb.model.states)
+    for r, (data, sim) in enumerate(gb.free_runs):
         t = np.arange(data.shape[0])
         for i, ax in enumerate(axes):
-            ax.plot(t, data[:, i], ".", ms=2, label="data")
-            ax.plot(t, sim[:, i], "-", lw=1, label="grey-box model")
-            ax.set_title(gb.outputs[i], fontsize=9)
-            ax.set_xlabel("sample")
-    axes[0].legend(fontsize=8)
+            ax.plot(t, data[:, i], ".", ms=2, label="data" if r == 0 else None)
+            ax.plot(t, sim[:, i], "-", lw=1, label="grey-box model" if r == 0 else None)
+    for i, (ax, name) in enumerate(zip(axes, gb.outputs, strict=True)):
+        unit = unit_of(units, states.index(name)) if name in states else None
+        style_axes(ax, xlabel="sample k", ylabel=axis_label(name, unit), title=name,
+                   legend=(i == 0))
+    fig.suptitle("Designed test run against the grey-box model's free run", fontsize=10)
     return fig
 
 

@@ -969,8 +969,7 @@ def _plot_move(moves: dict, target, dt):
 
 
 def _plot_fit(log_path, model: DiscreteModel):
-    from matplotlib.figure import Figure
-
+    from ..analysis import plot_model_against_data
     from ..models import read_log
 
     log = read_log(log_path)
@@ -979,16 +978,7 @@ def _plot_fit(log_path, model: DiscreteModel):
     X = np.column_stack([p[1:], p[1:] - p[:-1]])
     U = u[1:-1].reshape(-1, 1)
     # from the state at the second sample, as the paper's Figs. 4-7 (absolute coordinates)
-    pred = model.simulate(X[0], U)
-    fig = Figure(figsize=(7.5, 5.0))
-    axes = fig.subplots(2, 2, sharex=True).ravel()
-    names = ["motor", "load", "motor difference", "load difference"]
-    for i, ax in enumerate(axes):
-        ax.plot(X[:, i], "o", ms=3, label="data")
-        ax.plot(pred[:, i], "-", lw=1, label="model")
-        ax.set_title(names[i], fontsize=9)
-    axes[0].legend(fontsize=8)
-    return fig
+    return plot_model_against_data(model, X, U, start=1)  # house style: labels with units
 
 
 def _link_alive(rig: Rig) -> bool:

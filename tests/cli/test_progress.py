@@ -21,6 +21,9 @@ CHILD_TIMEOUT = 300
 
 ROBUSTNESS = ["robustness", "belt-drive", "--x0", "0.01,0,0,0", "--perturb", "0.1",
               "--draws", "20000", "--steps", "200"]
+ONSET = ["saturate", "experiment", "--x0", "-30,-10,0,0", "--find-onset"]
+SATURATING = ["saturate", "experiment", "--x0", "-30,-10,0,0", "--controller", "saturating",
+              "--limit", "1300", "--steps", "60"]
 SWEEP = ["sweep", "dt", "flexible-arm", "--x0", "-0.0389,1.08,0,0", "--from", "0.01",
          "--to", "0.13", "--count", "400"]
 
@@ -63,7 +66,9 @@ def _run(args: list[str], *, stderr_tty: bool) -> tuple[int, str, str]:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("args, words", [(ROBUSTNESS, "robustness study"),
-                                         (SWEEP, "sweep over dt")])
+                                         (SWEEP, "sweep over dt"),
+                                         (ONSET, "onset search"),
+                                         (SATURATING, "saturating controller")])
 def test_progress_on_a_terminal_only(args, words):
     rc, out, err = _run(args, stderr_tty=True)
     assert rc == 0, err
