@@ -18,7 +18,9 @@ sends and the rig's top speed, so that a late sample is never a wrong count).
 
 from __future__ import annotations
 
+import errno
 import math
+import re
 import time
 from collections import deque
 from dataclasses import replace
@@ -50,6 +52,28 @@ class _Refused(RigError):
     def __init__(self, message: str, code: int):
         super().__init__(message)
         self.code = code
+
+
+class _NoSuchPortError(RigError, FileNotFoundError):
+    """The serial port named is not there (bad input: the command line exits 2)."""
+
+
+def _open_failure(url: str, exc: BaseException) -> RigError:
+    """One sentence for a port that cannot be opened, its reason said once.
+
+    pyserial wraps the operating system's error in its own and repeats it
+    ("could not open port X: [Errno 2] ... 'X'"): the reason is the inner
+    ``OSError``'s own words where there is one.
+    """
+    inner = exc.__context__ if isinstance(exc.__context__, OSError) else exc
+    code = getattr(inner, "errno", None)
+    if code == errno.ENOENT and "://" not in url:
+        return _NoSuchPortError(f"cannot open the rig at {url}: no such port (expected a serial "
+                               "device such as /dev/ttyUSB0, or socket://HOST:PORT)")
+    reason = getattr(inner, "strerror", None)
+    if not isinstance(reason, str) or not reason:
+        reason = re.sub(r"^could not open port \S+: ", "", str(exc), flags=re.I)
+    return RigError(f"cannot open the rig at {url}: {reason[:1].lower() + reason[1:]}")
 
 
 class SerialRig:
@@ -97,7 +121,8 @@ class SerialRig:
     Raises
     ------
     RigError
-        The port cannot be opened, the board does not answer the handshake,
+        The port cannot be opened (where it is not there, the error is also a
+        ``FileNotFoundError``), the board does not answer the handshake,
         speaks none of this host's protocol versions, or is held by another host.
 
     Examples
@@ -151,7 +176,7 @@ class SerialRig:
             self._port = serial.serial_for_url(url, baudrate=baudrate, timeout=self.timeout,
                                                write_timeout=1.0)
         except (serial.SerialException, OSError, ValueError) as exc:
-            raise RigError(f"cannot open the rig at {url}: {exc}") from None
+            raise _open_failure(url, exc) from None
         self._closed = False
         sock = getattr(self._port, "_socket", None)  # socket:// : no Nagle delay on small frames
         if sock is not None:

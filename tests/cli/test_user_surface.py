@@ -209,3 +209,15 @@ def test_report_folder_that_cannot_be_made_is_one_sentence(command):
     assert res.returncode == 2 and res.stdout == ""
     assert res.stderr == ("error: cannot write /dev/null/x: /dev/null is a file, not a "
                           "folder\n")
+
+
+def test_missing_serial_port_is_bad_input_said_once(tmp_path):
+    port = str(tmp_path / "ttyNOPE")
+    res = _deadbeat("rig", "move", "--port", port, "--target", "1,2", "--timeout", "0.05")
+    assert res.returncode == 2 and res.stdout == ""
+    assert res.stderr == (f"error: cannot open the rig at {port}: no such port (expected a "
+                          "serial device such as /dev/ttyUSB0, or socket://HOST:PORT)\n")
+    res = _deadbeat("rig", "move", "--port", str(tmp_path), "--target", "1,2")
+    assert res.returncode == 1
+    assert res.stderr == f"failed: cannot open the rig at {tmp_path}: is a directory\n"
+    assert "Errno" not in res.stderr
