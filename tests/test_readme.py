@@ -51,3 +51,22 @@ def test_tour_runs_as_written(tmp_path):
                               env=env, capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, f"{cmd}\n{proc.stdout}\n{proc.stderr}"
         assert proc.stdout.strip(), cmd
+
+
+def test_tour_shows_the_limit_cycle_claim_with_its_flags():
+    """The README says what `limit-cycle` shows, and the tour runs it with the flags it needs."""
+    import json
+
+    cmd = "deadbeat limit-cycle experiment --limit 150000 --x0 -30,-10,0,0"
+    assert cmd in _blocks("A tour")[0]
+    proc = subprocess.run([sys.executable, "-m", "deadbeat", *shlex.split(cmd)[1:], "--json"],
+                          capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(proc.stdout)
+    low, high = sorted(data["candidates"], key=lambda c: c["omega"])
+    assert low["stable"] and low["attracting"] and not high["stable"]  # "judges ... stable"
+    sim = data["simulation"]
+    assert sim["limit_cycle"] and data["candidates"][sim["matches"]] is not high
+    assert data["candidates"][sim["matches"]]["omega"] == low["omega"]  # "with that period"
+    assert abs(sim["period_samples"] - low["period_samples"]) < 1  # "period 31 samples"

@@ -69,6 +69,10 @@ def test_demo_files_share_one_mode_and_the_report_says_what_it_holds(demo_run):
     md = (out / "report.md").read_text()
     page = (out / "report.html").read_text()
     assert "## Provenance" in md and "deadbeat 0.1.0" in md
+    # whose limit: the deadbeat peak beside the rig's limit, each named
+    text = " ".join(md.split())
+    assert re.search(r"the unsaturated deadbeat commands peak at [\d,]+ DAC counts, \d+ times "
+                     r"the rig's limit of 1300", text), text[:2000]
     for name in ("model.json", "test-run.csv", "move-pd.csv", "c-deadbeat/"):
         assert f'<a href="{name}"' in page, name  # the files beside it, linked
     assert "`" not in re.sub(r"<(style|code)\b.*?</\1>", "", page, flags=re.S)

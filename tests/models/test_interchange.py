@@ -174,3 +174,28 @@ def test_identified_model_keeps_the_rigs_limit_and_units(tmp_path):
     assert model.input_units == ("DAC counts",)
     assert model.state_units[0] == "encoder counts"
     assert model.state_units[2] == "encoder counts per sample"
+
+
+@pytest.mark.parametrize("meta, limit", [
+    ('# rig: {"dac_min": -2048, "dac_max": 2047}', 2047.0),  # the DAC's range: |u| <= 2047
+    ('# rig: {"dac_min": -1000, "dac_max": 4095}', 1000.0),
+    ("# dac_limit: 1300", 1300.0),
+])
+def test_identified_model_keeps_a_logs_dac_limit_without_umax(tmp_path, meta, limit):
+    m = load_model("experiment")
+    B = m.B.copy()
+    B[2:] = B[:2]  # positions and their differences, exactly
+    m = m.replace(B=B)
+    rng = np.random.default_rng(7)
+    U = rng.uniform(-500, 500, (80, 1))
+    X = m.simulate(np.zeros(4), U)
+    u = np.append(U[:, 0], 0.0)
+    rows = [f"{float(x[0])!r},{float(x[1])!r},{float(v)!r}" for x, v in zip(X, u, strict=True)]
+    path = tmp_path / "run.csv"
+    path.write_text("\n".join(["# deadbeat-log/1", "# dt: 0.005", '# inputs: ["dac"]',
+                               '# positions: ["motor", "load"]', meta, "motor,load,dac",
+                               *rows]) + "\n")
+    model = identify(path).model
+    assert "umax" not in model.meta  # nothing clipped the inputs
+    assert model.meta["dac_limit"] == limit
+    assert model.recorded_limits().tolist() == [limit]
