@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from ..models import (
     GreyBoxResult,
@@ -26,7 +25,9 @@ from .common import (
     cli_errors,
     emit,
     matrix_table,
+    number_table,
     parse_vector,
+    save_model,
 )
 
 __all__ = ["register"]
@@ -74,13 +75,10 @@ def _summary(log: str, res: IdentificationResult, out: Path | None):
         console.print(matrix_table("B", model.B, model.states, model.inputs))
         eig = [_eig_text(complex(z), model.dt) for z in res.eigenvalues if z.imag >= 0]
         console.print("eigenvalues of A: " + ", ".join(eig), highlight=False, soft_wrap=True)
-        diag = Table(box=None, pad_edge=False)
-        diag.add_column("state")
-        diag.add_column("one-step residual RMS", justify="right")
-        diag.add_column("free-run NRMS error", justify="right")
-        for name, r, f in zip(model.states, res.residual_rms, res.fit, strict=True):
-            diag.add_row(name, f"{r:.4g}", f"{f:.4g}")
-        console.print(diag)
+        console.print(number_table(
+            ["state", "one-step residual RMS", "free-run NRMS error"],
+            [[name, r, f] for name, r, f in zip(model.states, res.residual_rms, res.fit,
+                                                strict=True)]))
         exc = ", ".join(f"{n} {100 * e:.3g}%" for n, e in zip(model.inputs, res.excitation,
                                                               strict=True))
         console.print(f"regressor rank {res.rank} of {len(res.singular_values)}, condition "
@@ -139,13 +137,10 @@ def _greybox_summary(log: str, res: GreyBoxResult, out: Path | None):
         console.print(f"[bold]grey-box fit[/bold] of {', '.join(res.free)} from {log} "
                       f"({res.iterations} evaluations, output error on "
                       f"{', '.join(res.outputs)})", highlight=False, soft_wrap=True)
-        table = Table(box=None, pad_edge=False)
-        for col in ("parameter", "estimate", "std. error", "file value"):
-            table.add_column(col, justify="left" if col == "parameter" else "right")
-        for name, v, se, v0 in zip(res.free, res.estimates, res.standard_errors, res.initial,
-                                   strict=True):
-            table.add_row(name, f"{v:.6g}", f"{se:.3g}", f"{v0:.6g}")
-        console.print(table)
+        console.print(number_table(
+            ["parameter", "estimate", "std. error", "file value"],
+            [[name, v, se, v0] for name, v, se, v0 in zip(
+                res.free, res.estimates, res.standard_errors, res.initial, strict=True)]))
         console.print(matrix_table("correlation", res.correlation, res.free, res.free))
         model = res.physical
         console.print(matrix_table("A (file's states)", model.A, model.states, model.states))
@@ -219,7 +214,8 @@ _TARGET = typer.Option(None, "--target", help="Aim point subtracted before ident
                        "coordinates): numbers per position or per state, or 'log' for the "
                        "log's target.")
 _DT = typer.Option(None, "--dt", help="Sample time in s (default: the log's 'dt').")
-_OUTPUT = typer.Option(None, "-o", "--output", help="Write the model as JSON to this file.")
+_OUTPUT = typer.Option(None, "-o", "--output", help="Write the model to this file: JSON, or "
+                       "MATLAB A, B, dt when it ends in .mat.")
 _UMAX = typer.Option(None, "--umax", help="Actuator limit, one number or one per input: the "
                      "logged inputs are clipped at +-UMAX before the fit (default: the log's "
                      "'umax').")
@@ -283,7 +279,8 @@ def identify_command(
         meta = dict(gb.model.meta)
         meta["physical"] = {"states": list(gb.physical.states), "A": gb.physical.A.tolist(),
                             "B": gb.physical.B.tolist(), "dt": gb.physical.dt}
-        written = gb.model.replace(meta=meta).save(output, force=force) if output else None
+        written = (save_model(gb.model.replace(meta=meta), output, force=force) if output
+                   else None)
         data = gb.summary()
         data["output"] = written
         emit(data, _greybox_summary(str(log), gb, written), as_json)
@@ -308,7 +305,7 @@ def identify_command(
             umax=limit,
             offset=offset,
         )
-    written = res.model.save(output, force=force) if output is not None else None
+    written = save_model(res.model, output, force=force) if output is not None else None
     data = res.summary()
     data["output"] = written
     emit(data, _summary(str(log), res, written), as_json)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from .common import FORCE_OPTION, JSON_OPTION, cli_errors, emit, err_console
+from .common import FORCE_OPTION, JSON_OPTION, cli_errors, emit, err_console, progress
 
 __all__ = ["register"]
 
@@ -37,22 +37,25 @@ def register(app: typer.Typer) -> None:
         saturating, input-shaped), the C controller exported and checked, and
         report.html / report.md in the output folder.
         """
-        from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
-
         from ..hardware import demo
 
-        with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
-                      console=err_console, transient=True, disable=as_json) as bar:
-            task = bar.add_task("demo", total=None)
+        with progress("demo", quiet=as_json) as bar:
             result = demo(out, force=force, port=port, export=export,
-                          progress=lambda name: bar.update(task, description=f"demo: {name}"))
+                          progress=lambda name: bar.update(description=f"demo: {name}"))
 
         def human(con):
+            from ..hardware._demo import DEMO_UMAX
+
             con.print(f"identified belt period {result.belt_period:.4f} s; deadbeat gain "
-                      + ", ".join(f"{g:.5g}" for g in result.gain.ravel()))
+                      + ", ".join(f"{g:.6g}" for g in result.gain.ravel()))
             if result.onset is not None:
-                con.print(f"deadbeat stops settling below a limit of {result.onset:,.0f} DAC "
-                          "counts (the rig's real limit is 1300)")
+                con.print(f"on the identified model, deadbeat from the verification error "
+                          f"stops settling below a saturation level of {result.onset:,.0f} DAC "
+                          f"counts; the rig's motor saturates at {DEMO_UMAX:,.0f} (the "
+                          "paper's Fig. 10)")
+            con.print(f"verification moves (peak commands in DAC counts: the saturating "
+                      f"controller is limited to the rig's {DEMO_UMAX:,.0f}, the others only "
+                      "by the DAC's range):")
             for name, mv in result.moves.items():
                 settled = ("settled in " + f"{mv.settled_step * mv.timing.dt:.3f} s"
                            if mv.settled_step is not None else
@@ -79,10 +82,16 @@ def register(app: typer.Typer) -> None:
         exits 1 if any reproduced value falls outside its tolerance.
         """
         from ..analysis import reproduce
+        from ..analysis._reproduce import SECTION_COUNT
 
-        with err_console.status("reproducing the paper") as status:
-            result = reproduce(out, force=force,
-                               progress=lambda name: status.update(f"reproducing: {name}"))
+        with progress("reproducing the paper", total=SECTION_COUNT, quiet=as_json) as bar:
+            seen = []
+
+            def step(name: str) -> None:
+                bar.update(done=len(seen), description=f"reproducing: {name}")
+                seen.append(name)
+
+            result = reproduce(out, force=force, progress=step)
         data = {
             "report": str(result.path),
             "all_ok": result.all_ok,

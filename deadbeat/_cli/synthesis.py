@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from enum import Enum
+from pathlib import Path
 
 import numpy as np
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from ..synthesis import (
     MAX_SEQUENCE_STEPS,
@@ -23,14 +23,22 @@ from ..synthesis import (
     switch_on_sweep,
 )
 from .common import (
+    CSV_OPTION,
     DT_OPTION,
+    FORCE_OPTION,
     JSON_OPTION,
+    TRAJECTORY_OPTION,
     BadInput,
     at_most,
     cli_errors,
     emit,
+    fmt_number,
+    number_table,
     parse_vector,
+    progress,
     resolve_model,
+    trajectory_json,
+    write_trajectory_csv,
 )
 
 __all__ = ["register", "MAX_SWEEP_POINTS"]
@@ -65,7 +73,11 @@ _X0 = typer.Option(..., "--x0", help="Initial state (the error x - x_target), co
 
 
 def _fmt(v: float) -> str:
-    return f"{v:.6g}"
+    return fmt_number(v)
+
+
+def _vec(values) -> str:
+    return " ".join(fmt_number(v) for v in np.ravel(values))
 
 
 def _eig_text(z: complex) -> str:
@@ -122,13 +134,9 @@ def gains(
     def human(console: Console) -> None:
         console.print(f"[bold]{m.name}[/bold]: deadbeat gain u = G e ({dg.method} method), "
                       f"dt {m.dt:g}")
-        table = Table(box=None, pad_edge=False)
-        table.add_column("")
-        for s in m.states:
-            table.add_column(s, justify="right")
-        for name, row in zip(m.inputs, dg.G, strict=True):
-            table.add_row(name, *(f"{v:.6g}" for v in row))
-        console.print(table)
+        console.print(number_table(["", *m.states],
+                                   [[name, *row] for name, row in zip(m.inputs, dg.G,
+                                                                      strict=True)]))
         console.print(f"error gone in {dg.index} steps (controllability indices "
                       f"{', '.join(map(str, dg.controllability_indices))}); "
                       f"nilpotency residual {dg.nilpotency_residual:.2e}")
@@ -157,9 +165,14 @@ def sequence(
     max_steps: int = typer.Option(1000, "--max-steps", help="Largest N min-time tries (at "
                                   f"most {MAX_SEQUENCE_STEPS})."),
     dt: float = DT_OPTION,
+    csv: Path = CSV_OPTION,
+    trajectory: bool = TRAJECTORY_OPTION,
+    force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Open-loop N-step control sequence that takes x0 to the target."""
+    if csv is not None and Path(csv).exists() and not force:
+        raise FileExistsError(f"{csv} exists; pass --force to overwrite it")
     at_most(steps, "--steps", MAX_SEQUENCE_STEPS, _SEQ)
     at_most(max_steps, "--max-steps", MAX_SEQUENCE_STEPS, _SEQ)
     m = resolve_model(model, dt)
@@ -202,17 +215,24 @@ def sequence(
         "final_error_norm": seq.final_error_norm,
         "inputs": list(m.inputs),
     }
+    if csv is not None or trajectory:
+        states = m.simulate(x, seq.U)  # open loop from x0, in error coordinates (x - target)
+        if tgt is not None:
+            states = states - tgt
+        if trajectory:
+            data["trajectory"] = trajectory_json(states, seq.U, m.dt)
+        if csv is not None:
+            data["csv"] = write_trajectory_csv(
+                csv, [(states, seq.U)], dt=m.dt, state_names=m.states, input_names=m.inputs,
+                force=force, meta={"procedure": "sequence", "model": m.name,
+                                   "method": seq.method, "status": seq.status,
+                                   "coordinates": "error x - x_target"})
 
     def human(console: Console) -> None:
         console.print(f"[bold]{m.name}[/bold]: {seq.method} sequence, {seq.steps} steps of "
                       f"{seq.dt:g} ({seq.duration:g} in all)")
-        table = Table(box=None, pad_edge=False)
-        table.add_column("k", justify="right")
-        for name_ in m.inputs:
-            table.add_column(name_, justify="right")
-        for k, row in enumerate(seq.U):
-            table.add_row(str(k), *(_fmt(v) for v in row))
-        console.print(table)
+        console.print(number_table(["k", *m.inputs],
+                                   [[str(k), *row] for k, row in enumerate(seq.U)]))
         peak = f"peak |u| {seq.peak:.6g}"
         if seq.umax is not None:
             peak += f" ({seq.peak_ratio:.4g} x umax {', '.join(_fmt(v) for v in seq.umax)})"
@@ -221,6 +241,8 @@ def sequence(
         if seq.status != "ok":
             console.print(f"[yellow]status {seq.status}[/yellow]: no sequence of {seq.steps} "
                           "steps stays within umax; this is the smallest peak possible")
+        if csv is not None:
+            console.print(f"trajectory: {data['csv']}", markup=False, highlight=False)
 
     emit(data, human, as_json)
 
@@ -258,12 +280,7 @@ _STEPS_N = typer.Option(None, "--steps", help="Use N-step minimum-norm sequences
 
 
 def _table(console: Console, title: str, header: list[str], rows: list[list[str]]) -> None:
-    table = Table(title=title, title_justify="left", box=None, pad_edge=False)
-    for h in header:
-        table.add_column(h, justify="right")
-    for r in rows:
-        table.add_row(*r)
-    console.print(table)
+    console.print(number_table(header, rows, title=title))
 
 
 @sweep_app.command("dt")
@@ -283,7 +300,8 @@ def sweep_dt(
     at_most(steps, "--steps", MAX_SEQUENCE_STEPS, _SEQ)
     values = _values(dts, start, stop, count, "dts")
     x = parse_vector(x0, "--x0")
-    s = dt_sweep(model, x, values, steps=steps)
+    with progress("sweep over dt", total=values.size, quiet=as_json) as bar:
+        s = dt_sweep(model, x, values, steps=steps, progress=bar.callback)
     rows = s.rows()
     data = {"rows": rows, "steps": s.steps, "periods": list(s.periods), "best_dt": s.best_dt,
             "min_peak": s.min_peak}
@@ -294,8 +312,7 @@ def sweep_dt(
                + (f" (period {period:.4g})" if period else ""),
                ["dt", "dt/period", "peak |u|", "U"],
                [[_fmt(r["dt"]),
-                 "-" if r["dt_over_period"] is None else f"{r['dt_over_period']:.3f}",
-                 _fmt(r["peak"]), " ".join(f"{v:.4g}" for v in np.ravel(r["U"]))]
+                 _fmt(r["dt_over_period"]), _fmt(r["peak"]), _vec(r["U"])]
                 for r in rows])
         console.print(f"smallest peak {s.min_peak:.4g} at dt {s.best_dt:.4g}")
 
@@ -325,8 +342,9 @@ def sweep_steps(
     at_most(ns.size, "the number of --steps", MAX_SWEEP_POINTS, "MAX_SWEEP_POINTS")
     at_most(grid, "--grid", MAX_SWEEP_POINTS, "MAX_SWEEP_POINTS")
     x = parse_vector(x0, "--x0")
-    s = steps_sweep(model, x, [int(n) for n in ns], level=level, dt_range=(dt_min, dt_max),
-                    grid=grid)
+    with progress("sweep over the number of steps", total=ns.size, quiet=as_json) as bar:
+        s = steps_sweep(model, x, [int(n) for n in ns], level=level,
+                        dt_range=(dt_min, dt_max), grid=grid, progress=bar.callback)
     rows = s.rows()
     data = {"rows": rows, "level": s.level, "spread": s.spread}
 
@@ -367,7 +385,9 @@ def sweep_switch_on(
     values = _values(times, start, stop, count, "times")
     bb = bang_bang_torque(distance, duration, inertia=inertia, switch_time=switch_time)
     xs = parse_vector(x_start, "--x-start")
-    s = switch_on_sweep(model, bb, values, dt=dt, x_start=xs, steps=steps)
+    with progress("sweep over the switch-on time", total=values.size, quiet=as_json) as bar:
+        s = switch_on_sweep(model, bb, values, dt=dt, x_start=xs, steps=steps,
+                            progress=bar.callback)
     rows = s.rows()
     data = {"rows": rows, "level": bb.level, "switch_time": bb.switch_time,
             "duration": bb.duration, "dt": s.dt}
@@ -377,7 +397,7 @@ def sweep_switch_on(
                       f"{-bb.level:.4g} until {bb.duration:g}, then 0")
         _table(console, "peak terminal control against switch-on time",
                ["t_on", "peak |u|", "error at t_on"],
-               [[_fmt(r["t_on"]), _fmt(r["peak"]), " ".join(f"{v:.3g}" for v in r["error"])]
+               [[_fmt(r["t_on"]), _fmt(r["peak"]), _vec(r["error"])]
                 for r in rows])
 
     emit(data, human, as_json)

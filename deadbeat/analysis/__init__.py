@@ -6,6 +6,7 @@ from ._describing import (
     LimitCycleCandidate,
     LoopTransfer,
     describing_function,
+    describing_function_table,
     faddeev_leverrier,
     inverse_describing_function,
     limit_cycle_candidates,
@@ -14,7 +15,12 @@ from ._describing import (
     real_crossings,
 )
 from ._onset import DEFAULT_ONSET_RTOL, OnsetResult, bisect_onset, find_onset
-from ._plots import plot_crossing_function, plot_describing_function, plot_saturation_run
+from ._plots import (
+    plot_crossing_function,
+    plot_describing_function,
+    plot_model_against_data,
+    plot_saturation_run,
+)
 from ._report import Report, ReportFigure, ReportTable, prepare_output_dir
 from ._reproduce import Comparison, Reproduction, reproduce
 from ._robustness import (
@@ -53,6 +59,7 @@ __all__: list[str] = [
     "MAX_DRAWS",
     "MAX_STUDY_STEPS",
     "describing_function",
+    "describing_function_table",
     "inverse_describing_function",
     "faddeev_leverrier",
     "LoopTransfer",
@@ -74,4 +81,5 @@ __all__: list[str] = [
     "plot_describing_function",
     "plot_crossing_function",
     "plot_saturation_run",
+    "plot_model_against_data",
 ]

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._repr import short_repr
 from ..errors import ModelError, SolverError
 from ..models import DiscreteModel
 from ._saturation import _gain, _limit, _vector
@@ -74,6 +75,9 @@ class CertifiedRegion:
     limit: np.ndarray
     contraction: float
     solver: str
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     def contains(self, x) -> bool:
         """Whether ``x`` lies in the certified ellipsoid."""

@@ -2,7 +2,7 @@
 
 ``reproduce(out_dir)`` rebuilds the paper's matrices, tables and figures from
 the library models and writes a report. Where a printed value is a misprint,
-the comparison cites the reading of ``paper/ERRATA.md`` it is held to, and
+the comparison cites the reading of ``docs/paper-notes.md`` it is held to, and
 every comparison says whether it is within its tolerance.
 """
 
@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._plotting import new_figure, style_axes
+from .._repr import short_repr
 from ..models import identify, library_path, load_energy_model, load_model, prbs
 from ..synthesis import (
     bang_bang_torque,
@@ -26,7 +28,7 @@ from ..synthesis import (
     steps_sweep,
 )
 from ._certified import certified_region
-from ._describing import limit_cycle_candidates, loop_transfer
+from ._describing import describing_function_table, limit_cycle_candidates, loop_transfer
 from ._onset import find_onset
 from ._plots import plot_crossing_function, plot_describing_function, plot_saturation_run
 from ._report import Report, prepare_output_dir
@@ -48,7 +50,7 @@ class Comparison:
         As printed (None where the paper prints none).
     target : float
         The value the reproduction is held to (the printed value, or the
-        ``ERRATA.md`` reading where the print is a misprint).
+        ``docs/paper-notes.md`` reading where the print is a misprint).
     derived : float
         What the toolkit computes.
     rtol : float
@@ -91,6 +93,9 @@ class Reproduction:
     report: Report
     path: Path | None
 
+    def __repr__(self) -> str:
+        return short_repr(self)
+
     @property
     def all_ok(self) -> bool:
         """Whether every comparison is within its tolerance."""
@@ -101,7 +106,7 @@ class Reproduction:
         return [c for c in self.comparisons if not c.ok]
 
 
-#: The paper's printed numbers used below (misprints as printed; see ERRATA.md).
+#: The paper's printed numbers used below (misprints as printed; see paper-notes.md).
 PAPER = {
     "belt_A": [[0.8958, 0.01350, 0.2084, 0.02411],
                [-12.194, 0.8184, 24.388, 0.3612],
@@ -118,12 +123,12 @@ PAPER = {
                           183_550: None, 150_000: None},
 }
 
-#: ERRATA.md's corrected readings of the belt-drive misprints: (row, col) -> value (0-based).
+#: paper-notes.md's corrected readings of the belt-drive misprints: (row, col) -> value (0-based).
 BELT_ERRATA = {("A", 0, 3): 0.002411, ("A", 3, 0): 16.246, ("B", 1, 0): 0.013505,
                ("B", 2, 0): 7.37e-6}
-#: ERRATA.md's derived Table 1 rows the reproduction holds within 1%.
+#: paper-notes.md's derived Table 1 rows the reproduction holds within 1%.
 TABLE1_DERIVED = {0.08: [-7.887, -10.627, -0.376, 4.039], 0.1: [-9.71, -0.829, -6.513, 5.172]}
-#: ERRATA.md: the printed row 4 is reproduced at this sample time.
+#: paper-notes.md: the printed row 4 is reproduced at this sample time.
 TABLE1_ROW4_DT = 0.13697
 EXPERIMENT_X0 = np.array([-30.0, -10.0, 0.0, 0.0])
 EXPERIMENT_DAC_LIMIT = 1300.0
@@ -157,8 +162,8 @@ def _belt_drive(report: Report) -> list[Comparison]:
             target, note = p, ""
             if key in BELT_ERRATA:
                 target = BELT_ERRATA[key]
-                note = ("printed with one digit; ERRATA.md" if key == ("B", 2, 0)
-                        else "misprint; ERRATA.md reading")
+                note = ("printed with one digit; paper-notes.md" if key == ("B", 2, 0)
+                        else "misprint; paper-notes.md reading")
             label = f"{name}[{i + 1},{j + 1}]" if name == "A" else f"B[{i + 1}]"
             rows.append(Comparison(f"belt-drive {label}", float(p), float(target),
                                    float(M[i, j]), 0.005, note))
@@ -169,7 +174,7 @@ def _belt_drive(report: Report) -> list[Comparison]:
     pair = z[np.argmax(z.imag)]
     s = np.log(pair) / m.dt
     report.text(f"Belt mode: {abs(s) / (2 * np.pi):.3f} Hz, damping ratio "
-                f"{-s.real / abs(s):.3f} (ERRATA.md: 0.209, not the 0.3 quoted for Fig. 2).")
+                f"{-s.real / abs(s):.3f} (paper-notes.md: 0.209, not the 0.3 quoted for Fig. 2).")
     return rows
 
 
@@ -184,24 +189,20 @@ def _table1(report: Report) -> list[Comparison]:
         if dt in TABLE1_DERIVED:
             for k, (p, t, u) in enumerate(zip(printed, TABLE1_DERIVED[dt], U, strict=True)):
                 rows.append(Comparison(f"Table 1, T={dt:g}, u({k})", p, t, float(u), 0.01,
-                                       "ERRATA.md derived value"))
+                                       "paper-notes.md derived value"))
     U4 = deadbeat_sequence(load_model("flexible-arm", dt=TABLE1_ROW4_DT), x0).U.ravel()
-    table.append([f"{TABLE1_ROW4_DT:g} (ERRATA)", " ".join(f"{p:g}" for p in
+    table.append([f"{TABLE1_ROW4_DT:g} (paper notes)", " ".join(f"{p:g}" for p in
                   PAPER["table1"][0.1358]), " ".join(f"{u:.4g}" for u in U4)])
     report.text("Normalized time (t / 0.5 s) and control (tf^2 u / I), x0 = [-0.0389, 1.08, 0, "
                 "0]. Rows 1-2 are held within 1%; near the period the sequence is hypersensitive "
-                "to T, and the printed row 4 is reproduced at T = 0.13697 (ERRATA.md).")
+                "to T, and the printed row 4 is reproduced at T = 0.13697 (paper-notes.md).")
     report.table(["sample time", "paper", "derived"], table)
     report.table(_HEADER, _comparison_rows(rows))
     return rows
 
 
 def _new_axes(rows: int = 1, size=(7.0, 4.0)):
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(size[0], size[1] * rows), layout="constrained")
-    axes = [fig.add_subplot(rows, 1, k + 1) for k in range(rows)]
-    return fig, axes
+    return new_figure((size[0], size[1] * rows), rows=rows)
 
 
 def _desaturation(report: Report) -> list[Comparison]:
@@ -221,29 +222,26 @@ def _desaturation(report: Report) -> list[Comparison]:
         "claim holds only as 'falls steeply'.")
     fig, (ax,) = _new_axes()
     ax.semilogy(arm.dts / period, arm.peaks, "o-", ms=3)
-    ax.set_xlabel("sample time / period")
-    ax.set_ylabel("peak |u| (normalized)")
-    ax.set_title("Flexible arm: peak deadbeat control against sample time")
-    ax.grid(True, which="both", alpha=0.3)
+    style_axes(ax, xlabel="sample time / belt period (dimensionless)",
+               ylabel="peak |u| (normalized control tf^2 u / I)",
+               title="Flexible arm: peak of the 4-step deadbeat control against sample time",
+               log=True)
     report.figure(fig, "table1_dt_sweep.png", caption="Table 1's trend on the flexible arm")
 
     x0_two = [-2.18e-3, 3.49e-4, 1.79e-3, -1.24e-3, -1.12e-4, -4.11e-4, 8.86e-4, -3.13e-3]
     two = dt_sweep("two-link-belt", x0_two, np.linspace(0.005, 0.11, 106))
     report.text(
         "Two-link belt drive (Table 1, lower half; the printed rows do not reproduce, see "
-        "ERRATA.md): from the printed switch-on error the peak falls steeply with T, rises "
+        "paper-notes.md): from the printed switch-on error the peak falls steeply with T, rises "
         "sharply near the periods of the belt modes ("
         + ", ".join(f"{p:.4g} s" for p in two.periods if p < 1) + "), and is smallest at "
         f"T = {two.best_dt:.3g} s (peak {two.min_peak:.3g} N m), between the two periods.")
     fig, (ax,) = _new_axes()
-    ax.semilogy(two.dts, two.peaks, "o-", ms=3)
-    for p in two.periods:
-        if p < 0.11:
-            ax.axvline(p, color="C3", lw=0.8, ls="--")
-    ax.set_xlabel("sample time (s)")
-    ax.set_ylabel("peak |u| (N m)")
-    ax.set_title("Two-link belt drive: peak deadbeat torque against sample time")
-    ax.grid(True, which="both", alpha=0.3)
+    ax.semilogy(two.dts, two.peaks, "o-", ms=3, label="peak torque")
+    for i, p in enumerate(p for p in two.periods if p < 0.11):
+        ax.axvline(p, color="C3", lw=0.8, ls="--", label="belt-mode period" if i == 0 else None)
+    style_axes(ax, xlabel="sample time (s)", ylabel="peak |u| (N m)",
+               title="Two-link belt drive: peak deadbeat torque against sample time", log=True)
     report.figure(fig, "table1_two_link.png", caption="Table 1's two-link trend; dashed: "
                                                       "belt-mode periods")
 
@@ -303,16 +301,13 @@ def _fig2(report: Report) -> list[Comparison]:
         x_free.append(free.copy())
     X, XF = np.array(x_hist), np.array(x_free)
     fig, (ax1, ax2) = _new_axes(2, size=(7.0, 3.0))
-    ax1.plot(t_hist, u_hist, color="C0")
-    ax1.set_ylabel("torque (N m)")
-    ax1.set_title("Fig. 2: bang-bang to t = 0.5 s, then deadbeat (T = 0.01471 s)")
-    ax1.grid(True, alpha=0.3)
+    ax1.plot(t_hist, u_hist, color="C0", label="motor torque")
+    style_axes(ax1, xlabel="time (s)", ylabel="torque (N m)", legend=True,
+               title="Fig. 2: bang-bang to t = 0.5 s, then deadbeat (T = 0.01471 s)")
     ax2.plot(t_hist, (r3 / r4) * X[:, 0] - X[:, 2], color="C0", label="deadbeat from 0.5 s")
     ax2.plot(t_free, (r3 / r4) * XF[:, 0] - XF[:, 2], "--", color="C1", label="free decay")
-    ax2.set_xlabel("time (s)")
-    ax2.set_ylabel("(r3/r4) theta3 - theta4 (rad)")
-    ax2.legend(fontsize=8)
-    ax2.grid(True, alpha=0.3)
+    style_axes(ax2, xlabel="time (s)", ylabel="belt stretch (r3/r4) theta3 - theta4 (rad)",
+               title="Belt stretch: deadbeat against the free vibration")
     ax1.set_xlim(ax2.get_xlim())
     report.figure(fig, "fig2.png", caption="Fig. 2: belt stretch, deadbeat against free decay")
     report.text(f"A load move of {d4} rad in 0.5 s (bang-bang {bb.level:.3g} N m, within the "
@@ -399,16 +394,17 @@ def _fig3(report: Report) -> list[Comparison]:
     fig, axes = _new_axes(4, size=(7.0, 2.2))
     for j, (ax_u, ax_v, num, den, qa, qb) in enumerate(
             ((axes[0], axes[1], "r1", "r2", 0, 2), (axes[2], axes[3], "r3", "r4", 4, 6))):
-        ax_u.step(t_hist, U_hist[:, j], where="post", color="C0")
-        ax_u.set_ylabel(f"tau{j + 1} (N m)")
-        ax_u.set_title(("Fig. 3a: inner link" if j == 0 else "Fig. 3b: outer link")
-                       + ", bang-bang then deadbeat from the identified model")
-        ax_v.plot(t_hist, r[num] / r[den] * X_hist[:, qa] - X_hist[:, qb], color="C1")
-        ax_v.set_ylabel(f"({num}/{den})th{qa // 2 + 1} - th{qb // 2 + 1}")
+        ax_u.step(t_hist, U_hist[:, j], where="post", color="C0", label=f"tau{j + 1}")
+        ax_v.plot(t_hist, r[num] / r[den] * X_hist[:, qa] - X_hist[:, qb], color="C1",
+                  label="belt stretch")
         for ax in (ax_u, ax_v):
-            ax.axvline(FIG3_SWITCH_ON, color="k", lw=0.6, ls="--")
-            ax.grid(True, alpha=0.3)
-    axes[-1].set_xlabel("time (s)")
+            ax.axvline(FIG3_SWITCH_ON, color="k", lw=0.6, ls="--", label="switch-on")
+        style_axes(ax_u, xlabel="", ylabel=f"tau{j + 1} (N m)", legend=True,
+                   title=("Fig. 3a: inner link" if j == 0 else "Fig. 3b: outer link")
+                   + ", bang-bang then deadbeat from the identified model")
+        style_axes(ax_v, xlabel="time (s)" if j == 1 else "",
+                   ylabel=f"({num}/{den})th{qa // 2 + 1} - th{qb // 2 + 1} (rad)",
+                   legend=True)
     report.figure(fig, "fig3.png", caption="Fig. 3: belt vibrations of both links, killed by "
                                            "deadbeat from the model identified on the nonlinear "
                                            "simulation")
@@ -481,7 +477,7 @@ def _experiment(report: Report) -> list[Comparison]:
     report.section("Saturation series (Figs. 11-14)")
     free = saturated_deadbeat(m, G, EXPERIMENT_X0)
     rows_sat = [Comparison("unsaturated peak command", PAPER["experiment_peak"], 240_979.0,
-                           free.peak_command, 0.001, "ERRATA.md reconstruction (paper 241,001)")]
+                           free.peak_command, 0.001, "paper-notes.md (paper 241,001)")]
     table = []
     runs = {}
     for level, printed in PAPER["saturation_series"].items():
@@ -510,12 +506,9 @@ def _experiment(report: Report) -> list[Comparison]:
     report.section("Describing-function prediction (Figs. 15-16)")
     cands = limit_cycle_candidates(m, G)
     cyc = runs[150_000]
-    report.table(["w_N", "w (rad/s)", "period (s)", "period (samples)", "Re L", "DF", "M/S",
-                  "Loeb stable", "simulation settles into it"],
-                 [[f"{c.omega_N:.4g}", f"{c.omega:.4g}", f"{c.period_s:.4g}",
-                   f"{c.period_samples:.3g}", f"{c.re_L:.4g}", f"{c.DF:.3g}",
-                   f"{c.amplitude_ratio:.4g}", "yes" if c.stable else "no",
-                   _fmt(c.attracting)] for c in cands])
+    report.table(*describing_function_table(m, G, candidates=cands),
+                 caption="every real crossing of Im L = 0: the candidates (L >= 1) and the "
+                         "crossings no saturation level can make a limit cycle")
     report.text(f"The simulation at S = 150,000 oscillates with a period of "
                 f"{cyc.period_samples:.3g} samples ({cyc.period_s:.3f} s). The paper found its "
                 "prediction 'significantly shorter' than the simulated period: that is the "
@@ -537,7 +530,7 @@ def _beyond(report: Report) -> list[Comparison]:
         table.append([str(x0.tolist()), seq.steps, f"{seq.peak:.5g}",
                       f"{seq.steps * m.dt:.3f}"])
         rows.append(Comparison(f"minimum time from {x0[:2].tolist()} at |u| <= 1300", None,
-                               float(target_steps), float(seq.steps), 0.0, "ERRATA.md"))
+                               float(target_steps), float(seq.steps), 0.0, "paper-notes.md"))
     report.table(["error", "minimum steps", "minimax peak", "time (s)"], table,
                  caption="the physical limit with the real DAC limit of 1300 counts")
     G = deadbeat_gain(m.A, m.B).G
@@ -556,6 +549,8 @@ def _beyond(report: Report) -> list[Comparison]:
 _SECTIONS: tuple[Callable[[Report], list[Comparison]], ...] = (
     _belt_drive, _table1, _desaturation, _fig2, _fig3, _robustness, _experiment, _beyond,
 )
+#: How many times :func:`reproduce` calls its ``progress`` (once per section, then "report").
+SECTION_COUNT = len(_SECTIONS) + 1
 
 
 def reproduce(out_dir: str | os.PathLike | None = None, *, force: bool = False,
@@ -581,7 +576,11 @@ def reproduce(out_dir: str | os.PathLike | None = None, *, force: bool = False,
     report = Report("deadbeat: the paper reproduced",
                     intro="Each value is computed by the toolkit from the library models and "
                           "held to the paper's printed value, or to the reading of "
-                          "paper/ERRATA.md where the print is a misprint.")
+                          "`docs/paper-notes.md` where the print is a misprint.",
+                    inputs={"paper": "A Study of Deadbeat Terminal Control for High Speed Low "
+                                     "Vibration Robots (the printed values in PAPER)",
+                            "models": "the library models belt-drive, flexible-arm, "
+                                      "two-link-belt (energy models) and experiment (eq. 19-20)"})
     rows: list[Comparison] = []
     for section in _SECTIONS:
         if progress is not None:
@@ -593,6 +592,8 @@ def reproduce(out_dir: str | os.PathLike | None = None, *, force: bool = False,
     if bad:
         report.table(_HEADER, _comparison_rows(bad), caption="outside tolerance")
     path = None
+    if progress is not None:
+        progress("report")
     if write:
         out = prepare_output_dir(out_dir, default_stem="deadbeat-reproduce", force=force)
         path = report.write(out, force=True)

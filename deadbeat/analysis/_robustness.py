@@ -15,10 +15,12 @@ seeded generator, and all draws are simulated at once. Two readings:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from .._repr import short_repr
 from ..errors import ModelError
 from ..models import DiscreteModel
 from ._saturation import (
@@ -81,10 +83,36 @@ class RobustnessResult:
     spectral_radius: np.ndarray
     tol: float
 
+    def __repr__(self) -> str:
+        return short_repr(self)
+
     @property
     def max_extra_steps(self) -> int | None:
         """The most extra steps any settling draw took (None if none settled)."""
         return int(self.extra_steps.max()) if self.extra_steps.size else None
+
+    def plot(self, *, title: str | None = None):
+        """The number of draws against their extra steps to settle (failures apart).
+
+        Examples
+        --------
+        >>> from deadbeat.models import load_model
+        >>> from deadbeat.synthesis import deadbeat_gain
+        >>> from deadbeat.analysis import robustness_study
+        >>> m = load_model("experiment")
+        >>> r = robustness_study(m, deadbeat_gain(m), [-30, -10, 0, 0], perturb=0.01, draws=50)
+        >>> r.plot().axes[0].get_xlabel()
+        'extra steps to settle (samples)'
+        """
+        from .._plotting import new_figure, style_axes
+
+        fig, (ax,) = new_figure(rows=1)
+        hist = self.histogram()
+        ax.bar(list(hist), list(hist.values()), width=0.8, label="settled draws")
+        style_axes(ax, xlabel="extra steps to settle (samples)", ylabel="draws", legend=True,
+                   title=title or f"{self.draws} models within {self.perturb:.0%}: "
+                   f"{self.failed_fraction:.1%} never settle")
+        return fig
 
     def histogram(self) -> dict[int, int]:
         """Extra steps to the number of draws that took them."""
@@ -151,6 +179,7 @@ def robustness_study(
     steps: int = DEFAULT_STEPS,
     tol: float | None = None,
     design: str = "nominal",
+    progress: Callable[[int, int], None] | None = None,
 ) -> RobustnessResult:
     """Deadbeat feedback over ``draws`` randomly perturbed models.
 
@@ -178,6 +207,9 @@ def robustness_study(
         drives the nominal model (``G`` is then the nominal loop's gain, used
         for ``nominal_settled_step``); a draw whose model is not controllable
         counts as failed.
+    progress : callable, optional
+        Called as ``progress(done, total)`` as the draws are designed (with
+        ``design="perturbed"``) and simulated (the command line's progress bar).
 
     Returns
     -------
@@ -229,6 +261,8 @@ def robustness_study(
             except NotControllableError:
                 Gs[i] = 0.0
                 designable[i] = False
+            if progress is not None and (i + 1) % _CHUNK == 0:
+                progress(i + 1, 2 * draws)
         A, B = model.A, model.B
     steps_out = np.empty(draws, dtype=int)
     for i in range(0, draws, _CHUNK):
@@ -240,6 +274,9 @@ def robustness_study(
             np.broadcast_to(lim_row, (P, model.m)), K,
         )
         steps_out[sl] = settled_steps(states, t)
+        if progress is not None:
+            done = sl.stop + (draws if design == "perturbed" else 0)
+            progress(done, 2 * draws if design == "perturbed" else draws)
     steps_out[~designable] = -1
     radius = np.max(np.abs(np.linalg.eigvals(A + B @ Gs)), axis=-1)
     radius = np.broadcast_to(radius, (draws,)).copy()

@@ -30,10 +30,12 @@ A run is classified from its states, not from "did not settle in K steps":
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from .._repr import short_repr
 from ..errors import ModelError
 from ..models import DiscreteModel
 
@@ -71,6 +73,9 @@ _FLUSH_EVERY = 4
 OFFSET_RTOL = 1e-9
 #: Fewest full periods the tail must hold before a period is reported.
 MIN_PERIODS = 2
+#: Steps between two progress reports of a step-by-step run (a call costs ~1 us; a
+#: saturating step ~50 us, so a report every 50 steps is ~400 a second at most).
+PROGRESS_EVERY = 50
 
 
 @dataclass(frozen=True, eq=False)
@@ -113,6 +118,12 @@ class SaturationRun:
         Saturation levels (None: none).
     saturated : (K, m) ndarray of int
         ``+1``/``-1`` where a command sat at its upper/lower limit, else 0.
+    state_names, input_names : tuple of str
+        The model's names (for tables and figures).
+    state_units, input_units : tuple of str
+        The model's units (``DiscreteModel.state_units``; "" where unknown).
+    time_unit : str
+        The unit of ``dt`` (``"s"``, or a normalized time unit).
     """
 
     states: np.ndarray
@@ -130,6 +141,14 @@ class SaturationRun:
     dt: float
     limit: np.ndarray | None
     saturated: np.ndarray
+    state_names: tuple[str, ...] = ()
+    input_names: tuple[str, ...] = ()
+    state_units: tuple[str, ...] = ()
+    input_units: tuple[str, ...] = ()
+    time_unit: str = "s"
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def settled(self) -> bool:
@@ -140,6 +159,15 @@ class SaturationRun:
     def steps(self) -> int:
         """Number of steps run."""
         return self.commands.shape[0]
+
+    def plot(self, *, title: str | None = None):
+        """The errors (top) and the commands with their limits (bottom) against time.
+
+        See :func:`deadbeat.analysis.plot_saturation_run`; returns the figure.
+        """
+        from ._plots import plot_saturation_run
+
+        return plot_saturation_run(self, title=title)
 
 
 # --------------------------------------------------------------------- checks
@@ -214,7 +242,7 @@ def _tol(tol, x0) -> float:
 
 
 def _gain(model: DiscreteModel, G) -> np.ndarray:
-    G = np.atleast_2d(np.asarray(G, dtype=float))
+    G = np.atleast_2d(np.asarray(getattr(G, "G", G), dtype=float))  # or a DeadbeatGain
     if G.shape != (model.m, model.n):
         raise ModelError(f"G must be {model.m}x{model.n} (inputs x states), got {G.shape}")
     if not np.all(np.isfinite(G)):
@@ -390,7 +418,8 @@ def _classify(states, saturated, tol):
     return None, "limit-cycle", float(period), slice(start, None)
 
 
-def _make_run(states, applied, requested, saturated, statuses, tol, dt, limit) -> SaturationRun:
+def _make_run(states, applied, requested, saturated, statuses, tol, model: DiscreteModel,
+              limit) -> SaturationRun:
     settled_step, outcome, period, tail = _classify(states, saturated, tol)
     lc = outcome == "limit-cycle"
     amplitude = command_amplitude = None
@@ -405,10 +434,12 @@ def _make_run(states, applied, requested, saturated, statuses, tol, dt, limit) -
         arr.setflags(write=False)
     return SaturationRun(
         states=states, commands=applied, settled_step=settled_step, limit_cycle=lc,
-        period_samples=period if lc else None, period_s=period * dt if lc else None,
+        period_samples=period if lc else None, period_s=period * model.dt if lc else None,
         amplitude=amplitude, command_amplitude=command_amplitude, peak_command=peak,
-        statuses=tuple(statuses), tol=float(tol), outcome=outcome, dt=float(dt),
-        limit=limit, saturated=saturated,
+        statuses=tuple(statuses), tol=float(tol), outcome=outcome, dt=float(model.dt),
+        limit=limit, saturated=saturated, state_names=tuple(model.states),
+        input_names=tuple(model.inputs), state_units=model.state_units,
+        input_units=model.input_units, time_unit=model.time_unit,
     )
 
 
@@ -478,9 +509,7 @@ def saturated_deadbeat(
     with np.errstate(invalid="ignore"):  # NaN after an overflow counts as not saturated
         saturated = np.where(np.abs(requested) > lim_row, np.sign(requested), 0.0)
     saturated = np.nan_to_num(saturated).astype(np.int8)
-    return _make_run(
-        states, applied, requested, saturated, ("ok",) * K, t, model.dt, lim
-    )
+    return _make_run(states, applied, requested, saturated, ("ok",) * K, t, model, lim)
 
 
 def simulate_closed_loop(
@@ -491,6 +520,7 @@ def simulate_closed_loop(
     steps: int = DEFAULT_STEPS,
     tol: float | None = None,
     plant: DiscreteModel | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> SaturationRun:
     """Run any :class:`deadbeat.synthesis.Controller` in closed loop, one step at a time.
 
@@ -512,6 +542,9 @@ def simulate_closed_loop(
         Settling tolerance; default ``1e-3 * max|x0_i|``.
     plant : DiscreteModel, optional
         Another model to drive (model error).
+    progress : callable, optional
+        Called as ``progress(done, steps)`` every :data:`PROGRESS_EVERY` steps
+        and at the end (the command line's progress bar).
 
     Returns
     -------
@@ -567,10 +600,12 @@ def simulate_closed_loop(
             statuses.append(str(getattr(controller, "status", "ok")))
             x = A @ x + B @ u
             states[k + 1] = x
+            if progress is not None and ((k + 1) % PROGRESS_EVERY == 0 or k + 1 == K):
+                progress(k + 1, K)
     if umax is None:
         saturated = np.zeros((K, model.m), dtype=np.int8)
     else:
         at = np.abs(applied) >= umax * (1 - SATURATION_RTOL)
         saturated = (np.sign(applied) * at).astype(np.int8)
-    return _make_run(states, applied, None, saturated, statuses, t, model.dt,
+    return _make_run(states, applied, None, saturated, statuses, t, model,
                      None if umax is None else np.array(umax, dtype=float))

@@ -815,8 +815,9 @@ def _counts_model(problem, Ad, Bd, x, C, ys, us, q_star, u_star, d, bb, in_order
                                "model's noise-free response to the logged inputs"}
     if bb.model.meta.get("umax") is not None:
         meta["umax"] = bb.model.meta["umax"]
-    if "target" in bb.model.meta:
-        meta["target"] = bb.model.meta["target"]
+    for key in ("target", "units", "dac_limit"):  # the log's, as the black-box fit keeps them
+        if key in bb.model.meta:
+            meta[key] = bb.model.meta[key]
     return fit.model.replace(meta=meta)
 
 

@@ -30,6 +30,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
+from .._repr import short_repr
 from ..errors import ModelError, SolverError
 
 __all__ = [
@@ -233,6 +234,9 @@ class Shaper:
     amplitudes: np.ndarray
     modes: tuple[VibrationMode, ...]
     tolerance: float = 0.0
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def duration(self) -> float:
@@ -449,6 +453,9 @@ class ShapedMove:
     tol: float
     dt: float
     holds_start: bool = True
+
+    def __repr__(self) -> str:
+        return short_repr(self)
 
     @property
     def settle_time(self) -> float | None:

@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import scipy.optimize
 
+from .._repr import short_repr
 from ..errors import InfeasibleError, ModelError
 from ..models import ContinuousModel, DiscreteModel, load_energy_model, load_model
 from ._sequences import ControlSequence, deadbeat_sequence, min_norm_sequence
@@ -126,6 +127,9 @@ class DtSweep:
     sequences: tuple[ControlSequence, ...]
     periods: tuple[float, ...]
 
+    def __repr__(self) -> str:
+        return short_repr(self)
+
     @property
     def best_dt(self) -> float:
         """The sample time of the smallest peak."""
@@ -135,6 +139,28 @@ class DtSweep:
     def min_peak(self) -> float:
         """The smallest peak."""
         return float(np.min(self.peaks))
+
+    def plot(self, *, title: str | None = None):
+        """The peak control against the sample time (log scale), the modes' periods marked.
+
+        Examples
+        --------
+        >>> from deadbeat.synthesis import dt_sweep
+        >>> fig = dt_sweep("flexible-arm", [-0.0389, 1.08, 0, 0], [0.05, 0.08, 0.1]).plot()
+        >>> fig.axes[0].get_xlabel()
+        'sample time (model time unit)'
+        """
+        from .._plotting import new_figure, style_axes
+
+        fig, (ax,) = new_figure(rows=1)
+        ax.semilogy(self.dts, self.peaks, "o-", ms=3, label="peak |u|")
+        for i, period in enumerate(p for p in self.periods if p <= float(np.max(self.dts))):
+            ax.axvline(period, color="C3", lw=0.8, ls="--",
+                       label="period of a mode" if i == 0 else None)
+        style_axes(ax, xlabel="sample time (model time unit)",
+                   ylabel="peak |u| (model input unit)", log=True,
+                   title=title or f"Peak of the {self.steps}-step sequence against dt")
+        return fig
 
     def rows(self) -> list[dict]:
         """One dict per sample time (``dt``, ``dt_over_period``, ``peak``, ``U``)."""
@@ -146,7 +172,8 @@ class DtSweep:
         ]
 
 
-def dt_sweep(model, x0, dts, *, steps: int | None = None, target=None) -> DtSweep:
+def dt_sweep(model, x0, dts, *, steps: int | None = None, target=None,
+             progress: Callable[[int, int], None] | None = None) -> DtSweep:
     """The peak of the deadbeat (or ``N``-step minimum-norm) sequence as a function of ``dt``.
 
     Parameters
@@ -160,6 +187,9 @@ def dt_sweep(model, x0, dts, *, steps: int | None = None, target=None) -> DtSwee
     steps : int, optional
         ``N`` for minimum-norm sequences; default the open-loop deadbeat sequence.
     target : (n,) array_like, optional
+    progress : callable, optional
+        Called as ``progress(done, total)`` after each sample time (the command
+        line's progress bar).
 
     Returns
     -------
@@ -174,7 +204,12 @@ def dt_sweep(model, x0, dts, *, steps: int | None = None, target=None) -> DtSwee
     """
     cm = continuous_model(model)
     dts = _positive_dts(dts)
-    seqs = tuple(_sequence(cm.discretize(dt), x0, steps, target) for dt in dts)
+    seqs = []
+    for i, dt in enumerate(dts):
+        seqs.append(_sequence(cm.discretize(dt), x0, steps, target))
+        if progress is not None:
+            progress(i + 1, dts.size)
+    seqs = tuple(seqs)
     peaks = np.array([s.peak for s in seqs])
     return DtSweep(dts, peaks, seqs[0].steps, seqs, _periods(cm))
 
@@ -204,6 +239,9 @@ class StepsSweep:
     level: float
     sequences: tuple[ControlSequence, ...]
 
+    def __repr__(self) -> str:
+        return short_repr(self)
+
     @property
     def spread(self) -> float:
         """``(max - min) / min`` of the total times."""
@@ -224,7 +262,8 @@ DT_XTOL = 1e-12
 
 
 def steps_sweep(model, x0, steps: Sequence[int], *, level: float,
-                dt_range: tuple[float, float], grid: int = 200, target=None) -> StepsSweep:
+                dt_range: tuple[float, float], grid: int = 200, target=None,
+                progress: Callable[[int, int], None] | None = None) -> StepsSweep:
     """For each ``N``, find the ``dt`` that brings the ``N``-step minimum-norm peak to ``level``.
 
     The peak falls steeply as ``dt`` grows from small values, has local bumps,
@@ -246,6 +285,9 @@ def steps_sweep(model, x0, steps: Sequence[int], *, level: float,
         Where to look; the peak at ``dt_range[0]`` must exceed ``level``.
     grid : int
         Points of the scan.
+    progress : callable, optional
+        Called as ``progress(done, total)`` after each number of steps is tuned (the command
+        line's progress bar).
 
     Returns
     -------
@@ -307,6 +349,8 @@ def steps_sweep(model, x0, steps: Sequence[int], *, level: float,
         found_dt.append(root)
         found_seq.append(min_norm_sequence(cm.discretize(root), x0, steps=int(N),
                                            target=target))
+        if progress is not None:
+            progress(len(found_dt), steps_arr.size)
     dts = np.array(found_dt)
     return StepsSweep(steps_arr, dts, steps_arr * dts, np.array([s.peak for s in found_seq]),
                       level, tuple(found_seq))
@@ -425,6 +469,9 @@ class SwitchOnSweep:
     sequences: tuple[ControlSequence, ...]
     dt: float
 
+    def __repr__(self) -> str:
+        return short_repr(self)
+
     def rows(self) -> list[dict]:
         """One dict per switch-on time (``t_on``, ``peak``, ``error``, ``U``)."""
         return [
@@ -435,7 +482,8 @@ class SwitchOnSweep:
 
 
 def switch_on_sweep(model, torque: BangBang, times, *, dt: float, x_start=None, target=None,
-                    steps: int | None = None) -> SwitchOnSweep:
+                    steps: int | None = None,
+                    progress: Callable[[int, int], None] | None = None) -> SwitchOnSweep:
     """Peak terminal control as a function of when the terminal controller starts.
 
     The manoeuvre applies ``torque`` from ``x_start`` (exactly: the continuous
@@ -461,6 +509,9 @@ def switch_on_sweep(model, torque: BangBang, times, *, dt: float, x_start=None, 
         Default the origin (the endpoint).
     steps : int, optional
         ``N`` for minimum-norm sequences; default deadbeat.
+    progress : callable, optional
+        Called as ``progress(done, total)`` after each switch-on time (the command
+        line's progress bar).
 
     Examples
     --------
@@ -491,5 +542,7 @@ def switch_on_sweep(model, torque: BangBang, times, *, dt: float, x_start=None, 
             x = piece.A @ x + piece.B[:, 0] * value  # the torque drives the first input
         errors.append(x - tgt)
         seqs.append(_sequence(terminal, x, steps, tgt))
+        if progress is not None:
+            progress(len(seqs), times.size)
     return SwitchOnSweep(times, np.array([s.peak for s in seqs]), np.array(errors), tuple(seqs),
                          float(dt))
