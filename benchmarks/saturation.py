@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from deadbeat.analysis import bisect_onset, find_onset, simulate_closed_loop
-from deadbeat.analysis._saturation import settled_steps, simulate_batch
+from deadbeat.analysis._saturation import settled_per_run, simulate_batch
 from deadbeat.models import load_model
 from deadbeat.synthesis import LinearFeedback, deadbeat_gain
 
@@ -80,7 +80,7 @@ def main() -> None:
     levels = np.geomspace(LOWER, UPPER, P)[:, None]
     X0 = np.broadcast_to(E0, (P, 4))
     t_batch, (states, _) = best_of(lambda: simulate_batch(A, B, G, X0, levels, STEPS))
-    settled_steps(states, tol)
+    settled_per_run(states, tol)
     sps_plain = STEPS / t_plain
     sps_cl = STEPS / t_cl
     sps_batch = P * STEPS / t_batch

@@ -218,8 +218,8 @@ def _simulate_modal(A, B, x0, U, *, force: bool) -> np.ndarray | None:
     return np.real(V @ Z).T
 
 
-def run_feedback(A, B, law: Callable[[np.ndarray], np.ndarray], x0, steps: int
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def run_feedback(A, B, law: Callable[[np.ndarray], np.ndarray], x0, steps: int, *,
+                 name: str = "the law") -> tuple[np.ndarray, np.ndarray]:
     """A closed loop ``e(k+1) = A e(k) + B u(k)``, ``u(k) = law(e(k))``, step by step.
 
     ``law`` gets a copy of the error (it may keep it). A run that overflows keeps
@@ -234,6 +234,8 @@ def run_feedback(A, B, law: Callable[[np.ndarray], np.ndarray], x0, steps: int
         ``law(e) -> u``, for example ``controller.make_step`` after ``controller.reset()``.
     x0 : (n,) array_like
     steps : int
+    name : str
+        What the law is, in the error messages (``"controller"``).
 
     Returns
     -------
@@ -268,10 +270,10 @@ def run_feedback(A, B, law: Callable[[np.ndarray], np.ndarray], x0, steps: int
             u = np.asarray(law(x.copy()), dtype=float).reshape(-1)
             if u.size != m:
                 raise ArgumentError(
-                    f"the law returned {u.size} command(s) at step {k}, expected {m} "
+                    f"{name} returned {u.size} command(s) at step {k}, expected {m} "
                     "(one per input)")
             if not np.all(np.isfinite(u)) and np.all(np.isfinite(x)):
-                raise ArgumentError(f"the law returned a non-finite command {u.tolist()} at "
+                raise ArgumentError(f"{name} returned a non-finite command {u.tolist()} at "
                                     f"step {k}")
             U[k] = u
             x = A @ x + B @ u

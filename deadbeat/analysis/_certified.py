@@ -33,10 +33,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._checks import as_number, as_vector, one_of
 from .._repr import short_repr
 from ..errors import ModelError, SolverError
 from ..models import DiscreteModel
-from ._saturation import _gain, _limit, _vector
+from ._saturation import _gain, _limit
+
+#: The SDP solvers tried, in this order (both ship with cvxpy).
+SDP_SOLVERS = ("CLARABEL", "SCS")
 
 __all__ = ["CertifiedRegion", "certified_region", "CONTRACTION_MARGIN"]
 
@@ -144,14 +148,13 @@ def certified_region(
     import cvxpy as cp
 
     G = _gain(model, G)
-    x = _vector(x0, model.n)
+    x = as_vector(x0, model.n, "x0")
     lim = _limit(limit, model.m)
     if lim is None or not np.all(np.isfinite(lim)):
         raise ModelError("limit must be finite on every input for a certified region")
     if not np.any(x):
         raise ModelError("x0 must not be zero: it gives the direction to certify")
-    if not (0 < margin < 1):
-        raise ModelError(f"margin must be in (0, 1), got {margin!r}")
+    margin = as_number(margin, "margin", low=0.0, high=1.0, low_open=True, high_open=True)
     n, m = model.n, model.m
     radius = np.max(np.abs(np.linalg.eigvals(model.A + model.B @ G)))
     if radius >= 1:
@@ -180,11 +183,9 @@ def certified_region(
         cons.append(cp.bmat([[np.ones((1, 1)), Y[i : i + 1, :]], [Y[i : i + 1, :].T, Q]]) >> 0)
     cons.append(cp.bmat([[cp.reshape(t, (1, 1), order="C"), xi0[None, :]], [xi0[:, None], Q]]) >> 0)
     prob = cp.Problem(cp.Minimize(t), cons)
-    order = [solver.upper()] if solver else ["CLARABEL", "SCS"]
+    order = [one_of(str(solver).upper(), SDP_SOLVERS, "solver")] if solver else SDP_SOLVERS
     last = "not solved"
     for name in order:
-        if name not in ("CLARABEL", "SCS"):
-            raise ModelError(f"solver must be 'CLARABEL' or 'SCS', got {solver!r}")
         try:
             opts = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 20_000} if name == "SCS" else {}
             with warnings.catch_warnings():

@@ -34,9 +34,11 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize
 
+from .._checks import as_count, as_positive, one_of
 from .._repr import short_repr
 from ..errors import ModelError
 from ..models import DiscreteModel
+from ._saturation import _gain, saturated_deadbeat
 
 __all__ = [
     "describing_function",
@@ -57,6 +59,8 @@ CROSSING_REL_TOL = 1e-8
 SAME_ROOT_RTOL = 1e-7
 #: Relative period agreement that counts a simulated oscillation as a given candidate.
 PERIOD_MATCH_RTOL = 0.10
+#: The two ways :class:`LoopTransfer` evaluates ``L(z)``.
+L_METHODS = ("direct", "faddeev-leverrier")
 
 
 # --------------------------------------------------------------------- describing function
@@ -90,7 +94,7 @@ def describing_function(M, S: float = 1.0):
     >>> describing_function(0.5)
     1.0
     """
-    S = _positive(S, "S")
+    S = as_positive(S, "S")
     M_arr = np.asarray(M, dtype=float)
     if not np.all(np.isfinite(M_arr)) or np.any(M_arr < 0):
         raise ModelError(f"M must be finite and non-negative, got {M!r}")
@@ -119,7 +123,7 @@ def inverse_describing_function(DF, S: float = 1.0):
     >>> round(inverse_describing_function(describing_function(7.5, 2.0), 2.0), 12)
     7.5
     """
-    S = _positive(S, "S")
+    S = as_positive(S, "S")
     d = np.asarray(DF, dtype=float)
     if not np.all(np.isfinite(d)) or np.any(d <= 0) or np.any(d > 1):
         raise ModelError(f"DF must be in (0, 1], got {DF!r}")
@@ -137,16 +141,6 @@ def inverse_describing_function(DF, S: float = 1.0):
         out[i] = S / r
     out = out.reshape(d.shape)
     return float(out) if out.ndim == 0 else out
-
-
-def _positive(value, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ModelError(f"{name} must be a positive number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise ModelError(f"{name} must be a positive number, got {value!r}")
-    return v
 
 
 # --------------------------------------------------------------------- the linear part
@@ -231,16 +225,15 @@ class LoopTransfer:
     def __call__(self, z, *, method: str = "direct"):
         """``L(z)`` at the points ``z`` (``method``: ``"direct"`` or ``"faddeev-leverrier"``)."""
         z = np.asarray(z, dtype=complex)
+        one_of(method, L_METHODS, "method")
         if method == "direct":
             flat = z.ravel()
             eye = np.eye(self.n)
             mats = flat[:, None, None] * eye - self.A
             v = np.linalg.solve(mats, np.broadcast_to(self.b, (flat.size, self.n))[..., None])
             out = (v[..., 0] @ self.g).reshape(z.shape)
-        elif method == "faddeev-leverrier":
-            out = np.polyval(self.numerator, z) / np.polyval(self.denominator, z)
         else:
-            raise ModelError(f"method must be 'direct' or 'faddeev-leverrier', got {method!r}")
+            out = np.polyval(self.numerator, z) / np.polyval(self.denominator, z)
         return complex(out) if out.ndim == 0 else out
 
     def derivative(self, z):
@@ -326,15 +319,6 @@ def loop_transfer(model: DiscreteModel, G, *, channel: int = 0) -> LoopTransfer:
     return LoopTransfer(A, b, g, model.dt, int(channel), numerator, d)
 
 
-def _gain(model: DiscreteModel, G) -> np.ndarray:
-    G = np.atleast_2d(np.asarray(getattr(G, "G", G), dtype=float))  # or a DeadbeatGain
-    if G.shape != (model.m, model.n):
-        raise ModelError(f"G must be {model.m}x{model.n} (inputs x states), got {G.shape}")
-    if not np.all(np.isfinite(G)):
-        raise ModelError("G must be finite")
-    return G
-
-
 # --------------------------------------------------------------------- crossings
 @dataclass(frozen=True)
 class Crossing:
@@ -389,8 +373,7 @@ def real_crossings(
     lo, hi = span
     if not (0 < lo < hi and math.isfinite(hi)):
         raise ModelError(f"span must be 0 < low < high < inf, got {span!r}")
-    if grid < 3:
-        raise ModelError(f"grid must be at least 3 points, got {grid}")
+    grid = as_count(grid, "grid", minimum=3, what="points")
     wn = np.geomspace(lo, hi, grid)
     F = loop.F(wn)
     roots: list[float] = []
@@ -496,7 +479,7 @@ class LimitCycleCandidate:
 
     def amplitude(self, S: float) -> float:
         """The predicted amplitude ``M`` of ``g^T x`` at saturation level ``S``."""
-        return self.amplitude_ratio * _positive(S, "S")
+        return self.amplitude_ratio * as_positive(S, "S")
 
 
 def _candidate_orbit_state(loop: LoopTransfer, cand: LimitCycleCandidate, S: float):
@@ -582,7 +565,6 @@ def limit_cycle_candidates(
 
 
 def _simulate_candidate(model, G, cand, perturbation, steps):
-    from ._saturation import saturated_deadbeat
 
     loop = loop_transfer(model, G, channel=cand.channel)
     x0 = _candidate_orbit_state(loop, cand, 1.0) * (1.0 + perturbation)

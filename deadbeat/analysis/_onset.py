@@ -20,7 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ModelError
+from .._checks import as_count, as_limits, as_number, as_vector
+from ..errors import ArgumentError, ModelError
 from ..models import DiscreteModel
 from ._saturation import (
     DEFAULT_STEPS,
@@ -28,8 +29,7 @@ from ._saturation import (
     _plant,
     _steps,
     _tol,
-    _vector,
-    settled_steps,
+    settled_per_run,
     simulate_batch,
 )
 
@@ -77,10 +77,7 @@ class OnsetResult:
 
 
 def _check_rtol(rtol) -> float:
-    r = float(rtol)
-    if not (0 < r < 1):
-        raise ModelError(f"rtol must be in (0, 1), got {rtol!r}")
-    return r
+    return as_number(rtol, "rtol", low=0.0, high=1.0, low_open=True, high_open=True)
 
 
 def find_onset(
@@ -145,30 +142,25 @@ def find_onset(
     True
     """
     G = _gain(model, G)
-    x = _vector(x0, model.n)
+    x = as_vector(x0, model.n, "x0")
     K = _steps(steps)
     t = _tol(tol, x)
     p = _plant(model, plant)
     rtol = _check_rtol(rtol)
-    if not isinstance(levels_per_round, (int, np.integer)) or levels_per_round < 1:
-        raise ModelError(f"levels_per_round must be a positive integer, got {levels_per_round!r}")
-    w = np.ones(model.m) if weights is None else np.broadcast_to(
-        np.asarray(weights, dtype=float), (model.m,)
-    )
-    if np.any(~np.isfinite(w)) or np.any(w <= 0):
-        raise ModelError(f"weights must be positive and finite, got {w.tolist()}")
+    levels_per_round = as_count(levels_per_round, "levels_per_round")
+    w = np.ones(model.m) if weights is None else as_limits(weights, model.m, "weights")
 
     def settle(levels: np.ndarray) -> np.ndarray:
         X0 = np.broadcast_to(x, (levels.size, model.n))
         states, _ = simulate_batch(p.A, p.B, G, X0, levels[:, None] * w, K)
-        return settled_steps(states, t) >= 0
+        return settled_per_run(states, t) >= 0
 
     evaluations = 0
     if upper is None:
         states, req = simulate_batch(p.A, p.B, G, x[None], np.full((1, model.m), np.inf), K)
         evaluations += 1
         peak = float(np.max(np.abs(req) / w))
-        if settled_steps(states, t)[0] < 0:
+        if settled_per_run(states, t)[0] < 0:
             return OnsetResult(None, None, None, rtol, evaluations, 0,
                                note="the loop does not settle even without saturation")
         if peak == 0:
@@ -182,7 +174,7 @@ def find_onset(
         lower = upper * DEFAULT_LOWER_FRACTION
     lower, upper = float(lower), float(upper)
     if not (0 < lower < upper) or not math.isfinite(upper):
-        raise ModelError(f"the bracket must satisfy 0 < lower < upper, got [{lower}, {upper}]")
+        raise ArgumentError(f"the bracket must satisfy 0 < lower < upper, got [{lower}, {upper}]")
     rounds = 0
     monotone = True
     while rounds == 0 or (upper - lower) > rtol * upper:
@@ -255,7 +247,7 @@ def bisect_onset(
     rtol = _check_rtol(rtol)
     lower, upper = float(lower), float(upper)
     if not (0 < lower < upper) or not math.isfinite(upper):
-        raise ModelError(f"the bracket must satisfy 0 < lower < upper, got [{lower}, {upper}]")
+        raise ArgumentError(f"the bracket must satisfy 0 < lower < upper, got [{lower}, {upper}]")
     # bisecting log(upper / lower) down to about rtol takes this many midpoints
     total = 2 + max(0, math.ceil(math.log2(math.log(upper / lower) / math.log1p(rtol))))
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._linear import settled_step, simulate
 from .._plotting import new_figure, style_axes
 from .._repr import short_repr
 from ..models import identify, library_path, load_energy_model, load_model, prbs
@@ -130,6 +131,9 @@ BELT_ERRATA = {("A", 0, 3): 0.002411, ("A", 3, 0): 16.246, ("B", 1, 0): 0.013505
 TABLE1_DERIVED = {0.08: [-7.887, -10.627, -0.376, 4.039], 0.1: [-9.71, -0.829, -6.513, 5.172]}
 #: paper-notes.md: the printed row 4 is reproduced at this sample time.
 TABLE1_ROW4_DT = 0.13697
+#: Fig. 2: the deadbeat law has reached the endpoint once every state is within this
+#: fraction of the move (rounding far below the figure's resolution).
+REACHED_RTOL = 1e-9
 EXPERIMENT_X0 = np.array([-30.0, -10.0, 0.0, 0.0])
 EXPERIMENT_DAC_LIMIT = 1300.0
 
@@ -267,39 +271,29 @@ def _fig2(report: Report) -> list[Comparison]:
     h = T / 500
     fine = cm.discretize(h)
     target = np.array([(r4 / r3) * d4, 0.0, d4, 0.0])
-    x = np.zeros(4)
-    t_hist, x_hist, u_hist = [0.0], [x.copy()], [bb.level]
-    for k in range(500):
-        u = float(bb.torque(k * h + h / 2))
-        x = fine.A @ x + fine.B[:, 0] * u
-        t_hist.append((k + 1) * h)
-        x_hist.append(x.copy())
-        u_hist.append(u)
-    x_switch = x.copy()
+    U_bb = np.array([[bb.torque(k * h + h / 2)] for k in range(500)])
+    X_bb = simulate(fine.A, fine.B, np.zeros(4), U_bb)
+    t_hist, x_hist = list(np.arange(501) * h), list(X_bb)
+    u_hist = [bb.level] + list(U_bb[:, 0])
+    x_switch = x = X_bb[-1].copy()
     d = cm.discretize(dt)
     G = deadbeat_gain(d.A, d.B).G
     sub = cm.discretize(dt / 15)
-    free = x_switch.copy()
-    t_free, x_free = [T], [free.copy()]
-    settled_at, peak = None, 0.0
+    errors, peak = [x - target], 0.0
     for k in range(12):
         u = float((G @ (x - target))[0])
         peak = max(peak, abs(u))
-        for j in range(15):
-            x = sub.A @ x + sub.B[:, 0] * u
-            free = sub.A @ free
-            t_hist.append(T + k * dt + (j + 1) * dt / 15)
-            x_hist.append(x.copy())
-            u_hist.append(u)
-            t_free.append(t_hist[-1])
-            x_free.append(free.copy())
-        if settled_at is None and np.max(np.abs(x - target)) < 1e-9 * d4:
-            settled_at = k + 1
-    for _ in range(int(0.4 / (dt / 15))):
-        free = sub.A @ free
-        t_free.append(t_free[-1] + dt / 15)
-        x_free.append(free.copy())
-    X, XF = np.array(x_hist), np.array(x_free)
+        Xs = simulate(sub.A, sub.B, x, np.full((15, 1), u))
+        t_hist += list(T + k * dt + np.arange(1, 16) * dt / 15)
+        x_hist += list(Xs[1:])
+        u_hist += [u] * 15
+        x = Xs[-1]
+        errors.append(x - target)
+    settled_at = settled_step(np.array(errors), REACHED_RTOL * d4)
+    free_steps = 12 * 15 + int(0.4 / (dt / 15))
+    x_free = simulate(sub.A, sub.B, x_switch, np.zeros((free_steps, 1)))
+    t_free = T + np.arange(free_steps + 1) * dt / 15
+    X, XF = np.array(x_hist), x_free
     fig, (ax1, ax2) = _new_axes(2, size=(7.0, 3.0))
     ax1.plot(t_hist, u_hist, color="C0", label="motor torque")
     style_axes(ax1, xlabel="time (s)", ylabel="torque (N m)", legend=True,

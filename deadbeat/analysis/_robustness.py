@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._checks import as_count, as_fraction, as_vector, one_of
 from .._repr import short_repr
 from ..errors import ModelError
 from ..models import DiscreteModel
@@ -30,10 +31,12 @@ from ._saturation import (
     _limit,
     _steps,
     _tol,
-    _vector,
-    settled_steps,
+    settled_per_run,
     simulate_batch,
 )
+
+#: The two readings of the study (the module docstring).
+DESIGNS = ("nominal", "perturbed")
 
 __all__ = ["RobustnessResult", "robustness_study", "perturbed_models", "MAX_DRAWS",
            "MAX_STUDY_STEPS"]
@@ -141,18 +144,11 @@ def perturbed_models(model: DiscreteModel, *, perturb: float, draws: int, seed: 
 
 
 def _perturb(value) -> float:
-    f = float(value)
-    if not (0 <= f < 1):
-        raise ModelError(f"perturb must be a fraction in [0, 1), got {value!r}")
-    return f
+    return as_fraction(value, "perturb")
 
 
 def _draws(value) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ModelError(f"draws must be a positive integer, got {value!r}")
-    if value > MAX_DRAWS:
-        raise ModelError(f"draws must be at most {MAX_DRAWS} (MAX_DRAWS), got {value}")
-    return int(value)
+    return as_count(value, "draws", maximum=MAX_DRAWS, what="(MAX_DRAWS)")
 
 
 def _check_study_size(model: DiscreteModel, draws: int, steps: int) -> None:
@@ -234,7 +230,7 @@ def robustness_study(
     (0.0, [0, 0, 0, 0])
     """
     G = _gain(model, G)
-    x = _vector(x0, model.n)
+    x = as_vector(x0, model.n, "x0")
     perturb = _perturb(perturb)
     draws = _draws(draws)
     K = _steps(steps)
@@ -243,9 +239,8 @@ def robustness_study(
     lim = _limit(limit, model.m)
     lim_row = np.full(model.m, np.inf) if lim is None else lim
     nominal, _ = simulate_batch(model.A, model.B, G, x[None], lim_row[None], K)
-    nominal_step = int(settled_steps(nominal, t)[0])
-    if design not in ("nominal", "perturbed"):
-        raise ModelError(f"design must be 'nominal' or 'perturbed', got {design!r}")
+    nominal_step = int(settled_per_run(nominal, t)[0])
+    one_of(design, DESIGNS, "design")
     Ap, Bp = perturbed_models(model, perturb=perturb, draws=draws, seed=seed)
     designable = np.ones(draws, dtype=bool)
     if design == "nominal":
@@ -273,7 +268,7 @@ def robustness_study(
             Gs if Gs.ndim == 2 else Gs[sl], np.broadcast_to(x, (P, model.n)),
             np.broadcast_to(lim_row, (P, model.m)), K,
         )
-        steps_out[sl] = settled_steps(states, t)
+        steps_out[sl] = settled_per_run(states, t)
         if progress is not None:
             done = sl.stop + (draws if design == "perturbed" else 0)
             progress(done, 2 * draws if design == "perturbed" else draws)

@@ -29,14 +29,22 @@ A run is classified from its states, not from "did not settle in K steps":
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from .._checks import as_count, as_gain, as_limits, as_positive, as_vector
+from .._linear import (
+    SETTLE_FRACTION,
+    classify_tail,
+    default_settle_tol,
+    run_feedback,
+    run_saturated,
+    settled_steps,
+)
 from .._repr import short_repr
-from ..errors import ModelError
+from ..errors import ArgumentError, ModelError
 from ..models import DiscreteModel
 
 __all__ = [
@@ -50,8 +58,9 @@ __all__ = [
 ]
 
 #: Default settling tolerance, as a fraction of the largest initial error component
-#: (``tol = 1e-3 * max|e0_i|``; 0.03 counts for the paper's 30-count move).
-DEFAULT_TOL_FRACTION = 1e-3
+#: (``tol = 1e-3 * max|e0_i|``; 0.03 counts for the paper's 30-count move): the
+#: shared :data:`deadbeat._linear.SETTLE_FRACTION`.
+DEFAULT_TOL_FRACTION = SETTLE_FRACTION
 #: Default run length. The tail (second half) then holds 16 periods of the paper's
 #: 31-sample oscillation, enough to tell a trend of 2% per period from the +-7%
 #: period-to-period fluctuation of its quasi-periodic amplitude.
@@ -62,17 +71,10 @@ MAX_STEPS = 1_000_000
 #: Largest memory the trajectories of one simulation (or one batch) may take: the
 #: states, the requested and applied commands, in doubles. Checked before any work.
 MAX_TRAJECTORY_BYTES = 2**30
-#: Per-period relative amplitude change below which an oscillation counts as sustained.
-AMPLITUDE_DRIFT_TOL = 0.02
 #: A command within this fraction of its limit counts as saturated (general controllers).
 SATURATION_RTOL = 1e-9
-#: Magnitudes flushed to zero in the vectorized core (far below any tolerance).
-_FLUSH_BELOW = 1e-280
-_FLUSH_EVERY = 4
-#: A tail that varies by less than this (relative) is a constant offset, not an oscillation.
-OFFSET_RTOL = 1e-9
-#: Fewest full periods the tail must hold before a period is reported.
-MIN_PERIODS = 2
+#: Relative difference of two sample times that still counts as the same one.
+DT_RTOL = 1e-9
 #: Steps between two progress reports of a step-by-step run (a call costs ~1 us; a
 #: saturating step ~50 us, so a report every 50 steps is ~400 a second at most).
 PROGRESS_EVERY = 50
@@ -171,36 +173,13 @@ class SaturationRun:
 
 
 # --------------------------------------------------------------------- checks
-def _vector(x0, n: int, name: str = "x0") -> np.ndarray:
-    x = np.asarray(x0, dtype=float).reshape(-1)
-    if x.size != n:
-        raise ModelError(f"{name} must have {n} entries (one per state), got {x.size}")
-    if not np.all(np.isfinite(x)):
-        raise ModelError(f"{name} must be finite, got {x.tolist()}")
-    return x
-
-
 def _limit(limit, m: int) -> np.ndarray | None:
-    if limit is None:
-        return None
-    arr = np.asarray(limit, dtype=float)
-    try:
-        arr = np.broadcast_to(arr, (m,)).astype(float)
-    except ValueError:
-        raise ModelError(
-            f"limit must be one level or {m} levels (one per input), got {limit!r}"
-        ) from None
-    if np.any(np.isnan(arr)) or np.any(arr <= 0):
-        raise ModelError(f"limit must be positive, got {arr.tolist()}")
-    return arr
+    """Saturation levels: one or ``m`` positive numbers, ``inf`` a linear channel."""
+    return as_limits(limit, m, "limit", infinite="channel")
 
 
 def _steps(steps) -> int:
-    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
-        raise ModelError(f"steps must be a positive integer, got {steps!r}")
-    if steps > MAX_STEPS:
-        raise ModelError(f"steps must be at most {MAX_STEPS} (MAX_STEPS), got {steps}")
-    return int(steps)
+    return as_count(steps, "steps", maximum=MAX_STEPS, what="(MAX_STEPS)")
 
 
 def check_trajectory_size(steps: int, runs: int, n: int, m: int) -> None:
@@ -226,214 +205,59 @@ def check_trajectory_size(steps: int, runs: int, n: int, m: int) -> None:
         )
 
 
-def default_tol(x0) -> float:
-    """``DEFAULT_TOL_FRACTION * max|x0_i|`` (or that fraction of 1 for a zero ``x0``)."""
-    scale = float(np.max(np.abs(x0))) if np.size(x0) else 0.0
-    return DEFAULT_TOL_FRACTION * (scale if scale > 0 else 1.0)
-
-
 def _tol(tol, x0) -> float:
-    if tol is None:
-        return default_tol(x0)
-    t = float(tol)
-    if not math.isfinite(t) or t <= 0:
-        raise ModelError(f"tol must be a positive number, got {tol!r}")
-    return t
+    return default_settle_tol(x0) if tol is None else as_positive(tol, "tol")
 
 
 def _gain(model: DiscreteModel, G) -> np.ndarray:
-    G = np.atleast_2d(np.asarray(getattr(G, "G", G), dtype=float))  # or a DeadbeatGain
-    if G.shape != (model.m, model.n):
-        raise ModelError(f"G must be {model.m}x{model.n} (inputs x states), got {G.shape}")
-    if not np.all(np.isfinite(G)):
-        raise ModelError("G must be finite")
-    return G
+    """``G`` (or a ``DeadbeatGain``'s ``G``) as the model's ``m x n`` gain."""
+    return as_gain(getattr(G, "G", G), model.m, model.n)
 
 
 def _plant(model: DiscreteModel, plant: DiscreteModel | None) -> DiscreteModel:
     if plant is None:
         return model
     if not isinstance(plant, DiscreteModel):
-        raise ModelError(f"plant must be a DiscreteModel, got {type(plant).__name__}")
+        raise ArgumentError(f"plant must be a DiscreteModel, got {type(plant).__name__}")
     if (plant.n, plant.m) != (model.n, model.m):
-        raise ModelError(
+        raise ArgumentError(
             f"plant must have {model.n} states and {model.m} inputs like the model, "
             f"got {plant.n} and {plant.m}"
         )
-    if abs(plant.dt - model.dt) > 1e-9 * model.dt:
-        raise ModelError(f"plant must have the model's sample time {model.dt:g} s, "
-                         f"got {plant.dt:g} s")
+    if abs(plant.dt - model.dt) > DT_RTOL * model.dt:
+        raise ArgumentError(f"plant must have the model's sample time {model.dt:g} s, "
+                            f"got {plant.dt:g} s")
     return plant
 
 
-# --------------------------------------------------------------------- simulation cores
 def simulate_batch(A, B, G, X0, limits, steps: int):
-    """Run many saturated loops ``e+ = A e + B sat(G e)`` at once.
-
-    Parameters
-    ----------
-    A : (n, n) or (P, n, n) ndarray
-    B : (n, m) or (P, n, m) ndarray
-    G : (m, n) or (P, m, n) ndarray
-    X0 : (P, n) ndarray
-    limits : (P, m) ndarray (``inf`` for no limit)
-    steps : int
-
-    Returns
-    -------
-    states : (P, K+1, n) ndarray
-    requested : (P, K, m) ndarray
-        ``G e`` before saturation.
-    """
+    """:func:`deadbeat._linear.run_saturated` after the trajectory-size check."""
     X0 = np.asarray(X0, dtype=float)
-    P, n = X0.shape
-    m = G.shape[-2]
-    check_trajectory_size(steps, P, n, m)
-    # Time-major buffers: each step reads and writes one contiguous (P, n) block.
-    states = np.empty((steps + 1, P, n))
-    requested = np.empty((steps, P, m))
-    states[0] = X0
-    hi = np.asarray(limits, dtype=float)
-    lo = -hi
-    batched = max(np.ndim(A), np.ndim(B), np.ndim(G)) == 3
-    Bt = np.swapaxes(B, -1, -2)
-    with np.errstate(over="ignore", invalid="ignore"):
-        if batched:
-            At = np.swapaxes(A, -1, -2)
-            GT = np.swapaxes(G, -1, -2)
-            for k in range(steps):
-                x = states[k]
-                v = (x[:, None, :] @ GT)[:, 0]
-                requested[k] = v
-                u = np.minimum(np.maximum(v, lo), hi)
-                np.add((x[:, None, :] @ At)[:, 0], (u[:, None, :] @ Bt)[:, 0], out=states[k + 1])
-                if k % _FLUSH_EVERY == 0:
-                    _flush(states[k + 1])
-        else:
-            # One product gives both A x and G x: x @ [A^T | G^T].
-            W = np.ascontiguousarray(np.hstack([A.T, G.T]))
-            for k in range(steps):
-                y = states[k] @ W
-                v = y[:, n:]
-                requested[k] = v
-                u = np.minimum(np.maximum(v, lo), hi)
-                np.add(y[:, :n], u @ Bt, out=states[k + 1])
-                if k % _FLUSH_EVERY == 0:
-                    _flush(states[k + 1])
-    return states.transpose(1, 0, 2), requested.transpose(1, 0, 2)
+    check_trajectory_size(steps, X0.shape[0], X0.shape[1], np.shape(G)[-2])
+    return run_saturated(A, B, G, X0, limits, steps)
 
 
-def _flush(x: np.ndarray) -> None:
-    """Zero magnitudes below ``_FLUSH_BELOW`` in place.
-
-    A settled deadbeat run decays through subnormal numbers, whose arithmetic is
-    ~100x slower; values this small are zero for any tolerance.
-    """
-    np.copyto(x, 0.0, where=np.abs(x) < _FLUSH_BELOW)
-
-
-def settled_steps(states: np.ndarray, tol) -> np.ndarray:
-    """Per run (``states`` (P, K+1, n)): the settled step, or -1 where not settled."""
-    err = np.max(np.abs(states), axis=-1)  # (P, K+1)
-    tol = np.asarray(tol, dtype=float).reshape(-1, 1)
-    bad = ~(err <= tol)  # NaN counts as not settled
-    ok = ~bad[:, -1]
-    K1 = err.shape[1]
-    last_bad = np.where(bad.any(axis=1), K1 - 1 - np.argmax(bad[:, ::-1], axis=1), -1)
-    return np.where(ok, last_bad + 1, -1)
-
-
-# --------------------------------------------------------------------- classification
-def _pattern_period(pattern: np.ndarray, max_period: int) -> int | None:
-    """Smallest ``P`` with ``pattern[k] == pattern[k+P]`` over the whole tail (not all zero)."""
-    if not np.any(pattern):
-        return None
-    for P in range(1, max_period + 1):
-        if np.array_equal(pattern[P:], pattern[:-P]):
-            return P
-    return None
-
-
-def _crossing_period(y: np.ndarray) -> float | None:
-    """Mean spacing of the upward zero crossings of ``y`` (linear interpolation)."""
-    s = np.signbit(y)
-    idx = np.nonzero(s[:-1] & ~s[1:])[0]  # y[k] < 0 <= y[k+1]
-    if idx.size < MIN_PERIODS + 1:
-        return None
-    frac = y[idx] / (y[idx] - y[idx + 1])
-    t = idx + frac
-    return float((t[-1] - t[0]) / (t.size - 1))
-
-
-def _classify(states, saturated, tol):
-    """(settled_step, outcome, period_samples, tail slice) from one run."""
-    K = states.shape[0] - 1
-    err = np.max(np.abs(states), axis=1)
-    finite = np.all(np.isfinite(states), axis=1)
-    if not finite[-1]:
-        return None, "diverging", None, None
-    if err[-1] <= tol:
-        bad = np.nonzero(err > tol)[0]
-        return (int(bad[-1]) + 1 if bad.size else 0), "settled", None, None
-    start = K // 2
-    tail = states[start:]
-    scale = np.sqrt(np.mean(tail**2, axis=0))
-    scale[scale == 0] = 1.0
-    Z = tail / scale
-    Zc = Z - Z.mean(axis=0)
-    if np.max(np.abs(Zc)) <= OFFSET_RTOL * np.max(np.abs(Z)):
-        return None, "offset", None, None  # a constant error the loop cannot remove
-    # Dominant direction of the tail's variation; its projection is the signal whose
-    # zero crossings give the period when the saturation pattern does not repeat exactly.
-    _, _, vt = np.linalg.svd(Zc, full_matrices=False)
-    y = Zc @ vt[0]
-    pattern = saturated[start:]
-    exact = _pattern_period(pattern.reshape(pattern.shape[0], -1), pattern.shape[0] // 3)
-    period = _crossing_period(y)
-    if exact is not None and exact >= 2:
-        # The saturation pattern repeats exactly every `exact` samples; that orbit may hold
-        # several oscillations (15 + 16 + 15 + 16 samples is one 62-sample orbit of two
-        # 31-sample cycles), so the oscillation's period is `exact` over their count.
-        cycles = max(1, round(exact / period)) if period else 1
-        period = exact / cycles
-    norms = np.max(np.abs(Z), axis=1)
-    if period is None:
-        grow = norms[-1] / max(norms[0], 1e-300)
-        if grow > 1 + AMPLITUDE_DRIFT_TOL:
-            return None, "diverging", None, None
-        if grow < 1 - AMPLITUDE_DRIFT_TOL:
-            return None, "decaying", None, None
-        return None, "undecided", None, None
-    w = max(int(math.ceil(period)), 1)
-    nwin = norms.size // w
-    if nwin < MIN_PERIODS:
-        return None, "undecided", None, None
-    peaks = norms[-nwin * w:].reshape(nwin, w).max(axis=1)
-    slope = np.polyfit(np.arange(nwin), np.log(np.maximum(peaks, 1e-300)), 1)[0]
-    rho = math.exp(slope * period / w)  # amplitude change per period
-    if rho > 1 + AMPLITUDE_DRIFT_TOL:
-        return None, "diverging", float(period), None
-    if rho < 1 - AMPLITUDE_DRIFT_TOL:
-        return None, "decaying", float(period), None
-    return None, "limit-cycle", float(period), slice(start, None)
+def settled_per_run(states: np.ndarray, tol) -> np.ndarray:
+    """Per run (``states`` (P, K+1, n)), the settled step or -1; ``tol`` one or one per run."""
+    return settled_steps(states, np.reshape(np.asarray(tol, dtype=float), (-1, 1)))
 
 
 def _make_run(states, applied, requested, saturated, statuses, tol, model: DiscreteModel,
               limit) -> SaturationRun:
-    settled_step, outcome, period, tail = _classify(states, saturated, tol)
-    lc = outcome == "limit-cycle"
+    verdict = classify_tail(states, tol, saturated=saturated)
+    outcome, period, lc = verdict.outcome, verdict.period, verdict.limit_cycle
     amplitude = command_amplitude = None
     if lc:
-        amplitude = np.max(np.abs(states[tail]), axis=0)
+        amplitude = np.max(np.abs(states[verdict.tail_start:]), axis=0)
         src = requested if requested is not None else applied
-        command_amplitude = np.max(np.abs(src[tail.start:]), axis=0)
+        command_amplitude = np.max(np.abs(src[verdict.tail_start:]), axis=0)
     src = requested if requested is not None else applied
     with np.errstate(invalid="ignore"):
         peak = float(np.nanmax(np.abs(src))) if src.size else 0.0
     for arr in (states, applied, saturated):
         arr.setflags(write=False)
     return SaturationRun(
-        states=states, commands=applied, settled_step=settled_step, limit_cycle=lc,
+        states=states, commands=applied, settled_step=verdict.settled_step, limit_cycle=lc,
         period_samples=period if lc else None, period_s=period * model.dt if lc else None,
         amplitude=amplitude, command_amplitude=command_amplitude, peak_command=peak,
         statuses=tuple(statuses), tol=float(tol), outcome=outcome, dt=float(model.dt),
@@ -497,7 +321,7 @@ def saturated_deadbeat(
     (True, 31)
     """
     G = _gain(model, G)
-    x = _vector(x0, model.n)
+    x = as_vector(x0, model.n, "x0")
     lim = _limit(limit, model.m)
     K = _steps(steps)
     t = _tol(tol, x)
@@ -571,37 +395,26 @@ def simulate_closed_loop(
     """
     for attr in ("reset", "make_step"):
         if not callable(getattr(controller, attr, None)):
-            raise ModelError(f"controller must have a {attr}() method (a Controller)")
-    x = _vector(x0, model.n)
+            raise ArgumentError(f"controller must have a {attr}() method (a Controller)")
+    x = as_vector(x0, model.n, "x0")
     K = _steps(steps)
     t = _tol(tol, x)
     p = _plant(model, plant)
     umax = getattr(controller, "umax", None)
     umax = None if umax is None else np.broadcast_to(np.asarray(umax, float), (model.m,))
     check_trajectory_size(K, 1, model.n, model.m)
-    states = np.empty((K + 1, model.n))
-    applied = np.empty((K, model.m))
-    statuses = []
-    states[0] = x
+    statuses: list[str] = []
+
+    def law(e: np.ndarray) -> np.ndarray:
+        u = controller.make_step(e)
+        statuses.append(str(getattr(controller, "status", "ok")))
+        done = len(statuses)
+        if progress is not None and (done % PROGRESS_EVERY == 0 or done == K):
+            progress(done, K)
+        return u
+
     controller.reset()
-    A, B = p.A, p.B
-    with np.errstate(over="ignore", invalid="ignore"):
-        for k in range(K):
-            u = np.asarray(controller.make_step(x.copy()), dtype=float).reshape(-1)
-            if u.size != model.m:
-                raise ModelError(
-                    f"controller returned {u.size} command(s), expected {model.m} (one per input)"
-                )
-            if not np.all(np.isfinite(u)) and np.all(np.isfinite(x)):
-                raise ModelError(
-                    f"controller returned a non-finite command {u.tolist()} at step {k}"
-                )
-            applied[k] = u
-            statuses.append(str(getattr(controller, "status", "ok")))
-            x = A @ x + B @ u
-            states[k + 1] = x
-            if progress is not None and ((k + 1) % PROGRESS_EVERY == 0 or k + 1 == K):
-                progress(k + 1, K)
+    states, applied = run_feedback(p.A, p.B, law, x, K, name="controller")
     if umax is None:
         saturated = np.zeros((K, model.m), dtype=np.int8)
     else:

@@ -86,7 +86,7 @@ def test_certified_region_consistent_with_simulation(experiment, direction, seed
         ({"x0": np.zeros(4)}, "x0 must not be zero"),
         ({"limit": np.inf}, "limit must be finite"),
         ({"limit": -1.0}, "limit must be positive"),
-        ({"solver": "MOSEK"}, "solver must be 'CLARABEL' or 'SCS'"),
+        ({"solver": "MOSEK"}, "solver must be one of CLARABEL, SCS"),
         ({"margin": 2.0}, r"margin must be in \(0, 1\)"),
     ],
 )

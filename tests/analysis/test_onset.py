@@ -103,7 +103,7 @@ def test_no_onset_when_it_never_settles():
     [
         ({"rtol": 0.0}, "rtol must be in"),
         ({"lower": 5.0, "upper": 1.0}, "bracket must satisfy"),
-        ({"levels_per_round": 0}, "levels_per_round must be a positive integer"),
+        ({"levels_per_round": 0}, "levels_per_round must be at least 1"),
         ({"weights": [-1.0]}, "weights must be positive"),
     ],
 )
