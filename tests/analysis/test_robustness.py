@@ -105,7 +105,7 @@ def test_flexible_arm_extra_steps_as_in_the_paper():
         ({"perturb": 1.5, "draws": 3}, r"perturb must be in \[0, 1\)"),
         ({"perturb": 0.1, "draws": 0}, "draws must be at least 1"),
         ({"perturb": 0.1, "draws": 3, "limit": 0.0}, "limit must be positive"),
-        ({"perturb": 0.1, "draws": 3, "design": "both"}, "design must be one of nominal, perturbed"),
+        ({"perturb": 0.1, "draws": 3, "design": "both"}, "design must be one of nominal, perturb"),
     ],
 )
 def test_bad_input(experiment, kwargs, match):

@@ -280,7 +280,8 @@ def test_vector_b_is_one_input():
     np.testing.assert_allclose(dg.closed_loop_eigenvalues, 0, atol=1e-6)
 
 
-@pytest.mark.parametrize("module", ["_deadbeat", "_sequences", "_sweeps"])
+@pytest.mark.parametrize("module", ["_deadbeat", "_sequences", "_sequence_common", "_minimax",
+                                    "_bounded", "_min_time", "_sweeps"])
 def test_docstring_examples_run(module):
     import doctest
     import importlib

@@ -215,8 +215,8 @@ def test_min_time_beyond_max_steps(experiment):
 # ----------------------------------------------------------------------------- parametrized LP
 def test_minimax_problem_is_dpp():
     problem = MinimaxProblem(load_model("experiment"), 20, umax=DAC)
-    assert problem._problem.is_dcp(dpp=True)
-    assert problem._problem.parameters() and len(problem._problem.parameters()) == 2
+    assert problem.lp.problem.is_dcp(dpp=True)
+    assert problem.lp.problem.parameters() == [problem.lp.rhs]  # only the rhs changes
 
 
 @pytest.mark.parametrize("backend", ["cvxpy", "highs"])
