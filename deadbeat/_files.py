@@ -1,4 +1,4 @@
-"""File helpers shared by every layer: atomic writes that never clobber."""
+"""File helpers shared by every layer: atomic writes that never clobber, output folders."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 from .errors import OutputPathError
 
-__all__ = ["write_atomic", "output_error"]
+__all__ = ["write_atomic", "output_error", "prepare_output_dir"]
 
 
 def output_error(path: str | os.PathLike, exc: OSError, step: str = "") -> OutputPathError:
@@ -107,3 +107,53 @@ def write_atomic(path: str | os.PathLike, data: str | bytes, *, force: bool = Fa
             raise output_error(path, exc) from None
         raise
     return path
+
+
+def prepare_output_dir(path: str | os.PathLike | None, *, default_stem: str,
+                       force: bool = False) -> Path:
+    """The folder a report goes into: a new one, or an existing one only with ``force``.
+
+    With ``path`` None, a new folder ``default_stem`` (or ``default_stem-2``, ...) in the
+    current directory.
+
+    Raises
+    ------
+    FileExistsError
+        ``path`` exists, is not empty, and ``force`` is false.
+    OutputPathError
+        The folder cannot be made there (the message names it).
+
+    Examples
+    --------
+    >>> import os, tempfile
+    >>> from deadbeat._files import prepare_output_dir
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     first = prepare_output_dir(os.path.join(d, "report"), default_stem="report")
+    ...     _ = (first / "index.html").write_text("x")
+    ...     prepare_output_dir(first, default_stem="report")
+    Traceback (most recent call last):
+    ...
+    FileExistsError: ... exists and is not empty; pass --force to write into it
+    """
+    if path is None:
+        base = Path.cwd() / default_stem
+        candidate, k = base, 1
+        while candidate.exists():
+            k += 1
+            candidate = base.with_name(f"{default_stem}-{k}")
+        try:
+            candidate.mkdir(parents=True)
+        except OSError as exc:
+            raise output_error(candidate, exc) from None
+        return candidate
+    out = Path(path)
+    if out.exists():
+        if not out.is_dir():
+            raise FileExistsError(f"{out} exists and is not a folder")
+        if any(out.iterdir()) and not force:
+            raise FileExistsError(f"{out} exists and is not empty; pass --force to write into it")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise output_error(out, exc) from None
+    return out

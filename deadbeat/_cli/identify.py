@@ -11,6 +11,7 @@ import numpy as np
 import typer
 from rich.console import Console
 
+from .._linear import eigenvalue_period
 from ..models import (
     GreyBoxResult,
     IdentificationResult,
@@ -55,7 +56,7 @@ def _eig_text(z: complex, dt: float) -> str:
         return f"{z.real:.6g}"
     text = f"{z.real:.6g}{z.imag:+.6g}j"
     if z.imag > 0:
-        period = 2 * math.pi * dt / abs(np.angle(z))
+        period = eigenvalue_period(z, dt)
         text += f" (|z| {abs(z):.4g}, period {period:.4g} s)"
     return text
 

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from .._files import write_atomic
+from .._files import prepare_output_dir, write_atomic
 
 __all__ = ["Report", "ReportTable", "ReportFigure", "prepare_output_dir", "PAPER_NOTES",
            "UNSTABLE_MARGIN"]
@@ -86,46 +86,6 @@ def _cell(value: Any) -> str:
     if isinstance(value, (float, np.floating)):
         return f"{float(value):.6g}"
     return str(value)
-
-
-def prepare_output_dir(path: str | os.PathLike | None, *, default_stem: str,
-                       force: bool = False) -> Path:
-    """The folder a report goes into: a new one, or an existing one only with ``force``.
-
-    With ``path`` None, a new folder ``default_stem`` (or ``default_stem-2``, ...) in the
-    current directory.
-
-    Raises
-    ------
-    FileExistsError
-        ``path`` exists, is not empty, and ``force`` is false.
-    OutputPathError
-        The folder cannot be made there (the message names it).
-    """
-    from .._files import output_error
-
-    if path is None:
-        base = Path.cwd() / default_stem
-        candidate, k = base, 1
-        while candidate.exists():
-            k += 1
-            candidate = base.with_name(f"{default_stem}-{k}")
-        try:
-            candidate.mkdir(parents=True)
-        except OSError as exc:
-            raise output_error(candidate, exc) from None
-        return candidate
-    out = Path(path)
-    if out.exists():
-        if not out.is_dir():
-            raise FileExistsError(f"{out} exists and is not a folder")
-        if any(out.iterdir()) and not force:
-            raise FileExistsError(f"{out} exists and is not empty; pass --force to write into it")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise output_error(out, exc) from None
-    return out
 
 
 def _size(n: int) -> str:

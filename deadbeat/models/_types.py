@@ -14,6 +14,7 @@ import numpy as np
 import scipy.linalg
 
 from .._files import write_atomic
+from .._linear import simulate
 from ..errors import ModelError, ModelFileError
 
 __all__ = [
@@ -522,11 +523,7 @@ class DiscreteModel:
             U = U.reshape(-1, 1) if self.m == 1 else U.reshape(1, -1)
         if U.ndim != 2 or U.shape[1] != self.m:
             raise ModelError(f"U must have {self.m} column(s), got shape {U.shape}")
-        X = np.empty((U.shape[0] + 1, self.n))
-        X[0] = x
-        for k in range(U.shape[0]):
-            X[k + 1] = self.A @ X[k] + self.B @ U[k]
-        return X
+        return simulate(self.A, self.B, x, U, method="loop")
 
     def to_control(self):
         """The model as a python-control ``StateSpace`` with ``dt`` (outputs: every state).

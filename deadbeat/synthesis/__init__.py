@@ -8,6 +8,7 @@ from ._controller import Controller, LinearFeedback, saturate
 from ._counts import CountsController, round_half_away
 from ._deadbeat import DeadbeatGain, Staircase, controllability_staircase, deadbeat_gain
 from ._dual import DualSolution, HorizonSearch, SaturatingDual
+from ._export import CONTROLLERS as EXPORT_CONTROLLERS
 from ._export import MAX_SEQUENCE_STEPS, ExportResult, export_c
 from ._export_check import ExportCheck, check_export, find_c_compiler
 from ._saturating import (
@@ -89,6 +90,7 @@ __all__ = [
     "find_c_compiler",
     "export_c",
     "MAX_SEQUENCE_STEPS",
+    "EXPORT_CONTROLLERS",
     # saturation-aware control (issue 6)
     "MODES",
     "STATUSES",
