@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import operator
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -42,6 +43,7 @@ __all__ = [
     "as_positive_vector",
     "as_fraction",
     "one_of",
+    "renamed",
     "INFINITE_LIMITS",
 ]
 
@@ -361,3 +363,46 @@ def one_of(value, choices: Sequence, name: str, *,
     if not ok:
         raise error(f"{name} must be one of {', '.join(map(str, choices))}, got {value!r}")
     return value
+
+
+def renamed(new_value, old_value, new: str, old: str, *, default=None, stacklevel: int = 3,
+            warn: bool = True):
+    """The value of a renamed keyword argument: ``new``'s, or ``old``'s with a warning.
+
+    ``old_value`` is the deprecated keyword's value (``None``: not given); a caller
+    that still uses it gets a :class:`DeprecationWarning` naming the new keyword.
+
+    Parameters
+    ----------
+    default :
+        ``new``'s default: giving both keywords is refused unless ``new_value`` is it.
+    stacklevel : int
+        Where the warning points (3: the caller of the function that renamed).
+    warn : bool
+        False: accept the old name without a warning yet (a caller inside the
+        package that another change is still editing uses it).
+
+    Raises
+    ------
+    ArgumentError
+        Both keywords given.
+
+    Examples
+    --------
+    >>> import warnings
+    >>> from deadbeat._checks import renamed
+    >>> renamed(5.0, None, "umax", "limit")
+    5.0
+    >>> with warnings.catch_warnings(record=True) as caught:
+    ...     warnings.simplefilter("always")
+    ...     renamed(None, 7.0, "umax", "limit"), str(caught[0].message)
+    (7.0, 'limit= is deprecated: use umax=')
+    """
+    if old_value is None:
+        return new_value
+    if new_value is not None and (default is None or new_value != default):
+        raise ArgumentError(f"give {new}= only ({old}= is its deprecated name), not both")
+    if warn:
+        warnings.warn(f"{old}= is deprecated: use {new}=", DeprecationWarning,
+                      stacklevel=stacklevel)
+    return old_value

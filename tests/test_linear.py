@@ -272,7 +272,7 @@ def test_classify_tail_agrees_with_the_paper_runs_of_the_analysis_layer(level):
 
     m = load_model("experiment")
     G = deadbeat_gain(m.A, m.B).G
-    run = saturated_deadbeat(m, G, [-30, -10, 0, 0], limit=level, steps=2000)
+    run = saturated_deadbeat(m, G, [-30, -10, 0, 0], umax=level, steps=2000)
     v = lin.classify_tail(run.states, run.tol, saturated=run.saturated)
     assert v.outcome == run.outcome
     assert v.settled_step == run.settled_step

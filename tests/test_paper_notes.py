@@ -147,12 +147,12 @@ def test_saturation_study_numbers_as_stated():
     assert np.max(np.abs(exact.states[4])) < 1e-6  # the exact gain: zero
 
     levels = (240_000, 230_000, 200_000, 190_000, 184_000)
-    runs = {S: saturated_deadbeat(m, G, e0, limit=S) for S in levels}
+    runs = {S: saturated_deadbeat(m, G, e0, umax=S) for S in levels}
     steps = [runs[S].settled_step for S in levels]
     _stated(f"| S = 240,000 / 230,000 | 5 / 5 | {steps[0]} / {steps[1]} |")
     _stated(f"| S = 200,000 / 190,000 / 184,000 | 7 / 9 / 14 | {steps[2]} / {steps[3]} / "
             f"{steps[4]} |")
-    lc = [saturated_deadbeat(m, G, e0, limit=S) for S in (183_550, 150_000)]
+    lc = [saturated_deadbeat(m, G, e0, umax=S) for S in (183_550, 150_000)]
     _stated(f"limit cycle (period {lc[0].period_samples:.2f}, {lc[1].period_samples:.2f} "
             "samples)")
     _stated(f"| {find_onset(m, G, e0).onset:,.2f} |")
@@ -192,7 +192,7 @@ def test_describing_function_and_minimum_time_numbers_as_stated():
 
     m = load_model("experiment")
     G = deadbeat_gain(m)
-    run = saturated_deadbeat(m, G, [-30, -10, 0, 0], limit=150_000)
+    run = saturated_deadbeat(m, G, [-30, -10, 0, 0], umax=150_000)
     _stated(f"period of {run.period_samples:.2f} samples ({run.period_s:.3f} s) and `g^T x` "
             f"swings to **{run.command_amplitude[0] / 150_000:.1f}** times S")
     low, high = limit_cycle_candidates(m, G)

@@ -23,6 +23,7 @@ from .common import (
     emit,
     parse_vector,
     progress,
+    renamed_option,
     resolve_model,
     trajectory_json,
     write_trajectory_csv,
@@ -34,8 +35,9 @@ _CONTROLLERS = ("deadbeat", "saturating")
 _MODES = ("robust", "time-optimal")
 
 
-def make_saturating_controller(model, *, limit: float, mode: str, horizon: int | None):
-    """Build ``deadbeat.synthesis.SaturatingController`` (issue 6) for ``--controller saturating``.
+def make_saturating_controller(model, *, umax: float, mode: str,
+                               terminal_horizon: int | None):
+    """Build ``deadbeat.synthesis.SaturatingController`` for ``--controller saturating``.
 
     Imported lazily, so the other commands work without it.
 
@@ -51,7 +53,7 @@ def make_saturating_controller(model, *, limit: float, mode: str, horizon: int |
             "--controller saturating needs deadbeat.synthesis.SaturatingController "
             "(the saturation-aware controller), which this installation does not provide yet"
         ) from None
-    return SaturatingController(model, umax=limit, mode=mode, terminal_horizon=horizon)
+    return SaturatingController(model, umax=umax, mode=mode, terminal_horizon=terminal_horizon)
 
 
 def _gain(model):
@@ -65,7 +67,7 @@ def _model_limit(model):
     arr = model.recorded_limits()
     if arr is None:
         raise BadInput(
-            f"--limit is required: model '{model.name}' records no input limit "
+            f"--umax is required: model '{model.name}' records no input limit "
             "(meta 'umax' or 'dac_limit')"
         )
     return arr if model.m > 1 else float(arr[0])
@@ -127,7 +129,8 @@ def _run_json(run) -> dict:
         "outcome": run.outcome,
         "tol": run.tol,
         "steps": run.steps,
-        "limit": run.limit,
+        "umax": run.umax,
+        "limit": run.umax,
         "statuses": list(run.statuses),
     }
 
@@ -136,10 +139,11 @@ def _run_json(run) -> dict:
 def saturate(
     model: str = typer.Argument(..., help="Model JSON, energy model .toml, or a built-in name."),
     x0: str = typer.Option(..., "--x0", help="Initial error x(0) - x_target, comma-separated."),
-    limit: float = typer.Option(
-        None, "--limit",
+    umax: float = typer.Option(
+        None, "--umax",
         help="Saturation level S (every input); default: the limits the model file records.",
     ),
+    limit: float = typer.Option(None, "--limit", hidden=True, help="Old name of --umax."),
     controller: str = typer.Option(
         "deadbeat", "--controller",
         help="deadbeat (u = sat(G e)) or saturating (the saturation-aware controller).",
@@ -147,9 +151,11 @@ def saturate(
     mode: str = typer.Option(
         "robust", "--mode", help="Saturating controller mode: robust or time-optimal."
     ),
-    horizon: int = typer.Option(
-        None, "--horizon", help="Saturating controller terminal horizon (default: its own; "
-        f"at most {MAX_SEQUENCE_STEPS})."
+    horizon: int = typer.Option(None, "--horizon", hidden=True,
+                                help="Old name of --terminal-horizon."),
+    terminal_horizon: int = typer.Option(
+        None, "--terminal-horizon", help="Saturating controller terminal horizon (default: its "
+        f"own; at most {MAX_SEQUENCE_STEPS})."
     ),
     plant: str = typer.Option(
         None, "--plant", help="Drive this model instead of the design model (model error)."
@@ -184,22 +190,23 @@ def saturate(
 
     choice(controller, "--controller", _CONTROLLERS)
     choice(mode, "--mode", _MODES)
-    _positive(limit, "--limit")
+    umax = _positive(renamed_option(umax, limit, "--umax", "--limit"), "--umax")
     _positive(tol, "--tol")
     if steps < 1:
         raise BadInput(f"--steps must be a positive integer, got {steps}")
     at_most(steps, "--steps", MAX_STEPS, "MAX_STEPS")
-    if horizon is not None and horizon < 1:
-        raise BadInput(f"--horizon must be a positive integer, got {horizon}")
-    at_most(horizon, "--horizon", MAX_SEQUENCE_STEPS, "the longest sequence")
+    terminal_horizon = renamed_option(terminal_horizon, horizon, "--terminal-horizon", "--horizon")
+    if terminal_horizon is not None and terminal_horizon < 1:
+        raise BadInput(f"--terminal-horizon must be a positive integer, got {terminal_horizon}")
+    at_most(terminal_horizon, "--terminal-horizon", MAX_SEQUENCE_STEPS, "the longest sequence")
     if not (0 < rtol < 1):
         raise BadInput(f"--rtol must be in (0, 1), got {rtol}")
-    if find_onset_ and (limit is not None or certify):
-        raise BadInput("--find-onset searches the level itself; --limit and --certify do not "
+    if find_onset_ and (umax is not None or certify):
+        raise BadInput("--find-onset searches the level itself; --umax and --certify do not "
                        "apply to it")
     if find_onset_ and (csv is not None or trajectory):
         raise BadInput("--csv and --trajectory give one run's trajectory; --find-onset runs "
-                       "many (give the level it finds as --limit to see that run)")
+                       "many (give the level it finds as --umax to see that run)")
     _check_csv(csv, force)
     m = resolve_model(model, dt)
     e0 = parse_vector(x0, "--x0", m.n)
@@ -218,7 +225,8 @@ def saturate(
 
                 def settles(level: float) -> bool:
                     nonlocal done
-                    c = make_saturating_controller(m, limit=level, mode=mode, horizon=horizon)
+                    c = make_saturating_controller(m, umax=level, mode=mode,
+                                                   terminal_horizon=terminal_horizon)
                     bar.update(description=f"onset search (saturating): S = {level:,.6g}")
                     run = simulate_closed_loop(
                         m, c, e0, steps=steps, tol=tol, plant=p,
@@ -255,14 +263,15 @@ def saturate(
         emit(data, human, as_json)
         return
 
-    if limit is None:
-        limit = _model_limit(m)
+    if umax is None:
+        umax = _model_limit(m)
     if certify and controller != "deadbeat":
         raise BadInput("--certify applies to --controller deadbeat (u = sat(G e))")
     if controller == "deadbeat":
-        run = saturated_deadbeat(m, G, e0, limit=limit, steps=steps, tol=tol, plant=p)
+        run = saturated_deadbeat(m, G, e0, umax=umax, steps=steps, tol=tol, plant=p)
     else:
-        c = make_saturating_controller(m, limit=limit, mode=mode, horizon=horizon)
+        c = make_saturating_controller(m, umax=umax, mode=mode,
+                                       terminal_horizon=terminal_horizon)
         with progress("saturating controller", total=steps, quiet=as_json) as bar:
             run = simulate_closed_loop(m, c, e0, steps=steps, tol=tol, plant=p,
                                        progress=bar.callback)
@@ -273,14 +282,14 @@ def saturate(
     if csv is not None:
         data["csv"] = _run_csv(csv, run, m, force=force, meta={
             "procedure": "saturate", "model": m.name, "controller": controller,
-            "limit": np.atleast_1d(limit).tolist(), "coordinates": "error x - x_target"})
+            "umax": np.atleast_1d(umax).tolist(), "coordinates": "error x - x_target"})
     if certify:
-        region = certified_region(m, G, e0, limit=limit)
+        region = certified_region(m, G, e0, umax=umax)
         data["certified_alpha"] = region.alpha
         data["certified"] = region.alpha >= 1.0
 
     def human(con):
-        level = ", ".join(f"{v:,.6g}" for v in np.atleast_1d(limit))
+        level = ", ".join(f"{v:,.6g}" for v in np.atleast_1d(umax))
         con.print(f"{controller} control of {m.name} at limit {level} from x0 = {e0.tolist()}")
         # saturated_deadbeat reports the command requested before the limit (|G e|)
         what = "peak requested command |G e|" if controller == "deadbeat" else "peak command"
@@ -317,7 +326,8 @@ def robustness(
                               f"{MAX_DRAWS:,}; draws x steps at most 1e8)."),
     seed: int = typer.Option(0, "--seed", help="Random seed, 0 or more (same seed, same "
                              "study)."),
-    limit: float = typer.Option(None, "--limit", help="Saturation level (default: none)."),
+    umax: float = typer.Option(None, "--umax", help="Saturation level (default: none)."),
+    limit: float = typer.Option(None, "--limit", hidden=True, help="Old name of --umax."),
     tol: float = typer.Option(None, "--tol", help="Settling tolerance; default 1e-3 * max|x0|."),
     steps: int = typer.Option(1000, "--steps", help=f"Steps to simulate per draw (at most "
                               f"{MAX_STEPS:,})."),
@@ -338,7 +348,7 @@ def robustness(
     """Deadbeat feedback with a wrong model: extra steps to settle, fraction that fail."""
     from ..analysis import robustness_study
 
-    _positive(limit, "--limit")
+    umax = _positive(renamed_option(umax, limit, "--umax", "--limit"), "--umax")
     _positive(tol, "--tol")
     choice(design, "--design", ("nominal", "perturbed"))
     if not (0 <= perturb < 1):
@@ -357,7 +367,7 @@ def robustness(
     G = _gain(m)
     with progress(f"robustness study, {draws:,} draws", total=draws, quiet=as_json) as bar:
         r = robustness_study(m, G, e0, perturb=perturb, draws=draws, seed=seed,
-                             limit=limit, steps=steps, tol=tol, design=design,
+                             umax=umax, steps=steps, tol=tol, design=design,
                              progress=bar.callback)
     data = {
         "extra_steps": r.extra_steps,
@@ -372,7 +382,7 @@ def robustness(
         "tol": r.tol,
     }
     if csv is not None or trajectory:
-        worst, runs = _robustness_runs(m, G, e0, r, limit=limit, steps=steps, design=design)
+        worst, runs = _robustness_runs(m, G, e0, r, umax=umax, steps=steps, design=design)
         if trajectory:
             data["trajectory"] = {
                 "nominal": trajectory_json(runs[0].states, runs[0].commands, m.dt),
@@ -405,19 +415,19 @@ def robustness(
     emit(data, human, as_json)
 
 
-def _robustness_runs(m, G, e0, r, *, limit, steps: int, design: str):
+def _robustness_runs(m, G, e0, r, *, umax, steps: int, design: str):
     """The nominal run and the slowest (or a failed) draw's run, re-simulated."""
     from ..analysis import perturbed_models, saturated_deadbeat
     from ..synthesis import deadbeat_gain
 
     tol = r.tol
-    nominal = saturated_deadbeat(m, G, e0, limit=limit, steps=steps, tol=tol)
+    nominal = saturated_deadbeat(m, G, e0, umax=umax, steps=steps, tol=tol)
     settled = np.asarray(r.settled_steps)
     worst = int(np.argmax(np.where(settled < 0, np.iinfo(int).max, settled)))
     Ap, Bp = perturbed_models(m, perturb=r.perturb, draws=r.draws, seed=r.seed)
     if design == "nominal":
         plant = m.replace(A=Ap[worst], B=Bp[worst])
-        run = saturated_deadbeat(m, G, e0, limit=limit, steps=steps, tol=tol, plant=plant)
+        run = saturated_deadbeat(m, G, e0, umax=umax, steps=steps, tol=tol, plant=plant)
     else:
         from ..errors import NotControllableError
 
@@ -425,7 +435,7 @@ def _robustness_runs(m, G, e0, r, *, limit, steps: int, design: str):
             Gw = deadbeat_gain(Ap[worst], Bp[worst]).G
         except NotControllableError:
             Gw = np.zeros_like(G)
-        run = saturated_deadbeat(m, Gw, e0, limit=limit, steps=steps, tol=tol)
+        run = saturated_deadbeat(m, Gw, e0, umax=umax, steps=steps, tol=tol)
     return worst, (nominal, run)
 
 
@@ -435,19 +445,20 @@ def limit_cycle(
     channel: int = typer.Option(
         None, "--channel", help="Saturating input (others linear); default: each in turn."
     ),
-    limit: float = typer.Option(
-        None, "--limit", help="With --x0: simulate at this level and name the candidate it finds."
+    umax: float = typer.Option(
+        None, "--umax", help="With --x0: simulate at this level and name the candidate it finds."
     ),
-    x0: str = typer.Option(None, "--x0", help="With --limit: initial error, comma-separated."),
+    limit: float = typer.Option(None, "--limit", hidden=True, help="Old name of --umax."),
+    x0: str = typer.Option(None, "--x0", help="With --umax: initial error, comma-separated."),
     dt: float = DT_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Describing-function limit-cycle candidates, each judged stable or not."""
     from ..analysis import limit_cycle_candidates, matching_candidate, saturated_deadbeat
 
-    _positive(limit, "--limit")
-    if (limit is None) != (x0 is None):
-        raise BadInput("--limit and --x0 go together (they set up the simulation to compare)")
+    umax = _positive(renamed_option(umax, limit, "--umax", "--limit"), "--umax")
+    if (umax is None) != (x0 is None):
+        raise BadInput("--umax and --x0 go together (they set up the simulation to compare)")
     m = resolve_model(model, dt)
     if channel is not None and not (0 <= channel < m.m):
         raise BadInput(f"--channel must be an input index in 0..{m.m - 1}, got {channel}")
@@ -464,9 +475,9 @@ def limit_cycle(
         for c in cands
     ]
     data: dict = {"candidates": rows}
-    if limit is not None:
+    if umax is not None:
         e0 = parse_vector(x0, "--x0", m.n)
-        run = saturated_deadbeat(m, G, e0, limit=limit)
+        run = saturated_deadbeat(m, G, e0, umax=umax)
         match = matching_candidate(cands, run)
         data["simulation"] = {
             "limit_cycle": run.limit_cycle, "period_samples": run.period_samples,

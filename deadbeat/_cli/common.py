@@ -60,6 +60,7 @@ __all__ = [
     "BadInput",
     "choice",
     "at_most",
+    "renamed_option",
     "MAX_LIST_VALUES",
     "JSON_OPTION",
     "DT_OPTION",
@@ -117,6 +118,26 @@ def _check_finite_options(kwargs: Mapping[str, Any], flags: Mapping[str, str]) -
     for name, value in kwargs.items():
         if isinstance(value, float) and not math.isfinite(value):
             raise BadInput(f"{flags.get(name, name)} must be a finite number, got {value}")
+
+
+def renamed_option(new_value: Any, old_value: Any, new: str, old: str) -> Any:
+    """The value of a renamed option: the new flag's, or the old (hidden) flag's with a note.
+
+    The old flag stays accepted, hidden from ``--help``; a command line that uses it
+    gets one line on stderr naming the new flag (stdout, and so ``--json``, is untouched).
+
+    Raises
+    ------
+    BadInput
+        Both flags given.
+    """
+    if old_value is None:
+        return new_value
+    if new_value is not None:
+        raise BadInput(f"give {new} only ({old} is its old name), not both")
+    err_console.print(f"note: {old} is now {new} (the old name still works)", markup=False,
+                      highlight=False, soft_wrap=True)
+    return old_value
 
 
 def at_most(value: int | float | None, name: str, high: int | float, why: str) -> Any:

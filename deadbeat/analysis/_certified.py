@@ -33,11 +33,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._checks import as_number, as_vector, one_of
+from .._checks import as_number, as_vector, one_of, renamed
 from .._repr import short_repr
-from ..errors import ModelError, SolverError
+from ..errors import ArgumentError, ModelError, SolverError
 from ..models import DiscreteModel
-from ._saturation import _gain, _limit
+from ._saturation import WARN_LIMIT_KEYWORD, _gain, _limit
 
 #: The SDP solvers tried, in this order (both ship with cvxpy).
 SDP_SOLVERS = ("CLARABEL", "SCS")
@@ -63,7 +63,7 @@ class CertifiedRegion:
         The ellipsoid's matrix.
     H : (m, n) ndarray
         The auxiliary gain of the certificate.
-    limit : (m,) ndarray
+    umax : (m,) ndarray
         Saturation levels.
     contraction : float
         ``max_D ||R^-1 A_D R||_2`` (below 1: each step shrinks ``x^T P x``
@@ -76,12 +76,19 @@ class CertifiedRegion:
     x0: np.ndarray
     P: np.ndarray
     H: np.ndarray
-    limit: np.ndarray
+    umax: np.ndarray
     contraction: float
     solver: str
 
     def __repr__(self) -> str:
         return short_repr(self)
+
+    @property
+    def limit(self) -> np.ndarray:
+        """Deprecated name of :attr:`umax`."""
+        warnings.warn("CertifiedRegion.limit is deprecated: use CertifiedRegion.umax",
+                      DeprecationWarning, stacklevel=2)
+        return self.umax
 
     def contains(self, x) -> bool:
         """Whether ``x`` lies in the certified ellipsoid."""
@@ -103,9 +110,10 @@ def certified_region(
     G,
     x0,
     *,
-    limit,
+    umax=None,
     solver: str | None = None,
     margin: float = CONTRACTION_MARGIN,
+    limit=None,
 ) -> CertifiedRegion:
     """The largest ``alpha`` such that ``alpha * x0`` provably converges under ``u = sat(G x)``.
 
@@ -116,12 +124,14 @@ def certified_region(
         Feedback gain (``u = G x``); ``A + B G`` must be Schur stable.
     x0 : (n,) array_like
         Direction of the initial error.
-    limit : float or (m,) array_like
-        Saturation level per input.
+    umax : float or (m,) array_like
+        Saturation level per input (required).
     solver : str, optional
         ``"CLARABEL"`` or ``"SCS"`` (default: Clarabel, then SCS if it fails).
     margin : float
         Contraction margin of the LMIs (see ``CONTRACTION_MARGIN``).
+    limit : float or (m,) array_like, optional
+        Deprecated name of ``umax``.
 
     Returns
     -------
@@ -130,7 +140,7 @@ def certified_region(
     Raises
     ------
     ModelError
-        Bad shapes, ``x0 = 0``, a non-positive or infinite ``limit``, ``A + B G``
+        Bad shapes, ``x0 = 0``, a non-positive or infinite ``umax``, ``A + B G``
         not Schur stable.
     SolverError
         The SDP fails, or its answer does not pass the floating-point check.
@@ -141,7 +151,7 @@ def certified_region(
     >>> from deadbeat.synthesis import deadbeat_gain
     >>> from deadbeat.analysis import certified_region
     >>> m = load_model("experiment"); G = deadbeat_gain(m.A, m.B).G
-    >>> r = certified_region(m, G, [-30, -10, 0, 0], limit=150_000)
+    >>> r = certified_region(m, G, [-30, -10, 0, 0], umax=150_000)
     >>> 0 < r.alpha < 150_000 / 183_930          # never beyond the simulated onset
     True
     """
@@ -149,9 +159,9 @@ def certified_region(
 
     G = _gain(model, G)
     x = as_vector(x0, model.n, "x0")
-    lim = _limit(limit, model.m)
+    lim = _limit(renamed(umax, limit, "umax", "limit", warn=WARN_LIMIT_KEYWORD), model.m)
     if lim is None or not np.all(np.isfinite(lim)):
-        raise ModelError("limit must be finite on every input for a certified region")
+        raise ArgumentError("umax must be finite on every input for a certified region")
     if not np.any(x):
         raise ModelError("x0 must not be zero: it gives the direction to certify")
     margin = as_number(margin, "margin", low=0.0, high=1.0, low_open=True, high_open=True)

@@ -570,7 +570,7 @@ def _simulate_candidate(model, G, cand, perturbation, steps):
     x0 = _candidate_orbit_state(loop, cand, 1.0) * (1.0 + perturbation)
     limit = np.full(model.m, np.inf)
     limit[cand.channel] = 1.0
-    run = saturated_deadbeat(model, G, x0, limit=limit, steps=steps)
+    run = saturated_deadbeat(model, G, x0, umax=limit, steps=steps)
     if not run.limit_cycle:
         return _replace(cand, simulated_period_samples=None, attracting=False)
     agree = abs(run.period_samples - cand.period_samples) <= PERIOD_MATCH_RTOL * cand.period_samples
@@ -595,7 +595,7 @@ def matching_candidate(candidates, run, *, rtol: float = PERIOD_MATCH_RTOL):
     >>> from deadbeat.analysis import limit_cycle_candidates, matching_candidate
     >>> from deadbeat.analysis import saturated_deadbeat
     >>> m = load_model("experiment"); G = deadbeat_gain(m.A, m.B).G
-    >>> run = saturated_deadbeat(m, G, [-30, -10, 0, 0], limit=150_000)
+    >>> run = saturated_deadbeat(m, G, [-30, -10, 0, 0], umax=150_000)
     >>> round(matching_candidate(limit_cycle_candidates(m, G, simulate=False), run).omega, 1)
     40.4
     """

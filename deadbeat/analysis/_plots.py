@@ -110,7 +110,7 @@ def plot_saturation_run(run, *, states=None, title: str | None = None):
     >>> from deadbeat.synthesis import deadbeat_gain
     >>> from deadbeat.analysis import plot_saturation_run, saturated_deadbeat
     >>> m = load_model("experiment")
-    >>> run = saturated_deadbeat(m, deadbeat_gain(m.A, m.B).G, [-30, -10, 0, 0], limit=184_000)
+    >>> run = saturated_deadbeat(m, deadbeat_gain(m.A, m.B).G, [-30, -10, 0, 0], umax=184_000)
     >>> fig = plot_saturation_run(run)
     >>> [ax.get_ylabel() for ax in fig.axes]
     ['error', 'command (DAC counts)']
@@ -135,16 +135,16 @@ def plot_saturation_run(run, *, states=None, title: str | None = None):
     inputs = list(run.input_names) or [f"u{j + 1}" for j in range(run.commands.shape[1])]
     for j in range(run.commands.shape[1]):
         ax2.step(t[:-1], run.commands[:, j], where="post", label=inputs[j])
-        if run.limit is not None and np.isfinite(run.limit[j]):
-            ax2.axhline(run.limit[j], color="k", ls="--", lw=0.7,
+        if run.umax is not None and np.isfinite(run.umax[j]):
+            ax2.axhline(run.umax[j], color="k", ls="--", lw=0.7,
                         label="limit" if j == 0 else None)
-            ax2.axhline(-run.limit[j], color="k", ls="--", lw=0.7)
+            ax2.axhline(-run.umax[j], color="k", ls="--", lw=0.7)
     style_axes(ax1, xlabel="", ylabel=ylabel, legend=True)
     style_axes(ax2, xlabel=time_label(run.time_unit),
                ylabel=axis_label("command", _common_unit(run.input_units)), legend=True)
     if title is None:
-        level = ("no limit" if run.limit is None
-                 else f"limit {', '.join(f'{v:,.6g}' for v in run.limit)}")
+        level = ("no limit" if run.umax is None
+                 else f"limit {', '.join(f'{v:,.6g}' for v in run.umax)}")
         what = (
             f"settled at step {run.settled_step}" if run.settled
             else f"limit cycle, period {run.period_samples:.1f} samples" if run.limit_cycle

@@ -18,10 +18,16 @@ import numpy as np
 from .._linear import settled_step, simulate
 from .._plotting import new_figure, style_axes
 from .._repr import short_repr
-from ..models import identify, library_path, load_energy_model, load_model, prbs
+from ..models import (
+    continuous_model,
+    identify,
+    library_path,
+    load_energy_model,
+    load_model,
+    prbs,
+)
 from ..synthesis import (
     bang_bang_torque,
-    continuous_model,
     deadbeat_gain,
     deadbeat_sequence,
     dt_sweep,
@@ -475,7 +481,7 @@ def _experiment(report: Report) -> list[Comparison]:
     table = []
     runs = {}
     for level, printed in PAPER["saturation_series"].items():
-        run = saturated_deadbeat(m, G, EXPERIMENT_X0, limit=level)
+        run = saturated_deadbeat(m, G, EXPERIMENT_X0, umax=level)
         runs[level] = run
         table.append([f"{level:,}", _fmt(printed), _fmt(run.settled_step),
                       "yes" if run.limit_cycle else "no",
@@ -529,7 +535,7 @@ def _beyond(report: Report) -> list[Comparison]:
                  caption="the physical limit with the real DAC limit of 1300 counts")
     G = deadbeat_gain(m.A, m.B).G
     level = 150_000.0
-    region = certified_region(m, G, EXPERIMENT_X0, limit=level)
+    region = certified_region(m, G, EXPERIMENT_X0, umax=level)
     onset = find_onset(m, G, EXPERIMENT_X0)
     # the simulated largest safe scale at this level: onset scales linearly with the error
     sim_alpha = level / onset.upper

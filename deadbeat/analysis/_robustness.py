@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._checks import as_count, as_fraction, as_vector, one_of
+from .._checks import as_count, as_fraction, as_vector, one_of, renamed
 from .._repr import short_repr
 from ..errors import ModelError
 from ..models import DiscreteModel
@@ -171,11 +171,12 @@ def robustness_study(
     perturb: float,
     draws: int,
     seed: int = 0,
-    limit=None,
+    umax=None,
     steps: int = DEFAULT_STEPS,
     tol: float | None = None,
     design: str = "nominal",
     progress: Callable[[int, int], None] | None = None,
+    limit=None,
 ) -> RobustnessResult:
     """Deadbeat feedback over ``draws`` randomly perturbed models.
 
@@ -193,7 +194,7 @@ def robustness_study(
         Number of perturbed models.
     seed : int
         Seed of ``numpy.random.default_rng``; the same seed gives the same study.
-    limit : float or (m,) array_like, optional
+    umax : float or (m,) array_like, optional
         Saturation levels (default: none).
     steps, tol :
         Run length and settling tolerance (as in :func:`saturated_deadbeat`).
@@ -206,6 +207,8 @@ def robustness_study(
     progress : callable, optional
         Called as ``progress(done, total)`` as the draws are designed (with
         ``design="perturbed"``) and simulated (the command line's progress bar).
+    limit : float or (m,) array_like, optional
+        Deprecated name of ``umax`` (warns).
 
     Returns
     -------
@@ -236,7 +239,7 @@ def robustness_study(
     K = _steps(steps)
     _check_study_size(model, draws, K)
     t = _tol(tol, x)
-    lim = _limit(limit, model.m)
+    lim = _limit(renamed(umax, limit, "umax", "limit"), model.m)
     lim_row = np.full(model.m, np.inf) if lim is None else lim
     nominal, _ = simulate_batch(model.A, model.B, G, x[None], lim_row[None], K)
     nominal_step = int(settled_per_run(nominal, t)[0])

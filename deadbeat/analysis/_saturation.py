@@ -29,12 +29,13 @@ A run is classified from its states, not from "did not settle in K steps":
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from .._checks import as_count, as_gain, as_limits, as_positive, as_vector
+from .._checks import as_count, as_gain, as_limits, as_positive, as_vector, renamed
 from .._linear import (
     SETTLE_FRACTION,
     classify_tail,
@@ -73,6 +74,9 @@ MAX_STEPS = 1_000_000
 MAX_TRAJECTORY_BYTES = 2**30
 #: A command within this fraction of its limit counts as saturated (general controllers).
 SATURATION_RTOL = 1e-9
+#: Whether ``limit=`` (the deprecated name of ``umax=``) warns in :func:`saturated_deadbeat`
+#: and :func:`~deadbeat.analysis.certified_region`: not yet, the rig demo still passes it.
+WARN_LIMIT_KEYWORD = False
 #: Relative difference of two sample times that still counts as the same one.
 DT_RTOL = 1e-9
 #: Steps between two progress reports of a step-by-step run (a call costs ~1 us; a
@@ -102,7 +106,7 @@ class SaturationRun:
         Peak ``|e_i|`` of each state over the oscillating tail.
     command_amplitude : (m,) ndarray or None
         Peak requested command over the oscillating tail (``|G e|`` for the
-        linear-feedback path, so ``command_amplitude / limit`` is the paper's
+        linear-feedback path, so ``command_amplitude / umax`` is the paper's
         "``g^T x`` swings to about 730 S"; applied command otherwise).
     peak_command : float
         Largest command magnitude over the run: requested (before saturation)
@@ -116,8 +120,8 @@ class SaturationRun:
         or ``"undecided"``.
     dt : float
         Sample time in seconds.
-    limit : (m,) ndarray or None
-        Saturation levels (None: none).
+    umax : (m,) ndarray or None
+        Saturation levels (None: none; ``inf``: an input without a limit).
     saturated : (K, m) ndarray of int
         ``+1``/``-1`` where a command sat at its upper/lower limit, else 0.
     state_names, input_names : tuple of str
@@ -141,7 +145,7 @@ class SaturationRun:
     tol: float
     outcome: str
     dt: float
-    limit: np.ndarray | None
+    umax: np.ndarray | None
     saturated: np.ndarray
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
@@ -156,6 +160,13 @@ class SaturationRun:
     def settled(self) -> bool:
         """Whether the run settled."""
         return self.settled_step is not None
+
+    @property
+    def limit(self) -> np.ndarray | None:
+        """Deprecated name of :attr:`umax`."""
+        warnings.warn("SaturationRun.limit is deprecated: use SaturationRun.umax",
+                      DeprecationWarning, stacklevel=2)
+        return self.umax
 
     @property
     def steps(self) -> int:
@@ -173,9 +184,9 @@ class SaturationRun:
 
 
 # --------------------------------------------------------------------- checks
-def _limit(limit, m: int) -> np.ndarray | None:
+def _limit(umax, m: int) -> np.ndarray | None:
     """Saturation levels: one or ``m`` positive numbers, ``inf`` a linear channel."""
-    return as_limits(limit, m, "limit", infinite="channel")
+    return as_limits(umax, m, "umax", infinite="channel")
 
 
 def _steps(steps) -> int:
@@ -243,7 +254,7 @@ def settled_per_run(states: np.ndarray, tol) -> np.ndarray:
 
 
 def _make_run(states, applied, requested, saturated, statuses, tol, model: DiscreteModel,
-              limit) -> SaturationRun:
+              umax) -> SaturationRun:
     verdict = classify_tail(states, tol, saturated=saturated)
     outcome, period, lc = verdict.outcome, verdict.period, verdict.limit_cycle
     amplitude = command_amplitude = None
@@ -261,7 +272,7 @@ def _make_run(states, applied, requested, saturated, statuses, tol, model: Discr
         period_samples=period if lc else None, period_s=period * model.dt if lc else None,
         amplitude=amplitude, command_amplitude=command_amplitude, peak_command=peak,
         statuses=tuple(statuses), tol=float(tol), outcome=outcome, dt=float(model.dt),
-        limit=limit, saturated=saturated, state_names=tuple(model.states),
+        umax=umax, saturated=saturated, state_names=tuple(model.states),
         input_names=tuple(model.inputs), state_units=model.state_units,
         input_units=model.input_units, time_unit=model.time_unit,
     )
@@ -273,10 +284,11 @@ def saturated_deadbeat(
     G,
     x0,
     *,
-    limit=None,
+    umax=None,
     steps: int = DEFAULT_STEPS,
     tol: float | None = None,
     plant: DiscreteModel | None = None,
+    limit=None,
 ) -> SaturationRun:
     """The paper's saturated loop ``e(k+1) = A e + B sat(G e)`` (eq. 21), fast.
 
@@ -288,7 +300,7 @@ def saturated_deadbeat(
         Feedback gain, ``u = G e`` (``deadbeat_gain(A, B).G``).
     x0 : (n,) array_like
         Initial error ``x(0) - x_target``.
-    limit : float or (m,) array_like, optional
+    umax : float or (m,) array_like, optional
         Saturation level per input (``inf`` for a linear channel; None: no limit).
     steps : int
         Run length ``K`` (default 1000).
@@ -296,6 +308,8 @@ def saturated_deadbeat(
         Settling tolerance on every ``|e_i|``; default ``1e-3 * max|x0_i|``.
     plant : DiscreteModel, optional
         The system actually driven (default: ``model``).
+    limit : float or (m,) array_like, optional
+        Deprecated name of ``umax``.
 
     Returns
     -------
@@ -304,7 +318,7 @@ def saturated_deadbeat(
     Raises
     ------
     ModelError
-        Shapes, non-finite values, a non-positive ``limit``, ``tol`` or ``steps``;
+        Shapes, non-finite values, a non-positive ``umax``, ``tol`` or ``steps``;
         ``steps`` above :data:`MAX_STEPS` or trajectories beyond
         :data:`MAX_TRAJECTORY_BYTES`; a ``plant`` of other size or sample time.
 
@@ -314,15 +328,15 @@ def saturated_deadbeat(
     >>> from deadbeat.synthesis import deadbeat_gain
     >>> from deadbeat.analysis import saturated_deadbeat
     >>> m = load_model("experiment"); G = deadbeat_gain(m.A, m.B).G
-    >>> saturated_deadbeat(m, G, [-30, -10, 0, 0], limit=240_000).settled_step
+    >>> saturated_deadbeat(m, G, [-30, -10, 0, 0], umax=240_000).settled_step
     6
-    >>> run = saturated_deadbeat(m, G, [-30, -10, 0, 0], limit=150_000)
+    >>> run = saturated_deadbeat(m, G, [-30, -10, 0, 0], umax=150_000)
     >>> run.limit_cycle, round(run.period_samples)
     (True, 31)
     """
     G = _gain(model, G)
     x = as_vector(x0, model.n, "x0")
-    lim = _limit(limit, model.m)
+    lim = _limit(renamed(umax, limit, "umax", "limit", warn=WARN_LIMIT_KEYWORD), model.m)
     K = _steps(steps)
     t = _tol(tol, x)
     p = _plant(model, plant)

@@ -18,7 +18,7 @@ LEVEL = 150_000.0
 @pytest.fixture(scope="module")
 def region(experiment):
     m, G = experiment
-    return certified_region(m, G, E0, limit=LEVEL)
+    return certified_region(m, G, E0, umax=LEVEL)
 
 
 def _contraction(P, AD):
@@ -45,13 +45,13 @@ def test_never_beyond_simulated_onset_and_close_to_it(experiment, region):
     alpha_sim = LEVEL / onset.upper  # homogeneity: alpha x0 at S is x0 at S / alpha
     assert region.alpha <= alpha_sim
     assert region.simulated_ratio(alpha_sim) > 0.5  # measured: about 0.8
-    assert saturated_deadbeat(m, G, region.alpha * E0, limit=LEVEL).settled
+    assert saturated_deadbeat(m, G, region.alpha * E0, umax=LEVEL).settled
 
 
 def test_scale_invariance(experiment, region):
     # sat_S(G x) = S sat_1(G x / S): the certified alpha scales with S.
     m, G = experiment
-    small = certified_region(m, G, E0, limit=1.0)
+    small = certified_region(m, G, E0, umax=1.0)
     assert small.alpha * LEVEL == pytest.approx(region.alpha, rel=0.05)
 
 
@@ -66,33 +66,33 @@ def test_certified_region_consistent_with_simulation(experiment, direction, seed
     m, G = experiment
     d = np.array(direction) * np.array([30.0, 10.0, 3.0, 1.0])
     level = 1000.0
-    r = certified_region(m, G, d, limit=level)
+    r = certified_region(m, G, d, umax=level)
     onset = find_onset(m, G, d, rtol=1e-4)
     if onset.upper is not None and onset.lower is not None:
         assert r.alpha <= level / onset.lower  # never certifies beyond a failing scale
-    assert saturated_deadbeat(m, G, r.alpha * d, limit=level).settled
+    assert saturated_deadbeat(m, G, r.alpha * d, umax=level).settled
     # Points on the ellipsoid's boundary in random directions converge too.
     rng = np.random.default_rng(seed)
     L = np.linalg.cholesky(np.linalg.inv(r.P))
     for u in rng.normal(size=(5, 4)):
         x = 0.999 * L @ (u / np.linalg.norm(u))
         assert r.contains(x)
-        assert saturated_deadbeat(m, G, x, limit=level).settled
+        assert saturated_deadbeat(m, G, x, umax=level).settled
 
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
         ({"x0": np.zeros(4)}, "x0 must not be zero"),
-        ({"limit": np.inf}, "limit must be finite"),
-        ({"limit": -1.0}, "limit must be positive"),
+        ({"umax": np.inf}, "umax must be finite"),
+        ({"umax": -1.0}, "umax must be positive"),
         ({"solver": "MOSEK"}, "solver must be one of CLARABEL, SCS"),
         ({"margin": 2.0}, r"margin must be in \(0, 1\)"),
     ],
 )
 def test_bad_input(experiment, kwargs, match):
     m, G = experiment
-    args = {"x0": E0, "limit": LEVEL, **kwargs}
+    args = {"x0": E0, "umax": LEVEL, **kwargs}
     x0 = args.pop("x0")
     with pytest.raises(ModelError, match=match):
         certified_region(m, G, x0, **args)
@@ -101,4 +101,10 @@ def test_bad_input(experiment, kwargs, match):
 def test_unstable_closed_loop_rejected():
     m = DiscreteModel([[1.5]], [[1.0]], 0.1)
     with pytest.raises(ModelError, match="must be Schur stable"):
-        certified_region(m, [[0.0]], [1.0], limit=1.0)
+        certified_region(m, [[0.0]], [1.0], umax=1.0)
+
+
+def test_limit_is_the_deprecated_name_of_umax(region):
+    np.testing.assert_array_equal(region.umax, [LEVEL])
+    with pytest.warns(DeprecationWarning, match="use CertifiedRegion.umax"):
+        np.testing.assert_array_equal(region.limit, region.umax)

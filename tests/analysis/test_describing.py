@@ -192,7 +192,7 @@ def test_stable_candidate_is_the_low_frequency_one_and_matches_simulation(experi
     low, high = candidates
     assert low.stable and not high.stable  # Loeb
     assert low.attracting and not high.attracting  # simulation started on each
-    run = saturated_deadbeat(m, G, E0, limit=150_000)
+    run = saturated_deadbeat(m, G, E0, umax=150_000)
     assert abs(low.period_samples - run.period_samples) <= 0.10 * run.period_samples
     assert matching_candidate(candidates, run) is low
     # The oscillation started near the unstable high-frequency candidate ends on the low one.
@@ -205,7 +205,7 @@ def test_nyquist_candidate_uses_the_exact_period_two_describing_function():
     (c,) = limit_cycle_candidates(m, [[1.5]])
     assert c.nyquist and c.period_samples == pytest.approx(2.0)
     assert c.amplitude_ratio == pytest.approx(1.5)
-    run = saturated_deadbeat(m, [[1.5]], [1.0], limit=1.0)
+    run = saturated_deadbeat(m, [[1.5]], [1.0], umax=1.0)
     assert run.period_samples == 2.0 and run.command_amplitude[0] == pytest.approx(1.5)
     assert not c.stable  # the orbit's multiplier is 4: unstable, as Loeb says
 

@@ -63,8 +63,8 @@ def test_reported_bracket_ends_by_an_independent_simulation(experiment, onset):
 
 def test_bracket_ends_behave_as_reported(experiment, onset):
     m, G = experiment
-    assert saturated_deadbeat(m, G, E0, limit=onset.upper).settled
-    low = saturated_deadbeat(m, G, E0, limit=onset.lower)
+    assert saturated_deadbeat(m, G, E0, umax=onset.upper).settled
+    low = saturated_deadbeat(m, G, E0, umax=onset.lower)
     assert not low.settled and low.limit_cycle
 
 

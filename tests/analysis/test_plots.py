@@ -47,7 +47,7 @@ def test_fig16_marks_every_crossing(experiment, tmp_path):
 @pytest.mark.parametrize("level", [None, 184_000, 183_500, 150_000])
 def test_figs11_to_14_show_the_run(experiment, level, tmp_path):
     m, G = experiment
-    run = saturated_deadbeat(m, G, E0, limit=level, steps=200)
+    run = saturated_deadbeat(m, G, E0, umax=level, steps=200)
     fig = plot_saturation_run(run, states=m.states)
     top, bottom = fig.axes
     assert [ln.get_label() for ln in top.get_lines()] == list(m.states)

@@ -39,8 +39,8 @@ def test_top_level_names_and_a_model_wherever_a_model_is_meant():
     assert np.array_equal(by_model.G, by_matrices.G)
     assert np.array_equal(deadbeat.deadbeat_gain(m.to_control()).G, by_model.G)
     # the gain result itself where a gain is meant
-    a = deadbeat.saturated_deadbeat(m, by_model, E0, limit=184_000)
-    b = deadbeat.saturated_deadbeat(m, by_model.G, E0, limit=184_000)
+    a = deadbeat.saturated_deadbeat(m, by_model, E0, umax=184_000)
+    b = deadbeat.saturated_deadbeat(m, by_model.G, E0, umax=184_000)
     assert np.array_equal(a.states, b.states)
     with pytest.raises(deadbeat.ModelError, match="a model alone"):
         deadbeat.deadbeat_gain(m, m.B)
@@ -50,7 +50,7 @@ def test_top_level_names_and_a_model_wherever_a_model_is_meant():
 
 def test_reprs_are_short_and_say_the_outcome(experiment):
     m, G = experiment
-    run = saturated_deadbeat(m, G, E0, limit=150_000)
+    run = saturated_deadbeat(m, G, E0, umax=150_000)
     results = [run, deadbeat_gain(m), min_time_sequence(m, E0, umax=1300),
                robustness_study(m, G, E0, perturb=0.1, draws=500),
                dt_sweep("flexible-arm", [-0.0389, 1.08, 0, 0], np.linspace(0.02, 0.13, 60))]
@@ -65,7 +65,7 @@ def test_reprs_are_short_and_say_the_outcome(experiment):
 
 def test_run_plot_is_labelled_in_the_models_units(experiment):
     m, G = experiment
-    fig = saturated_deadbeat(m, G, E0, limit=184_000).plot()
+    fig = saturated_deadbeat(m, G, E0, umax=184_000).plot()
     top, bottom = fig.axes
     assert bottom.get_ylabel() == "command (DAC counts)"
     assert bottom.get_xlabel() == "time (s)"
@@ -81,7 +81,7 @@ def test_every_figure_is_labelled_titled_and_its_legend_covers_no_data(experimen
     U = np.full((30, 1), 448.0)
     figures = [plot_describing_function(), plot_crossing_function(loop_transfer(m, G)),
                plot_model_against_data(m, m.simulate(np.zeros(4), U), U),
-               saturated_deadbeat(m, G, E0, limit=150_000).plot(),
+               saturated_deadbeat(m, G, E0, umax=150_000).plot(),
                min_time_sequence(m, E0, umax=1300).plot(),
                robustness_study(m, G, E0, perturb=0.05, draws=200).plot(),
                dt_sweep("flexible-arm", [-0.0389, 1.08, 0, 0], np.linspace(0.02, 0.16, 30)).plot()]

@@ -41,13 +41,13 @@ def test_zero_perturbation_changes_nothing(experiment):
 
 def test_vectorized_study_matches_one_run_per_plant(experiment):
     m, G = experiment
-    r = robustness_study(m, G, E0, perturb=0.02, draws=8, seed=11, limit=200_000, steps=600)
+    r = robustness_study(m, G, E0, perturb=0.02, draws=8, seed=11, umax=200_000, steps=600)
     A, B = perturbed_models(m, perturb=0.02, draws=8, seed=11)
     for i in range(8):
         plant = m.replace(A=A[i], B=B[i])
         run = simulate_closed_loop(m, LinearFeedback(G, umax=200_000), E0, plant=plant, steps=600)
         assert r.settled_steps[i] == (run.settled_step if run.settled else -1)
-        fast = saturated_deadbeat(m, G, E0, limit=200_000, plant=plant, steps=600)
+        fast = saturated_deadbeat(m, G, E0, umax=200_000, plant=plant, steps=600)
         assert fast.settled_step == run.settled_step
     ok = r.settled_steps >= 0
     assert r.failed_fraction == pytest.approx(1 - ok.mean())
@@ -104,7 +104,7 @@ def test_flexible_arm_extra_steps_as_in_the_paper():
     [
         ({"perturb": 1.5, "draws": 3}, r"perturb must be in \[0, 1\)"),
         ({"perturb": 0.1, "draws": 0}, "draws must be at least 1"),
-        ({"perturb": 0.1, "draws": 3, "limit": 0.0}, "limit must be positive"),
+        ({"perturb": 0.1, "draws": 3, "umax": 0.0}, "umax must be positive"),
         ({"perturb": 0.1, "draws": 3, "design": "both"}, "design must be one of nominal, perturb"),
     ],
 )
@@ -112,3 +112,11 @@ def test_bad_input(experiment, kwargs, match):
     m, G = experiment
     with pytest.raises(ModelError, match=match):
         robustness_study(m, G, E0, **kwargs)
+
+
+def test_limit_is_the_deprecated_name_of_umax(experiment):
+    m, G = experiment
+    new = robustness_study(m, G, E0, perturb=0.05, draws=4, umax=200_000, steps=300)
+    with pytest.warns(DeprecationWarning, match="limit= is deprecated: use umax="):
+        old = robustness_study(m, G, E0, perturb=0.05, draws=4, limit=200_000, steps=300)
+    np.testing.assert_array_equal(old.settled_steps, new.settled_steps)

@@ -30,7 +30,7 @@ def test_unsaturated_peak_command_and_four_steps(experiment):
 @pytest.mark.parametrize("level", [240_000, 230_000])
 def test_high_levels_settle_within_six_steps(experiment, level):
     m, G = experiment
-    run = saturated_deadbeat(m, G, E0, limit=level)
+    run = saturated_deadbeat(m, G, E0, umax=level)
     assert run.settled_step is not None and run.settled_step <= 6
     assert np.max(np.abs(run.commands)) <= level
     assert np.any(run.saturated)  # the level does bite
@@ -39,7 +39,7 @@ def test_high_levels_settle_within_six_steps(experiment, level):
 @pytest.mark.parametrize("level", [200_000, 190_000, 184_000])
 def test_lower_levels_still_settle(experiment, level):
     m, G = experiment
-    run = saturated_deadbeat(m, G, E0, limit=level)
+    run = saturated_deadbeat(m, G, E0, umax=level)
     assert run.settled and run.outcome == "settled"
     assert not run.limit_cycle
 
@@ -47,14 +47,14 @@ def test_lower_levels_still_settle(experiment, level):
 @pytest.mark.parametrize("level", [183_550, 150_000])
 def test_below_onset_limit_cycle(experiment, level):
     m, G = experiment
-    run = saturated_deadbeat(m, G, E0, limit=level)
+    run = saturated_deadbeat(m, G, E0, umax=level)
     assert run.limit_cycle and run.outcome == "limit-cycle"
     assert run.settled_step is None
 
 
 def test_limit_cycle_period_and_swing_at_150000(experiment):
     m, G = experiment
-    run = saturated_deadbeat(m, G, E0, limit=150_000)
+    run = saturated_deadbeat(m, G, E0, umax=150_000)
     assert 29 <= run.period_samples <= 33
     assert run.period_s == pytest.approx(run.period_samples * m.dt)
     # paper-notes.md: g^T x swings to about 730 S.
@@ -64,7 +64,7 @@ def test_limit_cycle_period_and_swing_at_150000(experiment):
 
 def test_settled_step_is_first_step_staying_within_tol(experiment):
     m, G = experiment
-    run = saturated_deadbeat(m, G, E0, limit=190_000)
+    run = saturated_deadbeat(m, G, E0, umax=190_000)
     k = run.settled_step
     err = np.max(np.abs(run.states), axis=1)
     assert np.all(err[k:] <= run.tol) and err[k - 1] > run.tol
@@ -85,7 +85,7 @@ def test_simulate_closed_loop_matches_fast_path(experiment):
     m, G = experiment
     for level in (184_000, 150_000):
         slow = simulate_closed_loop(m, LinearFeedback(G, umax=level), E0, steps=300)
-        fast = saturated_deadbeat(m, G, E0, limit=level, steps=300)
+        fast = saturated_deadbeat(m, G, E0, umax=level, steps=300)
         # Same loop, different summation order (the fast path forms x @ [A^T | G^T]); the
         # rounding difference grows with the unstable mode (1.018/step) to ~1e-9 in 300 steps.
         np.testing.assert_allclose(slow.states, fast.states, rtol=1e-8, atol=1e-9)
@@ -146,7 +146,7 @@ def test_growing_oscillation_is_diverging():
 def test_exact_periodic_saturation_pattern_gives_integer_period():
     # x+ = -2x + sat(1.5 x): the orbit +-1 alternates saturation signs exactly (period 2).
     m = DiscreteModel([[-2.0]], [[1.0]], 0.01)
-    run = saturated_deadbeat(m, [[1.5]], [1.0], limit=1.0, steps=200)
+    run = saturated_deadbeat(m, [[1.5]], [1.0], umax=1.0, steps=200)
     assert run.limit_cycle and run.period_samples == 2.0
     assert run.saturated[-4:, 0].tolist() == [1, -1, 1, -1]
     assert run.command_amplitude[0] == pytest.approx(1.5)
@@ -158,8 +158,8 @@ def test_exact_periodic_saturation_pattern_gives_integer_period():
     [
         ({"x0": [1.0, 2.0, 3.0]}, "x0 must have 4 entries"),
         ({"x0": [np.nan, 0, 0, 0]}, "x0 must be finite"),
-        ({"limit": -5.0}, "limit must be positive"),
-        ({"limit": [1.0, 2.0]}, r"limit must be one number or 1 \(one per input\)"),
+        ({"umax": -5.0}, "umax must be positive"),
+        ({"umax": [1.0, 2.0]}, r"umax must be one number or 1 \(one per input\)"),
         ({"tol": 0.0}, "tol must be a positive number"),
         ({"steps": 0}, "steps must be at least 1"),
         ({"G": np.ones((1, 3))}, "G must be 1x4"),
@@ -198,5 +198,17 @@ def test_controller_returning_wrong_size_raises(experiment):
 
 def test_constant_error_is_an_offset_not_an_oscillation():
     m = DiscreteModel([[1.0]], [[0.0]], 0.01)  # the input cannot move the state
-    run = saturated_deadbeat(m, [[1.0]], [1.0], limit=0.5)
+    run = saturated_deadbeat(m, [[1.0]], [1.0], umax=0.5)
     assert run.outcome == "offset" and not run.limit_cycle and not run.settled
+
+
+# ------------------------------------------------------------------ renamed: limit -> umax
+def test_limit_is_the_deprecated_name_of_umax(experiment):
+    m, G = experiment
+    run = saturated_deadbeat(m, G, E0, umax=150_000)
+    with pytest.warns(DeprecationWarning, match="use SaturationRun.umax"):
+        np.testing.assert_array_equal(run.limit, run.umax)
+    old = saturated_deadbeat(m, G, E0, limit=150_000)  # still accepted
+    assert old.limit_cycle and old.period_samples == run.period_samples
+    with pytest.raises(ModelError, match="give umax= only"):
+        saturated_deadbeat(m, G, E0, umax=150_000, limit=150_000)

@@ -26,7 +26,7 @@ def run_json(*args):
 
 
 def test_saturate_json_keys_and_paper_values():
-    d = run_json("saturate", "experiment", X0, "--limit", "150000")
+    d = run_json("saturate", "experiment", X0, "--umax", "150000")
     for key in ("settled_step", "limit_cycle", "period_samples", "period_s", "amplitude",
                 "peak_command", "statuses"):
         assert key in d
@@ -34,7 +34,7 @@ def test_saturate_json_keys_and_paper_values():
     assert 29 <= d["period_samples"] <= 33
     assert d["period_s"] == pytest.approx(d["period_samples"] * 0.005)
     assert len(d["amplitude"]) == 4 and len(d["statuses"]) == 1000
-    d = run_json("saturate", "experiment", X0, "--limit", "240000", "--steps", "50")
+    d = run_json("saturate", "experiment", X0, "--umax", "240000", "--steps", "50")
     assert d["settled_step"] <= 6 and d["limit_cycle"] is False
     assert d["peak_command"] == pytest.approx(240_979, rel=1e-3)
     assert len(d["statuses"]) == 50
@@ -47,35 +47,35 @@ def test_saturate_tol_and_plant(tmp_path):
     plant = m.replace(B=m.B * 1.02)
     path = tmp_path / "plant.json"
     plant.save(path)
-    loose = run_json("saturate", "experiment", X0, "--limit", "1e9", "--plant", str(path),
+    loose = run_json("saturate", "experiment", X0, "--umax", "1e9", "--plant", str(path),
                      "--tol", "1")
-    tight = run_json("saturate", "experiment", X0, "--limit", "1e9", "--plant", str(path),
+    tight = run_json("saturate", "experiment", X0, "--umax", "1e9", "--plant", str(path),
                      "--tol", "1e-6")
     assert tight["settled_step"] > loose["settled_step"]
     assert loose["tol"] == 1.0
 
 
 def test_saturate_summary_is_readable():
-    res = run("saturate", "experiment", X0, "--limit", "150000")
+    res = run("saturate", "experiment", X0, "--umax", "150000")
     assert res.exit_code == 0
     assert "limit cycle: period" in res.stdout
-    res = run("saturate", "experiment", X0, "--limit", "184000")
+    res = run("saturate", "experiment", X0, "--umax", "184000")
     assert "settled at step" in res.stdout
 
 
 def test_certify_never_contradicts_the_run():
-    d = run_json("saturate", "experiment", X0, "--limit", "150000", "--certify")
+    d = run_json("saturate", "experiment", X0, "--umax", "150000", "--certify")
     assert d["limit_cycle"] and not d["certified"]
     assert 0 < d["certified_alpha"] < 150_000 / 183_929  # below the simulated onset scale
-    d = run_json("saturate", "experiment", "--x0=-3,-1,0,0", "--limit", "150000", "--certify")
+    d = run_json("saturate", "experiment", "--x0=-3,-1,0,0", "--umax", "150000", "--certify")
     assert d["settled_step"] is not None and d["certified"]
 
 
 def test_limit_defaults_to_the_model_record():
     d = run_json("saturate", "experiment", X0, "--steps", "200")
-    assert d["limit"] == [1300.0]  # the rig's DAC limit (meta dac_limit)
+    assert d["umax"] == [1300.0]  # the rig's DAC limit (meta dac_limit)
     d = run_json("saturate", "two-link-belt", "--x0=0.01,0,0,0,0,0,0,0", "--steps", "200")
-    assert d["limit"] == [20.0, 16.0]
+    assert d["umax"] == [20.0, 16.0]
 
 
 def test_find_onset():
@@ -99,7 +99,7 @@ def test_robustness_keys():
 
 
 def test_limit_cycle_keys_and_match():
-    d = run_json("limit-cycle", "experiment", "--limit", "150000", X0)
+    d = run_json("limit-cycle", "experiment", "--umax", "150000", X0)
     cands = d["candidates"]
     assert len(cands) == 2
     for c in cands:
@@ -135,15 +135,15 @@ def test_saturating_controller_is_built_as_agreed(monkeypatch):
     FakeSaturating.calls.clear()
     monkeypatch.setattr(deadbeat.synthesis, "SaturatingController", FakeSaturating,
                         raising=False)
-    d = run_json("saturate", "experiment", X0, "--limit", "150000", "--controller",
-                 "saturating", "--mode", "time-optimal", "--horizon", "13", "--steps", "100")
+    d = run_json("saturate", "experiment", X0, "--umax", "150000", "--controller",
+                 "saturating", "--mode", "time-optimal", "--terminal-horizon", "13", "--steps", "100")
     assert FakeSaturating.calls == [("experiment", 150000.0, "time-optimal", 13)]
     assert d["statuses"] == ["fake"] * 100 and d["controller"] == "saturating"
 
 
 def test_saturating_controller_missing_is_a_clear_failure(monkeypatch):
     monkeypatch.delattr(deadbeat.synthesis, "SaturatingController", raising=False)
-    res = run("saturate", "experiment", X0, "--limit", "1000", "--controller", "saturating")
+    res = run("saturate", "experiment", X0, "--umax", "1000", "--controller", "saturating")
     assert res.exit_code == 1
     assert "needs deadbeat.synthesis.SaturatingController" in res.stderr
 
@@ -161,22 +161,22 @@ def test_saturating_onset_uses_bisection(monkeypatch):
 @pytest.mark.parametrize(
     ("args", "match"),
     [
-        (("saturate", "experiment", "--x0=-30,-10,0", "--limit", "5"), "--x0 must have 4 numbers"),
-        (("saturate", "flexible-arm", "--x0=0.1,0,0,0"), "--limit is required: model"),
-        (("saturate", "experiment", X0, "--limit", "-3"), "--limit must be a positive number"),
-        (("saturate", "experiment", X0, "--limit", "5", "--controller", "pid"),
+        (("saturate", "experiment", "--x0=-30,-10,0", "--umax", "5"), "--x0 must have 4 numbers"),
+        (("saturate", "flexible-arm", "--x0=0.1,0,0,0"), "--umax is required: model"),
+        (("saturate", "experiment", X0, "--umax", "-3"), "--umax must be a positive number"),
+        (("saturate", "experiment", X0, "--umax", "5", "--controller", "pid"),
          "--controller must be one of deadbeat, saturating"),
-        (("saturate", "experiment", X0, "--limit", "5", "--mode", "fast"),
+        (("saturate", "experiment", X0, "--umax", "5", "--mode", "fast"),
          "--mode must be one of robust, time-optimal"),
-        (("saturate", "experiment", X0, "--limit", "5", "--steps", "0"),
+        (("saturate", "experiment", X0, "--umax", "5", "--steps", "0"),
          "--steps must be a positive integer"),
-        (("saturate", "nosuchmodel", X0, "--limit", "5"), "no model file or built-in model"),
+        (("saturate", "nosuchmodel", X0, "--umax", "5"), "no model file or built-in model"),
         (("robustness", "experiment", X0, "--perturb", "2", "--draws", "3"),
          r"--perturb must be a fraction"),
         (("robustness", "experiment", X0, "--perturb", "0.1", "--draws", "0"),
          "--draws must be a positive integer"),
-        (("limit-cycle", "experiment", "--limit", "5"), "--limit and --x0 go together"),
-        (("saturate", "experiment", X0, "--limit", "5", "--certify", "--controller",
+        (("limit-cycle", "experiment", "--umax", "5"), "--umax and --x0 go together"),
+        (("saturate", "experiment", X0, "--umax", "5", "--certify", "--controller",
           "saturating"), "--certify applies to --controller deadbeat"),
         (("limit-cycle", "experiment", "--channel", "3"), "--channel must be an input index"),
     ],
@@ -188,7 +188,7 @@ def test_bad_input_exits_2_with_one_sentence(args, match):
     assert re.search(match, res.stderr), res.stderr
 
 
-@pytest.mark.parametrize("extra", [("--limit", "5"), ("--certify",)])
+@pytest.mark.parametrize("extra", [("--umax", "5"), ("--certify",)])
 def test_find_onset_refuses_options_it_would_ignore(extra):
     res = run("saturate", "experiment", X0, "--find-onset", *extra)
     assert res.exit_code == 2, res.output
@@ -199,5 +199,22 @@ def test_plant_with_other_shape_is_bad_input(tmp_path):
 
     path = tmp_path / "small.json"
     DiscreteModel([[1.0]], [[1.0]], 0.005).save(path)
-    res = run("saturate", "experiment", X0, "--limit", "5", "--plant", str(path))
+    res = run("saturate", "experiment", X0, "--umax", "5", "--plant", str(path))
     assert res.exit_code == 2 and "plant must have 4 states" in res.stderr
+
+
+# ------------------------------------------------------------------ renamed options
+def test_old_option_names_still_work_hidden_and_name_the_new_one():
+    new = run("saturate", "experiment", X0, "--umax", "150000", "--json")
+    old = run("saturate", "experiment", X0, "--limit", "150000", "--json")
+    assert new.exit_code == old.exit_code == 0, old.output
+    assert json.loads(old.stdout) == json.loads(new.stdout)
+    assert "--limit is now --umax" in old.stderr and "--limit" not in new.stderr
+    both = run("saturate", "experiment", X0, "--umax", "1", "--limit", "1")
+    assert both.exit_code == 2 and "give --umax only" in both.stderr
+    helptext = run("saturate", "--help").output
+    assert "--umax" in helptext and "--limit" not in helptext
+    assert "--terminal-horizon" in helptext and "--horizon " not in helptext
+    old = run("saturate", "experiment", "--x0=-3000,-1000,0,0", "--umax", "1300",
+              "--controller", "saturating", "--horizon", "13", "--steps", "50", "--json")
+    assert old.exit_code == 0 and "--horizon is now --terminal-horizon" in old.stderr

@@ -48,7 +48,7 @@ def bad(*args: str, match: str):
 @pytest.mark.parametrize(
     ("args", "match"),
     [
-        (("saturate", "experiment", X0, "--limit", "5", "--steps", "1000000000"),
+        (("saturate", "experiment", X0, "--umax", "5", "--steps", "1000000000"),
          f"--steps must be at most {MAX_STEPS}"),
         (("robustness", "experiment", X0, "--perturb", "0.1", "--draws", "10000000"),
          f"--draws must be at most {MAX_DRAWS}"),
@@ -62,8 +62,8 @@ def bad(*args: str, match: str):
          "--max-steps must be at most 10000"),
         (("sweep", "dt", "flexible-arm", "--x0=1,0,0,0", "--from", "0.01", "--to", "0.1",
           "--count", "1000000"), "--count must be at most 1000"),
-        (("saturate", "experiment", X0, "--controller", "saturating", "--limit", "1e5",
-          "--horizon", "100000000"), "--horizon must be at most 10000"),
+        (("saturate", "experiment", X0, "--controller", "saturating", "--umax", "1e5",
+          "--terminal-horizon", "100000000"), "--terminal-horizon must be at most 10000"),
         (("rig", "move", "--target", "3000,1000", "--duration", "1e9"),
          f"a run takes at most {MAX_RUN_SAMPLES} samples"),
         (("rig", "session", "-o", "never", "--duration", "1e9"),
@@ -95,7 +95,7 @@ def test_a_trajectory_too_big_for_memory_is_refused_with_an_estimate(tmp_path):
     path = tmp_path / "chain.json"
     DiscreteModel(A, B, 0.01).save(path)
     x0 = ",".join(["1"] + ["0"] * (n - 1))
-    err = bad("saturate", path, f"--x0={x0}", "--limit", "1", "--steps", str(MAX_STEPS),
+    err = bad("saturate", path, f"--x0={x0}", "--umax", "1", "--steps", str(MAX_STEPS),
               match="GiB for the trajectories")
     assert "ask for at most" in err
 
@@ -105,7 +105,7 @@ def test_the_library_functions_hold_the_same_bounds():
     m = load_model("experiment")
     G = deadbeat_gain(m.A, m.B).G
     with pytest.raises(ModelError, match=f"at most {MAX_STEPS}"):
-        saturated_deadbeat(m, G, [-30, -10, 0, 0], limit=5.0, steps=MAX_STEPS + 1)
+        saturated_deadbeat(m, G, [-30, -10, 0, 0], umax=5.0, steps=MAX_STEPS + 1)
     with pytest.raises(ModelError, match=f"at most {MAX_STEPS}"):
         simulate_closed_loop(m, LinearFeedback(G, umax=5.0), [-30, -10, 0, 0],
                              steps=10**9)
@@ -149,15 +149,15 @@ def test_empty_fields_and_underscores_are_refused_naming_the_field(values, data)
 
 @pytest.mark.parametrize("x0", ["-30,,-10,0,0", "-30,-10,0,0,", "-30,1_000,0,0", "-30,-10,0,nan"])
 def test_x0_with_empty_fields_or_underscores_exits_2(x0):
-    bad("saturate", "experiment", f"--x0={x0}", "--limit", "5",
+    bad("saturate", "experiment", f"--x0={x0}", "--umax", "5",
         match="--x0 must be comma-separated numbers: field")
 
 
 @pytest.mark.parametrize(
     ("args", "flag"),
     [
-        (("saturate", "experiment", X0, "--limit", "nan"), "--limit"),
-        (("saturate", "experiment", X0, "--limit", "5", "--tol", "inf"), "--tol"),
+        (("saturate", "experiment", X0, "--umax", "nan"), "--umax"),
+        (("saturate", "experiment", X0, "--umax", "5", "--tol", "inf"), "--tol"),
         (("rig", "move", "--target", "3000,1000", "--duration", "inf"), "--duration"),
         (("rig", "move", "--target", "3000,1000", "--travel", "inf"), "--travel"),
         (("derive", "belt-drive", "--dt", "nan"), "--dt"),

@@ -23,7 +23,7 @@ ROBUSTNESS = ["robustness", "belt-drive", "--x0", "0.01,0,0,0", "--perturb", "0.
               "--draws", "20000", "--steps", "200"]
 ONSET = ["saturate", "experiment", "--x0", "-30,-10,0,0", "--find-onset"]
 SATURATING = ["saturate", "experiment", "--x0", "-30,-10,0,0", "--controller", "saturating",
-              "--limit", "1300", "--steps", "60"]
+              "--umax", "1300", "--steps", "60"]
 SWEEP = ["sweep", "dt", "flexible-arm", "--x0", "-0.0389,1.08,0,0", "--from", "0.01",
          "--to", "0.13", "--count", "400"]
 

@@ -115,7 +115,7 @@ def _csv_rows(path):
 
 def test_saturate_csv_and_trajectory_agree(tmp_path):
     path = tmp_path / "run.csv"
-    args = ["saturate", "experiment", "--x0", "-30,-10,0,0", "--limit", "184000",
+    args = ["saturate", "experiment", "--x0", "-30,-10,0,0", "--umax", "184000",
             "--steps", "60"]
     data = json.loads(runner.invoke(app, [*args, "--json", "--trajectory", "--csv",
                                           str(path)]).stdout)
@@ -165,7 +165,7 @@ def test_robustness_csv_has_the_nominal_and_the_worst_draw(tmp_path):
 def test_csv_is_never_overwritten_without_force(tmp_path):
     path = tmp_path / "run.csv"
     path.write_text("mine\n")
-    res = runner.invoke(app, ["saturate", "experiment", "--x0", "-30,-10,0,0", "--limit",
+    res = runner.invoke(app, ["saturate", "experiment", "--x0", "-30,-10,0,0", "--umax",
                               "184000", "--csv", str(path)])
     assert res.exit_code == 2 and "--force" in res.stderr
     assert path.read_text() == "mine\n"
@@ -197,7 +197,7 @@ def test_onset_printed_with_digits_that_tell_its_bracket_apart():
 
 def test_robustness_says_when_the_nominal_loop_does_not_settle():
     res = runner.invoke(app, ["robustness", "experiment", "--x0", "-30,-10,0,0", "--perturb",
-                              "0.01", "--draws", "5", "--limit", "100", "--steps", "40"])
+                              "0.01", "--draws", "5", "--umax", "100", "--steps", "40"])
     assert res.exit_code == 0, res.output
     assert "None" not in res.stdout
     assert "the nominal loop does not settle within 40 steps" in " ".join(res.stdout.split())
