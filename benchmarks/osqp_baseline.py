@@ -362,7 +362,8 @@ class OsqpSaturatingController:
                                                        umax=self.umax)
             else:
                 self.terminal_gain = robust_terminal_gain(
-                    model, horizon=self.terminal_horizon, uncertainty=self.uncertainty,
+                    model, terminal_horizon=self.terminal_horizon,
+                    uncertainty=self.uncertainty,
                     umax=self.umax)
         if max_horizon is None:
             max_horizon = max(MIN_MAX_HORIZON, 4 * self.terminal_horizon)

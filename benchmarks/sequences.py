@@ -131,7 +131,7 @@ def bench_min_time(repeat: int) -> None:
     for backend in ("cvxpy", "highs"):
         def search(backend=backend):
             s = MinimumTimeSearch(model, UMAX, backend=backend)
-            return s.steps(LARGE), len(s.tried)
+            return s.min_steps(LARGE), len(s.tried)
 
         def scan(backend=backend):
             s = MinimumTimeSearch(model, UMAX, backend=backend)

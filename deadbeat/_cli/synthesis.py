@@ -10,6 +10,7 @@ import typer
 from rich.console import Console
 
 from ..synthesis import (
+    DEFAULT_MAX_HORIZON,
     MAX_SEQUENCE_STEPS,
     bang_bang_torque,
     bounded_min_norm_sequence,
@@ -36,6 +37,7 @@ from .common import (
     number_table,
     parse_vector,
     progress,
+    renamed_option,
     resolve_model,
     trajectory_json,
     write_trajectory_csv,
@@ -162,8 +164,11 @@ def sequence(
                               f"bounded-min-norm), at most {MAX_SEQUENCE_STEPS}."),
     umax: str = typer.Option(None, "--umax", help="Input limit(s), one number or one per "
                              "input (default: the model's recorded limit)."),
-    max_steps: int = typer.Option(1000, "--max-steps", help="Largest N min-time tries (at "
-                                  f"most {MAX_SEQUENCE_STEPS})."),
+    max_horizon: int = typer.Option(None, "--max-horizon", help="Largest N min-time tries "
+                                    f"(default {DEFAULT_MAX_HORIZON}, at most "
+                                    f"{MAX_SEQUENCE_STEPS})."),
+    max_steps: int = typer.Option(None, "--max-steps", hidden=True,
+                                  help="Old name of --max-horizon."),
     dt: float = DT_OPTION,
     csv: Path = CSV_OPTION,
     trajectory: bool = TRAJECTORY_OPTION,
@@ -174,7 +179,9 @@ def sequence(
     if csv is not None and Path(csv).exists() and not force:
         raise FileExistsError(f"{csv} exists; pass --force to overwrite it")
     at_most(steps, "--steps", MAX_SEQUENCE_STEPS, _SEQ)
-    at_most(max_steps, "--max-steps", MAX_SEQUENCE_STEPS, _SEQ)
+    max_horizon = renamed_option(max_horizon, max_steps, "--max-horizon", "--max-steps")
+    max_horizon = DEFAULT_MAX_HORIZON if max_horizon is None else max_horizon
+    at_most(max_horizon, "--max-horizon", MAX_SEQUENCE_STEPS, _SEQ)
     m = resolve_model(model, dt)
     x = parse_vector(x0, "--x0", m.n)
     tgt = parse_vector(target, "--target", m.n)
@@ -188,17 +195,17 @@ def sequence(
     if name in ("deadbeat", "min-norm") and umax is not None:
         raise BadInput(f"--umax does not apply to --method {name} (it takes no input limit; "
                        "use minimax, min-time or bounded-min-norm)")
-    limit = _model_umax(m, umax, name) if name != "min-norm" and name != "deadbeat" else None
+    bound = _model_umax(m, umax, name) if name not in ("min-norm", "deadbeat") else None
     if name == "deadbeat":
         seq = deadbeat_sequence(m, x, target=tgt)
     elif name == "min-norm":
         seq = min_norm_sequence(m, x, steps=steps, target=tgt)
     elif name == "minimax":
-        seq = minimax_sequence(m, x, steps=steps, umax=limit, target=tgt)
+        seq = minimax_sequence(m, x, steps=steps, umax=bound, target=tgt)
     elif name == "min-time":
-        seq = min_time_sequence(m, x, umax=limit, target=tgt, max_steps=max_steps)
+        seq = min_time_sequence(m, x, umax=bound, target=tgt, max_horizon=max_horizon)
     else:
-        seq = bounded_min_norm_sequence(m, x, steps=steps, umax=limit, target=tgt)
+        seq = bounded_min_norm_sequence(m, x, steps=steps, umax=bound, target=tgt)
     data = {
         "model": m.name,
         "method": seq.method,

@@ -11,6 +11,7 @@ from ._dual import DualSolution, HorizonSearch, SaturatingDual
 from ._export import CONTROLLERS as EXPORT_CONTROLLERS
 from ._export import MAX_SEQUENCE_STEPS, ExportResult, export_c
 from ._export_check import ExportCheck, check_export, find_c_compiler
+from ._min_time import DEFAULT_MAX_HORIZON
 from ._saturating import (
     MODES,
     STATUSES,
@@ -91,6 +92,7 @@ __all__ = [
     "export_c",
     "MAX_SEQUENCE_STEPS",
     "EXPORT_CONTROLLERS",
+    "DEFAULT_MAX_HORIZON",
     # saturation-aware control (issue 6)
     "MODES",
     "STATUSES",

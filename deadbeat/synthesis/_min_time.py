@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import scipy.linalg
 
-from .._checks import one_of
+from .._checks import one_of, renamed
 from ..errors import InfeasibleError
 from ._minimax import BACKENDS, MinimaxProblem
 from ._sequence_common import (
@@ -21,10 +22,10 @@ from ._sequence_common import (
     _umax,
 )
 
-__all__ = ["MinimumTimeSearch", "min_time_sequence", "DEFAULT_MAX_STEPS"]
+__all__ = ["MinimumTimeSearch", "min_time_sequence", "DEFAULT_MAX_HORIZON"]
 
 #: Default largest horizon the minimum-time search tries.
-DEFAULT_MAX_STEPS = 1000
+DEFAULT_MAX_HORIZON = 1000
 
 
 class MinimumTimeSearch:
@@ -42,13 +43,15 @@ class MinimumTimeSearch:
     ----------
     model : DiscreteModel
     umax : float or (m,) array_like
-    max_steps : int
+    max_horizon : int
         Largest horizon tried.
     solver : str
         cvxpy LP solver (``backend="cvxpy"`` only).
     backend : {"highs", "cvxpy"}
         The :class:`MinimaxProblem` backend; default ``"highs"`` (persistent,
         warm-started: a receding-horizon controller re-solves every sample).
+    max_steps : int, optional
+        Deprecated name of ``max_horizon`` (warns).
 
     Examples
     --------
@@ -59,12 +62,14 @@ class MinimumTimeSearch:
     13
     """
 
-    def __init__(self, model, umax, *, max_steps: int = DEFAULT_MAX_STEPS,
-                 solver: str = "HIGHS", backend: str = "highs"):
+    def __init__(self, model, umax, *, max_horizon: int = DEFAULT_MAX_HORIZON,
+                 solver: str = "HIGHS", backend: str = "highs", max_steps: int | None = None):
         one_of(backend, BACKENDS, "backend")
         self.model = model
         self.umax = _umax(umax, model.m)
-        self.max_steps = _steps(max_steps, "max_steps")
+        max_horizon = renamed(max_horizon, max_steps, "max_horizon", "max_steps",
+                              default=DEFAULT_MAX_HORIZON)
+        self.max_horizon = _steps(max_horizon, "max_horizon")
         self.solver = solver
         self.backend = backend
         self._problems: dict[int, MinimaxProblem] = {}
@@ -93,7 +98,20 @@ class MinimumTimeSearch:
         return (np.linalg.norm(B @ u - d) <= REACH_RTOL * scale
                 and bool(np.all(np.abs(u) <= self.umax)))
 
+    @property
+    def max_steps(self) -> int:
+        """Deprecated name of :attr:`max_horizon`."""
+        warnings.warn("MinimumTimeSearch.max_steps is deprecated: use max_horizon",
+                      DeprecationWarning, stacklevel=2)
+        return self.max_horizon
+
     def steps(self, x0, target=None, *, hint: int | None = None) -> int:
+        """Deprecated name of :meth:`min_steps` (``steps`` is a count, not a method)."""
+        warnings.warn("MinimumTimeSearch.steps() is deprecated: use min_steps()",
+                      DeprecationWarning, stacklevel=2)
+        return self.min_steps(x0, target, hint=hint)
+
+    def min_steps(self, x0, target=None, *, hint: int | None = None) -> int:
         """The minimum number of steps (0 when ``x0`` is the target).
 
         Parameters
@@ -105,13 +123,13 @@ class MinimumTimeSearch:
         Raises
         ------
         InfeasibleError
-            Not reachable within ``max_steps``.
+            Not reachable within ``max_horizon``.
         """
         x0, target = _start_and_target(self.model, x0, target)
         self.tried = []
         if np.array_equal(x0, target):
             return 0
-        top = self.max_steps
+        top = self.max_horizon
         if not self._held_by_bounded_input(target):
             for N in range(1, top + 1):
                 if self._feasible(N, x0, target):
@@ -152,18 +170,18 @@ class MinimumTimeSearch:
         return hi
 
     def _too_far(self, x0, target) -> InfeasibleError:
-        t = self.problem(self.max_steps).value(x0, target)
+        t = self.problem(self.max_horizon).value(x0, target)
         extra = ("the target is not reachable" if math.isinf(t)
-                 else f"at {self.max_steps} steps the smallest peak is {t:.4g} times umax")
+                 else f"at {self.max_horizon} steps the smallest peak is {t:.4g} times umax")
         return InfeasibleError(
             f"no sequence with |u| <= umax = {self.umax.tolist()} reaches the target within "
-            f"max_steps = {self.max_steps}: {extra}"
+            f"max_horizon = {self.max_horizon}: {extra}"
         )
 
     def solve(self, x0, target=None, *, hint: int | None = None) -> ControlSequence:
         """The minimax sequence at the minimum number of steps (``method="min-time"``)."""
         x0, target = _start_and_target(self.model, x0, target)
-        N = self.steps(x0, target, hint=hint)
+        N = self.min_steps(x0, target, hint=hint)
         if N == 0:
             return _finish(self.model, x0, target, np.zeros((0, self.model.m)), "min-time",
                            "ok", self.umax)
@@ -171,8 +189,9 @@ class MinimumTimeSearch:
         return _finish(self.model, x0, target, seq.U, "min-time", seq.status, self.umax)
 
 
-def min_time_sequence(model, x0, *, umax, target=None, max_steps: int = DEFAULT_MAX_STEPS,
-                      solver: str = "HIGHS", backend: str = "highs") -> ControlSequence:
+def min_time_sequence(model, x0, *, umax, target=None, max_horizon: int = DEFAULT_MAX_HORIZON,
+                      solver: str = "HIGHS", backend: str = "highs",
+                      max_steps: int | None = None) -> ControlSequence:
     """The fewest steps in which ``|u_i| <= umax_i`` reaches ``target``; its minimax sequence.
 
     The number of steps is found on the problem's own structure
@@ -186,10 +205,12 @@ def min_time_sequence(model, x0, *, umax, target=None, max_steps: int = DEFAULT_
     not hold with zero command. The returned sequence is the minimax one at that
     number of steps (one LP, ``solver`` and ``backend`` as in :class:`MinimaxProblem`).
 
+    ``max_steps`` is the deprecated name of ``max_horizon`` (warns).
+
     Raises
     ------
     InfeasibleError
-        Not reachable within ``max_steps``.
+        Not reachable within ``max_horizon``.
 
     Examples
     --------
@@ -199,7 +220,10 @@ def min_time_sequence(model, x0, *, umax, target=None, max_steps: int = DEFAULT_
     >>> s.steps, round(s.peak)
     (13, 1005)
     """
-    search = MinimumTimeSearch(model, umax, max_steps=max_steps, solver=solver, backend=backend)
+    max_horizon = renamed(max_horizon, max_steps, "max_horizon", "max_steps",
+                          default=DEFAULT_MAX_HORIZON)
+    search = MinimumTimeSearch(model, umax, max_horizon=max_horizon, solver=solver,
+                               backend=backend)
     x0, target = _start_and_target(model, x0, target)
     if np.array_equal(x0, target):
         return search.solve(x0, target)
@@ -217,7 +241,7 @@ def min_time_sequence(model, x0, *, umax, target=None, max_steps: int = DEFAULT_
 
 
 #: The structured minimum-time search starts with this many steps and doubles them (up to
-#: ``max_steps``) while the target is proven out of reach: the reachable sets' rows are built
+#: ``max_horizon``) while the target is proven out of reach: the reachable sets' rows are built
 #: only as far as needed (64 covers the library's moves at their limits).
 STRUCTURED_FIRST_HORIZON = 64
 
@@ -233,11 +257,11 @@ def _structured_min_steps(model, e: np.ndarray, search: MinimumTimeSearch) -> in
 
     ``None`` when only the LP can decide (undecided horizons within the iteration
     cap, or reachable sets too large for floating point). Raises the search's
-    ``InfeasibleError`` when ``max_steps`` is proven too few.
+    ``InfeasibleError`` when ``max_horizon`` is proven too few.
     """
     from ._dual import STEP_ITERATIONS, SaturatingDual
 
-    top = search.max_steps
+    top = search.max_horizon
     horizon = min(STRUCTURED_FIRST_HORIZON, top)
     mu = direction = None
     while True:

@@ -9,7 +9,7 @@ and brings the error to zero in minimum or near-minimum time:
   ``|u_i| <= umax_i`` reaches ``e = 0`` (proven both ways: the sequence for
   ``N``, an infeasibility certificate for ``N - 1``), and applies the first
   control of the minimum-norm such sequence;
-- **near the endpoint**, once a linear terminal law ``u = K e`` stays within
+- **near the endpoint**, once a linear terminal law ``u = G e`` stays within
   the bounds along the whole path it will follow from the current error (on
   the design model), it switches to that law: the deadbeat gain in
   ``mode="time-optimal"``, or, in ``mode="robust"`` (the default), the
@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import _linear
-from .._checks import as_count, as_limits, one_of
+from .._checks import as_count, as_limits, one_of, renamed
 from ..errors import ArgumentError, ModelError
 from ._controller import saturate
 from ._dual import NEWTON_ITERATIONS, SaturatingDual
@@ -91,7 +91,7 @@ ROBUST_GAIN_ITERATIONS = 3000
 #: reduction) until they come within reach.
 MIN_MAX_HORIZON = 64
 
-#: Relative slack on ``|K x| <= umax`` in the terminal-law admission test (rounding only).
+#: Relative slack on ``|G x| <= umax`` in the terminal-law admission test (rounding only).
 BOUND_RTOL = 1e-9
 
 #: Most samples of the terminal law's path the admission test checks. The test is exact with
@@ -116,12 +116,19 @@ def _horizon(value, name: str, low: int) -> int:
     return as_count(value, name, minimum=low, what="steps")
 
 
-def minimum_norm_gain(A, B, horizon: int, *, umax=None) -> np.ndarray:
-    """The receding minimum-norm law over ``horizon`` steps, as a gain ``u = K e``.
+def _terminal_horizon(value) -> int:
+    if value is None:
+        raise ArgumentError("terminal_horizon is required (steps of the terminal law)")
+    return _horizon(value, "terminal_horizon", 1)
+
+
+def minimum_norm_gain(A, B, terminal_horizon: int | None = None, *, umax=None,
+                      horizon: int | None = None) -> np.ndarray:
+    """The receding minimum-norm law over ``terminal_horizon`` steps, as a gain ``u = G e``.
 
     At each sample the minimum-norm sequence (in ``u / umax``) that brings
-    ``e`` to zero in ``horizon`` steps is computed and its first control
-    applied; that map is linear in ``e``. For ``horizon`` equal to the
+    ``e`` to zero in ``terminal_horizon`` steps is computed and its first control
+    applied; that map is linear in ``e``. For ``terminal_horizon`` equal to the
     controllability index of a single-input system it is the deadbeat gain;
     longer horizons give smaller commands and slower, better-damped closed
     loops (a receding-horizon law with a terminal equality constraint, so the
@@ -131,47 +138,50 @@ def minimum_norm_gain(A, B, horizon: int, *, umax=None) -> np.ndarray:
     ----------
     A : (n, n) array_like
     B : (n, m) array_like
-    horizon : int
-        At least the controllability index.
+    terminal_horizon : int
+        At least the controllability index (required).
     umax : float or (m,) array_like, optional
         Input scaling of the norm (default 1).
+    horizon : int, optional
+        Deprecated name of ``terminal_horizon`` (warns).
 
     Returns
     -------
     (m, n) ndarray
-        ``K`` in the paper's sign convention (``u = K e``).
+        ``G`` in the paper's sign convention (``u = G e``).
 
     Raises
     ------
     ArgumentError
-        ``horizon`` is not a positive integer, or too short to reach zero (an
-        ``ArgumentError`` is a ``ModelError``).
+        ``terminal_horizon`` is not given, not a positive integer, or too short to
+        reach zero (an ``ArgumentError`` is a ``ModelError``).
 
     Examples
     --------
     >>> import numpy as np
     >>> from deadbeat.synthesis import minimum_norm_gain
     >>> A, B = np.array([[1.0, 1.0], [0.0, 1.0]]), np.array([[0.5], [1.0]])
-    >>> K = minimum_norm_gain(A, B, 2)   # two steps: the deadbeat gain
-    >>> bool(np.abs(np.linalg.matrix_power(A + B @ K, 2)).max() < 1e-12)
+    >>> G = minimum_norm_gain(A, B, 2)   # two steps: the deadbeat gain
+    >>> bool(np.abs(np.linalg.matrix_power(A + B @ G, 2)).max() < 1e-12)
     True
     """
     A = np.atleast_2d(np.asarray(A, dtype=float))
     B = np.asarray(B, dtype=float)
     B = B.reshape(-1, 1) if B.ndim == 1 else B
     n, m = B.shape
-    horizon = _horizon(horizon, "horizon", 1)
+    horizon = _terminal_horizon(renamed(terminal_horizon, horizon, "terminal_horizon",
+                                        "horizon"))
     scale = np.ones(m) if umax is None else np.broadcast_to(np.asarray(umax, float), (m,))
     Bs = B * scale
     # C = [A^(H-1) B, ..., A B, B] (u(0) first), target  C v = -A^H e
     C, P = _linear.reachability_matrix(A, Bs, horizon)
     if np.linalg.matrix_rank(C) < n:
         raise ArgumentError(
-            f"horizon {horizon} is too short: {horizon} steps do not reach every state "
+            f"terminal horizon {horizon} is too short: {horizon} steps do not reach every state "
             f"(reachability rank {np.linalg.matrix_rank(C)} of {n})"
         )
-    K = -(np.linalg.pinv(C) @ P)[:m]
-    return K * scale[:, None]
+    G = -(np.linalg.pinv(C) @ P)[:m]
+    return G * scale[:, None]
 
 
 def _mode_family(model, frequency: float, decay: float) -> np.ndarray:
@@ -209,11 +219,12 @@ def _uncertainty(value) -> tuple[float, float]:
     return frequency, decay
 
 
-def robust_terminal_gain(model, *, horizon: int, uncertainty=(0.10, 0.20), umax=None
+def robust_terminal_gain(model, *, terminal_horizon: int | None = None,
+                         uncertainty=(0.10, 0.20), umax=None, horizon: int | None = None
                          ) -> np.ndarray:
     """A terminal gain for the robust preset: fastest worst-case decay over a mode uncertainty.
 
-    Starts from the receding minimum-norm gain over ``horizon``
+    Starts from the receding minimum-norm gain over ``terminal_horizon``
     (:func:`minimum_norm_gain`) and minimizes, by Nelder-Mead over a
     per-entry scaling of it, the largest closed-loop spectral radius over the
     design model with its lightly damped modes' frequency off by
@@ -224,12 +235,14 @@ def robust_terminal_gain(model, *, horizon: int, uncertainty=(0.10, 0.20), umax=
     Parameters
     ----------
     model : DiscreteModel
-    horizon : int
-        Horizon of the starting minimum-norm law.
+    terminal_horizon : int
+        Horizon of the starting minimum-norm law (required).
     uncertainty : (float, float)
         Relative frequency and decay-rate uncertainty of the lightly damped modes.
     umax : float or (m,) array_like, optional
         Input scaling of the minimum-norm start.
+    horizon : int, optional
+        Deprecated name of ``terminal_horizon`` (warns).
 
     Returns
     -------
@@ -238,8 +251,8 @@ def robust_terminal_gain(model, *, horizon: int, uncertainty=(0.10, 0.20), umax=
     Raises
     ------
     ArgumentError
-        ``uncertainty`` is not two fractions in ``[0, 1)``, or ``horizon`` is not
-        a positive integer or too short to reach zero.
+        ``uncertainty`` is not two fractions in ``[0, 1)``, or ``terminal_horizon``
+        is not given, not a positive integer or too short to reach zero.
 
     Examples
     --------
@@ -247,30 +260,31 @@ def robust_terminal_gain(model, *, horizon: int, uncertainty=(0.10, 0.20), umax=
     >>> from deadbeat.models import load_model
     >>> from deadbeat.synthesis import minimum_norm_gain, robust_terminal_gain
     >>> m = load_model("experiment")
-    >>> K = robust_terminal_gain(m, horizon=8)
-    >>> bool(np.abs(np.linalg.eigvals(m.A + m.B @ K)).max() < 1)
+    >>> G = robust_terminal_gain(m, terminal_horizon=8)
+    >>> bool(np.abs(np.linalg.eigvals(m.A + m.B @ G)).max() < 1)
     True
     """
     import scipy.optimize
 
     frequency, decay = _uncertainty(uncertainty)
-    K0 = minimum_norm_gain(model.A, model.B, horizon, umax=umax)
+    terminal_horizon = renamed(terminal_horizon, horizon, "terminal_horizon", "horizon")
+    G0 = minimum_norm_gain(model.A, model.B, terminal_horizon, umax=umax)
     family = _mode_family(model, frequency, decay)
     if family.shape[0] == 1 or (frequency == 0 and decay == 0):
-        return K0
+        return G0
     B = model.B
 
     def worst(p: np.ndarray) -> float:
-        closed = family + (B @ (p.reshape(K0.shape) * K0))[None]
+        closed = family + (B @ (p.reshape(G0.shape) * G0))[None]
         return float(np.abs(np.linalg.eigvals(closed)).max())
 
-    start = np.ones(K0.size)
+    start = np.ones(G0.size)
     res = scipy.optimize.minimize(worst, start, method="Nelder-Mead",
                                   options={"maxiter": ROBUST_GAIN_ITERATIONS, "xatol": 1e-6,
                                            "fatol": 1e-9})
     if not np.all(np.isfinite(res.x)) or worst(res.x) >= worst(start):
-        return K0
-    return res.x.reshape(K0.shape) * K0
+        return G0
+    return res.x.reshape(G0.shape) * G0
 
 
 
@@ -393,7 +407,7 @@ class SaturatingController:
     horizon : int or None
         The last minimum-time horizon (``None`` in the terminal phase).
     terminal_gain : (m, n) ndarray
-        The terminal law ``u = K e``.
+        The terminal law ``u = G e``.
     dual : SaturatingDual
         The structured problem (scaled model, rows of the reachability matrices).
     admissibility : (L m, n) ndarray
@@ -464,7 +478,7 @@ class SaturatingController:
                                                        umax=self.umax)
             else:
                 self.terminal_gain = robust_terminal_gain(
-                    model, horizon=self.terminal_horizon, uncertainty=self.uncertainty,
+                    model, terminal_horizon=self.terminal_horizon, uncertainty=self.uncertainty,
                     umax=self.umax)
         if max_horizon is None:
             max_horizon = max(MIN_MAX_HORIZON, 4 * self.terminal_horizon)
@@ -521,7 +535,7 @@ class SaturatingController:
     def terminal_admissible(self, e) -> bool:
         """Whether the terminal law stays within ``umax`` along its whole predicted path from ``e``.
 
-        The path is the design model's closed loop ``e(k+1) = (A + B K) e(k)``;
+        The path is the design model's closed loop ``e(k+1) = (A + B G) e(k)``;
         the test is exact over every sample of it (:func:`admissibility_rows`).
         """
         x = np.asarray(e, dtype=float) / self.dual.x_scale

@@ -136,7 +136,8 @@ def test_saturating_controller_is_built_as_agreed(monkeypatch):
     monkeypatch.setattr(deadbeat.synthesis, "SaturatingController", FakeSaturating,
                         raising=False)
     d = run_json("saturate", "experiment", X0, "--umax", "150000", "--controller",
-                 "saturating", "--mode", "time-optimal", "--terminal-horizon", "13", "--steps", "100")
+                 "saturating", "--mode", "time-optimal", "--terminal-horizon", "13",
+                 "--steps", "100")
     assert FakeSaturating.calls == [("experiment", 150000.0, "time-optimal", 13)]
     assert d["statuses"] == ["fake"] * 100 and d["controller"] == "saturating"
 

@@ -206,3 +206,13 @@ def test_json_stdout_is_one_object_in_a_fresh_process():
     )
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["steps"] == 13
+
+
+def test_max_steps_is_the_hidden_old_name_of_max_horizon():
+    args = ("sequence", "experiment", "--x0=-30,-10,0,0", "--method", "min-time", "--json")
+    new = runner.invoke(app, [*args, "--max-horizon", "40"])
+    old = runner.invoke(app, [*args, "--max-steps", "40"])
+    assert new.exit_code == old.exit_code == 0, old.output
+    assert json.loads(new.stdout)["steps"] == json.loads(old.stdout)["steps"] == 13
+    assert "--max-steps is now --max-horizon" in old.stderr
+    assert "--max-steps" not in runner.invoke(app, ["sequence", "--help"]).output

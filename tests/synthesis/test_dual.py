@@ -49,7 +49,7 @@ def setups():
     for name in MODELS:
         model = load_model(name)
         c = SaturatingController(model, mode="time-optimal")
-        out[name] = (model, c, MinimumTimeSearch(model, c.umax, max_steps=c.max_horizon))
+        out[name] = (model, c, MinimumTimeSearch(model, c.umax, max_horizon=c.max_horizon))
     return out
 
 
@@ -151,7 +151,7 @@ def test_first_step_uses_the_lp_minimum_time_and_the_exact_command(setups, name,
     e = _draw_error(model, c, seed, magnitude)
     assume(not c.terminal_admissible(e))
     try:
-        lp_steps = search.steps(e)
+        lp_steps = search.min_steps(e)
     except ValueError:  # beyond max_horizon: the fallback's own test covers it
         assume(False)
     c.reset()
@@ -245,7 +245,7 @@ def test_receding_steps_keep_the_minimum_time_under_model_error(setups, name):
 
     model, _, _ = setups[name]
     c = SaturatingController(model)
-    search = MinimumTimeSearch(model, c.umax, max_steps=c.max_horizon)
+    search = MinimumTimeSearch(model, c.umax, max_horizon=c.max_horizon)
     plant = model.replace(A=_mode_family(model, 0.10, 0.0)[-1])  # belt frequency +10 %
     rng = np.random.default_rng(5)
     e = rng.normal(size=model.n) * c.dual.x_scale * 8.0
@@ -253,7 +253,7 @@ def test_receding_steps_keep_the_minimum_time_under_model_error(setups, name):
     for _ in range(80):
         u = c.make_step(e)
         if c.status == "min-time":
-            assert c.horizon == search.steps(e)
+            assert c.horizon == search.min_steps(e)
             assert c.iterations <= STEP_ITERATIONS
             checked += 1
         e = plant.A @ e + plant.B @ u

@@ -161,7 +161,7 @@ def test_plain_minimum_norm_law_meets_the_acceptance_too(experiment, robust, mov
 
 def test_robust_terminal_gain(experiment):
     A, B = experiment.A, experiment.B
-    K = robust_terminal_gain(experiment, horizon=8)
+    K = robust_terminal_gain(experiment, terminal_horizon=8)
     K8 = minimum_norm_gain(A, B, 8)
 
     def worst(G, frequency=0.10, decay=0.20):
@@ -170,15 +170,15 @@ def test_robust_terminal_gain(experiment):
 
     assert worst(K) < worst(K8) - 0.05  # a real improvement of the worst-case decay rate
     assert worst(K, 0.05, 0.1) < 1 and worst(K, 0.15, 0.4) < 1
-    np.testing.assert_array_equal(robust_terminal_gain(experiment, horizon=8,
+    np.testing.assert_array_equal(robust_terminal_gain(experiment, terminal_horizon=8,
                                                        uncertainty=(0, 0)), K8)
     rigid = DiscreteModel([[1, 1], [0, 1]], [[0.5], [1]], 1.0)
-    np.testing.assert_array_equal(robust_terminal_gain(rigid, horizon=3),
+    np.testing.assert_array_equal(robust_terminal_gain(rigid, terminal_horizon=3),
                                   minimum_norm_gain(rigid.A, rigid.B, 3))
     with pytest.raises(ValueError, match=r"uncertainty fractions must be in \[0, 1\)"):
-        robust_terminal_gain(experiment, horizon=8, uncertainty=(0.1, 1.5))
+        robust_terminal_gain(experiment, terminal_horizon=8, uncertainty=(0.1, 1.5))
     with pytest.raises(ValueError, match="uncertainty must be"):
-        robust_terminal_gain(experiment, horizon=8, uncertainty=0.1)
+        robust_terminal_gain(experiment, terminal_horizon=8, uncertainty=0.1)
 
 
 def test_robust_mode_on_the_exact_model(experiment, robust):
@@ -371,3 +371,15 @@ def test_linear_feedback_limit_is_keyword_only():
     assert LinearFeedback([[2.0, 0.0]], umax=1.0).make_step([3.0, 0.0]).tolist() == [1.0]
     with pytest.raises(ModelError, match="umax must be positive"):
         LinearFeedback([[2.0, 0.0]], umax=0.0)
+
+
+def test_horizon_is_the_deprecated_name_of_terminal_horizon(experiment):
+    A, B = experiment.A, experiment.B
+    with pytest.warns(DeprecationWarning, match="horizon= is deprecated: use terminal_horizon="):
+        old = minimum_norm_gain(A, B, horizon=8)
+    np.testing.assert_array_equal(old, minimum_norm_gain(A, B, terminal_horizon=8))
+    with pytest.warns(DeprecationWarning, match="use terminal_horizon="):
+        old = robust_terminal_gain(experiment, horizon=8)
+    np.testing.assert_array_equal(old, robust_terminal_gain(experiment, terminal_horizon=8))
+    with pytest.raises(ModelError, match="terminal_horizon is required"):
+        minimum_norm_gain(A, B)

@@ -130,14 +130,14 @@ def test_minimum_time_is_tight_by_independent_lp(experiment):
 
 def test_minimum_time_search_is_not_a_linear_scan(experiment):
     search = MinimumTimeSearch(experiment, umax=DAC)
-    assert search.steps(LARGE) == 55
+    assert search.min_steps(LARGE) == 55
     assert len(search.tried) <= 2 * int(np.ceil(np.log2(55))) + 1
     assert len(set(search.tried)) == len(search.tried)
     # a receding-horizon caller passes last step's answer: two LPs confirm it
-    assert search.steps(LARGE, hint=55) == 55
+    assert search.min_steps(LARGE, hint=55) == 55
     assert search.tried == [55, 54]
-    assert search.steps(LARGE, hint=60) == 55
-    assert search.steps(LARGE, hint=40) == 55
+    assert search.min_steps(LARGE, hint=60) == 55
+    assert search.min_steps(LARGE, hint=40) == 55
 
 
 @pytest.mark.parametrize("name", ["experiment", "belt-drive", "two-link-belt"])
@@ -151,12 +151,12 @@ def test_min_time_on_the_structure_equals_the_lp_search(name, seed, magnitude):
     rng = np.random.default_rng(seed)
     x0 = rng.normal(size=model.n) * 10.0**magnitude * np.abs(model.B).max(axis=1).clip(1e-3)
     try:
-        lp = MinimumTimeSearch(model, umax, max_steps=200).steps(x0)
+        lp = MinimumTimeSearch(model, umax, max_horizon=200).min_steps(x0)
     except InfeasibleError:
-        with pytest.raises(InfeasibleError, match="within max_steps = 200"):
-            min_time_sequence(model, x0, umax=umax, max_steps=200)
+        with pytest.raises(InfeasibleError, match="within max_horizon = 200"):
+            min_time_sequence(model, x0, umax=umax, max_horizon=200)
         return
-    seq = min_time_sequence(model, x0, umax=umax, max_steps=200)
+    seq = min_time_sequence(model, x0, umax=umax, max_horizon=200)
     assert seq.steps == lp
     assert seq.peak_ratio <= 1 + 1e-9 and seq.final_error_norm < 1e-8 * max(
         1.0, np.linalg.norm(x0))
@@ -187,7 +187,7 @@ def test_min_time_solves_one_lp_where_the_structure_decides(experiment, monkeypa
     # a target the model does not hold with zero command goes to the LP scan
     calls.clear()
     seq = min_time_sequence(experiment, [0, 0, 0, 0], umax=DAC, target=[0.0, 0.0, 5.0, 0.0],
-                            max_steps=40)
+                            max_horizon=40)
     assert calls == list(range(1, seq.steps + 1))  # (the last LP's solution is reused)
 
 
@@ -198,7 +198,7 @@ def test_min_time_to_a_held_target_on_the_structure():
     target = np.array([0.5, 0.0, 0.25, 0.0])
     assert np.allclose(model.A @ target, target)
     seq = min_time_sequence(model, [0.0, 0.0, 0.0, 0.0], umax=20, target=target)
-    lp = MinimumTimeSearch(model, 20).steps([0.0, 0.0, 0.0, 0.0], target)
+    lp = MinimumTimeSearch(model, 20).min_steps([0.0, 0.0, 0.0, 0.0], target)
     assert seq.steps == lp and np.allclose(seq.states[-1], target, atol=1e-9)
 
 
@@ -207,9 +207,9 @@ def test_min_time_at_target_is_zero_steps(experiment):
     assert seq.steps == 0 and seq.U.shape == (0, 1) and seq.final_error_norm == 0
 
 
-def test_min_time_beyond_max_steps(experiment):
-    with pytest.raises(InfeasibleError, match="within max_steps = 20.*smallest peak is"):
-        min_time_sequence(experiment, LARGE, umax=DAC, max_steps=20)
+def test_min_time_beyond_max_horizon(experiment):
+    with pytest.raises(InfeasibleError, match="within max_horizon = 20.*smallest peak is"):
+        min_time_sequence(experiment, LARGE, umax=DAC, max_horizon=20)
 
 
 # ----------------------------------------------------------------------------- parametrized LP
@@ -334,7 +334,7 @@ def test_deadbeat_multi_input_uses_the_controllability_index():
 
 def test_min_time_to_a_non_equilibrium_target_scans(experiment):
     # x(N) = [0, 0, 5, 0] moves on (x1 keeps growing): feasibility need not be monotone
-    search = MinimumTimeSearch(experiment, umax=DAC, max_steps=40)
+    search = MinimumTimeSearch(experiment, umax=DAC, max_horizon=40)
     seq = search.solve([0, 0, 0, 0], target=[0.0, 0.0, 5.0, 0.0])
     assert search.tried == list(range(1, seq.steps + 1))
     np.testing.assert_allclose(seq.states[-1], [0, 0, 5, 0], atol=1e-8)
@@ -399,3 +399,20 @@ def test_bounded_min_norm_where_osqp_stalls(seed):
     assert np.linalg.norm(mn.U) * (1 - 1e-9) <= np.linalg.norm(bmn.U)
     assert np.linalg.norm(bmn.U) <= np.linalg.norm(mm.U) * (1 + 1e-6)
     assert bmn.final_error_norm < 1e-6 * max(1.0, np.linalg.norm(x0))
+
+
+# ----------------------------------------------------------------------------- renamed
+def test_max_steps_and_steps_are_deprecated_names(experiment):
+    search = MinimumTimeSearch(experiment, DAC, max_horizon=40)
+    with pytest.warns(DeprecationWarning, match="use min_steps"):
+        assert search.steps(SMALL) == search.min_steps(SMALL) == 13
+    with pytest.warns(DeprecationWarning, match="use max_horizon"):
+        assert search.max_steps == search.max_horizon == 40
+    with pytest.warns(DeprecationWarning, match="max_steps= is deprecated: use max_horizon="):
+        old = MinimumTimeSearch(experiment, DAC, max_steps=40)
+    assert old.max_horizon == 40
+    with pytest.warns(DeprecationWarning, match="use max_horizon="):
+        seq = min_time_sequence(experiment, SMALL, umax=DAC, max_steps=40)
+    assert seq.steps == 13
+    with pytest.raises(ModelError, match="give max_horizon= only"):
+        min_time_sequence(experiment, SMALL, umax=DAC, max_horizon=30, max_steps=40)

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import deadbeat.synthesis
 from deadbeat.errors import InfeasibleError, ModelError
-from deadbeat.models import ContinuousModel, load_model
+from deadbeat.models import ContinuousModel, continuous_model, load_model
 from deadbeat.synthesis import (
     bang_bang_torque,
-    continuous_model,
     deadbeat_sequence,
     dt_sweep,
     steps_sweep,
@@ -138,6 +138,12 @@ def test_sweep_needs_a_continuous_model():
     with pytest.raises(ModelError, match="dts must be positive"):
         dt_sweep(ARM, ARM_X0, [0.1, -0.1])
     assert continuous_model(load_model(ARM)).n == 4
+
+
+def test_synthesis_continuous_model_is_a_deprecated_alias_of_the_models_resolver():
+    with pytest.warns(DeprecationWarning, match="use deadbeat.models.continuous_model"):
+        cm = deadbeat.synthesis.continuous_model(ARM)
+    np.testing.assert_array_equal(cm.Ac, continuous_model(ARM).Ac)
 
 
 def test_bang_bang_errors():
