@@ -48,7 +48,7 @@ __all__: list[str] = [
     "Comparison",
     "Reproduction",
     "reproduce",
-    # saturation, limit cycles, describing function (issue 5)
+    # saturation, limit cycles, describing function
     "SaturationRun",
     "simulate_closed_loop",
     "saturated_deadbeat",

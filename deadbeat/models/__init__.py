@@ -13,7 +13,7 @@ from ._energy import MechanicalModel, load_energy_model
 from ._greybox import GreyBoxResult, identify_greybox
 from ._identify import IdentificationResult, SpuriousSample, identify
 from ._identify_checks import IdentificationWarning, ModeEstimate
-from ._library import LibraryEntry, library_path, list_library, load_model
+from ._library import LibraryEntry, continuous_model, library_path, list_library, load_model
 from ._log import LOG_FORMAT, MAX_LOG_FILE_BYTES, LogWriter, TestLog, read_log
 from ._test_signals import TestSignal, prbs, step_override
 from ._types import (
@@ -34,6 +34,7 @@ __all__ = [
     "library_path",
     "list_library",
     "load_model",
+    "continuous_model",
     "load_energy_model",
     "MechanicalModel",
     "LOG_FORMAT",
@@ -50,7 +51,7 @@ __all__ = [
     "TestSignal",
     "prbs",
     "step_override",
-    # limits of what is read (issue 13)
+    # limits of what is read
     "MAX_MODEL_STATES",
     "MAX_MODEL_INPUTS",
     "MAX_MODEL_FILE_BYTES",

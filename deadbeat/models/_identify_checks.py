@@ -42,8 +42,8 @@ EIGEN_ATOL = 1e-6
 
 #: An input's own effect is "resolved" when its column of B is known to this relative
 #: standard error. 10%: the paper's deadbeat gain needs its model to about 1% (the
-#: experiment model's load gains are ~1e4, and the issue 3 measurement found a model off by
-#: ~18% in one B entry destabilizing the true loop); at 10% in the norm of B no gain
+#: experiment model's load gains are ~1e4, and a measured fit off by
+#: ~18% in one B entry destabilized the true loop); at 10% in the norm of B no gain
 #: computed from the fit can be trusted, and the test run needs more excitation.
 EXCITATION_RSE_WARN = 0.10
 

@@ -1,4 +1,8 @@
-"""The built-in model library and the one function that resolves a model argument."""
+"""The built-in model library and the functions that resolve a model argument.
+
+:func:`load_model` resolves it to a discrete model; :func:`continuous_model` to the
+continuous model behind it (a study that re-discretizes at many sample times needs one).
+"""
 
 from __future__ import annotations
 
@@ -7,10 +11,10 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from ..errors import ModelFileError
-from ._types import DiscreteModel
+from ..errors import ModelError, ModelFileError
+from ._types import ContinuousModel, DiscreteModel
 
-__all__ = ["LibraryEntry", "list_library", "library_path", "load_model"]
+__all__ = ["LibraryEntry", "list_library", "library_path", "load_model", "continuous_model"]
 
 
 @dataclass(frozen=True)
@@ -99,3 +103,52 @@ def load_model(spec: str | os.PathLike, *, dt: float | None = None) -> DiscreteM
             path=str(path), field="dt",
         )
     return model
+
+
+def continuous_model(model) -> ContinuousModel:
+    """The continuous model behind ``model`` (to re-discretize it at any sample time).
+
+    Parameters
+    ----------
+    model : ContinuousModel, MechanicalModel, DiscreteModel, str or path
+        A discrete model must carry ``meta['continuous']`` (every model derived
+        from an energy file does); a string is resolved like any model argument.
+
+    Raises
+    ------
+    ModelError
+        The model is discrete only (identified, like ``experiment``).
+
+    Examples
+    --------
+    >>> from deadbeat.models import continuous_model
+    >>> continuous_model("flexible-arm").n
+    4
+    """
+    from ._energy import load_energy_model
+
+    if isinstance(model, ContinuousModel):
+        return model
+    if hasattr(model, "linearize"):
+        return model.linearize()
+    source = None
+    if isinstance(model, (str, os.PathLike)):
+        source = str(model)
+        if Path(model).suffix == ".toml" and Path(model).is_file():
+            # an energy model needs no sample time of its own to be swept over them
+            return load_energy_model(model).linearize()
+        model = load_model(model)
+    if isinstance(model, DiscreteModel):
+        cont = model.meta.get("continuous")
+        if not cont or "Ac" not in cont or "Bc" not in cont:
+            name = source or model.name
+            raise ModelError(
+                f"'{name}' is a discrete model without its continuous matrices: a sweep over "
+                "the sample time needs an energy model (.toml) or a continuous model"
+            )
+        meta = {k: v for k, v in model.meta.items() if k not in ("continuous", "discretization")}
+        return ContinuousModel(cont["Ac"], cont["Bc"], model.states, model.inputs, meta)
+    raise ModelError(
+        f"expected a continuous, mechanical or discrete model or a model file, got "
+        f"{type(model).__name__}"
+    )

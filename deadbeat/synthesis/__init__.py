@@ -12,6 +12,7 @@ from ._export import CONTROLLERS as EXPORT_CONTROLLERS
 from ._export import MAX_SEQUENCE_STEPS, ExportResult, export_c
 from ._export_check import ExportCheck, check_export, find_c_compiler
 from ._min_time import DEFAULT_MAX_HORIZON
+from ._minimax import CvxpyMinimaxLP, HighsMinimaxLP
 from ._saturating import (
     MODES,
     STATUSES,
@@ -58,12 +59,12 @@ __all__ = [
     "Controller",
     "LinearFeedback",
     "saturate",
-    # deadbeat gains (issue 4)
+    # deadbeat gains
     "DeadbeatGain",
     "Staircase",
     "controllability_staircase",
     "deadbeat_gain",
-    # open-loop sequences (issue 4)
+    # open-loop sequences
     "ControlSequence",
     "MinimaxProblem",
     "MinimumTimeSearch",
@@ -73,7 +74,7 @@ __all__ = [
     "min_time_sequence",
     "minimax_sequence",
     "reachability_matrix",
-    # desaturation studies (issue 4)
+    # desaturation studies
     "BangBang",
     "DtSweep",
     "StepsSweep",
@@ -83,7 +84,7 @@ __all__ = [
     "dt_sweep",
     "steps_sweep",
     "switch_on_sweep",
-    # C export (issue 7)
+    # C export
     "CountsController",
     "ExportResult",
     "ExportCheck",
@@ -93,7 +94,9 @@ __all__ = [
     "MAX_SEQUENCE_STEPS",
     "EXPORT_CONTROLLERS",
     "DEFAULT_MAX_HORIZON",
-    # saturation-aware control (issue 6)
+    "CvxpyMinimaxLP",
+    "HighsMinimaxLP",
+    # saturation-aware control
     "MODES",
     "STATUSES",
     "SaturatingController",
@@ -103,7 +106,7 @@ __all__ = [
     "admissibility_rows",
     "minimum_norm_gain",
     "robust_terminal_gain",
-    # input shaping (issue 6)
+    # input shaping
     "SHAPER_KINDS",
     "ShapedMove",
     "Shaper",

@@ -28,8 +28,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from .._checks import as_matrix, one_of
+from .._linear import controllability_indices, nilpotency_residual, rank_tol
 from .._repr import short_repr
-from ..errors import ModelError, NotControllableError, SolverError
+from ..errors import ArgumentError, ModelError, NotControllableError, SolverError
 
 __all__ = ["DeadbeatGain", "deadbeat_gain", "controllability_staircase", "Staircase"]
 
@@ -122,35 +124,20 @@ class Staircase:
         return int(sum(self.blocks))
 
 
-def _default_tol(A: np.ndarray, B: np.ndarray) -> float:
-    # SLICOT AB01ND's default rank tolerance: n^2 eps max(||A||_F, ||B||_F).
-    n = A.shape[0]
-    scale = max(np.linalg.norm(A, "fro"), np.linalg.norm(B, "fro"), np.finfo(float).tiny)
-    return n * n * np.finfo(float).eps * scale
-
-
 def _check_pair(A, B) -> tuple[np.ndarray, np.ndarray]:
     if B is None:  # a model: anything with A and B (DiscreteModel, python-control StateSpace)
         if not (hasattr(A, "A") and hasattr(A, "B")):
-            raise ModelError(f"give the pair A, B or a model with A and B (a DiscreteModel), "
-                             f"got only {type(A).__name__}")
+            raise ArgumentError(f"give the pair A, B or a model with A and B (a DiscreteModel), "
+                                f"got only {type(A).__name__}")
         A, B = A.A, A.B
     elif hasattr(A, "A") and hasattr(A, "B") and not isinstance(A, np.ndarray):
-        raise ModelError("give a model alone, or the matrices A and B, not a model and B")
-    A = np.array(A, dtype=float)
-    if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape[0] == 0:
-        raise ModelError(f"A must be a square matrix, got shape {A.shape}")
-    n = A.shape[0]
-    B = np.array(B, dtype=float)
-    if B.ndim == 1:
-        B = B.reshape(-1, 1)
-    if B.ndim != 2 or B.shape[0] != n:
-        raise ModelError(f"B must have {n} rows (one per state), got shape {B.shape}")
+        raise ArgumentError("give a model alone, or the matrices A and B, not a model and B")
+    A = as_matrix(A, "A", square=True)
+    B = np.asarray(B, dtype=float) if np.ndim(B) != 1 else np.reshape(B, (-1, 1))
+    B = as_matrix(B, "B", shape=(A.shape[0], None))
     if B.shape[1] == 0:
-        raise ModelError("B must have at least one input column")
-    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
-        raise ModelError("A and B must be finite")
-    return A, B
+        raise ArgumentError("B must have at least one input column")
+    return A.copy(), B.copy()
 
 
 def controllability_staircase(A, B=None, *, tol: float | None = None) -> Staircase:
@@ -178,7 +165,7 @@ def controllability_staircase(A, B=None, *, tol: float | None = None) -> Stairca
     """
     A, B = _check_pair(A, B)
     n = A.shape[0]
-    tol = _default_tol(A, B) if tol is None else float(tol)
+    tol = rank_tol(A, B) if tol is None else float(tol)
     Q = np.eye(n)
     H = A.copy()
     Bt = B.copy()
@@ -255,40 +242,6 @@ def _raise_not_controllable(A: np.ndarray, B: np.ndarray, st: Staircase, tol: fl
         f"(A, B) is not controllable: the controllable subspace has dimension {r} of {n}; "
         f"uncontrollable eigenvalue(s) by the PBH test: {names}"
     )
-
-
-def _luenberger_indices(A: np.ndarray, B: np.ndarray, tol: float) -> tuple[int, ...]:
-    """Per-input controllability indices by the left-to-right scan of ``[B, AB, A^2 B, ...]``.
-
-    Each candidate ``A^k b_j`` is tested as ``A r`` with ``r`` the orthonormalized
-    residual of ``A^(k-1) b_j`` (the same span test, without forming powers).
-    Once ``A^k b_j`` is dependent, all later powers of ``b_j`` are, so the input
-    leaves the scan.
-    """
-    n, m = B.shape
-    basis = np.zeros((n, 0))
-    indices = [0] * m
-    active = list(range(m))
-    current = {j: B[:, j] for j in range(m)}
-    level = 0
-    while active and basis.shape[1] < n:
-        still = []
-        for j in active:
-            v = current[j]
-            w = v - basis @ (basis.T @ v)
-            w = w - basis @ (basis.T @ w)  # re-orthogonalize
-            norm_w = np.linalg.norm(w)
-            if norm_w > max(tol, 1e3 * np.finfo(float).eps * np.linalg.norm(v)):
-                q = w / norm_w
-                basis = np.column_stack([basis, q])
-                indices[j] = level + 1
-                current[j] = A @ q
-                still.append(j)
-                if basis.shape[1] == n:
-                    break
-        active = still
-        level += 1
-    return tuple(indices)
 
 
 def _paper_gain(A: np.ndarray, B: np.ndarray, tol: float) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -419,15 +372,14 @@ def deadbeat_gain(A, B=None, *, method: str = "default",
     >>> deadbeat_gain(load_model("experiment")).G.round(1).tolist()   # a model: its A and B
     [[-104.7, 8942.0, -184.5, 12760.4]]
 """
-    if method not in _METHODS:
-        raise ModelError(f"method must be one of {list(_METHODS)}, got {method!r}")
+    one_of(method, _METHODS, "method")
     A, B = _check_pair(A, B)
     n = A.shape[0]
     # Balance first: x = diag(d) x', u = diag(e) u' with powers of two (exact), so that
     # badly scaled states (counts next to radians) do not mix in the orthogonal steps.
     Ab, Bb, d, e = _balance(A, B)
-    tol_b = _default_tol(Ab, Bb) if tol is None else float(tol)
-    tol = _default_tol(A, B) if tol is None else float(tol)
+    tol_b = rank_tol(Ab, Bb) if tol is None else float(tol)
+    tol = rank_tol(A, B) if tol is None else float(tol)
     st = controllability_staircase(Ab, Bb, tol=tol_b)
     if st.controllable_dimension < n:
         _raise_not_controllable(A, B, st, tol)
@@ -442,13 +394,11 @@ def deadbeat_gain(A, B=None, *, method: str = "default",
     else:
         Gb = _staircase_gain(st) @ st.Q.T  # u' = Gb x'
         G = Gb * e[:, None] / d[None, :]  # u = diag(e) Gb diag(1/d) x
-        indices = _luenberger_indices(Ab, Bb, tol_b)
+        indices = controllability_indices(Ab, Bb, tol=tol_b)
     index = len(st.blocks)
     Ac = A + B @ G
     normA = np.linalg.norm(A, 2)
-    residual = float(
-        np.linalg.norm(np.linalg.matrix_power(Ac, index), 2) / max(1.0, normA**index)
-    )
+    residual = nilpotency_residual(Ac, index, scale=normA)
     G.setflags(write=False)
     eig = np.linalg.eigvals(Ac)
     eig.setflags(write=False)

@@ -76,6 +76,13 @@ class CvxpyMinimaxLP:
         Scaled equality rows.
     solver : str
         A cvxpy LP solver name.
+
+    Attributes
+    ----------
+    columns : int
+        Unknowns ``v`` (``N m``).
+    problem : cvxpy.Problem
+        The compiled problem; its one parameter is :attr:`rhs`.
     """
 
     def __init__(self, Cs: np.ndarray, solver: str = "HIGHS"):
@@ -84,6 +91,7 @@ class CvxpyMinimaxLP:
         if str(solver).upper() == "HIGHS":
             _highs_ready()
         self.solver = solver
+        self.columns = Cs.shape[1]
         self.rhs = cp.Parameter(Cs.shape[0], name="rhs")
         self._v = cp.Variable(Cs.shape[1], name="v")
         self._t = cp.Variable(name="t")
@@ -115,6 +123,13 @@ class HighsMinimaxLP:
     Columns ``[v, t]``; rows ``Cs v = r`` (only their bounds change per solve),
     ``v - t <= 0`` and ``-v - t <= 0``. About 20 times faster per re-solve than
     :class:`CvxpyMinimaxLP` (0.2 ms against 4 ms at ``N = 55`` on ``experiment``).
+
+    Attributes
+    ----------
+    columns : int
+        Unknowns ``v`` (``N m``).
+    highs : highspy.Highs
+        The persistent model.
     """
 
     def __init__(self, Cs: np.ndarray, solver: str = "HIGHS"):
@@ -123,6 +138,7 @@ class HighsMinimaxLP:
         _highs_ready()
         self.solver = "HIGHS"
         n, nv = Cs.shape
+        self.columns = nv
         inf = highspy.kHighsInf
         # column-wise: column j < nv holds Cs[:, j] (its nonzeros), +1 in row n + j and -1 in
         # row n + nv + j; the last column (t) holds -1 in the 2 nv bound rows

@@ -526,6 +526,17 @@ class SaturatingController:
             return None
         return self._plan.reshape(-1, self.m)[: self.horizon] * self.umax
 
+    @property
+    def plan_multiplier(self) -> np.ndarray | None:
+        """The dual multiplier ``mu`` of the last minimum-time plan (``None``: none).
+
+        The plan's scaled inputs are ``clip(M' mu, -1, 1)`` (:class:`SaturatingDual`):
+        what proves the plan optimal (its KKT conditions).
+        """
+        if self._warm is None or self.status != "min-time":
+            return None
+        return self._warm[1]
+
     def __repr__(self) -> str:
         return (f"SaturatingController(model={self.model.name!r}, umax={self.umax.tolist()}, "
                 f"mode={self.mode!r}, terminal_horizon={self.terminal_horizon}, "

@@ -27,9 +27,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 import scipy.optimize
 
+from .. import _linear
+from .._checks import as_positive, as_vector, one_of
+from .._linear import MAX_DAMPING
 from .._repr import short_repr
 from ..errors import ModelError, SolverError
 
@@ -47,14 +49,6 @@ __all__ = [
 
 #: The shaper families.
 SHAPER_KINDS = ("zv", "zvd", "ei")
-
-#: A complex eigenvalue pair counts as a lightly damped mode when its damping ratio is below
-#: this (the belt modes of the paper's models have 0.2-0.21; heavier damping needs no shaper).
-MAX_DAMPING = 0.5
-
-#: An eigenvalue within this distance of 1 is a rigid-body (integrator) eigenvalue, even when
-#: rounding gives it a tiny imaginary part (a double eigenvalue at 1 splits by ~sqrt(eps)).
-RIGID_TOL = 1e-6
 
 #: A damping ratio this close below zero is rounding of an undamped mode.
 UNDAMPED_TOL = 1e-9
@@ -114,17 +108,17 @@ def lightly_damped_modes(model, *, max_damping: float = MAX_DAMPING) -> tuple[Vi
     >>> round(belt.period, 3), round(belt.damping, 3)
     (0.109, 0.199)
     """
-    modes = []
-    for lam in np.linalg.eigvals(model.A):
-        if lam.imag <= 0 or abs(lam - 1.0) < RIGID_TOL or abs(lam) == 0:
-            continue
-        s = np.log(complex(lam)) / model.dt
-        w = abs(s)
-        z = -s.real / w
-        if -UNDAMPED_TOL < z < max_damping:  # unstable modes are not shaped
-            z = max(z, 0.0)
-            modes.append(VibrationMode(float(w), float(z)))
-    return tuple(sorted(modes, key=lambda m: m.frequency))
+    return tuple(VibrationMode(md.frequency, max(md.damping, 0.0))
+                 for md in _linear.lightly_damped_modes(model.A, model.dt, max_damping=max_damping)
+                 if md.damping > -UNDAMPED_TOL)  # unstable modes are not shaped
+
+
+def _is_shaped(lam: complex, dt: float, max_damping: float) -> bool:
+    """Whether the eigenvalue belongs to a mode :func:`lightly_damped_modes` returns."""
+    if not _linear.is_lightly_damped(lam, dt, max_damping=max_damping):
+        return False
+    s = np.log(complex(lam)) / dt
+    return -s.real / abs(s) > -UNDAMPED_TOL
 
 
 def residual_vibration(times, amplitudes, frequency, damping=0.0) -> np.ndarray:
@@ -350,8 +344,7 @@ def input_shaper(model_or_mode, *, kind: str = "zv", tolerance: float = EI_TOLER
     >>> s.times.round(6).tolist(), s.amplitudes.round(6).tolist()
     ([0.0, 0.5, 1.0], [0.25, 0.5, 0.25])
     """
-    if kind not in SHAPER_KINDS:
-        raise ModelError(f"kind must be one of {', '.join(SHAPER_KINDS)}, got {kind!r}")
+    one_of(kind, SHAPER_KINDS, "kind")
     if isinstance(model_or_mode, VibrationMode):
         modes = (_mode(model_or_mode.frequency, model_or_mode.damping),)
     elif isinstance(model_or_mode, (tuple, list)) and len(model_or_mode) == 2:
@@ -391,25 +384,10 @@ def rigid_body_part(model, *, max_damping: float = MAX_DAMPING):
     (DiscreteModel, (r, n) ndarray)
         The reduced model and ``T``.
     """
-    modes = lightly_damped_modes(model, max_damping=max_damping)
-    flex = {(round(m.frequency, 9), round(m.damping, 9)) for m in modes}
-
-    def is_flex(re, im):
-        lam = complex(re, im)
-        if abs(lam.imag) == 0 or abs(lam - 1) < RIGID_TOL or lam == 0:
-            return False
-        s = np.log(lam) / model.dt
-        return (round(abs(s), 9), round(-s.real / abs(s), 9)) in flex
-
-    T, Z, sdim = scipy.linalg.schur(model.A, output="real", sort=lambda re, im: not is_flex(re, im))
-    r = sdim
-    if r == model.n:
+    split = _linear.modal_split(model.A, lambda lam: _is_shaped(lam, model.dt, max_damping))
+    if split.r == model.n:
         return model, np.eye(model.n)
-    T11, T12, T22 = T[:r, :r], T[:r, r:], T[r:, r:]
-    X = scipy.linalg.solve_sylvester(T11, -T22, -T12)  # T11 X - X T22 = -T12
-    # [[I, X], [0, I]]^-1 T [[I, X], [0, I]] is block diagonal; x_r = (first block of the
-    # inverse transform) Z' x = [I, -X] Z' x
-    Tr = np.hstack([np.eye(r), -X]) @ Z.T
+    T11, Tr = split.kept, split.to_kept
     from ..models import DiscreteModel
 
     reduced = DiscreteModel(T11, Tr @ model.B, model.dt, meta={"name": f"{model.name}-rigid"})
@@ -482,7 +460,7 @@ def shaped_move(model, x0, *, umax, kind: str = "zvd", tol: float | None = None,
     umax : float or (m,) array_like
     kind : {"zv", "zvd", "ei"}
     tol : float, optional
-        Settling tolerance (default ``1e-3 max|x0_i|``).
+        Settling tolerance (default ``SETTLE_FRACTION max|x0_i|``, ``1e-3``).
     steps : int, optional
         Run length (default: the command plus 200 samples).
 
@@ -500,9 +478,7 @@ def shaped_move(model, x0, *, umax, kind: str = "zvd", tol: float | None = None,
     """
     from ._sequences import min_time_sequence
 
-    x0 = np.asarray(x0, dtype=float).reshape(-1)
-    if x0.size != model.n:
-        raise ModelError(f"x0 must have {model.n} entries, got {x0.size}")
+    x0 = as_vector(x0, model.n, "x0")
     shaper = input_shaper(model, kind=kind)
     reduced, Tr = rigid_body_part(model)
     seq = min_time_sequence(reduced, Tr @ x0, umax=umax)
@@ -512,10 +488,8 @@ def shaped_move(model, x0, *, umax, kind: str = "zvd", tol: float | None = None,
     full = np.zeros((max(total, U.shape[0]), model.m))
     full[: U.shape[0]] = U
     X = model.simulate(x0, full)
-    tol = 1e-3 * float(np.abs(x0).max()) if tol is None else float(tol)
-    big = np.nonzero(np.abs(X).max(axis=1) > tol)[0]
-    settled = 0 if big.size == 0 else int(big[-1]) + 1
-    settled_step = settled if settled < X.shape[0] else None
+    tol = _linear.default_settle_tol(x0) if tol is None else as_positive(tol, "tol")
+    settled_step = _linear.settled_step(X, tol)
     residual = float(np.abs(X[U.shape[0]:]).max())
     xr = Tr @ x0
     holds = bool(np.abs(reduced.A @ xr - xr).max() <= HOLD_RTOL * max(np.abs(xr).max(), 1e-300))

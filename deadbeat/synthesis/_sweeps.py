@@ -11,17 +11,18 @@ or a model argument (an energy-model ``.toml`` file or a built-in name such as
 from __future__ import annotations
 
 import math
-import os
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import scipy.optimize
 
+from .._checks import as_positive_vector, as_vector
 from .._repr import short_repr
 from ..errors import InfeasibleError, ModelError
-from ..models import ContinuousModel, DiscreteModel, load_energy_model, load_model
+from ..models import ContinuousModel, DiscreteModel
+from ..models import continuous_model as _continuous_model
 from ._sequences import ControlSequence, deadbeat_sequence, min_norm_sequence
 
 __all__ = [
@@ -38,50 +39,20 @@ __all__ = [
 
 
 def continuous_model(model) -> ContinuousModel:
-    """The continuous model behind ``model`` (to re-discretize it at any sample time).
-
-    Parameters
-    ----------
-    model : ContinuousModel, MechanicalModel, DiscreteModel, str or path
-        A discrete model must carry ``meta['continuous']`` (every model derived
-        from an energy file does); a string is resolved like any model argument.
-
-    Raises
-    ------
-    ModelError
-        The model is discrete only (identified, like ``experiment``).
+    """Deprecated: :func:`deadbeat.models.continuous_model` (a model resolver lives in models).
 
     Examples
     --------
+    >>> import warnings
     >>> from deadbeat.synthesis import continuous_model
-    >>> continuous_model("flexible-arm").n
+    >>> with warnings.catch_warnings():
+    ...     warnings.simplefilter("ignore", DeprecationWarning)
+    ...     continuous_model("flexible-arm").n
     4
     """
-    if isinstance(model, ContinuousModel):
-        return model
-    if hasattr(model, "linearize"):
-        return model.linearize()
-    source = None
-    if isinstance(model, (str, os.PathLike)):
-        source = str(model)
-        if Path(model).suffix == ".toml" and Path(model).is_file():
-            # an energy model needs no sample time of its own to be swept over them
-            return load_energy_model(model).linearize()
-        model = load_model(model)
-    if isinstance(model, DiscreteModel):
-        cont = model.meta.get("continuous")
-        if not cont or "Ac" not in cont or "Bc" not in cont:
-            name = source or model.name
-            raise ModelError(
-                f"'{name}' is a discrete model without its continuous matrices: a sweep over "
-                "the sample time needs an energy model (.toml) or a continuous model"
-            )
-        meta = {k: v for k, v in model.meta.items() if k not in ("continuous", "discretization")}
-        return ContinuousModel(cont["Ac"], cont["Bc"], model.states, model.inputs, meta)
-    raise ModelError(
-        f"expected a continuous, mechanical or discrete model or a model file, got "
-        f"{type(model).__name__}"
-    )
+    warnings.warn("deadbeat.synthesis.continuous_model is deprecated: use "
+                  "deadbeat.models.continuous_model", DeprecationWarning, stacklevel=2)
+    return _continuous_model(model)
 
 
 def _periods(cm: ContinuousModel) -> tuple[float, ...]:
@@ -95,13 +66,6 @@ def _sequence(d: DiscreteModel, x0, steps: int | None, target) -> ControlSequenc
     if steps is None:
         return deadbeat_sequence(d, x0, target=target)
     return min_norm_sequence(d, x0, steps=steps, target=target)
-
-
-def _positive_dts(dts, name: str = "dts") -> np.ndarray:
-    arr = np.asarray(dts, dtype=float).reshape(-1)
-    if arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ModelError(f"{name} must be positive sample times, got {np.asarray(dts).tolist()}")
-    return arr
 
 
 # ----------------------------------------------------------------------------- dt sweep
@@ -202,8 +166,8 @@ def dt_sweep(model, x0, dts, *, steps: int | None = None, target=None,
     >>> s.peaks.round(2).tolist()
     [10.63, 9.71]
     """
-    cm = continuous_model(model)
-    dts = _positive_dts(dts)
+    cm = _continuous_model(model)
+    dts = as_positive_vector(dts, "dts")
     seqs = []
     for i, dt in enumerate(dts):
         seqs.append(_sequence(cm.discretize(dt), x0, steps, target))
@@ -307,7 +271,7 @@ def steps_sweep(model, x0, steps: Sequence[int], *, level: float,
     >>> bool(s.spread < 0.15), s.peaks.round(6).tolist()
     (True, [2.0, 2.0])
     """
-    cm = continuous_model(model)
+    cm = _continuous_model(model)
     level = float(level)
     if not math.isfinite(level) or level <= 0:
         raise ModelError(f"level must be a positive peak control, got {level!r}")
@@ -521,7 +485,7 @@ def switch_on_sweep(model, torque: BangBang, times, *, dt: float, x_start=None, 
     >>> bool(s.peaks[1] < s.peaks[0])
     True
     """
-    cm = continuous_model(model)
+    cm = _continuous_model(model)
     n = cm.n
     times = np.asarray(times, dtype=float).reshape(-1)
     if times.size == 0 or not np.all(np.isfinite(times)) or np.any(times < 0):
@@ -529,10 +493,8 @@ def switch_on_sweep(model, torque: BangBang, times, *, dt: float, x_start=None, 
     if x_start is None:
         x_start = np.zeros(n)
         x_start[0] = -torque.distance
-    x_start = np.asarray(x_start, dtype=float).reshape(-1)
-    if x_start.size != n:
-        raise ModelError(f"x_start must have {n} entries, got {x_start.size}")
-    tgt = np.zeros(n) if target is None else np.asarray(target, dtype=float).reshape(-1)
+    x_start = as_vector(x_start, n, "x_start")
+    tgt = np.zeros(n) if target is None else as_vector(target, n, "target")
     terminal = cm.discretize(dt)
     errors, seqs = [], []
     for t_on in times:

@@ -57,7 +57,7 @@ def test_figs11_to_14_show_the_run(experiment, level, tmp_path):
     limits = sorted(ln.get_ydata()[0] for ln in bottom.get_lines()[1:])
     assert limits == ([] if level is None else [-level, level])
     if level == 150_000:
-        assert "limit cycle" in fig._suptitle.get_text()
+        assert "limit cycle" in fig.get_suptitle()
     fig.savefig(tmp_path / "run.png")
     assert (tmp_path / "run.png").stat().st_size > 1000
 

@@ -163,7 +163,7 @@ def test_first_step_uses_the_lp_minimum_time_and_the_exact_command(setups, name,
     # solves the problem
     w0 = e / c.dual.x_scale
     assert np.all(np.abs(u) <= c.umax)
-    assert_kkt(c.dual, w0, lp_steps, c._warm[1])
+    assert_kkt(c.dual, w0, lp_steps, c.plan_multiplier)
     ref = reference_qp(c.dual, w0, lp_steps)
     assume(ref is not None)
     ref = ref.reshape(lp_steps, model.m)[::-1]  # time order

@@ -12,6 +12,7 @@ from deadbeat.errors import InfeasibleError, ModelError
 from deadbeat.models import DiscreteModel, load_model
 from deadbeat.synthesis import (
     ControlSequence,
+    HighsMinimaxLP,
     MinimaxProblem,
     MinimumTimeSearch,
     bounded_min_norm_sequence,
@@ -175,13 +176,13 @@ def test_min_time_solves_one_lp_where_the_structure_decides(experiment, monkeypa
     # the structured search proves 55 reachable and 54 not; the LP runs once, for the
     # minimax sequence at 55 (the LP search solved 12 LPs)
     calls = []
-    solve = MinimaxProblem._solve_v_uncached
+    solve = HighsMinimaxLP.solve
 
-    def counted(self, *args):
-        calls.append(self.steps)
-        return solve(self, *args)
+    def counted(self, rhs):
+        calls.append(self.columns)  # one per step: experiment has one input
+        return solve(self, rhs)
 
-    monkeypatch.setattr(MinimaxProblem, "_solve_v_uncached", counted)
+    monkeypatch.setattr(HighsMinimaxLP, "solve", counted)
     seq = min_time_sequence(experiment, LARGE, umax=DAC)
     assert seq.steps == 55 and calls == [55]
     # a target the model does not hold with zero command goes to the LP scan
