@@ -52,11 +52,21 @@ __all__ = [
 INFINITE_LIMITS = ("refuse", "channel", "all")
 
 
+def _bad(error: type[Exception], name: str, message: str) -> Exception:
+    """``error(message)`` that knows which argument it is about (``exc.argument``).
+
+    The command line shows the option a user typed in its place (``steps`` -> ``--steps``).
+    """
+    exc = error(message)
+    exc.argument = name
+    return exc
+
+
 def _floats(value, name: str, what: str, error: type[Exception]) -> np.ndarray:
     try:
         return np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise error(f"{name} must be {what}, got {value!r}") from None
+        raise _bad(error, name, f"{name} must be {what}, got {value!r}") from None
 
 
 def as_vector(value, n: int, name: str, *, what: str = "one per state",
@@ -80,9 +90,9 @@ def as_vector(value, n: int, name: str, *, what: str = "one per state",
     """
     arr = _floats(value, name, f"{n} numbers ({what})", error).reshape(-1)
     if arr.size != n:
-        raise error(f"{name} must have {n} entries ({what}), got {arr.size}")
+        raise _bad(error, name, f"{name} must have {n} entries ({what}), got {arr.size}")
     if not np.all(np.isfinite(arr)):
-        raise error(f"{name} must be finite, got {arr.tolist()}")
+        raise _bad(error, name, f"{name} must be finite, got {arr.tolist()}")
     return arr
 
 
@@ -114,18 +124,18 @@ def as_matrix(value, name: str, *, shape: tuple[int | None, int | None] | None =
     """
     arr = _floats(value, name, "a matrix of numbers", error)
     if arr.ndim != 2:
-        raise error(f"{name} must be a matrix (2-D), got shape {arr.shape}")
+        raise _bad(error, name, f"{name} must be a matrix (2-D), got shape {arr.shape}")
     if square and (arr.shape[0] != arr.shape[1] or arr.shape[0] == 0):
-        raise error(f"{name} must be a square matrix, got shape {arr.shape}")
+        raise _bad(error, name, f"{name} must be a square matrix, got shape {arr.shape}")
     if shape is not None:
         rows, cols = shape
         if rows is not None and arr.shape[0] != rows:
-            raise error(f"{name} must have {rows} rows, got shape {arr.shape}")
+            raise _bad(error, name, f"{name} must have {rows} rows, got shape {arr.shape}")
         if cols is not None and arr.shape[1] != cols:
-            raise error(f"{name} must have {cols} columns, got shape {arr.shape}")
+            raise _bad(error, name, f"{name} must have {cols} columns, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         i, j = np.argwhere(~np.isfinite(arr))[0]
-        raise error(f"{name} must be finite, got {arr[i, j]} at [{i}, {j}]")
+        raise _bad(error, name, f"{name} must be finite, got {arr[i, j]} at [{i}, {j}]")
     return arr
 
 
@@ -150,11 +160,11 @@ def as_gain(value, m: int, n: int, name: str = "G", *,
     """
     G = np.atleast_2d(_floats(value, name, f"a {m}x{n} matrix", error))
     if G.shape != (m, n):
-        raise error(f"{name} must be {m}x{n} (inputs x states), got "
+        raise _bad(error, name, f"{name} must be {m}x{n} (inputs x states), got "
                     f"{'x'.join(map(str, G.shape))}")
     if not np.all(np.isfinite(G)):
         i, j = np.argwhere(~np.isfinite(G))[0]
-        raise error(f"{name} must be finite, got {G[i, j]} at [{i}, {j}]")
+        raise _bad(error, name, f"{name} must be finite, got {G[i, j]} at [{i}, {j}]")
     return G
 
 
@@ -197,22 +207,23 @@ def as_limits(value, m: int, name: str = "umax", *, infinite: str = "refuse",
     try:
         arr = np.broadcast_to(arr, (m,)).astype(float)
     except ValueError:
-        raise error(f"{name} must be one number or {m} (one per input), got {value!r}") from None
+        raise _bad(error, name, f"{name} must be one number or {m} (one per input), "
+                                f"got {value!r}") from None
     if infinite == "all" and np.all(np.isposinf(arr)):
         return None
     if infinite == "channel":
         if np.any(np.isnan(arr)) or np.any(arr <= 0):
-            raise error(f"{name} must be positive (inf: no limit on that input), "
+            raise _bad(error, name, f"{name} must be positive (inf: no limit on that input), "
                         f"got {arr.tolist()}")
         return arr
     if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
         also = " (or inf for every input: no limit)" if infinite == "all" else ""
-        raise error(f"{name} must be positive and finite{also}, got {arr.tolist()}")
+        raise _bad(error, name, f"{name} must be positive and finite{also}, got {arr.tolist()}")
     return arr
 
 
 def as_count(value, name: str, *, minimum: int = 1, maximum: int | None = None,
-             what: str = "", error: type[Exception] = ArgumentError) -> int:
+             what: str = "", why: str = "", error: type[Exception] = ArgumentError) -> int:
     """A whole number in ``[minimum, maximum]`` (steps, horizons, draws, samples).
 
     ``True``/``False`` and floats (even ``6.0``) are refused: a count is exact.
@@ -220,7 +231,9 @@ def as_count(value, name: str, *, minimum: int = 1, maximum: int | None = None,
     Parameters
     ----------
     what : str
-        Words after the bound in the message (``"(MAX_STEPS)"``).
+        Words after either bound in the message (``"steps"``).
+    why : str
+        Words after the maximum only: its documented name (``"(MAX_STEPS)"``).
 
     Raises
     ------
@@ -239,16 +252,17 @@ def as_count(value, name: str, *, minimum: int = 1, maximum: int | None = None,
     deadbeat.errors.ArgumentError: steps must be a whole number, got 2.0
     """
     if isinstance(value, (bool, np.bool_)):
-        raise error(f"{name} must be a whole number, got {value!r}")
+        raise _bad(error, name, f"{name} must be a whole number, got {value!r}")
     try:
         v = operator.index(value)
     except TypeError:
-        raise error(f"{name} must be a whole number, got {value!r}") from None
+        raise _bad(error, name, f"{name} must be a whole number, got {value!r}") from None
     tail = f" {what}" if what else ""
     if v < minimum:
-        raise error(f"{name} must be at least {minimum}{tail}, got {v}")
+        raise _bad(error, name, f"{name} must be at least {minimum}{tail}, got {v}")
     if maximum is not None and v > maximum:
-        raise error(f"{name} must be at most {maximum}{tail}, got {v}")
+        why = f" {why}" if why else ""
+        raise _bad(error, name, f"{name} must be at most {maximum}{tail}{why}, got {v}")
     return int(v)
 
 
@@ -273,11 +287,12 @@ def as_number(value, name: str, *, low: float = -math.inf, high: float = math.in
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise error(f"{name} must be a number {span}, got {value!r}") from None
+        raise _bad(error, name, f"{name} must be a number {span}, got {value!r}") from None
     if math.isnan(v) or (finite and math.isinf(v)):
-        raise error(f"{name} must be a {'finite ' if finite else ''}number {span}, got {value!r}")
+        kind = "finite number" if finite else "number"
+        raise _bad(error, name, f"{name} must be a {kind} {span}, got {value!r}")
     if v < low or v > high or (low_open and v == low) or (high_open and v == high):
-        raise error(f"{name} must be {span}, got {value!r}")
+        raise _bad(error, name, f"{name} must be {span}, got {value!r}")
     return v
 
 
@@ -303,9 +318,9 @@ def as_positive(value, name: str, *, finite: bool = True,
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise error(f"{name} must be a positive number, got {value!r}") from None
+        raise _bad(error, name, f"{name} must be a positive number, got {value!r}") from None
     if math.isnan(v) or v <= 0 or (finite and math.isinf(v)):
-        raise error(f"{name} must be a positive number, got {value!r}")
+        raise _bad(error, name, f"{name} must be a positive number, got {value!r}")
     return v
 
 
@@ -326,7 +341,8 @@ def as_positive_vector(value, name: str, *, error: type[Exception] = ArgumentErr
     """
     arr = _floats(value, name, "positive numbers", error).reshape(-1)
     if arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise error(f"{name} must be positive numbers, got {np.asarray(value).tolist()}")
+        got = np.asarray(value).tolist()
+        raise _bad(error, name, f"{name} must be positive numbers, got {got}")
     return arr
 
 
@@ -361,7 +377,8 @@ def one_of(value, choices: Sequence, name: str, *,
     except TypeError:  # unhashable against a set
         ok = False
     if not ok:
-        raise error(f"{name} must be one of {', '.join(map(str, choices))}, got {value!r}")
+        listed = ", ".join(map(str, choices))
+        raise _bad(error, name, f"{name} must be one of {listed}, got {value!r}")
     return value
 
 

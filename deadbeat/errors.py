@@ -39,7 +39,15 @@ class ArgumentError(ModelError):
     ``ValueError`` (the command line exits 2), and a :class:`ModelError`, because
     these checks raised ``ModelError`` before there was an ``ArgumentError``: code
     that catches ``ModelError`` for a bad argument keeps working.
+
+    Attributes
+    ----------
+    argument : str or None
+        The argument's name, where the check knew it (a message starts with it; the
+        command line puts the option a user typed in its place).
     """
+
+    argument: str | None = None
 
 
 class ModelFileError(ModelError):

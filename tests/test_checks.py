@@ -70,7 +70,7 @@ def test_as_count_bounds():
     with pytest.raises(ArgumentError, match="terminal_horizon must be at least 4, got 3"):
         ck.as_count(3, "terminal_horizon", minimum=4)
     with pytest.raises(ArgumentError, match=r"steps must be at most 10 \(MAX_STEPS\), got 11"):
-        ck.as_count(11, "steps", maximum=10, what="(MAX_STEPS)")
+        ck.as_count(11, "steps", maximum=10, why="(MAX_STEPS)")
 
 
 def test_numbers():
@@ -96,3 +96,12 @@ def test_one_of():
         ck.one_of("pid", ("zv", "zvd"), "kind")
     with pytest.raises(ArgumentError, match="kind must be one of"):
         ck.one_of(["zv"], {"zv"}, "kind")  # unhashable
+
+
+def test_a_check_names_its_argument_for_the_command_line():
+    with pytest.raises(ArgumentError) as info:
+        ck.as_count(0, "draws")
+    assert info.value.argument == "draws" and str(info.value).startswith("draws ")
+    with pytest.raises(ExportError) as info:  # a layer's own error type carries it too
+        ck.as_vector([1.0], 2, "target", error=ExportError)
+    assert info.value.argument == "target"

@@ -190,17 +190,13 @@ def saturate(
 
     choice(controller, "--controller", _CONTROLLERS)
     choice(mode, "--mode", _MODES)
-    umax = _positive(renamed_option(umax, limit, "--umax", "--limit"), "--umax")
-    _positive(tol, "--tol")
-    if steps < 1:
-        raise BadInput(f"--steps must be a positive integer, got {steps}")
-    at_most(steps, "--steps", MAX_STEPS, "MAX_STEPS")
+    # umax, tol, steps and rtol are checked where they are used (the message names the
+    # option); the terminal horizon's cap is the command line's own
+    umax = renamed_option(umax, limit, "--umax", "--limit")
     terminal_horizon = renamed_option(terminal_horizon, horizon, "--terminal-horizon", "--horizon")
     if terminal_horizon is not None and terminal_horizon < 1:
         raise BadInput(f"--terminal-horizon must be a positive integer, got {terminal_horizon}")
     at_most(terminal_horizon, "--terminal-horizon", MAX_SEQUENCE_STEPS, "the longest sequence")
-    if not (0 < rtol < 1):
-        raise BadInput(f"--rtol must be in (0, 1), got {rtol}")
     if find_onset_ and (umax is not None or certify):
         raise BadInput("--find-onset searches the level itself; --umax and --certify do not "
                        "apply to it")
@@ -348,17 +344,9 @@ def robustness(
     """Deadbeat feedback with a wrong model: extra steps to settle, fraction that fail."""
     from ..analysis import robustness_study
 
-    umax = _positive(renamed_option(umax, limit, "--umax", "--limit"), "--umax")
-    _positive(tol, "--tol")
-    choice(design, "--design", ("nominal", "perturbed"))
-    if not (0 <= perturb < 1):
-        raise BadInput(f"--perturb must be a fraction in [0, 1), got {perturb}")
-    if draws < 1:
-        raise BadInput(f"--draws must be a positive integer, got {draws}")
-    at_most(draws, "--draws", MAX_DRAWS, "MAX_DRAWS")
-    if steps < 1:
-        raise BadInput(f"--steps must be a positive integer, got {steps}")
-    at_most(steps, "--steps", MAX_STEPS, "MAX_STEPS")
+    # umax, tol, design, perturb, draws and steps are checked by robustness_study (the
+    # message names the option); the seed's sign is the command line's (numpy's says less)
+    umax = renamed_option(umax, limit, "--umax", "--limit")
     if seed < 0:
         raise BadInput(f"--seed must be 0 or more, got {seed}")
     _check_csv(csv, force)

@@ -483,6 +483,21 @@ def emit(data: Mapping[str, Any], human: Callable[[Console], None] | None, as_js
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def _as_option(exc: BaseException, flags: Mapping[str, str]) -> str:
+    """The message, with the argument a check named replaced by the option a user typed.
+
+    A library check names its argument (``steps must be at least 1``); where the
+    command has an option of that name, the user reads ``--steps must be at least 1``,
+    so the command line need not check the same option again.
+    """
+    text = str(exc)
+    name = getattr(exc, "argument", None)
+    flag = flags.get(name) if name else None
+    if flag and flag.startswith("--") and text.startswith(f"{name} "):
+        return flag + text[len(name):]
+    return text
+
+
 def cli_errors(fn: F) -> F:
     """Map errors to the contract: one sentence on stderr, exit 2 (bad input) or 1 (failure).
 
@@ -500,7 +515,8 @@ def cli_errors(fn: F) -> F:
         except typer.Exit:
             raise
         except (ValueError, FileExistsError, FileNotFoundError) as exc:
-            err_console.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
+            err_console.print(f"error: {_as_option(exc, flags)}", markup=False,
+                              highlight=False, soft_wrap=True)
             raise typer.Exit(2) from None
         except (RuntimeError, OSError) as exc:
             err_console.print(f"failed: {exc}", markup=False, highlight=False, soft_wrap=True)

@@ -148,7 +148,7 @@ def _perturb(value) -> float:
 
 
 def _draws(value) -> int:
-    return as_count(value, "draws", maximum=MAX_DRAWS, what="(MAX_DRAWS)")
+    return as_count(value, "draws", maximum=MAX_DRAWS, why="(MAX_DRAWS)")
 
 
 def _check_study_size(model: DiscreteModel, draws: int, steps: int) -> None:

@@ -190,7 +190,7 @@ def _limit(umax, m: int) -> np.ndarray | None:
 
 
 def _steps(steps) -> int:
-    return as_count(steps, "steps", maximum=MAX_STEPS, what="(MAX_STEPS)")
+    return as_count(steps, "steps", maximum=MAX_STEPS, why="(MAX_STEPS)")
 
 
 def check_trajectory_size(steps: int, runs: int, n: int, m: int) -> None:
