@@ -208,7 +208,7 @@ def as_limits(value, m: int, name: str = "umax", *, infinite: str = "refuse",
         arr = np.broadcast_to(arr, (m,)).astype(float)
     except ValueError:
         raise _bad(error, name, f"{name} must be one number or {m} (one per input), "
-                                f"got {value!r}") from None
+                                f"got {arr.size}") from None
     if infinite == "all" and np.all(np.isposinf(arr)):
         return None
     if infinite == "channel":

@@ -78,10 +78,8 @@ def shaper(
     move = None
     if x0 is not None:
         e0 = parse_vector(x0, "--x0", m.n)
-        if umax is not None:
+        if umax is not None:  # its size and sign: shaped_move checks them (as --umax)
             limit = parse_vector(umax, "--umax")
-            if np.any(limit <= 0):
-                raise BadInput(f"--umax must be positive, got '{umax}'")
         else:
             limit = m.recorded_limits()
             if limit is None:

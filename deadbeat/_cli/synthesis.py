@@ -87,14 +87,8 @@ def _eig_text(z: complex) -> str:
 
 
 def _model_umax(model, text: str | None, method: str) -> np.ndarray | None:
-    if text is not None:
-        umax = parse_vector(text, "--umax")
-        if umax.size not in (1, model.m):
-            raise BadInput(f"--umax must give 1 or {model.m} numbers (one per input), "
-                           f"got {umax.size}")
-        if np.any(umax <= 0):
-            raise BadInput(f"--umax must be positive, got '{text}'")
-        return umax
+    if text is not None:  # its size and sign are checked where it is used (as --umax)
+        return parse_vector(text, "--umax")
     recorded = model.recorded_limits()
     if recorded is not None:
         return recorded

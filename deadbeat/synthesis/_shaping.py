@@ -30,7 +30,7 @@ import numpy as np
 import scipy.optimize
 
 from .. import _linear
-from .._checks import as_positive, as_vector, one_of
+from .._checks import as_limits, as_positive, as_vector, one_of
 from .._linear import MAX_DAMPING
 from .._repr import short_repr
 from ..errors import ModelError, SolverError
@@ -468,6 +468,12 @@ def shaped_move(model, x0, *, umax, kind: str = "zvd", tol: float | None = None,
     -------
     ShapedMove
 
+    Raises
+    ------
+    ArgumentError
+        ``x0`` not ``n`` finite numbers, ``umax`` not one or ``m`` positive finite
+        numbers, or ``tol`` not positive.
+
     Examples
     --------
     >>> from deadbeat.models import load_model
@@ -479,6 +485,7 @@ def shaped_move(model, x0, *, umax, kind: str = "zvd", tol: float | None = None,
     from ._sequences import min_time_sequence
 
     x0 = as_vector(x0, model.n, "x0")
+    umax = as_limits(umax, model.m, "umax")
     shaper = input_shaper(model, kind=kind)
     reduced, Tr = rigid_body_part(model)
     seq = min_time_sequence(reduced, Tr @ x0, umax=umax)

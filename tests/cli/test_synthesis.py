@@ -111,7 +111,8 @@ def test_sequence_other_methods(method, steps):
         (["--method", "bounded-min-norm", "--steps", "12", "--umax", "1300"],
          "smallest possible peak is 1.106"),
         (["--method", "minimax", "--steps", "13", "--umax", "-5"], "--umax must be positive"),
-        (["--method", "min-time", "--umax", "1,2"], "--umax must give 1 or 1 numbers"),
+        (["--method", "min-time", "--umax", "1,2"],
+         "--umax must be one number or 1 (one per input), got 2"),
     ],
 )
 def test_sequence_bad_input_exits_2(args, message):
