@@ -10,15 +10,16 @@ returning a :class:`SaturationRun`:
   ``u = sat(G e)`` (eq. 21), vectorized so that many levels, initial errors or
   plants run at once (the onset search and the robustness study use it).
 
-A run is classified from its states, not from "did not settle in K steps":
+A run is classified from its states, not from "did not settle in K steps", by the
+package's one definition (:func:`deadbeat._linear.classify_tail`):
 
 ``settled``
     every state stays within ``tol`` from ``settled_step`` to the end;
 ``limit-cycle``
     a sustained oscillation: the saturation pattern repeats with a period
     ``P`` (exact), or the zero crossings of the tail's dominant component give
-    a period estimate and the per-period amplitude neither decays nor grows
-    (by more than 2% per period);
+    a period estimate, the per-period amplitude neither decays nor grows
+    (by more than 2% per period), and the swing leaves the settling band;
 ``diverging`` / ``decaying``
     the tail grows / shrinks (oscillating or not) without settling;
 ``offset``

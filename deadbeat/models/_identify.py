@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from .. import _linear
 from ..errors import IdentificationError
 from ._identify_checks import (
     IdentificationWarning,
@@ -48,7 +49,6 @@ from ._identify_lsq import (
     _derive_eigenvector,
     _excitation,
     _Fit,
-    _free_run,
     _qr_fit,
     _Regression,
     _sorted_eigs,
@@ -236,7 +236,8 @@ class IdentificationResult:
             if self.offset is not None:
                 U = np.c_[U, np.ones(U.shape[0])]
             with np.errstate(over="ignore", invalid="ignore"):  # an unstable model diverges
-                sim = _free_run(model, run.X[0], U)
+                # fast for long logs: the modal recursion where it is well conditioned
+                sim = _linear.simulate(model.A, model.B, run.X[0], U)
             out.append((run.X, sim))
         return out
 

@@ -17,10 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from .. import _linear
 from ..errors import IdentificationError
 from ._identify_data import _Data
-from ._types import DiscreteModel
 
 __all__: list[str] = []
 
@@ -268,12 +266,6 @@ def _derive_eigenvector(A: np.ndarray, npos: int) -> np.ndarray:
     if npos:
         v = np.r_[v, np.zeros(npos)]
     return v
-
-
-def _free_run(model: DiscreteModel, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
-    """``model.simulate(x0, U)``, fast for long runs (:func:`deadbeat._linear.simulate`:
-    the modal recursion where the eigenvectors are well conditioned, else the loop)."""
-    return _linear.simulate(model.A, model.B, x0, U)
 
 
 def _sorted_eigs(A: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:

@@ -21,9 +21,16 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from deadbeat.errors import IdentificationError, ModelFileError
-from deadbeat.models import DiscreteModel, MechanicalModel, load_energy_model, read_log
+from deadbeat.models import (
+    MAX_JSON_DEPTH,
+    MAX_MODEL_INPUTS,
+    MAX_MODEL_STATES,
+    DiscreteModel,
+    MechanicalModel,
+    load_energy_model,
+    read_log,
+)
 from deadbeat.models._expr import MAX_EXPONENT, MAX_NESTING, parse_expression
-from deadbeat.models._types import MAX_JSON_DEPTH, MAX_MODEL_INPUTS, MAX_MODEL_STATES
 
 SPRING = """
 name = "spring"

@@ -756,14 +756,14 @@ def test_two_link_deadbeat_from_the_fit_kills_the_vibration(two_link_run):
 
 
 def test_free_run_of_long_logs():
-    from deadbeat.models._identify_lsq import _free_run
+    from deadbeat._linear import simulate
 
     rng = np.random.default_rng(8)
     stable = DiscreteModel(EXPERIMENT.A * 0.97, EXPERIMENT.B, 0.005)
     U = 100 * rng.normal(size=(3000, 1))
     for model in (stable, EXPERIMENT):  # modal recursion (fast path) vs the plain loop
         ref = model.simulate(np.ones(4), U)
-        np.testing.assert_allclose(_free_run(model, np.ones(4), U), ref, rtol=0,
+        np.testing.assert_allclose(simulate(model.A, model.B, np.ones(4), U), ref, rtol=0,
                                    atol=1e-10 * np.abs(ref).max())
     # the fit of a long log uses it: free-run error of the stable model on its own data
     X = stable.simulate(np.zeros(4), U)
