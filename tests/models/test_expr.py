@@ -125,36 +125,51 @@ def test_nothing_is_evaluated(monkeypatch):
     assert called == []
 
 
-# A small grammar of allowed expressions: the parse equals the tree built directly.
-_leaf = st.sampled_from([("x", x), ("y", y), ("k", k), ("2", sympy.Integer(2)),
-                         ("0.5", sympy.Rational(1, 2)), ("pi", sympy.pi)])
+# A small grammar of allowed expressions: the parse equals the tree built directly. Each case
+# carries (text, tree, whether some step of building the tree met a constant that is not a
+# finite real double); sympy folds such a step away later (zoo**0 is 1), so the flag is kept
+# as the tree is built, not read back from the finished tree.
+_leaf = st.sampled_from([("x", x, False), ("y", y, False), ("k", k, False),
+                         ("2", sympy.Integer(2), False),
+                         ("0.5", sympy.Rational(1, 2), False), ("pi", sympy.pi, False)])
+
+
+def _node(text, tree, *children):
+    return text, tree, any(c[2] for c in children) or _has_nonfinite_constant(tree)
 
 
 def _combine(children):
     binop = st.tuples(children, st.sampled_from(["+", "-", "*"]), children).map(
-        lambda t: (f"({t[0][0]}) {t[1]} ({t[2][0]})",
-                   {"+": t[0][1] + t[2][1], "-": t[0][1] - t[2][1],
-                    "*": t[0][1] * t[2][1]}[t[1]]))
+        lambda t: _node(f"({t[0][0]}) {t[1]} ({t[2][0]})",
+                        {"+": t[0][1] + t[2][1], "-": t[0][1] - t[2][1],
+                         "*": t[0][1] * t[2][1]}[t[1]], t[0], t[2]))
     power = st.tuples(children, st.integers(-3, 4)).map(
-        lambda t: (f"({t[0][0]})**{t[1]}", t[0][1] ** t[1]))
+        lambda t: _node(f"({t[0][0]})**{t[1]}", t[0][1] ** t[1], t[0]))
     func = st.tuples(st.sampled_from(["sin", "cos", "exp"]), children).map(
-        lambda t: (f"{t[0]}({t[1][0]})", FUNCTIONS[t[0]][0](t[1][1])))
+        lambda t: _node(f"{t[0]}({t[1][0]})", FUNCTIONS[t[0]][0](t[1][1]), t[1]))
     return binop | power | func
 
 
 @settings(max_examples=60, deadline=None)
 @given(st.recursive(_leaf, _combine, max_leaves=8))
 def test_parse_equals_the_directly_built_tree(case):
-    text, expected = case
+    text, expected, met_nonfinite = case
     try:
         got = parse(text)
     except ModelFileError as exc:
         # only a value that is not a finite real double may be refused (0**negative, an
-        # overflow), and then the directly built tree really holds one
+        # overflow), and then building the tree directly really met one
         assert "not a finite real number" in str(exc) or "divides by zero" in str(exc)
-        assert _has_nonfinite_constant(expected), (text, expected)
+        assert met_nonfinite, (text, expected)
         return
     assert sympy.simplify(got - expected) == 0
+
+
+@pytest.mark.parametrize("text", ["(((x) - (x))**-1)**0", "((x) - (x))**-2"])
+def test_a_division_by_zero_folded_away_later_is_still_refused(text):
+    # sympy would fold zoo**0 to 1; the file still divides by zero, and says so
+    with pytest.raises(ModelFileError, match="divides by zero|not a finite real number"):
+        parse(text)
 
 
 def _has_nonfinite_constant(expr) -> bool:
