@@ -10,6 +10,12 @@ from ._deadbeat import DeadbeatGain, Staircase, controllability_staircase, deadb
 from ._dual import DualSolution, HorizonSearch, SaturatingDual
 from ._export import MAX_SEQUENCE_STEPS, ExportResult, export_c
 from ._export_check import ExportCheck, check_export, find_c_compiler
+from ._friction import (
+    FRICTION_STATUSES,
+    RIG_NONLINEARITIES_KEY,
+    FrictionBacklashController,
+    RigNonlinearities,
+)
 from ._saturating import (
     MODES,
     STATUSES,
@@ -99,6 +105,11 @@ __all__ = [
     "admissibility_rows",
     "minimum_norm_gain",
     "robust_terminal_gain",
+    # the rig's terminal controller: friction and backlash (issue 14)
+    "FRICTION_STATUSES",
+    "RIG_NONLINEARITIES_KEY",
+    "FrictionBacklashController",
+    "RigNonlinearities",
     # input shaping (issue 6)
     "SHAPER_KINDS",
     "ShapedMove",

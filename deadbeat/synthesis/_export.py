@@ -47,7 +47,7 @@ __all__ = [
 ]
 
 #: The controllers ``export_c`` writes.
-CONTROLLERS = ("deadbeat", "saturating", "sequence")
+CONTROLLERS = ("deadbeat", "saturating", "sequence", "rig")
 
 #: Largest model exported. A terminal controller serves a few links, two states per
 #: vibration mode; 64 states is far beyond that, and the unrolled law costs n*m
@@ -338,11 +338,13 @@ def export_c(
     ----------
     model : DiscreteModel
         The design model; its states are the error ``x - x_target``.
-    controller : {"deadbeat", "saturating", "sequence"}
+    controller : {"deadbeat", "saturating", "sequence", "rig"}
         ``"deadbeat"``: ``u = sat(G x)`` with the deadbeat gain (or ``gain``).
         ``"sequence"``: open-loop tables for ``x0``. ``"saturating"``: the
         saturation-aware controller (:class:`SaturatingController`), its exact
-        structured solver transcribed to C.
+        structured solver transcribed to C. ``"rig"``: the rig's terminal
+        controller (:class:`FrictionBacklashController`, friction and backlash
+        from the model's ``meta['rig_nonlinearities']``), double precision.
     out_dir : path-like
         The folder (created if needed).
     prefix : str
@@ -381,8 +383,10 @@ def export_c(
         Samples the example runs (default 60).
     mode : {"robust", "time-optimal"}
         The saturating controller's preset.
-    saturating : SaturatingController, optional
-        A controller already built (its settings are exported).
+    saturating : SaturatingController or FrictionBacklashController, optional
+        A controller already built (its settings are exported): a
+        :class:`SaturatingController` for ``"saturating"``, a
+        :class:`FrictionBacklashController` for ``"rig"``.
 
     Returns
     -------
@@ -393,7 +397,8 @@ def export_c(
     ExportError
         A name that cannot become a C identifier, a model too large, a non-finite
         gain or limit, a sequence that exceeds ``umax``, a rig step on a model whose
-        states are not positions and differences.
+        states are not positions and differences, a ``"rig"`` controller asked for
+        in single precision or on a model without its nonlinearities.
     FileExistsError
         A file to be written exists and ``force`` is false (nothing is written).
 
@@ -479,6 +484,16 @@ def export_c(
         casadi_funcs.append(cgen.law_function(f"{P}_cg_law", gain_arr, umax_arr))
     elif controller == "sequence":
         table, seq_method = _sequence_table(model, x0_arr, umax_arr, sequence, method, steps)
+    elif controller == "rig":
+        from ._export_friction import rig_controller_parts
+
+        if use_float:
+            raise ExportError("the rig controller is exported in double precision only (its "
+                              "plan solves Gram matrices of condition ~1e17)")
+        parts = rig_controller_parts(model, umax_arr, prefix=P, use_float=use_float,
+                                     controller=saturating)
+        body, header_extra, readme_extra = parts.body, parts.header, parts.readme
+        details = dict(parts.details)
     else:
         from ._export_saturating import saturating_parts
 
@@ -556,6 +571,8 @@ def export_c(
         functions.append(f"{P}_index")
     if controller == "saturating":
         functions += [f"{P}_status", f"{P}_horizon", f"{P}_solves", f"{P}_iterations"]
+    if controller == "rig":
+        functions += [f"{P}_status", f"{P}_plan_steps", f"{P}_reversal"]
     if rig:
         functions += [f"{P}_rig_step", f"{P}_rig_set_aim", f"{P}_rig_reset"]
     build = tpl.build_command(spec)

@@ -38,7 +38,7 @@ class CSpec:
     """Everything the templates need, validated and sanitized."""
 
     prefix: str
-    controller: str  # "deadbeat" | "sequence" | "saturating"
+    controller: str  # "deadbeat" | "sequence" | "saturating" | "rig"
     nx: int
     nu: int
     dt: float
@@ -90,6 +90,7 @@ _TITLES = {
     "deadbeat": "deadbeat state feedback u = sat(G x)",
     "sequence": "open-loop control sequence (tables) for one initial error",
     "saturating": "saturation-aware terminal controller (receding-horizon, warm-started)",
+    "rig": "the rig's terminal controller (friction compensation, backlash take-up, tracking)",
 }
 
 
@@ -733,7 +734,7 @@ def readme(spec: CSpec, *, regenerate: str) -> str:
     ]
     if spec.controller == "sequence":
         lines += [f"int  {p}_index(void);"]
-    if spec.controller == "saturating":
+    if spec.controller in ("saturating", "rig"):
         lines += [f"int  {p}_status(void);"]
     if spec.rig:
         lines += [

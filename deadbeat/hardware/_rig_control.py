@@ -1,0 +1,632 @@
+"""The rig's nonlinearities, identified: a short dedicated test run and what it measures.
+
+The linear model of the paper's identification cannot see what makes the rig
+hard to stop: Coulomb friction (a quarter of the torque limit on the paper's
+rig), the breakaway level, the gearhead's backlash. :func:`nonlinearity_test_run`
+runs a short test (about 4 s at 5 ms) built so that each is measured directly:
+
+1. **linear model** (``"sine"`` segment): a slow sine command (period
+   :data:`SINE_PERIOD`, amplitude :data:`SINE_AMPLITUDE`) with a PRBS dither
+   (:data:`SINE_DITHER`), after a breakaway ramp. Fitted by
+   :func:`deadbeat.models.identify` on the samples where the motor moves in one
+   direction with the gear mesh loaded (away from the command's zero crossings,
+   where the mesh changes flank), with the previous sample's command and the
+   direction of motion as extra regressor columns: the first because a
+   zero-order hold of a fourth-order drive in differenced positions needs it
+   (without it the fit's gain is off by a factor of two on the paper's rig), the
+   second to take the Coulomb friction out of ``A`` and ``B``;
+   The direction column's gain is the Coulomb level (the mean one-step residual
+   of each direction's samples splits it per direction; standard errors by the
+   jackknife over the runs of samples);
+2. **holds** (``"hold"`` segments): the motor held at :data:`HOLD_SPEED` by a
+   velocity loop, so that the mesh is loaded and the belt quiet before a coast;
+3. **breakaway** (``"ramp"`` segments started with the mesh loaded in the
+   ramp's direction): the command at which the motor first moves;
+4. **backlash** (``"coast"`` segments): at a steady speed the command is cut;
+   the motor side stops at once (it is light and its friction is high) and the
+   pulley and the load coast on until the pulley meets the motor side's other
+   flank: the pulley's travel up to that impact is the gap.
+
+:func:`identify_rig_nonlinearities` does the fitting and writes everything into
+the model's ``meta['rig_nonlinearities']``
+(:class:`~deadbeat.synthesis.RigNonlinearities`), with standard errors, for the
+rig's controller (:class:`~deadbeat.synthesis.FrictionBacklashController`).
+:func:`identify_rig` does both on a rig and saves the model.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import IdentificationError, RigError
+from ._loop import LOG_COLUMNS, SampleLoop
+from ._rig import Rig
+
+__all__ = [
+    "NonlinearityTestRun",
+    "RigIdentification",
+    "nonlinearity_test_run",
+    "identify_rig_nonlinearities",
+    "identify_rig",
+    "HOLD_SPEED",
+]
+
+#: Breakaway ramps rise by this many DAC counts per sample: the breakaway level is known to
+#: a few steps (the paper's rig breaks away between 340 and 360 counts, Fig. 10).
+RAMP_RATE = 5
+#: The motor moved: the count changed in the commanded direction on this many samples in a
+#: row (one count alone can be the pulley settling in the gap after a coast).
+MOTION_SAMPLES = 2
+#: A ramp gives up (the rig does not move) at this command, DAC counts.
+RAMP_LIMIT = 1000
+#: The sine segment: period (samples), amplitude and dither (DAC counts), cycles. A period of
+#: 80 samples (0.4 s) is four belt periods: slow enough that the mesh changes flank only near
+#: the command's zero crossings, fast enough to stay within a few thousand counts; the dither
+#: excites the belt mode and keeps the command apart from the state (``identify``'s
+#: excitation test).
+SINE_PERIOD = 80
+SINE_AMPLITUDE = 700.0
+SINE_DITHER = 100.0
+SINE_CYCLES = 4.5
+#: Samples at command 0 between segments (the rig comes to rest) at least ...
+REST_STEPS = 20
+#: ... and until the motor count has not changed for this many samples.
+REST_STILL = 10
+#: Before a coast the motor count's speed is held at this, counts per sample: fast enough
+#: that the pulley and load coast across a gap of up to ~300 counts before the load's own
+#: drag stops them (their time constant is about 40 samples on the paper's rig) ...
+HOLD_SPEED = 12.0
+#: ... for this many samples (the mesh is loaded and the belt quiet at the cut).
+HOLD_STEPS = 70
+#: The velocity loop of the holds: proportional and integral gains (DAC counts per count
+#: per sample): the integral finds the friction within ~10 samples.
+HOLD_KP = 3.0
+HOLD_KI = 1.0
+#: After a hold the command is cut for this many samples (the coast and the flight).
+COAST_STEPS = 60
+#: The flight ends at the impact: after the flight's fastest sample, the first sample that
+#: moves at most STOPPED_SPEED counts after one that moved more than IMPACT_SPEED (the pulley
+#: stops dead against the motor side's other flank; the belt's swing only slows it).
+IMPACT_SPEED = 2.0
+STOPPED_SPEED = 1.0
+#: A coast counts only when the motor was moving at the cut (so that the velocity loop was
+#: pushing: the mesh loaded on the driving flank), at least this many counts per sample.
+MIN_CUT_SPEED = 2.0
+#: Samples fitted by ``identify``: the motor moved at least this many counts per sample ...
+FIT_MIN_SPEED = 3.0
+#: ... and the command was at least this far from zero, DAC counts, for this many samples
+#: either side (the mesh changes flank at the sine's zero crossings).
+FIT_MIN_COMMAND = 250.0
+FIT_GUARD = 3
+#: A run of fitted samples shorter than this is dropped (one equation needs three samples).
+FIT_MIN_RUN = 4
+
+
+@dataclass(frozen=True)
+class NonlinearityTestRun:
+    """The dedicated test run: its log and the segments it ran.
+
+    Attributes
+    ----------
+    path : Path
+    rows : int
+    segments : tuple of dict
+        ``{"kind", "start", "end", "direction", ...}`` in sample numbers of the log.
+    meta : dict
+    """
+
+    path: Path
+    rows: int
+    segments: tuple[dict, ...]
+    meta: dict
+
+
+class _TestPolicy:
+    """The test run as a sample-loop policy: segments one after the other."""
+
+    def __init__(self, dac_range: tuple[int, int], umax: float, seed: int):
+        from ..models import prbs
+
+        self.lo, self.hi = dac_range
+        self.umax = float(umax)
+        n_sine = int(round(SINE_CYCLES * SINE_PERIOD))
+        self.dither = prbs(n_sine, amplitude=SINE_DITHER, seed=seed).values.ravel()
+        self.plan: list[tuple[str, int]] = [("ramp", +1), ("sine", +1), ("rest", 0)]
+        # a ramp right after a coast the other way starts with the mesh loaded (a clean
+        # breakaway); a step right after a coast the same way starts with the motor side on the
+        # far flank (it crosses the gap alone first)
+        for direction in (+1, -1, +1, -1, +1):
+            self.plan += [("ramp", direction), ("hold", direction), ("coast", direction),
+                          ("rest", 0)]
+        self.clean: dict[int, float] = {}
+        self.last_coast = None
+        self.segments: list[dict] = []
+        self.index = -1
+        self.prev = None
+        self.breakaway: dict[int, float] = {}
+        self._next()
+
+    def _next(self) -> None:
+        self.index += 1
+        if self.index < len(self.plan):
+            kind, direction = self.plan[self.index]
+            self.kind, self.direction = kind, direction
+            self.segments.append({"kind": kind, "direction": direction, "start": None,
+                                  "end": None})
+            self.j = 0
+            self.integral = 0.0
+            self.still = 0
+            self.run_of_motion = 0
+
+    def _moving(self, d: int, v: float) -> bool:
+        """The count moved in direction ``d`` on MOTION_SAMPLES samples in a row (now)."""
+        self.run_of_motion = self.run_of_motion + 1 if d * v >= 1.0 else 0
+        return self.run_of_motion >= MOTION_SAMPLES
+
+    def _clip(self, u: float) -> int:
+        u = max(-self.umax, min(self.umax, u))
+        return int(max(self.lo, min(self.hi, round(u))))
+
+    def __call__(self, k: int, x: np.ndarray):
+        v = 0.0 if self.prev is None else float(x[0] - self.prev[0])
+        self.prev = x.copy()
+        while self.index < len(self.plan):
+            seg = self.segments[-1]
+            if seg["start"] is None:
+                seg["start"] = k
+            u = self._command(k, v)
+            if u is not None:
+                self.j += 1
+                return self._clip(u)
+            seg["end"] = k
+            self._next()
+        return None
+
+    def _command(self, k: int, v: float):
+        """This segment's command, or None when it is over."""
+        kind, d, j = self.kind, self.direction, self.j
+        seg = self.segments[-1]
+        # the encoders count down for a positive command on the paper's rig; the loop does not
+        # assume it: the direction of motion is that of the count, and the command's sign is
+        # learned from the first ramp
+        sign = getattr(self, "command_sign", None)
+        if kind == "ramp":
+            if sign is not None and j > 0 and d * v >= 1.0 and "first_motion" not in seg:
+                seg["first_motion"] = k
+                seg["first_motion_command"] = abs(self.last_u)
+            if j > 0 and sign is None and abs(v) >= 1.0 or (
+                    sign is not None and self._moving(d, v)):
+                if sign is None:  # the first ramp: which way a positive command turns the count
+                    self.command_sign = float(np.sign(v) * np.sign(self.last_u))
+                    seg["direction"] = int(np.sign(v))
+                seg["breakaway"] = abs(self.last_u)
+                seg["after_coast"] = self.last_coast
+                if self.last_coast == -d and "first_motion_command" in seg:
+                    self.clean[d] = seg["first_motion_command"]
+                seg["moved_at"] = k
+                return None
+            if RAMP_RATE * (j + 1) > RAMP_LIMIT:
+                raise RigError(f"the rig did not move with a command of {RAMP_LIMIT} DAC counts")
+            s = 1.0 if sign is None else sign * d
+            self.last_u = s * RAMP_RATE * (j + 1)
+            return self.last_u
+        s = self.command_sign * d
+        if kind == "sine":
+            n = self.dither.size
+            if j >= n:
+                return None
+            # the last half cycle fades out, so that the rig comes to rest at the end
+            fade = min(1.0, (n - j) / (0.5 * SINE_PERIOD))
+            return fade * (s * SINE_AMPLITUDE * math.sin(2.0 * math.pi * j / SINE_PERIOD)
+                           + float(self.dither[j]))
+        if kind == "rest":
+            self.still = self.still + 1 if v == 0 else 0
+            return None if (self.still >= REST_STILL and j >= REST_STEPS) or j > 400 else 0.0
+        if kind == "hold":
+            if j >= HOLD_STEPS:
+                return None
+            err = HOLD_SPEED - d * v
+            if j == 0:
+                self.integral = self.clean.get(d, self.base)
+            self.integral += HOLD_KI * err
+            seg["target_speed"] = HOLD_SPEED
+            return s * (self.integral + HOLD_KP * err)
+        if kind == "coast":
+            if j == 0:
+                self.last_coast = d
+            return None if j >= COAST_STEPS else 0.0
+        raise AssertionError(kind)
+
+    # levels used by later segments
+    @property
+    def base(self) -> float:
+        """The highest breakaway level seen so far (a ramp that started with the pulley off
+        the motor side's flank reads high: a step above it surely breaks away)."""
+        levels = [s["breakaway"] for s in self.segments if "breakaway" in s]
+        return float(max(levels)) if levels else 0.0
+
+
+
+def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 1300.0,
+                          force: bool = False, realtime: bool | None = None,
+                          max_overruns: int = 5, seed: int = 0) -> NonlinearityTestRun:
+    """Run the dedicated test for friction, breakaway, backlash (and the linear model); log it.
+
+    Parameters
+    ----------
+    rig : Rig
+    path : path-like
+        The log (not overwritten unless ``force``).
+    umax : float, optional
+        The rig's command limit (torque saturation); no command exceeds it, so that
+        the logged command is the one the drive received.
+    force, realtime, max_overruns : optional
+        As in :func:`~deadbeat.hardware.test_run`.
+    seed : int, optional
+        Seed of the sine segment's dither.
+
+    Returns
+    -------
+    NonlinearityTestRun
+
+    Raises
+    ------
+    RigError
+        The rig did not move at :data:`RAMP_LIMIT`, or the run aborted ("the
+        nonlinearity test run aborted at sample K: " the cause, DAC at 0, the log kept).
+    MoveInterrupted
+        Ctrl-C (DAC at 0, the log intact).
+    FileExistsError
+        ``path`` exists and ``force`` is false (checked before the rig moves).
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from deadbeat.hardware import SimRig, nonlinearity_test_run
+    >>> path = os.path.join(tempfile.mkdtemp(), "nl.csv")
+    >>> with SimRig() as rig:
+    ...     run = nonlinearity_test_run(rig, path)
+    >>> sorted({s["kind"] for s in run.segments})[:3]
+    ['coast', 'hold0', 'hold1']
+    """
+    from ..models import LogWriter
+    from ._procedures import MoveInterrupted, _close_out, _failed, _rig_meta
+
+    info = rig.info()
+    if not umax > 0:
+        raise RigError(f"umax must be positive, got {umax}")
+    policy = _TestPolicy((info.dac_min, info.dac_max), umax, seed)
+    meta = {
+        "dt": info.dt,
+        "inputs": ["dac"],
+        "positions": ["motor", "load"],
+        "procedure": "nonlinearity-test-run",
+        "umax": float(umax),
+        "units": {"positions": "encoder counts", "inputs": "DAC counts", "time": "s"},
+        **_rig_meta(rig),
+    }
+    log = LogWriter(path, LOG_COLUMNS, meta, force=force)
+    log.open()
+    what = "the nonlinearity test run"
+    try:
+        rig.zero()
+        loop = SampleLoop(rig, log=log, realtime=realtime, max_overruns=max_overruns).run(
+            policy, steps=20_000)
+    except BaseException as exc:
+        fault = _failed(exc, rig, log, what, path)
+        if fault is exc:
+            raise
+        raise fault from exc
+    if _close_out(rig, log, what, path) or loop.reason == "interrupted":
+        raise MoveInterrupted(f"{what} was interrupted by Ctrl-C after {loop.samples} samples "
+                              f"(DAC at 0; log: {path})")
+    if loop.reason != "stopped":
+        raise RigError(f"{what} aborted at sample {loop.samples}: {loop.message}; DAC at 0; "
+                       f"log: {path}")
+    segments = tuple(s for s in policy.segments if s["start"] is not None)
+    # the segments go into a sidecar so that the log stays what identify reads
+    _write_segments(Path(path), segments, force=True)
+    return NonlinearityTestRun(Path(path), log.rows, segments, meta)
+
+
+def _segments_path(path: Path) -> Path:
+    return path.with_name(path.name + ".segments.json")
+
+
+def _write_segments(path: Path, segments, *, force: bool) -> None:
+    import json
+
+    from .._files import write_atomic
+
+    write_atomic(_segments_path(path), json.dumps([dict(s) for s in segments], indent=1) + "\n",
+                 force=force)
+
+
+def _read_segments(path: Path) -> list[dict]:
+    import json
+
+    p = _segments_path(path)
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise IdentificationError(f"{path}: no segment list beside it ({p.name}): identify a "
+                                  "log of deadbeat.hardware.nonlinearity_test_run") from None
+    except (OSError, ValueError) as exc:
+        raise IdentificationError(f"{p}: not a segment list: {exc}") from None
+    if not isinstance(data, list) or not all(isinstance(s, dict) and "kind" in s for s in data):
+        raise IdentificationError(f"{p}: expected a list of segments with 'kind'")
+    return data
+
+
+@dataclass(frozen=True)
+class RigIdentification:
+    """What the dedicated test run found.
+
+    Attributes
+    ----------
+    model : DiscreteModel
+        The linear model with ``meta['rig_nonlinearities']``.
+    nonlinearities : RigNonlinearities
+    linear : IdentificationResult
+        The linear fit (``identify`` on the sine segment, with the extra columns).
+    regression_coulomb : float
+        The linear fit's own (symmetric) Coulomb estimate, for comparison.
+    flights : tuple of float
+        Each coast's pulley travel to the impact (the backlash estimates), counts.
+    """
+
+    model: Any
+    nonlinearities: Any
+    linear: Any
+    regression_coulomb: float
+    flights: tuple[float, ...]
+
+    def summary(self) -> dict[str, Any]:
+        nl = self.nonlinearities
+        return {
+            "coulomb": {"increasing": nl.coulomb[0], "decreasing": nl.coulomb[1]},
+            "static": {"increasing": nl.static[0], "decreasing": nl.static[1]},
+            "backlash": nl.backlash,
+            "uncertainty": dict(nl.uncertainty),
+            "regression_coulomb": self.regression_coulomb,
+            "flights": list(self.flights),
+            "eigenvalues": [[float(z.real), float(z.imag)] for z in self.linear.eigenvalues],
+            "residual_rms": np.asarray(self.linear.residual_rms).tolist(),
+        }
+
+
+def _mean_se(values: Sequence[float]) -> tuple[float, float]:
+    a = np.asarray(values, dtype=float)
+    if a.size == 0:
+        return math.nan, math.nan
+    se = float(a.std(ddof=1) / math.sqrt(a.size)) if a.size > 1 else math.nan
+    return float(a.mean()), se
+
+
+def identify_rig_nonlinearities(path: str | os.PathLike, *, name: str = "rig-identified"
+                                ) -> RigIdentification:
+    """Fit the linear model and the nonlinearities from a :func:`nonlinearity_test_run` log.
+
+    Parameters
+    ----------
+    path : path-like
+        The log (its segment list ``PATH.segments.json`` beside it).
+    name : str, optional
+        The model's name.
+
+    Returns
+    -------
+    RigIdentification
+
+    Raises
+    ------
+    IdentificationError
+        A log without its segment list or a segment missing (named), or a fit that
+        failed (``identify``'s error).
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from deadbeat.hardware import SimRig, nonlinearity_test_run, identify_rig_nonlinearities
+    >>> path = os.path.join(tempfile.mkdtemp(), "nl.csv")
+    >>> with SimRig() as rig:
+    ...     _ = nonlinearity_test_run(rig, path)
+    >>> res = identify_rig_nonlinearities(path)
+    >>> 250 < res.nonlinearities.coulomb[0] < 400, 90 < res.nonlinearities.backlash < 150
+    (True, True)
+    """
+    from ..models import TestLog, identify, read_log
+    from ..synthesis import RigNonlinearities
+
+    path = Path(path)
+    log = read_log(path)
+    segments = _read_segments(path)
+    p = log.select(["motor", "load"]).astype(float)
+    u = log.column("dac").astype(float)
+    N = p.shape[0]
+    v = np.zeros(N)
+    v[1:] = np.diff(p[:, 0])  # v[k] = p(k) - p(k-1)
+
+    def seg_of(kind, direction=None):
+        return [s for s in segments if s["kind"] == kind and s.get("end") is not None
+                and (direction is None or s["direction"] == direction)]
+
+    first_ramp = next((s for s in segments if s["kind"] == "ramp" and "moved_at" in s), None)
+    if first_ramp is None:
+        raise IdentificationError(f"{path}: no ramp that moved the rig")
+    k = first_ramp["moved_at"]
+    command_sign = float(np.sign(v[k]) * np.sign(u[k - 1])) if k > 0 else 1.0
+
+    # 1. the linear model and the Coulomb friction: the sine segment, mesh loaded, one
+    #    direction of motion per run, the direction as a regressor column
+    sine = seg_of("sine")
+    if not sine:
+        raise IdentificationError(f"{path}: no sine segment")
+    a, b = sine[0]["start"], sine[0]["end"]
+    ok = np.zeros(N, dtype=bool)
+    ok[a + 1: b] = True
+    vn = np.zeros(N)
+    vn[:-1] = np.diff(p[:, 0])  # motion over the sample ahead
+    ok &= (np.abs(vn) >= FIT_MIN_SPEED) & (np.abs(v) >= FIT_MIN_SPEED)
+    ok[1:] &= np.sign(vn[1:]) == np.sign(vn[:-1])
+    for k in np.flatnonzero(np.abs(u) < FIT_MIN_COMMAND):
+        ok[max(0, k - FIT_GUARD): k + FIT_GUARD + 1] = False
+    run = np.zeros(N, dtype=int)
+    r = 0
+    for k in range(1, N):
+        if ok[k] and not ok[k - 1]:
+            r += 1
+        run[k] = r if ok[k] else 0
+    counts = np.bincount(run)
+    keep = [k for k in range(1, N - 1) if run[k] and counts[run[k]] >= FIT_MIN_RUN]
+    if len(keep) < 20:
+        raise IdentificationError(f"{path}: too few samples with the mesh loaded in the sine "
+                                  f"segment ({len(keep)})")
+    rows = np.array([[run[k], k, p[k, 0], p[k, 1], u[k], u[k - 1], np.sign(vn[k])]
+                     for k in keep])
+
+    def fit(rows):
+        fit_log = TestLog(["run", "sample", "motor", "load", "dac", "dac_prev", "direction"], rows,
+                          {"dt": log.meta.get("dt"), "positions": ["motor", "load"],
+                           "inputs": ["dac", "dac_prev", "direction"], "run_column": "run"},
+                          source=f"{path} (sine segment)")
+        # the drive is a rigid body on a belt: a unit eigenvalue (A v = v, positions held)
+        # exactly; a fit left free puts it a few 1e-3 off, which a plan of a few hundred
+        # samples turns into tens of counts of drift
+        res = identify(fit_log, name=name, unit_eigenvalue=True)
+        B = res.model.B
+        g = B[:2, 0] + B[:2, 1]  # the positions' response to a held command
+        # friction opposes the count's motion: the effective command is u - level * d * s,
+        # s the command sign that turns the count up; the direction column's gain is thus
+        # -level s g. Per direction, the mean one-step residual of the positions adds to it.
+        level = float(-(B[:2, 2] @ g) / (g @ g)) * command_sign
+        A = res.model.A
+        ks = rows[:, 1].astype(int)
+        X = np.column_stack([p[ks], p[ks] - p[ks - 1]])
+        pred = X @ A[:2].T + rows[:, 4:7] @ B[:2].T
+        nxt = p[ks + 1]
+        levels = {}
+        for d in (+1, -1):
+            sel = rows[:, 6] == d
+            if not np.any(sel):
+                raise IdentificationError(f"{path}: the sine segment never moved in direction {d}")
+            resid = (nxt[sel] - pred[sel]).mean(axis=0)
+            levels[d] = level - float(resid @ g / (g @ g)) * command_sign * d
+        return res, levels, level
+
+    linear, coulomb, regression = fit(rows)
+    # standard errors by the jackknife over the runs (leave one run out)
+    ids = np.unique(rows[:, 0])
+    jack = []
+    for i in ids:
+        sel = rows[:, 0] != i
+        if np.count_nonzero(sel) >= 20:
+            try:
+                jack.append(fit(rows[sel])[1])
+            except IdentificationError:
+                continue
+    coulomb_se = {}
+    for d in (+1, -1):
+        vals = np.array([j[d] for j in jack])
+        nj = vals.size
+        coulomb_se[d] = float(math.sqrt((nj - 1) / nj * np.sum((vals - vals.mean()) ** 2))) \
+            if nj > 1 else math.nan
+    B = linear.model.B
+
+    # 2. breakaway: ramps started with the mesh loaded in their direction (after a coast the
+    #    other way), at the first count of motion
+    static, static_se = {}, {}
+    for d in (+1, -1):
+        levels = [float(s["breakaway"]) for s in seg_of("ramp", d)
+                  if s.get("after_coast") == -d and "breakaway" in s]
+        if not levels:
+            raise IdentificationError(f"{path}: no breakaway ramp in direction {d} that started "
+                                      "with the mesh loaded")
+        static[d], se = _mean_se(levels)
+        # the level at which the motion persisted (MOTION_SAMPLES): an upper bound of the
+        # breakaway by the ramp's rise over those samples
+        static_se[d] = max(se if math.isfinite(se) else 0.0, RAMP_RATE * MOTION_SAMPLES)
+        static[d] = max(static[d], coulomb[d])  # breakaway is never below the kinetic level
+
+    # 3. backlash: the coasts after steady holds
+    flights = []
+    for s in seg_of("coast"):
+        d, a, b = s["direction"], s["start"], s["end"]
+        before = d * v[a - 1: a + 1]
+        if before.size < 2 or np.min(before) < MIN_CUT_SPEED:
+            continue  # not moving at the cut: the mesh may not have been loaded
+        post = d * np.diff(p[a: b + 1, 0])  # speed over each sample after the cut
+        if post.size < 3:
+            continue
+        # the belt first swings the light pulley back and forth; the impact is the first
+        # sharp drop after the flight's fastest sample
+        top = int(np.argmax(post))
+        hit = next((i for i in range(max(top, 1) + 1, post.size)
+                    if post[i - 1] > IMPACT_SPEED and post[i] <= STOPPED_SPEED), None)
+        if hit is not None:
+            flights.append(float(post[:hit].sum()))
+    if not flights:
+        raise IdentificationError(f"{path}: no coast reached the motor side's other flank "
+                                  "(the backlash); hold the speed steady before the cut")
+    backlash, backlash_se = _mean_se(flights)
+    if not math.isfinite(backlash_se):
+        backlash_se = HOLD_SPEED / 2.0
+
+    def pair(dct):
+        return (dct[+1], dct[-1])
+
+    nl = RigNonlinearities(
+        pair(coulomb), pair(static), backlash, B[:, 1],
+        uncertainty={"coulomb": list(pair(coulomb_se)), "static": list(pair(static_se)),
+                     "backlash": backlash_se},
+        source=path.name)
+    m = linear.model
+    meta = dict(m.meta)
+    meta["rig_nonlinearities"] = nl.to_meta()
+    meta["dac_limit"] = float(log.meta.get("umax", 1300.0))
+    model = m.replace(B=B[:, :1], inputs=("dac",), meta=meta)
+    return RigIdentification(model, nl, linear, abs(regression), tuple(flights))
+
+
+def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | None = None,
+                 umax: float = 1300.0, force: bool = False, realtime: bool | None = None,
+                 max_overruns: int = 5) -> RigIdentification:
+    """Run :func:`nonlinearity_test_run`, identify, and save the model file ``out``.
+
+    Parameters
+    ----------
+    rig : Rig
+    out : path-like
+        The model JSON (with ``meta['rig_nonlinearities']``), not overwritten unless ``force``.
+    log : path-like, optional
+        The test run's log (default: ``out`` with ``.test.csv``).
+    umax, force, realtime, max_overruns : optional
+        As in :func:`nonlinearity_test_run`.
+
+    Returns
+    -------
+    RigIdentification
+
+    Raises
+    ------
+    FileExistsError
+        ``out`` or the log exists and ``force`` is false (before the rig moves).
+    RigError, IdentificationError
+        As in :func:`nonlinearity_test_run` and :func:`identify_rig_nonlinearities`.
+    """
+    out = Path(out)
+    log = out.with_suffix(".test.csv") if log is None else Path(log)
+    if out.exists() and not force:
+        raise FileExistsError(f"{out} exists; pass force=True (--force) to overwrite it")
+    nonlinearity_test_run(rig, log, umax=umax, force=force, realtime=realtime,
+                          max_overruns=max_overruns)
+    res = identify_rig_nonlinearities(log)
+    res.model.save(out, force=force)
+    return res
