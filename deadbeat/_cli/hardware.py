@@ -299,6 +299,64 @@ def test_run_cmd(
     emit(data, human, as_json)
 
 
+@rig_app.command("identify")
+@cli_errors
+def identify_cmd(
+    output: Path = typer.Option(..., "-o", "--output",
+                                help="The model JSON to write (with its friction and backlash)."),
+    log: Path = typer.Option(None, "--log", help="The test run's log (default: OUTPUT with "
+                             ".test.csv)."),
+    port: str = PORT_OPTION,
+    config: Path = CONFIG_OPTION,
+    dt: float = RIG_DT_OPTION,
+    umax: float = typer.Option(1300.0, "--umax", help="The rig's command limit (torque "
+                               "saturation), DAC counts: no test command exceeds it."),
+    realtime: bool = REALTIME_OPTION,
+    max_overruns: int = OVERRUNS_OPTION,
+    timeout: float = TIMEOUT_OPTION,
+    retries: int = RETRIES_OPTION,
+    watchdog: float = WATCHDOG_OPTION,
+    top_speed: float = TOP_SPEED_OPTION,
+    force: bool = FORCE_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """The rig's linear model, Coulomb friction, breakaway and backlash from a short test run.
+
+    The model file feeds 'deadbeat rig move --controller saturating', which then runs the
+    rig controller (friction compensation, backlash take-up). About 7 s of rig time.
+    """
+    from ..hardware import identify_rig
+
+    if not umax > 0:
+        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
+    at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
+    log_path = output.with_suffix(".test.csv") if log is None else log
+    for path in (output, log_path):
+        if path.exists() and not force:
+            raise FileExistsError(f"{path} exists; pass --force to overwrite it")
+    with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
+                                  max_overruns=max_overruns, watchdog=watchdog,
+                                  top_speed=top_speed)) as rig:
+        res = identify_rig(rig, output, log=log_path, umax=umax, force=force,
+                           realtime=realtime or None, max_overruns=max_overruns)
+    data = {"model": str(output), "log": str(log_path), **res.summary()}
+
+    def human(con):
+        nl = res.nonlinearities
+        se = nl.uncertainty
+        con.print(f"rig model: {output} (test run: {log_path})")
+        con.print(f"  Coulomb friction {nl.coulomb[0]:.0f} +- {se['coulomb'][0]:.0f} / "
+                  f"{nl.coulomb[1]:.0f} +- {se['coulomb'][1]:.0f} DAC counts "
+                  "(count increasing / decreasing)")
+        con.print(f"  breakaway at most {nl.static[0]:.0f} / {nl.static[1]:.0f} DAC counts")
+        con.print(f"  backlash {nl.backlash:.1f} +- {se['backlash']:.1f} counts "
+                  f"({len(res.flights)} coasts)")
+        con.print(f"next: deadbeat rig move --controller saturating --model {output} "
+                  "--target 3000,1000")
+
+    emit(data, human, as_json)
+
+
 @rig_app.command("move")
 @cli_errors
 def move_cmd(
@@ -309,7 +367,9 @@ def move_cmd(
                               help="Model JSON (e.g. from 'deadbeat identify') or built-in "
                               "name; needed for all but --controller pd."),
     controller: str = typer.Option("pd", "--controller",
-                                   help="pd, deadbeat, saturating or shaped."),
+                                   help="pd, deadbeat, saturating or shaped (saturating with a "
+                                   "model from 'deadbeat rig identify': the rig controller, "
+                                   "friction compensation and backlash take-up)."),
     duration: float = typer.Option(10.0, "--duration", help="Longest run, s (at most "
                                    f"{MAX_RUN_SAMPLES:,} samples)."),
     port: str = PORT_OPTION,
@@ -324,7 +384,9 @@ def move_cmd(
                               help="PD gains (pd, shaped) on motor position error and difference."),
     horizon: int = typer.Option(None, "--horizon",
                                 help="Saturating controller's terminal horizon, samples "
-                                "(default: 1.1 belt periods of the model)."),
+                                "(default: 1.1 belt periods of the model); with a rig model "
+                                "(deadbeat rig identify) the rig controller's tracking "
+                                "horizon (default 0.75 belt periods)."),
     mode: str = typer.Option("robust", "--mode",
                              help="Saturating controller's mode: robust or time-optimal."),
     travel: float = typer.Option(86400.0, "--travel",
@@ -340,8 +402,10 @@ def move_cmd(
 ) -> None:
     """A verification move: runs until the error settles or --duration runs out.
 
-    A move that aborts (a lost link, a safety stop, a trip of the board's watchdog)
-    exits 1 with one sentence: the cause first, what the shutdown did, the log.
+    --json adds to the settle step and errors the settle time in s and the minimum-time
+    bound of the rig's linear model (bound_steps). A move that aborts (a lost link, a
+    safety stop, a trip of the board's watchdog) exits 1 with one sentence: the cause
+    first, what the shutdown did, the log.
     """
     from ..hardware import CONTROLLERS, move
 
@@ -394,8 +458,11 @@ def move_cmd(
         else:
             how = "did not settle within the duration"
         err = ", ".join(f"{e:+.0f}" for e in res.final_error)
+        bound = "" if res.bound_steps is None else (
+            f"; minimum-time bound {res.bound_steps} samples"
+            + ("" if res.times_bound is None else f" ({res.times_bound:.2f} x bound)"))
         con.print(f"{controller} move to {aim[0]:g},{aim[1]:g}: {how}; final error {err} counts; "
-                  f"peak command {res.peak_command}")
+                  f"peak command {res.peak_command}{bound}")
         con.print(f"timing: {_timing_line(data['timing'])}")
         if output is not None:
             con.print(f"log: {output}")
@@ -454,11 +521,17 @@ def session_cmd(
     def human(con):
         con.print(f"session in {res.out_dir}: belt period {res.belt_period:.3f} s identified "
                   f"from {res.test_run.rows} samples")
+        if res.rig_identification is not None:
+            nl = res.rig_identification.nonlinearities
+            con.print(f"  friction {nl.coulomb[0]:.0f} / {nl.coulomb[1]:.0f} DAC counts, "
+                      f"backlash {nl.backlash:.0f} counts (rig model {res.rig_model_path})")
         for name, mv in res.moves.items():
             s = "settled" if mv.settled_step is not None else (
                 "limit cycle" if mv.limit_cycle else "not settled")
             err = ", ".join(f"{e:+.0f}" for e in mv.final_error)
-            con.print(f"  {name:<11} {s:<12} final error {err} counts, peak {mv.peak_command}")
+            xb = "" if mv.times_bound is None else f", {mv.times_bound:.1f} x bound"
+            con.print(f"  {name:<11} {s:<12} final error {err} counts, peak {mv.peak_command}"
+                      f"{xb}")
         for note in res.notes:
             con.print(f"  note: {note}")
         con.print(f"report: {res.report}")

@@ -39,6 +39,10 @@ from ._loop import (
 )
 from ._rig import Rig
 
+#: A model's meta key that makes ``move(controller="saturating")`` the rig controller (the
+#: synthesis layer's RIG_NONLINEARITIES_KEY, repeated so that the drivers load no synthesis).
+RIG_NONLINEARITIES_KEY = "rig_nonlinearities"
+
 if TYPE_CHECKING:
     from ..models import DiscreteModel
 
@@ -64,6 +68,8 @@ __all__ = [
     "wait_for_rest",
     "rig_terminal_horizon",
     "TERMINAL_BELT_PERIODS",
+    "verification_table",
+    "nonlinearity_table",
 ]
 
 class MoveInterrupted(RigError):
@@ -395,6 +401,13 @@ class MoveResult:
     timing : TimingStats
     tol : float
     log : Path or None
+    meta : dict
+        The log's header (the controller's settings).
+    bound_steps : int or None
+        The minimum time of the move on the rig's linear model at the command limit
+        (:func:`~deadbeat.hardware.linear_bound_steps`), samples.
+    bound_source : str
+        ``"rig"`` (the rig's own linear model), ``"model"`` (the design model) or ``"none"``.
     """
 
     controller: str
@@ -410,6 +423,20 @@ class MoveResult:
     tol: float
     log: Path | None = None
     meta: dict = field(default_factory=dict)
+    bound_steps: int | None = None
+    bound_source: str = "none"
+
+    @property
+    def settle_time(self) -> float | None:
+        """``settled_step`` in s (None: not settled)."""
+        return None if self.settled_step is None else self.settled_step * self.timing.dt
+
+    @property
+    def times_bound(self) -> float | None:
+        """The settle time in multiples of the minimum-time bound (None: either missing)."""
+        if self.settled_step is None or not self.bound_steps:
+            return None
+        return self.settled_step / self.bound_steps
 
     @property
     def overshoot(self) -> np.ndarray:
@@ -428,8 +455,11 @@ class MoveResult:
             "controller": self.controller,
             "target": self.target.tolist(),
             "settled_step": self.settled_step,
-            "settled_time": None if self.settled_step is None
-            else self.settled_step * self.timing.dt,
+            "settled_time": self.settle_time,
+            "settle_time": self.settle_time,
+            "bound_steps": self.bound_steps,
+            "bound_source": self.bound_source,
+            "times_bound": self.times_bound,
             "final_error": self.final_error.tolist(),
             "peak_command": self.peak_command,
             "limit_cycle": self.limit_cycle,
@@ -514,6 +544,17 @@ def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_k
 
         g = deadbeat_gain(model.A, model.B)
         return LinearFeedback(g.G), None, {"gains": np.asarray(g.G).tolist(), "index": g.index}
+    if kind == "saturating" and RIG_NONLINEARITIES_KEY in model.meta:
+        # the rig's nonlinearities are known (deadbeat rig identify): the controller that knows
+        # them; the linear saturating controller below is for a model without them
+        from ..synthesis import FrictionBacklashController
+
+        ctrl = FrictionBacklashController(model, umax=umax, feedback_horizon=horizon)
+        nl = ctrl.nonlinearities
+        return ctrl, None, {"umax": umax, "rig_controller": "friction-backlash",
+                            "feedback_horizon": ctrl.feedback_horizon,
+                            "coulomb": list(nl.coulomb), "static": list(nl.static),
+                            "backlash": nl.backlash}
     if kind == "saturating":
         from ..synthesis import SaturatingController
 
@@ -524,7 +565,8 @@ def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_k
         # frequency, and the plain law over TERMINAL_BELT_PERIODS is what settles there.
         ctrl = SaturatingController(model, umax=umax, mode=mode, terminal_horizon=horizon,
                                     uncertainty=None)
-        return ctrl, None, {"umax": umax, "mode": mode, "terminal_horizon": horizon,
+        return ctrl, None, {"umax": umax, "rig_controller": "linear", "mode": mode,
+                            "terminal_horizon": horizon,
                             "terminal_gain": np.asarray(ctrl.terminal_gain).tolist()}
     if kind == "shaped":
         from ..synthesis import input_shaper
@@ -561,7 +603,11 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     controller : {"pd", "deadbeat", "saturating", "shaped"}
         ``pd``: the paper's PD law; ``deadbeat``: ``u = sat(g e)``, the paper's
         deadbeat feedback (``deadbeat_gain``), limited only by the DAC;
-        ``saturating``: the saturation-aware terminal controller, limited to ``umax``;
+        ``saturating``: the saturation-aware terminal controller, limited to ``umax``:
+        with the rig's nonlinearities in the model's meta (``deadbeat rig identify``)
+        the rig controller (:class:`~deadbeat.synthesis.FrictionBacklashController`:
+        friction compensation, backlash take-up, tracking of a shaped plan), else
+        the linear :class:`~deadbeat.synthesis.SaturatingController`;
         ``shaped``: the PD law tracking a target stepped through an input shaper.
     duration : float, optional
         Longest run, s (default 10).
@@ -578,7 +624,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     horizon : int, optional
         The saturating controller's terminal horizon, samples (default
         :func:`rig_terminal_horizon`: 1.1 belt periods, gentle enough for the
-        gearhead's backlash and stiction).
+        gearhead's backlash and stiction); for the rig controller, its tracking
+        law's horizon (default three quarters of a belt period).
     mode : {"robust", "time-optimal"}, optional
         The saturating controller's mode.
     shaper : {"zv", "zvd", "ei"}, optional
@@ -708,10 +755,13 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     limit_cycle = settled_step is None and detect_limit_cycle(loop.counts, target_arr, tol=tol,
                                                               window=lc_window)
     peak = int(np.abs(loop.commands).max()) if loop.commands.size else 0
+    from ._rig_control import linear_bound_steps
+
+    bound, source = linear_bound_steps(rig, model, target_arr - start, umax)
     return MoveResult(controller, target_arr, settled_step,
                       (loop.counts[-1] - target_arr), peak, limit_cycle, loop.reason,
                       loop.counts, loop.commands, loop.timing, float(tol),
-                      None if log is None else Path(log), meta)
+                      None if log is None else Path(log), meta, bound, source)
 
 
 # Session ----------------------------------------------------------------------------------
@@ -738,6 +788,12 @@ class SessionResult:
     notes : tuple of str
         What the operator should know: spurious test-run rows skipped, a verification
         move that aborted (say, a controller too slow for the sample period) and why.
+    rig_identification : RigIdentification or None
+        The nonlinearities (Coulomb friction, breakaway, backlash) from the dedicated
+        test run (:func:`~deadbeat.hardware.identify_rig`); None if it failed (a note
+        says why).
+    rig_model_path : Path or None
+        ``rig-model.json``: the model with them, which the saturating move ran.
     """
 
     out_dir: Path
@@ -749,10 +805,15 @@ class SessionResult:
     moves: dict
     report: Path
     notes: tuple[str, ...]
+    rig_identification: Any = None
+    rig_model_path: Path | None = None
 
     def summary(self) -> dict[str, Any]:
         ident = self.identification
+        rig = self.rig_identification
         return {
+            "rig_model": None if self.rig_model_path is None else str(self.rig_model_path),
+            "nonlinearities": None if rig is None else rig.summary(),
             "out_dir": str(self.out_dir),
             "test_run_log": str(self.test_run.path),
             "model": str(self.model_path),
@@ -776,21 +837,69 @@ def oscillation_period(model: DiscreteModel) -> float:
 
 
 def _plot_move(moves: dict, target, dt):
+    """Motor and load positions beside each other, and the command, against time."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(7.5, 5.0))
-    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    fig = Figure(figsize=(9.0, 6.0))
+    axes = fig.subplots(2, 2, sharex=True)
+    (ax_m, ax_l), (ax_u, ax_e) = axes
     for name, mv in moves.items():
         t = np.arange(mv.counts.shape[0]) * dt
-        ax1.plot(t, mv.counts[:, 0], label=name, lw=1)
-        ax2.step(np.arange(mv.commands.shape[0]) * dt, mv.commands[:, 0], where="post", lw=1,
-                 label=name)
-    ax1.axhline(target[0], color="k", lw=0.5, ls="--")
-    ax1.set_ylabel("motor, counts")
-    ax2.set_ylabel("command, DAC counts")
-    ax2.set_xlabel("time, s")
-    ax1.legend(loc="best", fontsize=8)
+        ax_m.plot(t, mv.counts[:, 0], label=name, lw=1)
+        ax_l.plot(t, mv.counts[:, 1], label=name, lw=1)
+        ax_u.step(np.arange(mv.commands.shape[0]) * dt, mv.commands[:, 0], where="post", lw=1,
+                  label=name)
+        ax_e.plot(t, mv.counts[:, 1] - target[1], label=name, lw=1)
+    ax_m.axhline(target[0], color="k", lw=0.5, ls="--")
+    ax_l.axhline(target[1], color="k", lw=0.5, ls="--")
+    ax_e.axhline(0.0, color="k", lw=0.5, ls="--")
+    ax_e.set_ylim(-50, 50)
+    ax_m.set_ylabel("motor position, counts")
+    ax_l.set_ylabel("load position, counts")
+    ax_u.set_ylabel("command, DAC counts")
+    ax_e.set_ylabel("load error, counts (+-50)")
+    for ax in axes[1]:
+        ax.set_xlabel("time, s")
+    ax_m.legend(loc="best", fontsize=8)
+    fig.tight_layout()
     return fig
+
+
+def nonlinearity_table(ident) -> tuple[list[str], list[list]]:
+    """The identified nonlinearities with their standard errors (a report table)."""
+    nl = ident.nonlinearities
+    se = nl.uncertainty
+    head = ["quantity", "increasing count", "decreasing count", "unit"]
+
+    def pm(values, errors):
+        return [f"{v:.1f} +- {e:.1f}" for v, e in zip(values, errors, strict=True)]
+
+    rows = [["Coulomb friction", *pm(nl.coulomb, se.get("coulomb", (0, 0))), "DAC counts"],
+            ["breakaway (at most)", *pm(nl.static, se.get("static", (0, 0))), "DAC counts"],
+            ["backlash", f"{nl.backlash:.1f} +- {float(se.get('backlash', 0.0)):.1f}", "",
+             "motor encoder counts"]]
+    return head, rows
+
+
+def verification_table(moves: dict, dt: float) -> tuple[list[str], list[list]]:
+    """The verification moves side by side: time to settle beside the minimum-time bound.
+
+    Columns: the controller, the time to settle (s), the linear model's minimum time
+    at the command limit (samples) and the settle time in multiples of it ("x bound"),
+    the final error of the motor and of the load, the peak command and whether the
+    move limit-cycled.
+    """
+    head = ["controller", "time to settle (s)", "bound (samples)", "x bound",
+            "final error motor / load (counts)", "peak command", "limit cycle"]
+    rows = []
+    for k, v in moves.items():
+        rows.append([
+            k, "-" if v.settle_time is None else f"{v.settle_time:.3f}",
+            "-" if v.bound_steps is None else v.bound_steps,
+            "-" if v.times_bound is None else f"{v.times_bound:.2f}",
+            " / ".join(f"{e:+.0f}" for e in v.final_error), v.peak_command,
+            "yes" if v.limit_cycle else "no"])
+    return head, rows
 
 
 def _plot_fit(log_path, model: DiscreteModel):
@@ -828,7 +937,11 @@ def _link_alive(rig: Rig) -> bool:
 def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (3000, 1000),
             duration: float = 3.0, umax: float = 1300.0, force: bool = False,
             realtime: bool | None = None, test_run_options: dict | None = None) -> SessionResult:
-    """Test run, robust identification, deadbeat gains, verification moves and a report.
+    """Test runs, identification, deadbeat gains, verification moves and a report.
+
+    The paper's test run gives the linear model of the PD, deadbeat and shaped
+    moves; the dedicated test run (:func:`~deadbeat.hardware.identify_rig`) the
+    friction and backlash of the saturating move's rig controller.
 
     Parameters
     ----------
@@ -880,11 +993,24 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     model_path = model.save(out / "model.json", force=force)
     period = oscillation_period(model)
     gain = deadbeat_gain(model.A, model.B)
+    # the nonlinearities, from their own short test run, for the saturating move
+    from ..errors import IdentificationError
+    from ._rig_control import identify_rig
+
+    rig_ident = rig_model_path = None
+    try:
+        rig_ident = identify_rig(rig, out / "rig-model.json", log=out / "rig-test-run.csv",
+                                 umax=umax, force=force, realtime=realtime)
+        rig_model_path = out / "rig-model.json"
+    except IdentificationError as exc:
+        notes.append(f"the rig's nonlinearities could not be identified ({exc}); the saturating "
+                     "move ran the linear saturating controller")
     moves: dict[str, MoveResult] = {}
     aborted: dict[str, str] = {}
     for kind in ("pd", "deadbeat", "saturating", "shaped"):
+        design = rig_ident.model if kind == "saturating" and rig_ident is not None else model
         try:
-            moves[kind] = move(rig, model, target=target, controller=kind, duration=duration,
+            moves[kind] = move(rig, design, target=target, controller=kind, duration=duration,
                                log=out / f"move-{kind}.csv", force=force, umax=umax,
                                realtime=realtime)
         except MoveInterrupted:
@@ -909,21 +1035,24 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
                for z in ident.eigenvalues])
     rep.figure(_plot_fit(run.path, model), "fit.png",
                caption="Test-run data and the identified model's prediction (Figs. 4-7).")
+    if rig_ident is not None:
+        rep.section("Friction and backlash")
+        rep.text(f"From the dedicated test run (`rig-test-run.csv`, "
+                 f"{rig_ident.linear.samples} samples fitted); the saturating move ran the rig "
+                 f"controller on `rig-model.json`.")
+        rep.table(*nonlinearity_table(rig_ident))
     rep.section("Deadbeat gain")
     rep.table(["g1", "g2", "g3", "g4"], [list(np.asarray(gain.G).ravel())])
     rep.section("Verification moves")
-    rep.table(["controller", "settled step", "final error (counts)", "peak command",
-               "limit cycle"],
-              [[k, "-" if v.settled_step is None else v.settled_step,
-                ", ".join(f"{e:+.0f}" for e in v.final_error), v.peak_command,
-                "yes" if v.limit_cycle else "no"] for k, v in moves.items()])
+    rep.table(*verification_table(moves, dt))
     rep.figure(_plot_move(moves, target, dt), "moves.png",
-               caption="Motor position and command of each verification move (Figs. 8-9).")
+               caption="Motor and load positions and the command of each verification move "
+                       "(Figs. 8-9), counts against s.")
     for note in notes:
         rep.text(f"Note: {note}.")
     report = rep.write(out, force=True)
     result = SessionResult(out, run, ident, model_path, period, np.asarray(gain.G), moves, report,
-                           tuple(notes))
+                           tuple(notes), rig_ident, rig_model_path)
     if aborted:
         raise MoveAborted(f"{'; '.join(aborted.values())}; the other moves and the report are in "
                           f"{out}", moves=aborted, result=result)

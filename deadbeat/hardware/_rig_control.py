@@ -55,7 +55,9 @@ __all__ = [
     "nonlinearity_test_run",
     "identify_rig_nonlinearities",
     "identify_rig",
+    "linear_bound_steps",
     "HOLD_SPEED",
+    "MAX_BOUND_STEPS",
 ]
 
 #: Breakaway ramps rise by this many DAC counts per sample: the breakaway level is known to
@@ -630,3 +632,62 @@ def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | N
     res = identify_rig_nonlinearities(log)
     res.model.save(out, force=force)
     return res
+
+
+#: The minimum-time bound is searched up to this many samples (10 s at 5 ms); a move that
+#: needs longer has no bound reported.
+MAX_BOUND_STEPS = 2048
+
+
+def linear_bound_steps(rig: Rig, model, displacement: Sequence[float], umax: float
+                       ) -> tuple[int | None, str]:
+    """The minimum time of a rest-to-rest move on the rig's linear model at ``umax``, samples.
+
+    The rig's own linear model when it has one (a :class:`SimRig`: the
+    configuration's rigid gear mesh, no friction, no backlash), else the design
+    ``model`` (counts); the exact structured search of the saturating controller
+    (:class:`~deadbeat.synthesis.SaturatingDual`, equal to the LP's minimum time).
+
+    Returns
+    -------
+    (int or None, str)
+        The bound (None: no linear model, or beyond :data:`MAX_BOUND_STEPS`) and
+        which model it is of (``"rig"``, ``"model"`` or ``"none"``).
+
+    Examples
+    --------
+    >>> from deadbeat.hardware import SimRig
+    >>> from deadbeat.hardware import linear_bound_steps
+    >>> with SimRig() as rig:
+    ...     linear_bound_steps(rig, None, [3000, 1000], 1300.0)
+    (28, 'rig')
+    """
+    from ..synthesis import SaturatingDual
+
+    d = np.asarray(displacement, dtype=float).reshape(-1)
+    config = getattr(rig, "config", None)
+    if config is not None and hasattr(config, "linear_model"):
+        from ..models import ContinuousModel
+
+        Ac, Bc = config.linear_model()
+        dm = ContinuousModel(Ac, Bc).discretize(rig.info().dt)
+        scale = config.encoder_sign * config.counts_per_rev / (2.0 * math.pi)
+        A, B = dm.A, dm.B
+        x0 = np.array([-d[0] / scale, 0.0, -d[1] / scale, 0.0])
+        source = "rig"
+    elif model is not None:
+        A, B = model.A, model.B
+        x0 = np.concatenate([-d, np.zeros(A.shape[0] - d.size)])
+        source = "model"
+    else:
+        return None, "none"
+    if not np.any(x0):
+        return 0, source
+    H = 64
+    while H <= MAX_BOUND_STEPS:
+        dual = SaturatingDual(A, B, [float(umax)], horizon=H, index=A.shape[0])
+        found = dual.search(dual.targets(x0 / dual.x_scale), budget=10 * H)
+        if found.horizon is not None:
+            return int(found.horizon), source
+        H *= 2
+    return None, source
