@@ -4,9 +4,11 @@
 2. identification in robust mode, with the model-against-data plots (Figs. 4-7);
 3. the deadbeat gain and what saturation at the rig's real limit does to it
    (onset, describing-function candidates, the certified region);
-4. verification moves: PD, deadbeat, the saturation-aware controller and an
-   input-shaped move, side by side;
-5. the controller exported as C, compiled and checked against Python;
+3b. the rig's friction and backlash from their own short test run
+   (:func:`~deadbeat.hardware.identify_rig`);
+4. verification moves: PD, deadbeat, the saturation-aware rig controller and an
+   input-shaped move, side by side, each beside the minimum-time bound;
+5. the controllers exported as C, compiled and checked against Python;
 6. a report (``report.html``, self-contained, and ``report.md``) with the model,
    gain and logs beside it.
 """
@@ -34,9 +36,11 @@ from ._procedures import (
     _plot_fit,
     _plot_move,
     move,
+    nonlinearity_table,
     oscillation_period,
     rig_terminal_horizon,
     test_run,
+    verification_table,
 )
 from ._rig import Rig
 
@@ -258,14 +262,40 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
                       caption="F(w_N): the describing-function frequency condition")
         lap("analysis")
 
+        # 3b. the nonlinearities, for the saturating move's rig controller
+        notes: list[str] = []
+        say("friction and backlash")
+        from ._rig_control import identify_rig
+
+        rig_ident = None
+        try:
+            rig_ident = identify_rig(rig, out / "rig-model.json", log=out / "rig-test-run.csv",
+                                     umax=DEMO_UMAX, force=True)
+        except DeadbeatError as exc:
+            if isinstance(exc, RigError) and not _link_alive(rig):
+                raise
+            notes.append(f"the rig's nonlinearities could not be identified ({exc}); the "
+                         "saturating move ran the linear saturating controller")
+        if rig_ident is not None:
+            report.section("3b. Friction and backlash")
+            report.text(
+                "The linear model cannot see what makes the rig hard to stop. A short "
+                "dedicated test run (`rig-test-run.csv`: a slow sine with a dither for the "
+                "model, breakaway ramps, velocity holds cut to let the pulley coast across "
+                "the gearhead's backlash) measures them; `rig-model.json` holds them for the "
+                "rig controller (deadbeat.synthesis.FrictionBacklashController), which the "
+                "saturating move runs.")
+            report.table(*nonlinearity_table(rig_ident))
+        lap("nonlinearities")
+
         # 4. verification moves
         moves: dict[str, MoveResult] = {}
-        notes: list[str] = []
         aborted: dict[str, str] = {}
         for kind in CONTROLLERS:
             say(f"{kind} move")
+            design = rig_ident.model if kind == "saturating" and rig_ident is not None else model
             try:
-                moves[kind] = move(rig, model, target=DEMO_TARGET, controller=kind,
+                moves[kind] = move(rig, design, target=DEMO_TARGET, controller=kind,
                                    duration=DEMO_MOVE_DURATION, log=out / f"move-{kind}.csv",
                                    force=True, umax=DEMO_UMAX)
             except MoveInterrupted:
@@ -283,18 +313,18 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
         report.section("4. Verification moves")
         report.text(f"Each move aims at {DEMO_TARGET[0]:.0f} motor and {DEMO_TARGET[1]:.0f} "
                     f"load counts from rest, for at most {DEMO_MOVE_DURATION:g} s; settled "
-                    "means every position within 25 counts (stiction and backlash allow no "
-                    "closer for a fixed-gain law) and at rest for 0.25 s. Residual vibration: "
-                    "half the peak-to-peak of the load over the last 0.5 s.")
-        report.table(["controller", "time to settle (s)", "peak command", "residual vibration "
-                      "(counts)", "final error (counts)", "limit cycle"],
-                     [[k, "-" if v.settled_step is None else f"{v.settled_step * dt:.3f}",
-                       v.peak_command, f"{_residual_vibration(v, dt):.0f}",
-                       ", ".join(f"{e:+.0f}" for e in v.final_error),
-                       "yes" if v.limit_cycle else "no"] for k, v in moves.items()])
+                    "means every position within 25 counts and at rest for 0.25 s. The "
+                    "bound is the minimum time of the rig's own linear model (no friction, "
+                    f"no backlash) at {DEMO_UMAX:.0f} DAC counts; x bound is the settle time "
+                    "in multiples of it. Residual vibration: half the peak-to-peak of the "
+                    "load over the last 0.5 s.")
+        head, rows = verification_table(moves, dt)
+        report.table(head + ["residual vibration (counts)"],
+                     [row + [f"{_residual_vibration(v, dt):.0f}"]
+                      for row, v in zip(rows, moves.values(), strict=True)])
         report.figure(_plot_move(moves, DEMO_TARGET, dt), "moves.png",
-                      caption="Motor position and command of each move (the paper's Figs. "
-                              "8-9)")
+                      caption="Motor and load positions and the command of each move (the "
+                              "paper's Figs. 8-9), counts against s")
         for note in notes:
             report.text(f"Note: {note}.")
 
@@ -302,7 +332,8 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
     export_checks: dict[str, str] = {}
     if export:
         say("C export")
-        export_checks = _export_section(report, model, out)
+        export_checks = _export_section(report, model, out,
+                                        None if rig_ident is None else rig_ident.model)
         lap("C export")
 
     report.section("Files")
@@ -324,8 +355,8 @@ def _rig_saturating(model):
                                 terminal_horizon=rig_terminal_horizon(model))
 
 
-def _export_section(report, model, out: Path) -> dict[str, str]:
-    from ..synthesis import check_export, export_c
+def _export_section(report, model, out: Path, rig_model=None) -> dict[str, str]:
+    from ..synthesis import FrictionBacklashController, check_export, export_c
 
     report.section("5. The controller as C")
     e0 = [-DEMO_TARGET[0], -DEMO_TARGET[1], 0.0, 0.0]
@@ -334,12 +365,18 @@ def _export_section(report, model, out: Path) -> dict[str, str]:
     for controller in ("deadbeat", "saturating"):
         try:
             reference = exported = None
-            if controller == "saturating":
+            design, kind = model, controller
+            if controller == "saturating" and rig_model is not None:
+                # the controller the rig's saturating move ran: the rig controller
+                design, kind = rig_model, "rig"
+                exported, reference = (FrictionBacklashController(rig_model, umax=DEMO_UMAX)
+                                       for _ in range(2))
+            elif controller == "saturating":
                 # the controller the rig's saturating move ran (see rig_terminal_horizon)
                 exported, reference = (_rig_saturating(model) for _ in range(2))
-            result = export_c(model, controller=controller, out_dir=out / f"c-{controller}",
+            result = export_c(design, controller=kind, out_dir=out / f"c-{controller}",
                               umax=DEMO_UMAX, force=True, x0=e0, saturating=exported)
-            check = check_export(result, model, reference=reference, x0=e0)
+            check = check_export(result, design, reference=reference, x0=e0)
         except (ImportError, DeadbeatError) as exc:
             checks[controller] = f"not exported: {exc}"
             rows.append([controller, "-", "-", checks[controller]])

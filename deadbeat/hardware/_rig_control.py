@@ -203,8 +203,11 @@ class _TestPolicy:
             if sign is not None and j > 0 and d * v >= 1.0 and "first_motion" not in seg:
                 seg["first_motion"] = k
                 seg["first_motion_command"] = abs(self.last_u)
-            if j > 0 and sign is None and abs(v) >= 1.0 or (
-                    sign is not None and self._moving(d, v)):
+            if sign is None and j > 0 and abs(v) >= 1.0 and self.run_of_motion == 0:
+                self.first_sign = float(np.sign(v))
+            moved = (sign is None and j > 0 and self._moving(getattr(self, "first_sign", 0.0), v)
+                     ) or (sign is not None and self._moving(d, v))
+            if moved:
                 if sign is None:  # the first ramp: which way a positive command turns the count
                     self.command_sign = float(np.sign(v) * np.sign(self.last_u))
                     seg["direction"] = int(np.sign(v))
@@ -299,7 +302,7 @@ def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 13
     ['coast', 'hold0', 'hold1']
     """
     from ..models import LogWriter
-    from ._procedures import MoveInterrupted, _close_out, _failed, _rig_meta
+    from ._procedures import MoveInterrupted, _close_out, _failed, _rig_meta, wait_for_rest
 
     info = rig.info()
     if not umax > 0:
@@ -318,6 +321,7 @@ def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 13
     log.open()
     what = "the nonlinearity test run"
     try:
+        wait_for_rest(rig, realtime=realtime)  # the first ramp learns the command's sign
         rig.zero()
         loop = SampleLoop(rig, log=log, realtime=realtime, max_overruns=max_overruns).run(
             policy, steps=20_000)
