@@ -115,6 +115,15 @@ MIN_TRANSIT_BRAKE = 50.0
 MAX_TRANSIT_STEPS = 10
 #: At rest: both encoders unchanged for this many samples in a row.
 REST_SAMPLES = 3
+#: Friction observer: over the drive phase the motor's one-step prediction error, divided
+#: by the drive's gain, is the friction the compensation missed; averaged from this many
+#: samples after the motor first moved (the breakaway and the first belt swing) ...
+OBSERVER_SKIP = 4
+#: ... over at least this many samples, it corrects the Coulomb level from the mesh reversal
+#: on (the braking flank's approach is where a friction error decides where the motor stops)
+OBSERVER_MIN_SAMPLES = 4
+#: ... by at most this fraction of the identified level.
+OBSERVER_MAX_FRACTION = 0.5
 #: The motor counter moved: one count or more since the previous sample.
 MOTION_COUNTS = 1.0
 
@@ -489,6 +498,12 @@ class FrictionBacklashController:
         self._still = 0
         self._held: float | None = None
         self._replanned = False
+        self._x_last: np.ndarray | None = None
+        self._u_last = 0.0
+        self._moved_at: int | None = None
+        self._obs_sum = 0.0
+        self._obs_n = 0
+        self.friction_correction = 0.0
 
     def __repr__(self) -> str:
         nl = self.nonlinearities
@@ -618,18 +633,30 @@ class FrictionBacklashController:
                 new = self._plan_for(z, rest, float(self._u_ref[k]))
                 self._u_ref = np.concatenate([self._u_ref[:k], new])
                 self.reference_length = self._u_ref.size
-                self._x_ref = self.Er @ z
+                self._x_ref = x.copy()  # the reference goes on from the measured state
         L = self._u_ref.size
         in_plan = k < L
         u_ref = float(self._u_ref[k]) if in_plan else 0.0
-        if abs(e[2]) >= MOTION_COUNTS:
+        if abs(e[2]) >= MOTION_COUNTS and not self._moved:
             self._moved = True
+            self._moved_at = k
+        s = self._direction * self.gain_sign
+        if (self._x_last is not None and self._moved_at is not None
+                and k >= self._moved_at + OBSERVER_SKIP
+                and (kr is None or k < kr - TRANSIT_LEAD)):
+            # the friction the compensation missed: the motor's prediction error
+            predicted = float(self.A[0] @ self._x_last) + self.B[0] * self._u_last
+            self._obs_sum += -(e[0] - predicted) / (self._direction * self.motor_gain)
+            self._obs_n += 1
+        if kr is not None and k == kr - TRANSIT_LEAD and self._obs_n >= OBSERVER_MIN_SAMPLES:
+            limit = OBSERVER_MAX_FRACTION * nl.level(self._direction)
+            self.friction_correction = min(max(self._obs_sum / self._obs_n, -limit), limit)
         if in_plan:
             self._friction_on = True
         elif abs(e[2]) < MOTION_COUNTS:
             self._friction_on = False  # stopped after the plan: friction holds it now
-        level = nl.level(self._direction) if self._moved else nl.breakaway(self._direction)
-        s = self._direction * self.gain_sign
+        level = (nl.level(self._direction) + self.friction_correction if self._moved
+                 else nl.breakaway(self._direction))
         u_fric = s * level if self._friction_on else 0.0
         u_fb = float(self.gain[0] @ (x - self._x_ref))
         u_fb = min(max(u_fb, -FEEDBACK_LIMIT), FEEDBACK_LIMIT)
@@ -654,6 +681,8 @@ class FrictionBacklashController:
             self.status = "hold"
             return np.zeros(1)
         u = float(saturate(np.array([u]), self.umax)[0])
+        self._x_last = x
+        self._u_last = u - u_fric
         self._u_prev = u - u_fric
         self._x_ref = self.A @ self._x_ref + self.B * u_ref
         self._k = k + 1
