@@ -128,6 +128,11 @@ NEWTON_ITERATIONS = 40
 #: horizon found, else the stated fallback.
 STEP_ITERATIONS = 60
 
+def _clip1(x):
+    """``np.clip(x, -1, 1)``, the same values at half the call overhead (the step's hot path)."""
+    return np.minimum(np.maximum(x, -1.0), 1.0)
+
+
 #: Where a state is not moved by the full command within a controllability index, its scale is
 #: 1 (it cannot be reached anyway): below this fraction of the largest state's reach.
 _SCALE_FLOOR = 1e-9
@@ -347,13 +352,13 @@ class SaturatingDual:
 
     def plan(self, mu: np.ndarray, steps: int) -> np.ndarray:
         """The bounded sequence ``clip(M_N' mu)`` in time order, ``(steps, m)`` scaled."""
-        v = np.clip(self.rows[: steps * self.m] @ mu, -1.0, 1.0).reshape(steps, self.m)
+        v = _clip1(self.rows[: steps * self.m] @ mu).reshape(steps, self.m)
         return v[::-1]
 
     def first(self, mu: np.ndarray, steps: int) -> np.ndarray:
         """The first command of the plan, scaled: ``clip`` of block ``steps - 1``."""
         m = self.m
-        return np.clip(self.rows[(steps - 1) * m: steps * m] @ mu, -1.0, 1.0)
+        return _clip1(self.rows[(steps - 1) * m: steps * m] @ mu)
 
     # ------------------------------------------------------------------ one horizon
     def solve(self, r: np.ndarray, steps: int, mu: np.ndarray | None = None, *,
@@ -389,7 +394,7 @@ class SaturatingDual:
         while True:
             c = T @ mu
             ac = np.abs(c)
-            g = np.clip(c, -1.0, 1.0) @ T - r
+            g = _clip1(c) @ T - r
             if rho:
                 g = g + rho * mu
             gmax = float(np.abs(g).max())  # NaN when g is not finite
@@ -445,8 +450,9 @@ class SaturatingDual:
         ``(M_N M_N')^-1 r_N`` at ``N = 1, 2, 4, ..., H`` as certificates
         (:attr:`seed_horizons`). ``probe`` (the previous horizon minus one) is tried
         first, else ``lower``; while no horizon is known reachable
-        the tries gallop upward (strides 1, 2, 4, ...), then they bisect between
-        ``lower`` and the shortest reachable one: at most about ``2 log2(H)`` tries.
+        the tries gallop upward (strides 1, 2, 4, ...); once one is, they gallop down from
+        it (strides 1, 2, 4, ...) until one is not, then bisect between ``lower`` and the
+        shortest reachable one: at most about ``2 log2(H)`` tries.
         Every multiplier a solve ends with, feasible or not, is tested as a
         certificate against all horizons (:meth:`certified`), which moves ``lower``
         by many steps at once (a cold search typically ends in 4-6 tries).
@@ -479,7 +485,8 @@ class SaturatingDual:
         upper = H + 1  # shortest reachable horizon found (H + 1: none)
         best = None
         used = solves = 0
-        stride = 1
+        stride = down = 1
+        bisecting = False  # an unreachable horizon seen below a reachable one
         probe = lower if probe is None else max(int(probe), lower)
         while lower < upper and lower <= H and used < budget:
             probe = min(max(probe, lower), upper - 1)
@@ -499,7 +506,15 @@ class SaturatingDual:
             if k >= lower:
                 lower, cert, certified = k + 1, (sol.mu if sol.status == "reachable"
                                                  else sol.direction), k
-            if upper <= H:  # bisect between the bounds
+            if upper <= H and sol.status != "reachable":
+                bisecting = True
+            if upper <= H and not bisecting:
+                # reachable and nothing unreachable seen above the bound yet: gallop down from
+                # it (the shortest horizon is usually a step or two below the warm start, far
+                # above what the certificates prove when the plant is not the model)
+                probe = max(lower, upper - down)
+                down *= 2
+            elif upper <= H:  # bisect between the bounds
                 probe = (lower + upper) // 2
             else:  # gallop upward from the last try, never below the proven bound
                 probe = max(lower, probe + stride)
@@ -555,7 +570,7 @@ def _exact_line_search(c: np.ndarray, q: np.ndarray, d0: float, a0: float, kappa
     # breakpoint lies between them (the usual case near the solution); the status of an entry
     # is the sign of what clipping removes from it
     c1 = c + q
-    k1 = np.clip(c1, -1.0, 1.0)
+    k1 = _clip1(c1)
     side1 = np.sign(c1 - k1)
     q2 = q * q
     slope1 = kappa + float(q2 @ (side1 == 0.0))
@@ -563,7 +578,7 @@ def _exact_line_search(c: np.ndarray, q: np.ndarray, d0: float, a0: float, kappa
         root = 1.0 - (a0 + float(q @ k1) + kappa) / slope1
         if root > 0.0:
             cr = c + root * q
-            if np.array_equal(np.sign(cr - np.clip(cr, -1.0, 1.0)), side1):
+            if bool((np.sign(cr - _clip1(cr)) == side1).all()):
                 return root
     nz = q != 0.0
     cq, qq, q2 = c[nz], q[nz], q2[nz]
