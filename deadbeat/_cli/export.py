@@ -21,7 +21,7 @@ from .common import (
 
 __all__ = ["register"]
 
-_CONTROLLERS = ("deadbeat", "saturating", "sequence")
+_CONTROLLERS = ("deadbeat", "saturating", "sequence", "rig")
 _METHODS = ("deadbeat", "min-norm", "minimax", "min-time")
 _MODES = ("robust", "time-optimal")
 _PLANTS = ("linear", "nonlinear")
@@ -67,7 +67,8 @@ def export_c_command(
     controller: str = typer.Option(
         "deadbeat", "--controller",
         help="deadbeat (u = sat(G x)), saturating (the saturation-aware controller, its exact "
-        "structured solver in plain C99) or sequence (open-loop tables for --x0).",
+        "structured solver in plain C99), sequence (open-loop tables for --x0) or rig (the "
+        "rig controller: friction and backlash from a 'deadbeat rig identify' model).",
     ),
     umax: str = typer.Option(
         None, "--umax",

@@ -103,8 +103,9 @@ REVERSE_TOLERANCE = 0.5
 #: longest is 1.5 s at 5 ms: a move that needs longer is given the longest plan clipped.
 MIN_PLAN_STEPS = 4
 MAX_PLAN_STEPS = 300
-#: Horizon search: gallop by this factor, then bisect.
-PLAN_GALLOP = 1.25
+#: Horizon search: gallop (double) from MIN_PLAN_STEPS until a plan is acceptable, then bisect
+#: between the last two: about 2 log2(MAX_PLAN_STEPS) plans at most.
+PLAN_GALLOP = 2.0
 #: The feedback is suspended from this many samples before the predicted mesh reversal.
 TRANSIT_LEAD = 1
 #: The motor side's braking command used to time its crossing of the gap is at least this

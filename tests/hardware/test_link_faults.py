@@ -599,12 +599,18 @@ def _slow_saturating(monkeypatch, seconds=0.02):
     """The saturating controller takes ``seconds`` a step, its move paced on the wall clock:
     too slow for the 5 ms loop, as the OSQP step was on a loaded machine (issue 12)."""
     from deadbeat.hardware import _procedures
-    from deadbeat.synthesis import CountsController, SaturatingController
+    from deadbeat.synthesis import (
+        CountsController,
+        FrictionBacklashController,
+        SaturatingController,
+    )
 
     real_step, real_move = CountsController.step, _procedures.move
 
     def step(self, x):
-        if isinstance(self.controller, SaturatingController):
+        # the saturating move runs the rig controller on a rig model (its nonlinearities
+        # identified), the linear saturating controller otherwise: either is slowed
+        if isinstance(self.controller, (SaturatingController, FrictionBacklashController)):
             time.sleep(seconds)
         return real_step(self, x)
 
