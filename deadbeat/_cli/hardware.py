@@ -225,16 +225,28 @@ def emulate(
         False, "--reset-on-connect",
         help="Give every connection a fresh rig (at rest, counters 0); for tests."),
     protocol: int = typer.Option(
-        2, "--protocol",
-        help="Newest protocol version spoken: 2 (32-bit counts) or 1 (an older board: raw "
-        "12-bit counters on the wire)."),
+        3, "--protocol",
+        help="Newest protocol version spoken: 3 (the on-board move), 2 (32-bit counts) or 1 "
+        "(an older board: raw 12-bit counters on the wire)."),
+    model: str = typer.Option(
+        None, "--model",
+        help="With --controller: the model (built-in name or JSON) of the controller the "
+        "emulator runs on-board, as a board exported with 'export-c --board' runs it."),
+    controller: str = typer.Option(None, "--controller",
+                                   help="The on-board controller: deadbeat or saturating."),
+    umax: float = typer.Option(
+        None, "--umax",
+        help="The on-board controller's command limit, DAC counts (default: the model's "
+        "recorded limit, as export-c)."),
+    mode: str = typer.Option("robust", "--mode",
+                             help="The on-board saturating controller's mode."),
 ) -> None:
     """Serve the simulated rig over TCP with the rig wire protocol (docs/rig-protocol.md)."""
     from ..hardware import run_emulator
 
     run_emulator(listen, config=config, lockstep=lockstep, allow_remote=allow_remote,
                  faults=fault, events=events, reset_on_connect=reset_on_connect,
-                 protocol=protocol)
+                 protocol=protocol, model=model, controller=controller, umax=umax, mode=mode)
 
 
 @rig_app.command("test-run")
@@ -244,6 +256,19 @@ def test_run_cmd(
     port: str = PORT_OPTION,
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
+    excitation: str = typer.Option(
+        "override", "--excitation",
+        help="override: the paper's run (pre-move, override steps, PD law); prbs or chirp: a "
+        "designed one-directional run (a speed loop and a PRBS or sine sweep on it) within "
+        "the torque and travel limits."),
+    duration: float = typer.Option(None, "--duration",
+                                   help="Logged time, s (prbs, chirp: default 2; override: "
+                                   "sets --samples)."),
+    umax: float = typer.Option(None, "--umax", help="The rig's torque limit, DAC counts: no "
+                               "command beyond it (default: the simulated rig's, else 1300)."),
+    travel: float = typer.Option(86400.0, "--travel",
+                                 help="Counts either side of the start the counters may move "
+                                 "(a designed run's cruise speed is chosen to stay within)."),
     premove: int = typer.Option(-448, "--premove", help="Command held before logging, DAC."),
     premove_time: float = typer.Option(10.0, "--premove-time", help="How long, s (0: none)."),
     override: int = typer.Option(448, "--override", help="Command of the first logged steps."),
@@ -251,8 +276,8 @@ def test_run_cmd(
     target: str = typer.Option("9000,3000", "--target", help="PD aim point 'motor,load', counts."),
     gains: str = typer.Option("0.5,3", "--gains",
                               help="PD gains on motor position error and motor difference."),
-    samples: int = typer.Option(41, "--samples", help=f"Logged samples (2 to "
-                                f"{MAX_RUN_SAMPLES:,})."),
+    samples: int = typer.Option(41, "--samples", help=f"Logged samples with the override "
+                                f"excitation (2 to {MAX_RUN_SAMPLES:,})."),
     realtime: bool = REALTIME_OPTION,
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
@@ -262,14 +287,26 @@ def test_run_cmd(
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """The identification test run as the paper ran it; the log feeds 'deadbeat identify'."""
-    from ..hardware import test_run
+    """An identification test run, the paper's or a designed one; the log feeds 'deadbeat
+    identify', and the summary says how well the run knows the belt mode."""
+    from ..hardware import EXCITATIONS, test_run
 
     aim = _parse_target(target)
     pd_gains = _parse_gains(gains)
+    if excitation not in EXCITATIONS:
+        raise BadInput(f"--excitation must be one of {', '.join(EXCITATIONS)}, got "
+                       f"'{excitation}'")
     if samples < 2:
         raise BadInput(f"--samples must be at least 2, got {samples}")
     at_most(samples, "--samples", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
+    if duration is not None and not duration > 0:
+        raise BadInput(f"--duration must be a positive number of seconds, got {duration}")
+    if duration is not None:
+        _run_samples(duration, dt, "--duration")
+    if umax is not None and not umax > 0:
+        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
+    if not travel > 0:
+        raise BadInput(f"--travel must be a positive number of counts, got {travel}")
     if override_steps < 0:
         raise BadInput(f"--override-steps must be 0 or more, got {override_steps}")
     at_most(override_steps, "--override-steps", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
@@ -286,15 +323,29 @@ def test_run_cmd(
                        override=override, override_steps=override_steps, target=aim,
                        gains=pd_gains,
                        samples=samples, force=force, realtime=realtime or None,
-                       max_overruns=max_overruns)
+                       max_overruns=max_overruns, excitation=excitation,
+                       duration=duration, umax=umax, travel=travel)
+    belt = run.belt_mode
     data = {"log": str(run.path), "rows": run.rows, "dt": run.meta["dt"],
+            "excitation": excitation, "umax": run.meta["umax"],
             "peak_command": int(abs(run.loop.commands).max()) if run.loop.samples else 0,
+            "belt_mode": None if belt is None else belt.as_dict(),
+            "warnings": list(run.warnings),
             "timing": run.loop.timing.as_dict()}
 
     def human(con):
-        con.print(f"test run: {run.rows} samples at {run.meta['dt'] * 1e3:g} ms logged to "
-                  f"{run.path}")
-        con.print(f"next: deadbeat identify {run.path}")
+        con.print(f"test run ({excitation}): {run.rows} samples at {run.meta['dt'] * 1e3:g} ms "
+                  f"logged to {run.path}; peak command {data['peak_command']} (limit "
+                  f"{run.meta['umax'][0]:g})", markup=False, highlight=False, soft_wrap=True)
+        if belt is not None:
+            con.print(f"belt mode from this run (robust least squares): period "
+                      f"{belt.period:.5g} s +- {belt.period_se:.2g}, damping ratio "
+                      f"{belt.damping:.3g} +- {belt.damping_se:.2g}", markup=False,
+                      highlight=False, soft_wrap=True)
+        for note in run.warnings:
+            con.print(f"warning: {note}", markup=False, highlight=False, soft_wrap=True)
+        con.print(f"next: deadbeat identify {run.path}", markup=False, highlight=False,
+                  soft_wrap=True)
 
     emit(data, human, as_json)
 
@@ -376,8 +427,15 @@ def move_cmd(
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
     tol: float = typer.Option(25.0, "--tol", help="Settled: position errors within this, counts."),
-    umax: float = typer.Option(1300.0, "--umax",
-                               help="Saturating controller's command limit, DAC counts."),
+    umax: float = typer.Option(
+        None, "--umax",
+        help="Saturating controller's command limit, DAC counts (default 1300; with "
+        "--on-board: the limit the board was exported with, default the model's recorded one)."),
+    on_board: bool = typer.Option(
+        False, "--on-board",
+        help="Run the board's own controller in its sample interrupt (protocol 3; a board "
+        "from 'export-c --board'): --model, --controller, --umax, --mode must be those it was "
+        "exported with; the samples stream back, logged and judged as a host-run move."),
     shaper: str = typer.Option("zv", "--shaper", help="Shaper of --controller shaped: zv, zvd, "
                                "ei."),
     gains: str = typer.Option("0.5,3", "--gains",
@@ -429,6 +487,13 @@ def move_cmd(
     if horizon is not None and horizon < 1:
         raise BadInput(f"--horizon must be a positive number of samples, got {horizon}")
     at_most(horizon, "--horizon", MAX_SEQUENCE_STEPS, "the longest sequence, samples")
+    if umax is not None and not umax > 0:
+        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
+    if on_board and controller not in ("deadbeat", "saturating"):
+        raise BadInput(f"--on-board runs the board's own controller: --controller deadbeat or "
+                       f"saturating, got '{controller}'")
+    if on_board and (port in (None, "", "sim")):
+        raise BadInput("--on-board needs a board or the emulator (--port URL)")
     if controller != "pd" and model is None:
         raise BadInput(f"--controller {controller} needs --model (identify one from a test "
                        "run: deadbeat rig test-run, then deadbeat identify)")
@@ -447,7 +512,7 @@ def move_cmd(
         res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
                    force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
                    horizon=horizon, mode=mode, gains=pd_gains,
-                   realtime=realtime or None, max_overruns=max_overruns)
+                   realtime=realtime or None, max_overruns=max_overruns, on_board=on_board)
     data = res.summary()
 
     def human(con):
@@ -461,8 +526,9 @@ def move_cmd(
         bound = "" if res.bound_steps is None else (
             f"; minimum-time bound {res.bound_steps} samples"
             + ("" if res.times_bound is None else f" ({res.times_bound:.2f} x bound)"))
-        con.print(f"{controller} move to {aim[0]:g},{aim[1]:g}: {how}; final error {err} counts; "
-                  f"peak command {res.peak_command}{bound}")
+        where = " on the board" if on_board else ""
+        con.print(f"{controller} move{where} to {aim[0]:g},{aim[1]:g}: {how}; final error {err} "
+                  f"counts; peak command {res.peak_command}{bound}")
         con.print(f"timing: {_timing_line(data['timing'])}")
         if output is not None:
             con.print(f"log: {output}")
