@@ -932,7 +932,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     peak = int(np.abs(loop.commands).max()) if loop.commands.size else 0
     from ._rig_control import linear_bound_steps
 
-    bound, source = linear_bound_steps(rig, model, target_arr - start, umax)
+    bound, source = linear_bound_steps(rig, model, target_arr - start,
+                                       float(RIG_UMAX if umax is None else umax))
     return MoveResult(controller, target_arr, settled_step,
                       (loop.counts[-1] - target_arr), peak, limit_cycle, loop.reason,
                       loop.counts, loop.commands, loop.timing, float(tol),
