@@ -7,10 +7,10 @@
    why), with the model-against-data plot and every warning;
 3. the deadbeat gain and what saturation at the rig's real limit does to it
    (onset, describing-function candidates, the certified region);
-3b. the rig's friction and backlash from their own short test run
-   (:func:`~deadbeat.hardware.identify_rig`);
-4. verification moves: PD, deadbeat, the saturation-aware rig controller and an
+4. verification moves: PD, deadbeat, the saturation-aware controller and an
    input-shaped move, side by side, each beside the minimum-time bound;
+4b. the rig's friction and backlash from their own short test run
+   (:func:`~deadbeat.hardware.identify_rig`), for the rig controller;
 5. the controllers exported as C, compiled and checked against Python;
 6. a report (``report.html``, self-contained, and ``report.md``) with the model,
    gain and logs beside it.
@@ -241,40 +241,14 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
                       caption="F(w_N): the describing-function frequency condition")
         lap("analysis")
 
-        # 3b. the nonlinearities, for the saturating move's rig controller
         notes: list[str] = []
-        say("friction and backlash")
-        from ._rig_control import identify_rig
-
-        rig_ident = None
-        try:
-            rig_ident = identify_rig(rig, out / "rig-model.json", log=out / "rig-test-run.csv",
-                                     umax=DEMO_UMAX, force=True)
-        except DeadbeatError as exc:
-            if isinstance(exc, RigError) and not _link_alive(rig):
-                raise
-            notes.append(f"the rig's nonlinearities could not be identified ({exc}); the "
-                         "saturating move ran the linear saturating controller")
-        if rig_ident is not None:
-            report.section("3b. Friction and backlash")
-            report.text(
-                "The linear model cannot see what makes the rig hard to stop. A short "
-                "dedicated test run (`rig-test-run.csv`: a slow sine with a dither for the "
-                "model, breakaway ramps, velocity holds cut to let the pulley coast across "
-                "the gearhead's backlash) measures them; `rig-model.json` holds them for the "
-                "rig controller (deadbeat.synthesis.FrictionBacklashController), which the "
-                "saturating move runs.")
-            report.table(*nonlinearity_table(rig_ident))
-        lap("nonlinearities")
-
         # 4. verification moves
         moves: dict[str, MoveResult] = {}
         aborted: dict[str, str] = {}
         for kind in CONTROLLERS:
             say(f"{kind} move")
-            design = rig_ident.model if kind == "saturating" and rig_ident is not None else model
             try:
-                moves[kind] = move(rig, design, target=DEMO_TARGET, controller=kind,
+                moves[kind] = move(rig, model, target=DEMO_TARGET, controller=kind,
                                    duration=DEMO_MOVE_DURATION, log=out / f"move-{kind}.csv",
                                    force=True, umax=DEMO_UMAX)
             except MoveInterrupted:
@@ -304,6 +278,32 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
         report.figure(_plot_move(moves, DEMO_TARGET, dt), "moves.png",
                       caption="Motor and load positions and the command of each move (the "
                               "paper's Figs. 8-9), counts against s")
+        # 4b. the nonlinearities, for the rig controller: after the verification moves, so
+        # that they start where the paper's procedure leaves the rig
+        say("friction and backlash")
+        from ._rig_control import identify_rig
+
+        rig_ident = None
+        try:
+            rig_ident = identify_rig(rig, out / "rig-model.json", log=out / "rig-test-run.csv",
+                                     umax=DEMO_UMAX, force=True)
+        except DeadbeatError as exc:
+            if isinstance(exc, RigError) and not _link_alive(rig):
+                raise
+            notes.append(f"the rig's nonlinearities could not be identified ({exc})")
+        if rig_ident is not None:
+            report.section("4b. Friction and backlash")
+            report.text(
+                "The linear model cannot see what makes the rig hard to stop. A short "
+                "dedicated test run (`rig-test-run.csv`: a slow sine with a dither for the "
+                "model, breakaway ramps, velocity holds cut to let the pulley coast across "
+                "the gearhead's backlash) measures them; `rig-model.json` holds them for the "
+                "rig controller (deadbeat.synthesis.FrictionBacklashController; `deadbeat rig "
+                "move --controller saturating --model rig-model.json`). The saturating move "
+                "above ran the linear saturating controller: the rig controller does not yet "
+                "stop closer (docs/rig-control.md).")
+            report.table(*nonlinearity_table(rig_ident))
+        lap("nonlinearities")
         for note in notes:
             report.text(f"Note: {note}.")
 
@@ -311,8 +311,7 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
     export_checks: dict[str, str] = {}
     if export:
         say("C export")
-        export_checks = _export_section(report, model, out,
-                                        None if rig_ident is None else rig_ident.model)
+        export_checks = _export_section(report, model, out)
         lap("C export")
 
     report.section("Files")

@@ -969,7 +969,7 @@ class SessionResult:
         test run (:func:`~deadbeat.hardware.identify_rig`); None if it failed (a note
         says why).
     rig_model_path : Path or None
-        ``rig-model.json``: the model with them, which the saturating move ran.
+        ``rig-model.json``: the model with them (the rig controller's model).
     """
 
     out_dir: Path
@@ -1115,9 +1115,9 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
             realtime: bool | None = None, test_run_options: dict | None = None) -> SessionResult:
     """Test runs, identification, deadbeat gains, verification moves and a report.
 
-    The paper's test run gives the linear model of the PD, deadbeat and shaped
-    moves; the dedicated test run (:func:`~deadbeat.hardware.identify_rig`) the
-    friction and backlash of the saturating move's rig controller.
+    The paper's test run gives the linear model of the verification moves; the
+    dedicated test run (:func:`~deadbeat.hardware.identify_rig`) the friction and
+    backlash (``rig-model.json``, for the rig controller of ``rig move``).
 
     Parameters
     ----------
@@ -1176,24 +1176,11 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     model_path = model.save(out / "model.json", force=force)
     period = oscillation_period(model)
     gain = deadbeat_gain(model.A, model.B)
-    # the nonlinearities, from their own short test run, for the saturating move
-    from ..errors import IdentificationError
-    from ._rig_control import identify_rig
-
-    rig_ident = rig_model_path = None
-    try:
-        rig_ident = identify_rig(rig, out / "rig-model.json", log=out / "rig-test-run.csv",
-                                 umax=umax, force=force, realtime=realtime)
-        rig_model_path = out / "rig-model.json"
-    except IdentificationError as exc:
-        notes.append(f"the rig's nonlinearities could not be identified ({exc}); the saturating "
-                     "move ran the linear saturating controller")
     moves: dict[str, MoveResult] = {}
     aborted: dict[str, str] = {}
     for kind in ("pd", "deadbeat", "saturating", "shaped"):
-        design = rig_ident.model if kind == "saturating" and rig_ident is not None else model
         try:
-            moves[kind] = move(rig, design, target=target, controller=kind, duration=duration,
+            moves[kind] = move(rig, model, target=target, controller=kind, duration=duration,
                                log=out / f"move-{kind}.csv", force=force, umax=umax,
                                realtime=realtime)
         except MoveInterrupted:
@@ -1206,6 +1193,18 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
             notes.append(str(exc))
     if not moves:
         raise MoveAborted(f"every verification move aborted: {'; '.join(notes)}", moves=aborted)
+    # the nonlinearities, from their own short test run, for the rig controller: after the
+    # verification moves, so that they start where the paper's procedure leaves the rig
+    from ..errors import IdentificationError
+    from ._rig_control import identify_rig
+
+    rig_ident = rig_model_path = None
+    try:
+        rig_ident = identify_rig(rig, out / "rig-model.json", log=out / "rig-test-run.csv",
+                                 umax=umax, force=force, realtime=realtime)
+        rig_model_path = out / "rig-model.json"
+    except IdentificationError as exc:
+        notes.append(f"the rig's nonlinearities could not be identified ({exc})")
     dt = rig.info().dt
     rep = Report("Rig session", intro=(
         "The paper's operator workflow on this rig: an identification test run, a model by "
@@ -1221,8 +1220,10 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     if rig_ident is not None:
         rep.section("Friction and backlash")
         rep.text(f"From the dedicated test run (`rig-test-run.csv`, "
-                 f"{rig_ident.linear.samples} samples fitted); the saturating move ran the rig "
-                 f"controller on `rig-model.json`.")
+                 f"{rig_ident.linear.samples} samples fitted), in `rig-model.json` for the rig "
+                 "controller (`deadbeat rig move --controller saturating --model "
+                 "rig-model.json`). The saturating move below runs the linear saturating "
+                 "controller: the rig controller does not yet stop closer (docs/rig-control.md).")
         rep.table(*nonlinearity_table(rig_ident))
     rep.section("Deadbeat gain")
     rep.table(["g1", "g2", "g3", "g4"], [list(np.asarray(gain.G).ravel())])

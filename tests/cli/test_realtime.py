@@ -244,10 +244,12 @@ def test_rig_session_finishes_every_move(wall_clock_emulator, tmp_path):
         out = tmp_path / f"session-{attempt}"
         code, data, err = deadbeat("rig", "session", "--port", wall_clock_emulator,
                                    "--watchdog", str(WATCHDOG), "-o", str(out))
-        rig_model = out / "rig-model.json"
+        # the session's saturating move runs the linear saturating controller on model.json
+        # (the rig controller stops no closer yet: docs/rig-control.md)
+        design = out / "model.json"
         problems = []
-        if rig_model.is_file() and (out / "move-saturating.csv").is_file():
-            problems = controller_caused(out / "move-saturating.csv", rig_model)
+        if design.is_file() and (out / "move-saturating.csv").is_file():
+            problems = controller_caused(out / "move-saturating.csv", design)
         assert problems == [], problems
         if code == 0:
             break
@@ -262,4 +264,4 @@ def test_rig_session_finishes_every_move(wall_clock_emulator, tmp_path):
     assert sat["peak_command"] <= 1300 and sat["reason"] in ("stopped", "done")
     assert sat["log"] == str(out / "move-saturating.csv")
     assert data["rig_model"] == str(out / "rig-model.json")
-    assert read_log(out / "move-saturating.csv").meta["rig_controller"] == "friction-backlash"
+    assert read_log(out / "move-saturating.csv").meta["rig_controller"] == "linear"
