@@ -73,8 +73,10 @@ def configs():
     f, s = base.kinetic_friction_counts, base.static_friction_counts
     k = base.belt_stiffness
     return {
-        "friction +30%": replace(base, kinetic_friction_counts=1.3 * f, static_friction_counts=1.3 * s),
-        "friction -30%": replace(base, kinetic_friction_counts=0.7 * f, static_friction_counts=0.7 * s),
+        "friction +30%": replace(base, kinetic_friction_counts=1.3 * f,
+                                 static_friction_counts=1.3 * s),
+        "friction -30%": replace(base, kinetic_friction_counts=0.7 * f,
+                                 static_friction_counts=0.7 * s),
         "backlash 0.25 deg": replace(base, backlash_deg=0.25),
         "backlash 1.0 deg": replace(base, backlash_deg=1.0),
         "belt stiffness +10%": replace(base, belt_stiffness=1.1 * k),

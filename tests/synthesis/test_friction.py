@@ -246,7 +246,10 @@ int main(void) {
             i = ${P}_step(x, u);
             printf("%d %.17g %d\n", i, u[0], ${P}_status());
         } else if (t[0] == 'R') {
-            for (i = 0; i < ${P}_NPOS; ++i) { c[i] = strtol(strtok(NULL, " "), NULL, 10); ci[i] = (int32_t)c[i]; }
+            for (i = 0; i < ${P}_NPOS; ++i) {
+                c[i] = strtol(strtok(NULL, " "), NULL, 10);
+                ci[i] = (int32_t)c[i];
+            }
             i = ${P}_rig_step(ci, d);
             printf("%d %ld %d\n", i, (long)d[0], ${P}_status());
         } else if (t[0] == 'Z') {
