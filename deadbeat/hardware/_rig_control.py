@@ -299,7 +299,7 @@ def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 13
     >>> with SimRig() as rig:
     ...     run = nonlinearity_test_run(rig, path)
     >>> sorted({s["kind"] for s in run.segments})[:3]
-    ['coast', 'hold0', 'hold1']
+    ['coast', 'hold', 'ramp']
     """
     from ..models import LogWriter
     from ._procedures import MoveInterrupted, _close_out, _failed, _rig_meta, wait_for_rest
