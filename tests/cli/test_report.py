@@ -52,9 +52,17 @@ def test_demo_shows_the_papers_findings_on_the_rig(demo_run):
     assert abs(data["belt_period"] - 0.11) / 0.11 < 0.10
     moves = data["moves"]
     assert moves["deadbeat"]["limit_cycle"] and moves["deadbeat"]["settled_step"] is None
-    assert moves["saturating"]["settled_step"] is not None
-    assert not moves["saturating"]["limit_cycle"]
-    assert moves["saturating"]["peak_command"] <= 1300
+    # The saturating move: within the rig's limit and without deadbeat's limit cycle. Where
+    # it stops is stiction's: the linear controller stops 20-35 counts off depending on where
+    # the gear mesh starts in its backlash (docs/rig-control.md), so the demo's 25-count
+    # "settled" is not a property of the controller; stopping closer than the PD and shaped
+    # baselines on both encoders is (their gains leave the motor stuck 60-250 counts off).
+    sat = moves["saturating"]
+    assert not sat["limit_cycle"]
+    assert sat["peak_command"] <= 1300
+    for other in ("pd", "shaped"):
+        assert all(abs(a) < abs(b) for a, b in zip(sat["final_error"],
+                                                     moves[other]["final_error"])), other
     for name, check in data["export_checks"].items():
         assert check.startswith("compiled with") or check.startswith("not compiled: no C"), name
 
