@@ -101,9 +101,16 @@ def test_run_saturated_is_the_clipped_feedback_loop(seed, n, m, level):
     X0 = rng.standard_normal((3, n))
     X, V = lin.run_saturated(A, B, G, X0, np.full((3, m), level), 30)
     for p in range(3):
-        ref, _ = lin.run_feedback(A, B, lambda e: np.clip(G @ e, -level, level), X0[p], 30)
-        np.testing.assert_allclose(X[p], ref, rtol=1e-12, atol=1e-12 * max(1, np.abs(ref).max()))
-        np.testing.assert_allclose(V[p], X[p, :-1] @ G.T, rtol=1e-12, atol=1e-12)
+        # step by step: each state is the clipped feedback step of the one before (a whole-run
+        # comparison would measure how the loop amplifies rounding, not the step)
+        np.testing.assert_array_equal(X[p, 0], X0[p])
+        for k in range(30):
+            x = X[p, k]
+            step, _ = lin.run_feedback(A, B, lambda e: np.clip(G @ e, -level, level), x, 1)
+            scale = max(1.0, np.abs(x).max())
+            np.testing.assert_allclose(X[p, k + 1], step[1], rtol=1e-12, atol=1e-12 * scale)
+        np.testing.assert_allclose(V[p], X[p, :-1] @ G.T, rtol=1e-12,
+                                   atol=1e-12 * max(1.0, np.abs(X[p]).max()))
 
 
 def test_run_saturated_batched_plants_are_each_plant_alone():
