@@ -434,8 +434,9 @@ def identify_rig_nonlinearities(path: str | os.PathLike, *, name: str = "rig-ide
     Raises
     ------
     IdentificationError
-        A log without its segment list or a segment missing (named), or a fit that
-        failed (``identify``'s error).
+        A log without its segment list or a segment missing (named), a sine segment
+        with late samples (a host that missed the board's tick), or a fit that failed
+        (``identify``'s error).
 
     Examples
     --------
@@ -478,6 +479,18 @@ def identify_rig_nonlinearities(path: str | os.PathLike, *, name: str = "rig-ide
     a, b = sine[0]["start"], sine[0]["end"]
     ok = np.zeros(N, dtype=bool)
     ok[a + 1: b] = True
+    if "late" in log.columns:
+        # A late sample (taken after the board's tick: the host was busy) held the previous
+        # command for more than one period. Leaving its equations out is not enough: measured
+        # on the simulated rig, one late sample in 25 of the sine segment moves the Coulomb
+        # estimate from ~310 to 9-170 counts (or below zero), so the fit refuses such a run.
+        late = np.flatnonzero(log.column("late").astype(bool)[a: b + 1]) + a
+        if late.size:
+            raise IdentificationError(
+                f"{path}: {late.size} sample(s) of the sine segment (rows {a}-{b}) were late "
+                f"(the first at row {late[0]}): the host missed the board's tick, the command "
+                "was held longer than one period and the friction fit would be biased; run "
+                "the test again on a host that keeps the period")
     vn = np.zeros(N)
     vn[:-1] = np.diff(p[:, 0])  # motion over the sample ahead
     ok &= (np.abs(vn) >= FIT_MIN_SPEED) & (np.abs(v) >= FIT_MIN_SPEED)
@@ -588,6 +601,12 @@ def identify_rig_nonlinearities(path: str | os.PathLike, *, name: str = "rig-ide
     def pair(dct):
         return (dct[+1], dct[-1])
 
+    if not all(0 <= level < math.inf for level in pair(coulomb)):
+        raise IdentificationError(
+            f"{path}: the sine segment's fit gives Coulomb levels of "
+            f"{coulomb[+1]:.4g} / {coulomb[-1]:.4g} DAC counts (increasing / decreasing), not "
+            "a friction (non-negative): the run does not hold what the fit assumes (one "
+            "direction of motion per run, the mesh loaded); run the test again")
     nl = RigNonlinearities(
         pair(coulomb), pair(static), backlash, B[:, 1],
         uncertainty={"coulomb": list(pair(coulomb_se)), "static": list(pair(static_se)),

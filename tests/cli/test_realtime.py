@@ -186,16 +186,16 @@ def paper_model(wall_clock_emulator, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def rig_model(wall_clock_emulator, tmp_path_factory):
-    """A model with the rig's friction and backlash: ``deadbeat rig identify`` on the emulator."""
+def rig_model(tmp_path_factory):
+    """A model with the rig's friction and backlash: ``deadbeat rig identify`` on the simulated
+    rig the emulator runs (its default configuration).
+
+    The identification is this test's input, not its subject: its friction fit refuses a run
+    with late samples (a loaded host), which a shared machine makes likely on the wall clock.
+    """
     work = tmp_path_factory.mktemp("rig-identify")
-    for _ in range(ATTEMPTS):
-        code, data, err = deadbeat("rig", "identify", "--port", wall_clock_emulator,
-                                   "--watchdog", str(WATCHDOG), "-o", str(work / "rig.json"),
-                                   "--force")
-        if code == 0:
-            break
-        assert "overruns in a row" in err or "watchdog" in err, err
+    code, data, err = deadbeat("rig", "identify", "--port", "sim", "-o", str(work / "rig.json"),
+                               "--force")
     assert code == 0, err
     assert data["backlash"] > 0 and data["coulomb"]["increasing"] > 0
     return work / "rig.json"
@@ -263,5 +263,10 @@ def test_rig_session_finishes_every_move(wall_clock_emulator, tmp_path):
     sat = data["moves"]["saturating"]
     assert sat["peak_command"] <= 1300 and sat["reason"] in ("stopped", "done")
     assert sat["log"] == str(out / "move-saturating.csv")
-    assert data["rig_model"] == str(out / "rig-model.json")
+    if data["rig_model"] is None:
+        # the nonlinearity test run came out with late samples (the machine's): the session
+        # carries on without the rig model and says why
+        assert any("were late" in note for note in data["notes"]), data["notes"]
+    else:
+        assert data["rig_model"] == str(out / "rig-model.json")
     assert read_log(out / "move-saturating.csv").meta["rig_controller"] == "linear"

@@ -25,7 +25,7 @@ from deadbeat.hardware import (
     nonlinearity_test_run,
     oscillation_period,
 )
-from deadbeat.models import ContinuousModel, read_log
+from deadbeat.models import ContinuousModel, TestLog, read_log
 from deadbeat.synthesis import FrictionBacklashController, min_time_sequence
 
 CFG = load_simrig_config()
@@ -174,3 +174,37 @@ def test_a_model_without_nonlinearities_keeps_the_linear_saturating_controller(t
         mv = move(rig, load_model("experiment"), target=(300, 100), controller="saturating",
                   duration=0.5)
     assert mv.meta["rig_controller"] == "linear" and "terminal_horizon" in mv.meta
+
+
+class _LateSimRig(SimRig):
+    """A simulated rig whose host misses the tick on chosen exchanges: the previous command
+    is held one period longer before the new one (what a clocked board does then)."""
+
+    def __init__(self, late_exchanges):
+        super().__init__()
+        self._late = set(late_exchanges)
+        self._calls = 0
+
+    def exchange(self, dac):
+        if self._calls in self._late:
+            self.plant.advance(self.info().dt)
+        self._calls += 1
+        return super().exchange(dac)
+
+
+def test_a_sine_segment_with_late_samples_is_refused_not_fitted(tmp_path):
+    path = tmp_path / "late.csv"
+    with SimRig() as rig:
+        sine = next(s for s in nonlinearity_test_run(rig, tmp_path / "on-time.csv").segments
+                    if s["kind"] == "sine")
+    exchanges = range(sine["start"] + 5, sine["end"] - 1, 25)  # one late sample in 25
+    with _LateSimRig(exchanges) as rig:
+        nonlinearity_test_run(rig, path)
+    log = read_log(path)
+    rows = np.array(log.select(list(log.columns)), dtype=float)
+    rows[[k + 1 for k in exchanges], list(log.columns).index("late")] = 1  # as the loop flags
+    TestLog(list(log.columns), rows, log.meta).write(path, force=True)
+    with pytest.raises(IdentificationError, match=r"late .*the first at row "
+                       rf"{sine['start'] + 6}\b.*held longer than one period"):
+        identify_rig_nonlinearities(path)
+
