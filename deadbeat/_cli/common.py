@@ -281,8 +281,8 @@ def matrix_table(title: str, M: np.ndarray, rows, cols) -> NumberTable:
 class Progress:
     """What :func:`progress` yields: ``advance()`` after each unit of work."""
 
-    def __init__(self, bar: Any = None, task: Any = None) -> None:
-        self._bar, self._task = bar, task
+    def __init__(self, bar: Any = None, task: Any = None, *, redraw: bool = False) -> None:
+        self._bar, self._task, self._redraw = bar, task, redraw
 
     @property
     def shown(self) -> bool:
@@ -293,7 +293,7 @@ class Progress:
         """Count ``steps`` more units done (and optionally say what runs now)."""
         if self._bar is not None:
             kw = {} if description is None else {"description": description}
-            self._bar.update(self._task, advance=steps, **kw)
+            self._bar.update(self._task, advance=steps, refresh=self._redraw, **kw)
 
     def update(self, *, done: float | None = None, total: float | None = None,
                description: str | None = None) -> None:
@@ -306,7 +306,7 @@ class Progress:
                 kw["total"] = total
             if description is not None:
                 kw["description"] = description
-            self._bar.update(self._task, **kw)
+            self._bar.update(self._task, refresh=self._redraw, **kw)
 
     def callback(self, done: int, total: int) -> None:
         """A ``progress(done, total)`` callback for the library's long functions."""
@@ -315,7 +315,7 @@ class Progress:
 
 @contextlib.contextmanager
 def progress(description: str, *, total: float | None = None,
-             quiet: bool = False) -> Iterator[Progress]:
+             quiet: bool = False, auto_refresh: bool = True) -> Iterator[Progress]:
     """A rich progress bar on stderr for work that can take more than a couple of seconds.
 
     Shown only when stderr is a terminal and ``quiet`` is false (pass the
@@ -330,6 +330,11 @@ def progress(description: str, *, total: float | None = None,
         Units of work; None shows a spinner and the elapsed time only.
     quiet : bool
         Never show anything.
+    auto_refresh : bool
+        Redraw from rich's own thread ten times a second (the default). False: redraw
+        only when the work reports (``advance``, ``update``), for a real-time loop
+        that reports in the slack after a sample, so that no redraw (about 1 ms of
+        rendering) lands in the middle of one.
 
     Examples
     --------
@@ -354,8 +359,9 @@ def progress(description: str, *, total: float | None = None,
 
     columns = [SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
                MofNCompleteColumn(), TimeElapsedColumn()]
-    with RichProgress(*columns, console=err_console, transient=True) as bar:
-        yield Progress(bar, bar.add_task(description, total=total))
+    with RichProgress(*columns, console=err_console, transient=True,
+                      auto_refresh=auto_refresh) as bar:
+        yield Progress(bar, bar.add_task(description, total=total), redraw=not auto_refresh)
 
 
 def trajectory_json(states: np.ndarray, commands: np.ndarray, dt: float,

@@ -26,7 +26,10 @@ from .common import (
     emit,
     err_console,
     parse_vector,
+    progress,
     resolve_model,
+    trajectory_json,
+    write_trajectory_csv,
 )
 
 __all__ = ["register", "rig_app", "open_rig"]
@@ -75,6 +78,27 @@ REALTIME_OPTION = typer.Option(
     False, "--realtime", help="Pace the in-process simulated rig on the wall clock."
 )
 INTERRUPTED_EXIT = 130
+MOVE_CSV_OPTION = typer.Option(
+    None, "--csv", help="Write the move's trajectory (step, time, motor, load, DAC command per "
+    "sample; the writer of saturate --csv) to this CSV file when the move ends."
+)
+MOVE_TRAJECTORY_OPTION = typer.Option(
+    False, "--trajectory", help="With --json: include the move's trajectory (counts and "
+    "commands per sample, as --csv)."
+)
+
+
+def _reporter(bar):
+    """A procedure's ``progress(done, total, what)`` drawing on ``bar``; None if none is shown
+    (piped, ``--json``), so that the sample loop pays nothing.
+
+    The rig commands' bars redraw only from these calls (``auto_refresh=False``): the
+    sample loop makes them in the slack after a sample's exchange, at most every
+    ``PROGRESS_INTERVAL``, so that no redraw lands inside a sample.
+    """
+    if not bar.shown:
+        return None
+    return lambda done, total, what: bar.update(done=done, total=total, description=what)
 
 
 def open_rig(port: str | None, *, config: Path | None, dt: float, timeout: float = 0.1,
@@ -318,13 +342,14 @@ def test_run_cmd(
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
                                   max_overruns=max_overruns, watchdog=watchdog,
-                                  top_speed=top_speed)) as rig:
+                                  top_speed=top_speed)) as rig, \
+            progress("test run", quiet=as_json, auto_refresh=False) as bar:
         run = test_run(rig, output, premove=premove, premove_time=premove_time,
                        override=override, override_steps=override_steps, target=aim,
                        gains=pd_gains,
                        samples=samples, force=force, realtime=realtime or None,
                        max_overruns=max_overruns, excitation=excitation,
-                       duration=duration, umax=umax, travel=travel)
+                       duration=duration, umax=umax, travel=travel, progress=_reporter(bar))
     belt = run.belt_mode
     data = {"log": str(run.path), "rows": run.rows, "dt": run.meta["dt"],
             "excitation": excitation, "umax": run.meta["umax"],
@@ -387,9 +412,11 @@ def identify_cmd(
             raise FileExistsError(f"{path} exists; pass --force to overwrite it")
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
                                   max_overruns=max_overruns, watchdog=watchdog,
-                                  top_speed=top_speed)) as rig:
+                                  top_speed=top_speed)) as rig, \
+            progress("nonlinearity test run", quiet=as_json, auto_refresh=False) as bar:
         res = identify_rig(rig, output, log=log_path, umax=umax, force=force,
-                           realtime=realtime or None, max_overruns=max_overruns)
+                           realtime=realtime or None, max_overruns=max_overruns,
+                           progress=_reporter(bar))
     data = {"model": str(output), "log": str(log_path), **res.summary()}
 
     def human(con):
@@ -449,6 +476,8 @@ def move_cmd(
                              help="Saturating controller's mode: robust or time-optimal."),
     travel: float = typer.Option(86400.0, "--travel",
                                  help="Soft travel limit, counts either side of the start."),
+    csv: Path = MOVE_CSV_OPTION,
+    trajectory: bool = MOVE_TRAJECTORY_OPTION,
     realtime: bool = REALTIME_OPTION,
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
@@ -459,6 +488,9 @@ def move_cmd(
     as_json: bool = JSON_OPTION,
 ) -> None:
     """A verification move: runs until the error settles or --duration runs out.
+
+    --csv FILE writes its trajectory (counts and commands per sample), --json
+    --trajectory prints it; -o logs every sample with its timing as it is taken.
 
     --json adds to the settle step and errors the settle time in s and the minimum-time
     bound of the rig's linear model (bound_steps). A move that aborts (a lost link, a
@@ -504,16 +536,32 @@ def move_cmd(
                            f"1 input (DAC), got {m.n} states and {m.m} inputs")
         if abs(m.dt - dt) > 1e-9:
             raise BadInput(f"--model's sample time {m.dt:g} s differs from --dt {dt:g} s")
-    if output is not None and output.exists() and not force:
-        raise FileExistsError(f"{output} exists; pass --force to overwrite it")
+    for path in (output, csv):
+        if path is not None and path.exists() and not force:
+            raise FileExistsError(f"{path} exists; pass --force to overwrite it")
+    if csv is not None and output is not None and csv.resolve() == output.resolve():
+        raise BadInput(f"--csv and --output name the same file {csv}; give two files (the "
+                       "log has the loop's timing, the CSV the trajectory)")
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
                                   max_overruns=max_overruns, watchdog=watchdog,
-                                  top_speed=top_speed)) as rig:
+                                  top_speed=top_speed)) as rig, \
+            progress(f"{controller} move", quiet=as_json, auto_refresh=False) as bar:
         res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
                    force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
                    horizon=horizon, mode=mode, gains=pd_gains,
-                   realtime=realtime or None, max_overruns=max_overruns, on_board=on_board)
+                   realtime=realtime or None, max_overruns=max_overruns, on_board=on_board,
+                   progress=_reporter(bar))
     data = res.summary()
+    if trajectory:
+        data["trajectory"] = trajectory_json(res.counts, res.commands, res.timing.dt)
+    if csv is not None:
+        data["csv"] = write_trajectory_csv(
+            csv, [(res.counts, res.commands)], dt=res.timing.dt,
+            state_names=res.meta["positions"], input_names=res.meta["inputs"], force=force,
+            meta={"procedure": "move", "controller": controller, "target": aim,
+                  "on_board": on_board, "reason": res.reason,
+                  "units": {"positions": "encoder counts", "inputs": "DAC counts",
+                            "time": "s"}})
 
     def human(con):
         if res.settled_step is not None:
@@ -532,6 +580,8 @@ def move_cmd(
         con.print(f"timing: {_timing_line(data['timing'])}")
         if output is not None:
             con.print(f"log: {output}")
+        if csv is not None:
+            con.print(f"trajectory: {data['csv']}", markup=False, highlight=False)
 
     emit(data, human, as_json)
 
@@ -572,10 +622,11 @@ def session_cmd(
     aborted = None
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout,
                                   retries=retries, watchdog=watchdog,
-                                  top_speed=top_speed)) as rig:
+                                  top_speed=top_speed)) as rig, \
+            progress("session", quiet=as_json, auto_refresh=False) as bar:
         try:
             res = session(rig, output, target=aim, duration=duration, umax=umax, force=force,
-                          realtime=realtime or None)
+                          realtime=realtime or None, progress=_reporter(bar))
         except MoveAborted as exc:
             if exc.result is None:
                 raise

@@ -42,7 +42,16 @@ LOG_COLUMNS = ("sample", "time", "motor", "load", "dac", "period", "late")
 #: that cannot say, when the time between replies exceeds this many periods.
 CLOCKED_OVERRUN_PERIODS = 1.5
 
+#: Least time between two calls of a run's ``progress`` callback, s: a bar that moves four
+#: times a second reads as live, and each redraw of a terminal's bar costs about 1 ms
+#: (benchmarks/loop_progress.py), more than the slack of a 1 ms period; every sample
+#: would be 200 redraws a second at 5 ms. Timed from the sample's own start (no extra
+#: clock read).
+PROGRESS_INTERVAL = 0.25
+
 Policy = Callable[[int, np.ndarray], "int | Sequence[int] | None"]
+#: ``progress(done, total)``: samples taken of at most ``total``.
+ProgressCallback = Callable[[int, int], None]
 
 
 @dataclass(frozen=True)
@@ -306,8 +315,13 @@ class SampleLoop:
                         f"{lo:g}..{hi:g}")
         return None
 
-    def run(self, policy: Policy, *, steps: int) -> LoopResult:
+    def run(self, policy: Policy, *, steps: int,
+            progress: ProgressCallback | None = None) -> LoopResult:
         """Run ``policy(k, x_k) -> u_k`` (``None`` stops) for at most ``steps`` samples.
+
+        ``progress(done, total)``, if given, is called after a sample's exchange (in
+        the slack before the next one) at most every :data:`PROGRESS_INTERVAL` s, and
+        once when the run ends; None costs one comparison per sample.
 
         Raises
         ------
@@ -335,6 +349,7 @@ class SampleLoop:
         consecutive = 0
         guard = _SigintGuard(self.handle_sigint)
         clock = time.perf_counter
+        next_report = -math.inf
         k = 0
         with guard:  # on through the shutdown: a second Ctrl-C does not cut SAFE short
             try:
@@ -399,12 +414,17 @@ class SampleLoop:
                     self._log(k, start - t0, x, u, period, is_late)
                     commands.append(u)
                     x = rig.exchange(u)
+                    if progress is not None and start >= next_report:
+                        next_report = start + PROGRESS_INTERVAL
+                        progress(k + 1, steps)
             except RigError as exc:
                 raise with_shutdown(RigError(f"at sample {k}: {exc}"), rig) from exc
             except BaseException as exc:
                 with_shutdown(exc, rig)  # not a rig fault: the shutdown is noted on it
                 raise
             end_safely(rig)
+        if progress is not None:
+            progress(len(commands), steps)
         c = np.array(counts, dtype=np.int64).reshape(len(counts), -1)
         u = np.array(commands, dtype=np.int64).reshape(len(commands), n_dac)
         p = np.array(periods)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -30,7 +31,15 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import RigError
-from ._loop import LoopResult, _SigintGuard, end_safely, timing_stats, who_stops, with_shutdown
+from ._loop import (
+    PROGRESS_INTERVAL,
+    LoopResult,
+    _SigintGuard,
+    end_safely,
+    timing_stats,
+    who_stops,
+    with_shutdown,
+)
 
 if TYPE_CHECKING:
     from ..models import DiscreteModel
@@ -268,7 +277,7 @@ class OnBoardSample:
 
 def run_on_board(rig, *, target: Sequence[float], steps: int, tol: float, rate_tol: float,
                  settle_samples: int, travel=None, log=None,
-                 handle_sigint: bool = True) -> LoopResult:
+                 handle_sigint: bool = True, progress=None) -> LoopResult:
     """Arm an on-board move on ``rig``, log its samples as they stream in, return its result.
 
     Parameters
@@ -292,6 +301,8 @@ def run_on_board(rig, *, target: Sequence[float], steps: int, tol: float, rate_t
         :data:`LOG_COLUMNS`; the last row holds the command 0 the board ended with.
     handle_sigint : bool, optional
         Ctrl-C sends SAFE (the board stops, DAC at 0) and ends with ``"interrupted"``.
+    progress : callable, optional
+        ``progress(done, total)`` after a batch of samples, as :meth:`SampleLoop.run`'s.
 
     Returns
     -------
@@ -319,6 +330,7 @@ def run_on_board(rig, *, target: Sequence[float], steps: int, tol: float, rate_t
     guard = _SigintGuard(handle_sigint)
     k = 0
     first_tick = prev_tick = None
+    next_report = -math.inf
     with guard:
         try:
             rig.arm(target, max_samples=steps, tol=tol, rate_tol=rate_tol,
@@ -358,6 +370,9 @@ def run_on_board(rig, *, target: Sequence[float], steps: int, tol: float, rate_t
                         ended = s
                         break
                     commands.append(s.command)
+                if progress is not None and (now := time.perf_counter()) >= next_report:
+                    next_report = now + PROGRESS_INTERVAL
+                    progress(len(commands), steps)
             reason = END_REASONS.get(ended.end, "stopped")
             message = _end_message(ended, info, steps, travel, safe_sent, rig)
             if reason == "controller":
@@ -370,6 +385,8 @@ def run_on_board(rig, *, target: Sequence[float], steps: int, tol: float, rate_t
             with_shutdown(exc, rig)
             raise
         end_safely(rig)
+    if progress is not None:
+        progress(len(commands), steps)
     c = np.array(counts, dtype=np.int64).reshape(len(counts), -1)
     u = np.array(commands, dtype=np.int64).reshape(len(commands), n_dac)
     p = np.array(periods)

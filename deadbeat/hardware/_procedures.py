@@ -178,9 +178,19 @@ REST_TIME = 0.1
 REST_TIMEOUT = 5.0
 
 
+def _stage(progress, what: str):
+    """The sample loop's ``(done, total)`` callback that reports ``progress(done, total,
+    what)``; None without ``progress`` (the loop then pays nothing for it)."""
+    if progress is None:
+        return None
+    return lambda done, total: progress(done, total, what)
+
+
 def wait_for_rest(rig: Rig, *, rest_time: float = REST_TIME, timeout: float = REST_TIMEOUT,
-                  realtime: bool | None = None) -> int:
+                  realtime: bool | None = None, progress=None) -> int:
     """Hold 0 until the counters stop changing for ``rest_time``; return the samples waited.
+
+    ``progress(done, total)``, if given, is the sample loop's (:meth:`SampleLoop.run`).
 
     Raises
     ------
@@ -198,7 +208,8 @@ def wait_for_rest(rig: Rig, *, rest_time: float = REST_TIME, timeout: float = RE
         last = x.copy()
         return None if still >= need else 0
 
-    res = SampleLoop(rig, realtime=realtime).run(policy, steps=max(1, math.ceil(timeout / dt)))
+    res = SampleLoop(rig, realtime=realtime).run(policy, steps=max(1, math.ceil(timeout / dt)),
+                                                 progress=progress)
     if res.reason == "interrupted":
         raise MoveInterrupted("interrupted by Ctrl-C while waiting for the rig to come to rest "
                               "(DAC at 0)")
@@ -281,7 +292,7 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
              realtime: bool | None = None, max_overruns: int = 5,
              excitation: str = "override", duration: float | None = None,
              umax: float | None = None, travel: float = DEFAULT_TRAVEL,
-             assess: bool = True) -> TestRunResult:
+             assess: bool = True, progress=None) -> TestRunResult:
     """Run an identification test and log it: the paper's, or a designed one.
 
     Parameters
@@ -325,6 +336,10 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     assess : bool, optional
         Identify the log (robust mode) and report the belt mode's period and
         damping with their standard errors.
+    progress : callable, optional
+        ``progress(done, total, what)``: samples done of at most ``total`` in the
+        stage ``what`` ("test run: pre-move", "test run"), at most every
+        :data:`~deadbeat.hardware._loop.PROGRESS_INTERVAL` s (None: no calls).
 
     Returns
     -------
@@ -418,19 +433,22 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     stage = "the test run's pre-move"
     try:
         if one_way:
-            wait_for_rest(rig, realtime=realtime)
+            wait_for_rest(rig, realtime=realtime,
+                          progress=_stage(progress, "test run: waiting for rest"))
             rig.zero()  # at rest: the belt relaxed at the counters' zero
             ctrl = OneWayExcitation(design)
-            pre = SampleLoop(rig, realtime=realtime).run(lambda k, x: ctrl.premove(x),
-                                                         steps=design.premove_samples)
+            pre = SampleLoop(rig, realtime=realtime).run(
+                lambda k, x: ctrl.premove(x), steps=design.premove_samples,
+                progress=_stage(progress, "test run: pre-move"))
             policy = ctrl.step
             limits = [(-float(travel), float(travel))] * len(info.counter_channels)
         else:
             pre = None
             if premove_time > 0:
                 n = max(1, round(premove_time / info.dt))
-                pre = SampleLoop(rig, realtime=realtime).run(lambda k, x: int(premove),
-                                                             steps=n)
+                pre = SampleLoop(rig, realtime=realtime).run(
+                    lambda k, x: int(premove), steps=n,
+                    progress=_stage(progress, "test run: pre-move"))
             limits = None
         if pre is not None:
             if pre.reason == "interrupted":
@@ -448,7 +466,8 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
                 return [int(override)] if k < override_steps else u
 
         loop = SampleLoop(rig, log=log, realtime=realtime, max_overruns=max_overruns,
-                          travel_limit=limits).run(policy, steps=samples - 1)
+                          travel_limit=limits).run(policy, steps=samples - 1,
+                                                   progress=_stage(progress, "test run"))
     except BaseException as exc:
         fault = _failed(exc, rig, log, stage, path)
         if fault is exc:
@@ -737,7 +756,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
          travel: float | Sequence[tuple[float, float]] | None = DEFAULT_TRAVEL,
          realtime: bool | None = None, stop_when_settled: bool = True,
          from_rest: bool = True, max_overruns: int = 5, horizon: int | None = None,
-         mode: str = "robust", on_board: bool = False) -> MoveResult:
+         mode: str = "robust", on_board: bool = False, progress=None) -> MoveResult:
     """Move to ``target`` under one of :data:`CONTROLLERS` and judge the result.
 
     Parameters
@@ -797,6 +816,10 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         saturating), ``model``, ``umax`` and ``mode`` must be those the board was
         exported with (their hash is checked against the board's). The samples are
         logged and the move judged exactly as a host-run move.
+    progress : callable, optional
+        ``progress(done, total, what)``: samples done of at most ``total`` in the
+        stage ``what`` ("pd move: waiting for rest", "pd move"), at most every
+        :data:`~deadbeat.hardware._loop.PROGRESS_INTERVAL` s (None: no calls).
 
     Returns
     -------
@@ -875,7 +898,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         try:
             if from_rest:
                 stage = f"the {controller} move's wait for the rig to come to rest"
-                wait_for_rest(rig, realtime=realtime)
+                wait_for_rest(rig, realtime=realtime,
+                              progress=_stage(progress, f"{controller} move: waiting for rest"))
                 stage = what
             if zero:
                 rig.zero()
@@ -903,11 +927,13 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
                 loop = run_on_board(rig, target=target_arr, steps=steps, tol=tol,
                                     rate_tol=rate_tol,
                                     settle_samples=window if stop_when_settled else 0,
-                                    travel=_travel(travel, start), log=writer)
+                                    travel=_travel(travel, start), log=writer,
+                                    progress=_stage(progress, f"{controller} move on the board"))
             else:
                 counts_ctrl.reset()
                 loop = SampleLoop(rig, log=writer, realtime=realtime, max_overruns=max_overruns,
-                                  travel_limit=_travel(travel, start)).run(policy, steps=steps)
+                                  travel_limit=_travel(travel, start)).run(
+                    policy, steps=steps, progress=_stage(progress, f"{controller} move"))
         except BaseException as exc:
             fault = _failed(exc, rig, writer, stage, log)
             if fault is exc:
@@ -1102,7 +1128,8 @@ def _link_alive(rig: Rig) -> bool:
 
 def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (3000, 1000),
             duration: float = 3.0, umax: float = 1300.0, force: bool = False,
-            realtime: bool | None = None, test_run_options: dict | None = None) -> SessionResult:
+            realtime: bool | None = None, test_run_options: dict | None = None,
+            progress=None) -> SessionResult:
     """Test runs, identification, deadbeat gains, verification moves and a report.
 
     The paper's test run gives the linear model of the verification moves; the
@@ -1124,6 +1151,11 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     realtime : bool, optional
     test_run_options : dict, optional
         Keyword arguments of :func:`test_run`.
+    progress : callable, optional
+        ``progress(done, total, what)``: ``what`` is "session I/N: " and the stage
+        (test run, identification, each move, the nonlinearity test run, the
+        report); ``done`` of ``total`` counts that stage's samples (1 of 1 for a
+        stage without a sample loop). None: no calls.
 
     Returns
     -------
@@ -1152,8 +1184,20 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
 
     out = prepare_output_dir(out_dir, default_stem="rig-session", force=force)
     notes: list[str] = []
+    kinds = ("pd", "deadbeat", "saturating", "shaped")
+    stages = 4 + len(kinds)  # test run, identification, the moves, nonlinearities, report
+
+    def stage(i: int, name: str):
+        """The stage's ``progress(done, total, what)``; announced at once (0 of 1)."""
+        if progress is None:
+            return None
+        label = f"session {i}/{stages}: "
+        progress(0, 1, label + name)
+        return lambda done, total, what: progress(done, total, label + what)
+
     run = test_run(rig, out / "test-run.csv", force=force, realtime=realtime,
-                   **(test_run_options or {}))
+                   **{"progress": stage(1, "test run"), **(test_run_options or {})})
+    stage(2, "identification")
     # the rigid-body eigenvalue imposed: a short run leaves it a complex pair otherwise; the
     # fit's warnings go into the notes (and the report)
     with warnings.catch_warnings():
@@ -1168,11 +1212,11 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     gain = deadbeat_gain(model.A, model.B)
     moves: dict[str, MoveResult] = {}
     aborted: dict[str, str] = {}
-    for kind in ("pd", "deadbeat", "saturating", "shaped"):
+    for i, kind in enumerate(kinds):
         try:
             moves[kind] = move(rig, model, target=target, controller=kind, duration=duration,
                                log=out / f"move-{kind}.csv", force=force, umax=umax,
-                               realtime=realtime)
+                               realtime=realtime, progress=stage(3 + i, f"{kind} move"))
         except MoveInterrupted:
             raise
         except RigError as exc:
@@ -1191,10 +1235,12 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     rig_ident = rig_model_path = None
     try:
         rig_ident = identify_rig(rig, out / "rig-model.json", log=out / "rig-test-run.csv",
-                                 umax=umax, force=force, realtime=realtime)
+                                 umax=umax, force=force, realtime=realtime,
+                                 progress=stage(stages - 1, "nonlinearity test run"))
         rig_model_path = out / "rig-model.json"
     except IdentificationError as exc:
         notes.append(f"the rig's nonlinearities could not be identified ({exc})")
+    stage(stages, "report")
     dt = rig.info().dt
     rep = Report("Rig session", intro=(
         "The paper's operator workflow on this rig: an identification test run, a model by "

@@ -261,7 +261,8 @@ class _TestPolicy:
 
 def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 1300.0,
                           force: bool = False, realtime: bool | None = None,
-                          max_overruns: int = 5, seed: int = 0) -> NonlinearityTestRun:
+                          max_overruns: int = 5, seed: int = 0,
+                          progress=None) -> NonlinearityTestRun:
     """Run the dedicated test for friction, breakaway, backlash (and the linear model); log it.
 
     Parameters
@@ -276,6 +277,9 @@ def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 13
         As in :func:`~deadbeat.hardware.test_run`.
     seed : int, optional
         Seed of the sine segment's dither.
+    progress : callable, optional
+        ``progress(done, total, what)``: samples done of at most ``total`` in the
+        stage ``what``, as in :func:`~deadbeat.hardware.move` (None: no calls).
 
     Returns
     -------
@@ -302,7 +306,7 @@ def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 13
     ['coast', 'hold', 'ramp']
     """
     from ..models import LogWriter
-    from ._procedures import MoveInterrupted, _close_out, _failed, _rig_meta, wait_for_rest
+    from ._procedures import MoveInterrupted, _close_out, _failed, _rig_meta, _stage, wait_for_rest
 
     info = rig.info()
     if not umax > 0:
@@ -321,10 +325,12 @@ def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 13
     log.open()
     what = "the nonlinearity test run"
     try:
-        wait_for_rest(rig, realtime=realtime)  # the first ramp learns the command's sign
+        # the first ramp learns the command's sign
+        wait_for_rest(rig, realtime=realtime,
+                      progress=_stage(progress, "nonlinearity test run: waiting for rest"))
         rig.zero()
         loop = SampleLoop(rig, log=log, realtime=realtime, max_overruns=max_overruns).run(
-            policy, steps=20_000)
+            policy, steps=20_000, progress=_stage(progress, "nonlinearity test run"))
     except BaseException as exc:
         fault = _failed(exc, rig, log, what, path)
         if fault is exc:
@@ -603,7 +609,7 @@ def identify_rig_nonlinearities(path: str | os.PathLike, *, name: str = "rig-ide
 
 def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | None = None,
                  umax: float = 1300.0, force: bool = False, realtime: bool | None = None,
-                 max_overruns: int = 5) -> RigIdentification:
+                 max_overruns: int = 5, progress=None) -> RigIdentification:
     """Run :func:`nonlinearity_test_run`, identify, and save the model file ``out``.
 
     Parameters
@@ -613,7 +619,7 @@ def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | N
         The model JSON (with ``meta['rig_nonlinearities']``), not overwritten unless ``force``.
     log : path-like, optional
         The test run's log (default: ``out`` with ``.test.csv``).
-    umax, force, realtime, max_overruns : optional
+    umax, force, realtime, max_overruns, progress : optional
         As in :func:`nonlinearity_test_run`.
 
     Returns
@@ -632,7 +638,7 @@ def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | N
     if out.exists() and not force:
         raise FileExistsError(f"{out} exists; pass force=True (--force) to overwrite it")
     nonlinearity_test_run(rig, log, umax=umax, force=force, realtime=realtime,
-                          max_overruns=max_overruns)
+                          max_overruns=max_overruns, progress=progress)
     res = identify_rig_nonlinearities(log)
     res.model.save(out, force=force)
     return res

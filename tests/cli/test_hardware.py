@@ -197,3 +197,68 @@ def test_designed_test_run_reports_the_belt_mode(tmp_path):
     bad = run("rig", "test-run", "-o", str(tmp_path / "x.csv"), "--umax", "0")
     assert bad.exit_code == 2 and "--umax must be a positive" in bad.stderr
     assert not (tmp_path / "x.csv").exists()
+
+
+def _csv_table(path):
+    import csv
+
+    with open(path) as fh:
+        return list(csv.reader(line for line in fh if not line.startswith("#")))
+
+
+@pytest.mark.parametrize("controller", ["pd", "saturating"])
+def test_move_csv_rows_are_the_logged_samples_and_the_json_trajectory(test_log, tmp_path,
+                                                                       controller):
+    log, traj = tmp_path / "log.csv", tmp_path / "traj.csv"
+    extra = []
+    if controller != "pd":  # a move that stops once settled, on an identified model
+        model = tmp_path / "model.json"
+        assert run("identify", str(test_log), "--unit-eigenvalue", "-o",
+                   str(model)).exit_code == 0
+        extra = ["--model", str(model)]
+    r = run("rig", "move", "--port", "sim", "--target", "3000,1000", "--duration", "2",
+            "--controller", controller, *extra, "-o", str(log), "--csv", str(traj), "--json",
+            "--trajectory")
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    rows = _csv_table(traj)
+    assert rows[0] == ["step", "time", "motor", "load", "dac"]
+    body = rows[1:]
+    logged = read_log(log)
+    n = data["samples"]
+    assert len(body) == n + 1 == len(logged.column("motor"))  # x(0) .. x(N)
+    X = np.array([[float(v) for v in r[2:4]] for r in body])
+    U = np.array([[float(r[4])] for r in body[:-1]])
+    # the CSV's rows are the log's samples: counts every row, the command of all but the
+    # last (the log's last row is the stop, command 0; the trajectory has none there)
+    assert [int(r[0]) for r in body] == logged.column("sample").astype(int).tolist()
+    assert np.array_equal(X, np.column_stack([logged.column("motor"), logged.column("load")]))
+    assert np.array_equal(U[:, 0], logged.column("dac")[:-1])
+    assert body[-1][4] == "" and logged.column("dac")[-1] == 0
+    # --trajectory is the CSV, number for number
+    tj = data["trajectory"]
+    assert np.array_equal(np.array(tj["states"]), X)
+    assert np.array_equal(np.array(tj["commands"]), U)
+    assert tj["time"] == [float(r[1]) for r in body] and tj["time"][1] == 0.005
+    assert data["csv"] == str(traj)
+
+
+def test_move_csv_is_never_overwritten_without_force(tmp_path):
+    traj, log = tmp_path / "traj.csv", tmp_path / "log.csv"
+    traj.write_text("mine\n")
+    r = run("rig", "move", "--port", "sim", "--target", "3000,1000", "-o", str(log), "--csv",
+            str(traj))
+    assert r.exit_code == 2 and "--force" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1  # one sentence
+    assert traj.read_text() == "mine\n" and not log.exists()  # refused before the rig moved
+    r = run("rig", "move", "--port", "sim", "--target", "3000,1000", "--duration", "1",
+            "--csv", str(traj), "--force")
+    assert r.exit_code == 0, r.output
+    assert _csv_table(traj)[0] == ["step", "time", "motor", "load", "dac"]
+
+
+def test_move_csv_and_log_cannot_be_one_file(tmp_path):
+    path = tmp_path / "both.csv"
+    r = run("rig", "move", "--port", "sim", "--target", "3000,1000", "-o", str(path), "--csv",
+            str(path), "--force")
+    assert r.exit_code == 2 and "same file" in r.stderr and not path.exists()

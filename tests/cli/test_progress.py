@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import pty
+import re
 import select
 import subprocess
 import sys
@@ -84,3 +85,56 @@ def test_progress_on_a_terminal_only(args, words):
     rc, out, err = _run(args, stderr_tty=False)
     assert rc == 0, err
     assert err == ""  # quiet when piped
+
+
+#: ANSI escape sequences (colour, cursor), stripped to read the bar's text.
+ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
+RIG_MOVE = ["rig", "move", "--port", "sim", "--target", "3000,1000"]
+
+
+def _bar_text(err: str) -> str:
+    return ANSI.sub("", err)
+
+
+@pytest.mark.slow
+def test_rig_move_progress_on_a_terminal_only():
+    rc, out, err = _run(RIG_MOVE, stderr_tty=True)
+    assert rc == 0, err
+    # the bar counts the move's samples of at most 10 s / 5 ms = 2000
+    assert re.search(r"pd move[^\r\n]*\d+/2000", _bar_text(err)), _bar_text(err)[-500:]
+    assert "\x1b[" in err and "/2000" not in out
+
+    rc, out, err = _run([*RIG_MOVE, "--json"], stderr_tty=True)
+    assert rc == 0, err
+    assert "pd move" not in err and "\x1b[" not in err
+    assert json.loads(out)["samples"] > 0
+
+    rc, out, err = _run(RIG_MOVE, stderr_tty=False)
+    assert rc == 0, err
+    assert err == ""
+
+
+@pytest.mark.slow
+def test_rig_session_progress_names_its_stages_on_a_terminal_only(tmp_path):
+    def session(name, *extra, tty):
+        return _run(["rig", "session", "--port", "sim", "-o", str(tmp_path / name), *extra],
+                    stderr_tty=tty)
+
+    rc, out, err = session("tty", tty=True)
+    assert rc == 0, err
+    text = _bar_text(err)
+    stages = [int(i) for i in re.findall(r"session (\d)/8: [a-z]", text)]
+    assert stages and stages == sorted(stages), text[-800:]  # in order, never backwards
+    assert stages[-1] == 8  # the report, last
+    # a stage counts its samples: the pre-move of 10 s at 5 ms
+    assert re.search(r"session 1/8: test run: pre-move[^\r\n]*\d+/2000", text)
+    assert "session 1/8" not in out
+
+    rc, out, err = session("json", "--json", tty=True)
+    assert rc == 0, err
+    assert "session 1/8" not in err and "\x1b[" not in err
+    assert set(json.loads(out)["moves"]) == {"pd", "deadbeat", "saturating", "shaped"}
+
+    rc, out, err = session("piped", tty=False)
+    assert rc == 0, err
+    assert "/8:" not in err and "\x1b[" not in err

@@ -62,7 +62,8 @@ def test_demo_shows_the_papers_findings_on_the_rig(demo_run):
     assert sat["peak_command"] <= 1300
     for other in ("pd", "shaped"):
         assert all(abs(a) < abs(b) for a, b in zip(sat["final_error"],
-                                                     moves[other]["final_error"])), other
+                                                     moves[other]["final_error"],
+                                                     strict=True)), other
     for name, check in data["export_checks"].items():
         assert check.startswith("compiled with") or check.startswith("not compiled: no C"), name
 
