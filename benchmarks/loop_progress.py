@@ -2,7 +2,7 @@
 
 Per-sample time of ``SampleLoop.run`` on a null rig (answers at once, no transport, not
 paced: the loop's own overhead, the part a callback could add to) in four variants, each
-the median of ``--repeats`` runs of ``--samples`` samples:
+the median of ``--repeats`` runs of ``--samples`` samples, the variants in turn:
 
 - baseline: the loop as it was before progress callbacks (``_loop.py`` at git revision
   ``--baseline REV``, default ``main``, loaded in this process beside this tree's);
@@ -81,13 +81,16 @@ def load_baseline(rev: str):
     return mod.SampleLoop
 
 
-def per_sample(make_run, samples: int, repeats: int) -> float:
-    times = []
+def per_sample(variants: dict, samples: int, repeats: int) -> dict[str, float]:
+    """Median time per sample of each variant, the variants taken in turn in every repeat
+    (so that a drift of the machine's load falls on all of them alike)."""
+    times: dict[str, list[float]] = {name: [] for name in variants}
     for _ in range(repeats):
-        t = time.perf_counter()
-        make_run()
-        times.append((time.perf_counter() - t) / samples)
-    return statistics.median(times)
+        for name, fn in variants.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - t) / samples)
+    return {name: statistics.median(v) for name, v in times.items()}
 
 
 def main() -> None:
@@ -121,7 +124,7 @@ def main() -> None:
                 policy, steps=n, progress=lambda d, t: bar.update(done=d, total=t))
 
     variants["rich bar callback"] = rich_bar
-    results = {name: per_sample(fn, n, r) for name, fn in variants.items()}
+    results = per_sample(variants, n, r)
     ref_name = next(iter(results))
     ref = results[ref_name]
     print(f"SampleLoop per-sample time, null rig, unpaced, {n} samples, median of {r} runs "

@@ -361,10 +361,12 @@ def test_an_on_board_move_is_the_python_closed_loop_sample_for_sample(boards, tm
     with SerialRig(boards["lockstep"].url) as rig:
         assert rig.protocol == 3 and rig.info().controller_hash == controller_fingerprint(
             model, controller="deadbeat", umax=[1300.0])
+        calls = []  # a progress callback: it reports the streamed samples, changes nothing
         res = move(rig, model, target=TARGET, controller="deadbeat", on_board=True,
-                   duration=DURATION, log=log)
+                   duration=DURATION, log=log, progress=lambda *c: calls.append(c))
         assert rig.status().command == (0,)
     steps = round(DURATION / 0.005)
+    assert calls[-1] == (res.commands.shape[0], steps, "deadbeat move on the board")
     ref = _python_closed_loop(boards["lockstep"].url, model, target=TARGET, steps=steps,
                               window=round(0.25 / 0.005))
     np.testing.assert_array_equal(res.counts, ref.counts)
