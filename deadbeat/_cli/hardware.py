@@ -26,7 +26,10 @@ from .common import (
     emit,
     err_console,
     parse_vector,
+    progress,
     resolve_model,
+    trajectory_json,
+    write_trajectory_csv,
 )
 
 __all__ = ["register", "rig_app", "open_rig"]
@@ -75,6 +78,27 @@ REALTIME_OPTION = typer.Option(
     False, "--realtime", help="Pace the in-process simulated rig on the wall clock."
 )
 INTERRUPTED_EXIT = 130
+MOVE_CSV_OPTION = typer.Option(
+    None, "--csv", help="Write the move's trajectory (step, time, motor, load, DAC command per "
+    "sample; the writer of saturate --csv) to this CSV file when the move ends."
+)
+MOVE_TRAJECTORY_OPTION = typer.Option(
+    False, "--trajectory", help="With --json: include the move's trajectory (counts and "
+    "commands per sample, as --csv)."
+)
+
+
+def _reporter(bar):
+    """A procedure's ``progress(done, total, what)`` drawing on ``bar``; None if none is shown
+    (piped, ``--json``), so that the sample loop pays nothing.
+
+    The rig commands' bars redraw only from these calls (``auto_refresh=False``): the
+    sample loop makes them in the slack after a sample's exchange, at most every
+    ``PROGRESS_INTERVAL``, so that no redraw lands inside a sample.
+    """
+    if not bar.shown:
+        return None
+    return lambda done, total, what: bar.update(done=done, total=total, description=what)
 
 
 def open_rig(port: str | None, *, config: Path | None, dt: float, timeout: float = 0.1,
@@ -318,13 +342,14 @@ def test_run_cmd(
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
                                   max_overruns=max_overruns, watchdog=watchdog,
-                                  top_speed=top_speed)) as rig:
+                                  top_speed=top_speed)) as rig, \
+            progress("test run", quiet=as_json, auto_refresh=False) as bar:
         run = test_run(rig, output, premove=premove, premove_time=premove_time,
                        override=override, override_steps=override_steps, target=aim,
                        gains=pd_gains,
                        samples=samples, force=force, realtime=realtime or None,
                        max_overruns=max_overruns, excitation=excitation,
-                       duration=duration, umax=umax, travel=travel)
+                       duration=duration, umax=umax, travel=travel, progress=_reporter(bar))
     belt = run.belt_mode
     data = {"log": str(run.path), "rows": run.rows, "dt": run.meta["dt"],
             "excitation": excitation, "umax": run.meta["umax"],
@@ -350,6 +375,66 @@ def test_run_cmd(
     emit(data, human, as_json)
 
 
+@rig_app.command("identify")
+@cli_errors
+def identify_cmd(
+    output: Path = typer.Option(..., "-o", "--output",
+                                help="The model JSON to write (with its friction and backlash)."),
+    log: Path = typer.Option(None, "--log", help="The test run's log (default: OUTPUT with "
+                             ".test.csv)."),
+    port: str = PORT_OPTION,
+    config: Path = CONFIG_OPTION,
+    dt: float = RIG_DT_OPTION,
+    umax: float = typer.Option(1300.0, "--umax", help="The rig's command limit (torque "
+                               "saturation), DAC counts: no test command exceeds it."),
+    realtime: bool = REALTIME_OPTION,
+    max_overruns: int = OVERRUNS_OPTION,
+    timeout: float = TIMEOUT_OPTION,
+    retries: int = RETRIES_OPTION,
+    watchdog: float = WATCHDOG_OPTION,
+    top_speed: float = TOP_SPEED_OPTION,
+    force: bool = FORCE_OPTION,
+    as_json: bool = JSON_OPTION,
+) -> None:
+    """The rig's linear model, Coulomb friction, breakaway and backlash from a short test run.
+
+    The model file feeds 'deadbeat rig move --controller saturating', which then runs the
+    rig controller (friction compensation, backlash take-up). About 7 s of rig time.
+    """
+    from ..hardware import identify_rig
+
+    if not umax > 0:
+        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
+    at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
+    log_path = output.with_suffix(".test.csv") if log is None else log
+    for path in (output, log_path):
+        if path.exists() and not force:
+            raise FileExistsError(f"{path} exists; pass --force to overwrite it")
+    with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
+                                  max_overruns=max_overruns, watchdog=watchdog,
+                                  top_speed=top_speed)) as rig, \
+            progress("nonlinearity test run", quiet=as_json, auto_refresh=False) as bar:
+        res = identify_rig(rig, output, log=log_path, umax=umax, force=force,
+                           realtime=realtime or None, max_overruns=max_overruns,
+                           progress=_reporter(bar))
+    data = {"model": str(output), "log": str(log_path), **res.summary()}
+
+    def human(con):
+        nl = res.nonlinearities
+        se = nl.uncertainty
+        con.print(f"rig model: {output} (test run: {log_path})")
+        con.print(f"  Coulomb friction {nl.coulomb[0]:.0f} +- {se['coulomb'][0]:.0f} / "
+                  f"{nl.coulomb[1]:.0f} +- {se['coulomb'][1]:.0f} DAC counts "
+                  "(count increasing / decreasing)")
+        con.print(f"  breakaway at most {nl.static[0]:.0f} / {nl.static[1]:.0f} DAC counts")
+        con.print(f"  backlash {nl.backlash:.1f} +- {se['backlash']:.1f} counts "
+                  f"({len(res.flights)} coasts)")
+        con.print(f"next: deadbeat rig move --controller saturating --model {output} "
+                  "--target 3000,1000")
+
+    emit(data, human, as_json)
+
+
 @rig_app.command("move")
 @cli_errors
 def move_cmd(
@@ -360,7 +445,9 @@ def move_cmd(
                               help="Model JSON (e.g. from 'deadbeat identify') or built-in "
                               "name; needed for all but --controller pd."),
     controller: str = typer.Option("pd", "--controller",
-                                   help="pd, deadbeat, saturating or shaped."),
+                                   help="pd, deadbeat, saturating or shaped (saturating with a "
+                                   "model from 'deadbeat rig identify': the rig controller, "
+                                   "friction compensation and backlash take-up)."),
     duration: float = typer.Option(10.0, "--duration", help="Longest run, s (at most "
                                    f"{MAX_RUN_SAMPLES:,} samples)."),
     port: str = PORT_OPTION,
@@ -382,11 +469,15 @@ def move_cmd(
                               help="PD gains (pd, shaped) on motor position error and difference."),
     horizon: int = typer.Option(None, "--horizon",
                                 help="Saturating controller's terminal horizon, samples "
-                                "(default: 1.1 belt periods of the model)."),
+                                "(default: 1.1 belt periods of the model); with a rig model "
+                                "(deadbeat rig identify) the rig controller's tracking "
+                                "horizon (default 0.75 belt periods)."),
     mode: str = typer.Option("robust", "--mode",
                              help="Saturating controller's mode: robust or time-optimal."),
     travel: float = typer.Option(86400.0, "--travel",
                                  help="Soft travel limit, counts either side of the start."),
+    csv: Path = MOVE_CSV_OPTION,
+    trajectory: bool = MOVE_TRAJECTORY_OPTION,
     realtime: bool = REALTIME_OPTION,
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
@@ -398,8 +489,13 @@ def move_cmd(
 ) -> None:
     """A verification move: runs until the error settles or --duration runs out.
 
-    A move that aborts (a lost link, a safety stop, a trip of the board's watchdog)
-    exits 1 with one sentence: the cause first, what the shutdown did, the log.
+    --csv FILE writes its trajectory (counts and commands per sample), --json
+    --trajectory prints it; -o logs every sample with its timing as it is taken.
+
+    --json adds to the settle step and errors the settle time in s and the minimum-time
+    bound of the rig's linear model (bound_steps). A move that aborts (a lost link, a
+    safety stop, a trip of the board's watchdog) exits 1 with one sentence: the cause
+    first, what the shutdown did, the log.
     """
     from ..hardware import CONTROLLERS, move
 
@@ -440,16 +536,32 @@ def move_cmd(
                            f"1 input (DAC), got {m.n} states and {m.m} inputs")
         if abs(m.dt - dt) > 1e-9:
             raise BadInput(f"--model's sample time {m.dt:g} s differs from --dt {dt:g} s")
-    if output is not None and output.exists() and not force:
-        raise FileExistsError(f"{output} exists; pass --force to overwrite it")
+    for path in (output, csv):
+        if path is not None and path.exists() and not force:
+            raise FileExistsError(f"{path} exists; pass --force to overwrite it")
+    if csv is not None and output is not None and csv.resolve() == output.resolve():
+        raise BadInput(f"--csv and --output name the same file {csv}; give two files (the "
+                       "log has the loop's timing, the CSV the trajectory)")
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
                                   max_overruns=max_overruns, watchdog=watchdog,
-                                  top_speed=top_speed)) as rig:
+                                  top_speed=top_speed)) as rig, \
+            progress(f"{controller} move", quiet=as_json, auto_refresh=False) as bar:
         res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
                    force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
                    horizon=horizon, mode=mode, gains=pd_gains,
-                   realtime=realtime or None, max_overruns=max_overruns, on_board=on_board)
+                   realtime=realtime or None, max_overruns=max_overruns, on_board=on_board,
+                   progress=_reporter(bar))
     data = res.summary()
+    if trajectory:
+        data["trajectory"] = trajectory_json(res.counts, res.commands, res.timing.dt)
+    if csv is not None:
+        data["csv"] = write_trajectory_csv(
+            csv, [(res.counts, res.commands)], dt=res.timing.dt,
+            state_names=res.meta["positions"], input_names=res.meta["inputs"], force=force,
+            meta={"procedure": "move", "controller": controller, "target": aim,
+                  "on_board": on_board, "reason": res.reason,
+                  "units": {"positions": "encoder counts", "inputs": "DAC counts",
+                            "time": "s"}})
 
     def human(con):
         if res.settled_step is not None:
@@ -459,12 +571,17 @@ def move_cmd(
         else:
             how = "did not settle within the duration"
         err = ", ".join(f"{e:+.0f}" for e in res.final_error)
+        bound = "" if res.bound_steps is None else (
+            f"; minimum-time bound {res.bound_steps} samples"
+            + ("" if res.times_bound is None else f" ({res.times_bound:.2f} x bound)"))
         where = " on the board" if on_board else ""
         con.print(f"{controller} move{where} to {aim[0]:g},{aim[1]:g}: {how}; final error {err} "
-                  f"counts; peak command {res.peak_command}")
+                  f"counts; peak command {res.peak_command}{bound}")
         con.print(f"timing: {_timing_line(data['timing'])}")
         if output is not None:
             con.print(f"log: {output}")
+        if csv is not None:
+            con.print(f"trajectory: {data['csv']}", markup=False, highlight=False)
 
     emit(data, human, as_json)
 
@@ -505,10 +622,11 @@ def session_cmd(
     aborted = None
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout,
                                   retries=retries, watchdog=watchdog,
-                                  top_speed=top_speed)) as rig:
+                                  top_speed=top_speed)) as rig, \
+            progress("session", quiet=as_json, auto_refresh=False) as bar:
         try:
             res = session(rig, output, target=aim, duration=duration, umax=umax, force=force,
-                          realtime=realtime or None)
+                          realtime=realtime or None, progress=_reporter(bar))
         except MoveAborted as exc:
             if exc.result is None:
                 raise
@@ -520,11 +638,17 @@ def session_cmd(
     def human(con):
         con.print(f"session in {res.out_dir}: belt period {res.belt_period:.3f} s identified "
                   f"from {res.test_run.rows} samples")
+        if res.rig_identification is not None:
+            nl = res.rig_identification.nonlinearities
+            con.print(f"  friction {nl.coulomb[0]:.0f} / {nl.coulomb[1]:.0f} DAC counts, "
+                      f"backlash {nl.backlash:.0f} counts (rig model {res.rig_model_path})")
         for name, mv in res.moves.items():
             s = "settled" if mv.settled_step is not None else (
                 "limit cycle" if mv.limit_cycle else "not settled")
             err = ", ".join(f"{e:+.0f}" for e in mv.final_error)
-            con.print(f"  {name:<11} {s:<12} final error {err} counts, peak {mv.peak_command}")
+            xb = "" if mv.times_bound is None else f", {mv.times_bound:.1f} x bound"
+            con.print(f"  {name:<11} {s:<12} final error {err} counts, peak {mv.peak_command}"
+                      f"{xb}")
         for note in res.notes:
             con.print(f"  note: {note}")
         con.print(f"report: {res.report}")

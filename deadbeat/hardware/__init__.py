@@ -7,6 +7,8 @@
     move (verification), session
     board firmware: write_board (the C core, its interface and the POSIX host build,
     generated with an exported controller); run_on_board (the controller on the board)
+    rig control: nonlinearity_test_run + identify_rig_nonlinearities (= identify_rig):
+        Coulomb friction, breakaway, backlash into the model's meta, for the rig controller
 """
 
 from ._demo import DemoResult, demo
@@ -40,15 +42,25 @@ from ._procedures import (
     TestRunResult,
     detect_limit_cycle,
     move,
+    nonlinearity_table,
     oscillation_period,
     rig_terminal_horizon,
     rig_torque_limit,
     session,
     settling,
     test_run,
+    verification_table,
     wait_for_rest,
 )
 from ._rig import CounterUnwrapper, Rig, RigInfo, check_command
+from ._rig_control import (
+    NonlinearityTestRun,
+    RigIdentification,
+    identify_rig,
+    identify_rig_nonlinearities,
+    linear_bound_steps,
+    nonlinearity_test_run,
+)
 from ._serial import SerialRig
 from ._simrig import DEFAULT_SIMRIG_CONFIG, SimPlant, SimRig, SimRigConfig, load_simrig_config
 
@@ -87,6 +99,15 @@ __all__ = [
     "settling",
     "test_run",
     "wait_for_rest",
+    "verification_table",
+    "nonlinearity_table",
+    # the rig's nonlinearities and its controller's bound (issue 14)
+    "NonlinearityTestRun",
+    "RigIdentification",
+    "identify_rig",
+    "identify_rig_nonlinearities",
+    "linear_bound_steps",
+    "nonlinearity_test_run",
     "LOG_COLUMNS",
     "MAX_RUN_SAMPLES",
     "LoopResult",

@@ -40,6 +40,10 @@ from ._loop import (
 )
 from ._rig import Rig
 
+#: A model's meta key that makes ``move(controller="saturating")`` the rig controller (the
+#: synthesis layer's RIG_NONLINEARITIES_KEY, repeated so that the drivers load no synthesis).
+RIG_NONLINEARITIES_KEY = "rig_nonlinearities"
+
 if TYPE_CHECKING:
     from ..models import DiscreteModel
 
@@ -65,6 +69,8 @@ __all__ = [
     "wait_for_rest",
     "rig_terminal_horizon",
     "TERMINAL_BELT_PERIODS",
+    "verification_table",
+    "nonlinearity_table",
     "DEFAULT_UMAX",
     "rig_torque_limit",
 ]
@@ -172,9 +178,19 @@ REST_TIME = 0.1
 REST_TIMEOUT = 5.0
 
 
+def _stage(progress, what: str):
+    """The sample loop's ``(done, total)`` callback that reports ``progress(done, total,
+    what)``; None without ``progress`` (the loop then pays nothing for it)."""
+    if progress is None:
+        return None
+    return lambda done, total: progress(done, total, what)
+
+
 def wait_for_rest(rig: Rig, *, rest_time: float = REST_TIME, timeout: float = REST_TIMEOUT,
-                  realtime: bool | None = None) -> int:
+                  realtime: bool | None = None, progress=None) -> int:
     """Hold 0 until the counters stop changing for ``rest_time``; return the samples waited.
+
+    ``progress(done, total)``, if given, is the sample loop's (:meth:`SampleLoop.run`).
 
     Raises
     ------
@@ -192,7 +208,8 @@ def wait_for_rest(rig: Rig, *, rest_time: float = REST_TIME, timeout: float = RE
         last = x.copy()
         return None if still >= need else 0
 
-    res = SampleLoop(rig, realtime=realtime).run(policy, steps=max(1, math.ceil(timeout / dt)))
+    res = SampleLoop(rig, realtime=realtime).run(policy, steps=max(1, math.ceil(timeout / dt)),
+                                                 progress=progress)
     if res.reason == "interrupted":
         raise MoveInterrupted("interrupted by Ctrl-C while waiting for the rig to come to rest "
                               "(DAC at 0)")
@@ -275,7 +292,7 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
              realtime: bool | None = None, max_overruns: int = 5,
              excitation: str = "override", duration: float | None = None,
              umax: float | None = None, travel: float = DEFAULT_TRAVEL,
-             assess: bool = True) -> TestRunResult:
+             assess: bool = True, progress=None) -> TestRunResult:
     """Run an identification test and log it: the paper's, or a designed one.
 
     Parameters
@@ -319,6 +336,10 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     assess : bool, optional
         Identify the log (robust mode) and report the belt mode's period and
         damping with their standard errors.
+    progress : callable, optional
+        ``progress(done, total, what)``: samples done of at most ``total`` in the
+        stage ``what`` ("test run: pre-move", "test run"), at most every
+        :data:`~deadbeat.hardware._loop.PROGRESS_INTERVAL` s (None: no calls).
 
     Returns
     -------
@@ -412,19 +433,22 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     stage = "the test run's pre-move"
     try:
         if one_way:
-            wait_for_rest(rig, realtime=realtime)
+            wait_for_rest(rig, realtime=realtime,
+                          progress=_stage(progress, "test run: waiting for rest"))
             rig.zero()  # at rest: the belt relaxed at the counters' zero
             ctrl = OneWayExcitation(design)
-            pre = SampleLoop(rig, realtime=realtime).run(lambda k, x: ctrl.premove(x),
-                                                         steps=design.premove_samples)
+            pre = SampleLoop(rig, realtime=realtime).run(
+                lambda k, x: ctrl.premove(x), steps=design.premove_samples,
+                progress=_stage(progress, "test run: pre-move"))
             policy = ctrl.step
             limits = [(-float(travel), float(travel))] * len(info.counter_channels)
         else:
             pre = None
             if premove_time > 0:
                 n = max(1, round(premove_time / info.dt))
-                pre = SampleLoop(rig, realtime=realtime).run(lambda k, x: int(premove),
-                                                             steps=n)
+                pre = SampleLoop(rig, realtime=realtime).run(
+                    lambda k, x: int(premove), steps=n,
+                    progress=_stage(progress, "test run: pre-move"))
             limits = None
         if pre is not None:
             if pre.reason == "interrupted":
@@ -442,7 +466,8 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
                 return [int(override)] if k < override_steps else u
 
         loop = SampleLoop(rig, log=log, realtime=realtime, max_overruns=max_overruns,
-                          travel_limit=limits).run(policy, steps=samples - 1)
+                          travel_limit=limits).run(policy, steps=samples - 1,
+                                                   progress=_stage(progress, "test run"))
     except BaseException as exc:
         fault = _failed(exc, rig, log, stage, path)
         if fault is exc:
@@ -507,6 +532,13 @@ class MoveResult:
     timing : TimingStats
     tol : float
     log : Path or None
+    meta : dict
+        The log's header (the controller's settings).
+    bound_steps : int or None
+        The minimum time of the move on the rig's linear model at the command limit
+        (:func:`~deadbeat.hardware.linear_bound_steps`), samples.
+    bound_source : str
+        ``"rig"`` (the rig's own linear model), ``"model"`` (the design model) or ``"none"``.
     """
 
     controller: str
@@ -522,6 +554,20 @@ class MoveResult:
     tol: float
     log: Path | None = None
     meta: dict = field(default_factory=dict)
+    bound_steps: int | None = None
+    bound_source: str = "none"
+
+    @property
+    def settle_time(self) -> float | None:
+        """``settled_step`` in s (None: not settled)."""
+        return None if self.settled_step is None else self.settled_step * self.timing.dt
+
+    @property
+    def times_bound(self) -> float | None:
+        """The settle time in multiples of the minimum-time bound (None: either missing)."""
+        if self.settled_step is None or not self.bound_steps:
+            return None
+        return self.settled_step / self.bound_steps
 
     @property
     def overshoot(self) -> np.ndarray:
@@ -540,8 +586,11 @@ class MoveResult:
             "controller": self.controller,
             "target": self.target.tolist(),
             "settled_step": self.settled_step,
-            "settled_time": None if self.settled_step is None
-            else self.settled_step * self.timing.dt,
+            "settled_time": self.settle_time,
+            "settle_time": self.settle_time,
+            "bound_steps": self.bound_steps,
+            "bound_source": self.bound_source,
+            "times_bound": self.times_bound,
             "final_error": self.final_error.tolist(),
             "peak_command": self.peak_command,
             "limit_cycle": self.limit_cycle,
@@ -627,6 +676,17 @@ def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_k
 
         g = deadbeat_gain(model.A, model.B)
         return LinearFeedback(g.G), None, {"gains": np.asarray(g.G).tolist(), "index": g.index}
+    if kind == "saturating" and RIG_NONLINEARITIES_KEY in model.meta:
+        # the rig's nonlinearities are known (deadbeat rig identify): the controller that knows
+        # them; the linear saturating controller below is for a model without them
+        from ..synthesis import FrictionBacklashController
+
+        ctrl = FrictionBacklashController(model, umax=umax, feedback_horizon=horizon)
+        nl = ctrl.nonlinearities
+        return ctrl, None, {"umax": umax, "rig_controller": "friction-backlash",
+                            "feedback_horizon": ctrl.feedback_horizon,
+                            "coulomb": list(nl.coulomb), "static": list(nl.static),
+                            "backlash": nl.backlash}
     if kind == "saturating":
         from ..synthesis import SaturatingController
 
@@ -637,7 +697,8 @@ def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_k
         # frequency, and the plain law over TERMINAL_BELT_PERIODS is what settles there.
         ctrl = SaturatingController(model, umax=umax, mode=mode, terminal_horizon=horizon,
                                     uncertainty=None)
-        return ctrl, None, {"umax": umax, "mode": mode, "terminal_horizon": horizon,
+        return ctrl, None, {"umax": umax, "rig_controller": "linear", "mode": mode,
+                            "terminal_horizon": horizon,
                             "terminal_gain": np.asarray(ctrl.terminal_gain).tolist()}
     if kind == "shaped":
         from ..synthesis import input_shaper
@@ -695,7 +756,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
          travel: float | Sequence[tuple[float, float]] | None = DEFAULT_TRAVEL,
          realtime: bool | None = None, stop_when_settled: bool = True,
          from_rest: bool = True, max_overruns: int = 5, horizon: int | None = None,
-         mode: str = "robust", on_board: bool = False) -> MoveResult:
+         mode: str = "robust", on_board: bool = False, progress=None) -> MoveResult:
     """Move to ``target`` under one of :data:`CONTROLLERS` and judge the result.
 
     Parameters
@@ -709,7 +770,11 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     controller : {"pd", "deadbeat", "saturating", "shaped"}
         ``pd``: the paper's PD law; ``deadbeat``: ``u = sat(g e)``, the paper's
         deadbeat feedback (``deadbeat_gain``), limited only by the DAC;
-        ``saturating``: the saturation-aware terminal controller, limited to ``umax``;
+        ``saturating``: the saturation-aware terminal controller, limited to ``umax``:
+        with the rig's nonlinearities in the model's meta (``deadbeat rig identify``)
+        the rig controller (:class:`~deadbeat.synthesis.FrictionBacklashController`:
+        friction compensation, backlash take-up, tracking of a shaped plan), else
+        the linear :class:`~deadbeat.synthesis.SaturatingController`;
         ``shaped``: the PD law tracking a target stepped through an input shaper.
     duration : float, optional
         Longest run, s (default 10).
@@ -728,7 +793,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     horizon : int, optional
         The saturating controller's terminal horizon, samples (default
         :func:`rig_terminal_horizon`: 1.1 belt periods, gentle enough for the
-        gearhead's backlash and stiction).
+        gearhead's backlash and stiction); for the rig controller, its tracking
+        law's horizon (default three quarters of a belt period).
     mode : {"robust", "time-optimal"}, optional
         The saturating controller's mode.
     shaper : {"zv", "zvd", "ei"}, optional
@@ -750,6 +816,10 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         saturating), ``model``, ``umax`` and ``mode`` must be those the board was
         exported with (their hash is checked against the board's). The samples are
         logged and the move judged exactly as a host-run move.
+    progress : callable, optional
+        ``progress(done, total, what)``: samples done of at most ``total`` in the
+        stage ``what`` ("pd move: waiting for rest", "pd move"), at most every
+        :data:`~deadbeat.hardware._loop.PROGRESS_INTERVAL` s (None: no calls).
 
     Returns
     -------
@@ -828,7 +898,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         try:
             if from_rest:
                 stage = f"the {controller} move's wait for the rig to come to rest"
-                wait_for_rest(rig, realtime=realtime)
+                wait_for_rest(rig, realtime=realtime,
+                              progress=_stage(progress, f"{controller} move: waiting for rest"))
                 stage = what
             if zero:
                 rig.zero()
@@ -856,11 +927,13 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
                 loop = run_on_board(rig, target=target_arr, steps=steps, tol=tol,
                                     rate_tol=rate_tol,
                                     settle_samples=window if stop_when_settled else 0,
-                                    travel=_travel(travel, start), log=writer)
+                                    travel=_travel(travel, start), log=writer,
+                                    progress=_stage(progress, f"{controller} move on the board"))
             else:
                 counts_ctrl.reset()
                 loop = SampleLoop(rig, log=writer, realtime=realtime, max_overruns=max_overruns,
-                                  travel_limit=_travel(travel, start)).run(policy, steps=steps)
+                                  travel_limit=_travel(travel, start)).run(
+                    policy, steps=steps, progress=_stage(progress, f"{controller} move"))
         except BaseException as exc:
             fault = _failed(exc, rig, writer, stage, log)
             if fault is exc:
@@ -883,10 +956,14 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     limit_cycle = settled_step is None and detect_limit_cycle(loop.counts, target_arr, tol=tol,
                                                               window=lc_window)
     peak = int(np.abs(loop.commands).max()) if loop.commands.size else 0
+    from ._rig_control import linear_bound_steps
+
+    bound, source = linear_bound_steps(rig, model, target_arr - start,
+                                       float(RIG_UMAX if umax is None else umax))
     return MoveResult(controller, target_arr, settled_step,
                       (loop.counts[-1] - target_arr), peak, limit_cycle, loop.reason,
                       loop.counts, loop.commands, loop.timing, float(tol),
-                      None if log is None else Path(log), meta)
+                      None if log is None else Path(log), meta, bound, source)
 
 
 # Session ----------------------------------------------------------------------------------
@@ -913,6 +990,12 @@ class SessionResult:
     notes : tuple of str
         What the operator should know: spurious test-run rows skipped, a verification
         move that aborted (say, a controller too slow for the sample period) and why.
+    rig_identification : RigIdentification or None
+        The nonlinearities (Coulomb friction, breakaway, backlash) from the dedicated
+        test run (:func:`~deadbeat.hardware.identify_rig`); None if it failed (a note
+        says why).
+    rig_model_path : Path or None
+        ``rig-model.json``: the model with them (the rig controller's model).
     """
 
     out_dir: Path
@@ -924,10 +1007,15 @@ class SessionResult:
     moves: dict
     report: Path
     notes: tuple[str, ...]
+    rig_identification: Any = None
+    rig_model_path: Path | None = None
 
     def summary(self) -> dict[str, Any]:
         ident = self.identification
+        rig = self.rig_identification
         return {
+            "rig_model": None if self.rig_model_path is None else str(self.rig_model_path),
+            "nonlinearities": None if rig is None else rig.summary(),
             "out_dir": str(self.out_dir),
             "test_run_log": str(self.test_run.path),
             "model": str(self.model_path),
@@ -951,21 +1039,69 @@ def oscillation_period(model: DiscreteModel) -> float:
 
 
 def _plot_move(moves: dict, target, dt):
+    """Motor and load positions beside each other, and the command, against time."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(7.5, 5.0))
-    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    fig = Figure(figsize=(9.0, 6.0))
+    axes = fig.subplots(2, 2, sharex=True)
+    (ax_m, ax_l), (ax_u, ax_e) = axes
     for name, mv in moves.items():
         t = np.arange(mv.counts.shape[0]) * dt
-        ax1.plot(t, mv.counts[:, 0], label=name, lw=1)
-        ax2.step(np.arange(mv.commands.shape[0]) * dt, mv.commands[:, 0], where="post", lw=1,
-                 label=name)
-    ax1.axhline(target[0], color="k", lw=0.5, ls="--")
-    ax1.set_ylabel("motor, counts")
-    ax2.set_ylabel("command, DAC counts")
-    ax2.set_xlabel("time, s")
-    ax1.legend(loc="best", fontsize=8)
+        ax_m.plot(t, mv.counts[:, 0], label=name, lw=1)
+        ax_l.plot(t, mv.counts[:, 1], label=name, lw=1)
+        ax_u.step(np.arange(mv.commands.shape[0]) * dt, mv.commands[:, 0], where="post", lw=1,
+                  label=name)
+        ax_e.plot(t, mv.counts[:, 1] - target[1], label=name, lw=1)
+    ax_m.axhline(target[0], color="k", lw=0.5, ls="--")
+    ax_l.axhline(target[1], color="k", lw=0.5, ls="--")
+    ax_e.axhline(0.0, color="k", lw=0.5, ls="--")
+    ax_e.set_ylim(-50, 50)
+    ax_m.set_ylabel("motor position, counts")
+    ax_l.set_ylabel("load position, counts")
+    ax_u.set_ylabel("command, DAC counts")
+    ax_e.set_ylabel("load error, counts (+-50)")
+    for ax in axes[1]:
+        ax.set_xlabel("time, s")
+    ax_m.legend(loc="best", fontsize=8)
+    fig.tight_layout()
     return fig
+
+
+def nonlinearity_table(ident) -> tuple[list[str], list[list]]:
+    """The identified nonlinearities with their standard errors (a report table)."""
+    nl = ident.nonlinearities
+    se = nl.uncertainty
+    head = ["quantity", "increasing count", "decreasing count", "unit"]
+
+    def pm(values, errors):
+        return [f"{v:.1f} +- {e:.1f}" for v, e in zip(values, errors, strict=True)]
+
+    rows = [["Coulomb friction", *pm(nl.coulomb, se.get("coulomb", (0, 0))), "DAC counts"],
+            ["breakaway (at most)", *pm(nl.static, se.get("static", (0, 0))), "DAC counts"],
+            ["backlash", f"{nl.backlash:.1f} +- {float(se.get('backlash', 0.0)):.1f}", "",
+             "motor encoder counts"]]
+    return head, rows
+
+
+def verification_table(moves: dict, dt: float) -> tuple[list[str], list[list]]:
+    """The verification moves side by side: time to settle beside the minimum-time bound.
+
+    Columns: the controller, the time to settle (s), the linear model's minimum time
+    at the command limit (samples) and the settle time in multiples of it ("x bound"),
+    the final error of the motor and of the load, the peak command and whether the
+    move limit-cycled.
+    """
+    head = ["controller", "time to settle (s)", "bound (samples)", "x bound",
+            "final error motor / load (counts)", "peak command", "limit cycle"]
+    rows = []
+    for k, v in moves.items():
+        rows.append([
+            k, "-" if v.settle_time is None else f"{v.settle_time:.3f}",
+            "-" if v.bound_steps is None else v.bound_steps,
+            "-" if v.times_bound is None else f"{v.times_bound:.2f}",
+            " / ".join(f"{e:+.0f}" for e in v.final_error), v.peak_command,
+            "yes" if v.limit_cycle else "no"])
+    return head, rows
 
 
 def _plot_fit(log_path, model: DiscreteModel):
@@ -992,8 +1128,13 @@ def _link_alive(rig: Rig) -> bool:
 
 def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (3000, 1000),
             duration: float = 3.0, umax: float = 1300.0, force: bool = False,
-            realtime: bool | None = None, test_run_options: dict | None = None) -> SessionResult:
-    """Test run, robust identification, deadbeat gains, verification moves and a report.
+            realtime: bool | None = None, test_run_options: dict | None = None,
+            progress=None) -> SessionResult:
+    """Test runs, identification, deadbeat gains, verification moves and a report.
+
+    The paper's test run gives the linear model of the verification moves; the
+    dedicated test run (:func:`~deadbeat.hardware.identify_rig`) the friction and
+    backlash (``rig-model.json``, for the rig controller of ``rig move``).
 
     Parameters
     ----------
@@ -1010,6 +1151,11 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     realtime : bool, optional
     test_run_options : dict, optional
         Keyword arguments of :func:`test_run`.
+    progress : callable, optional
+        ``progress(done, total, what)``: ``what`` is "session I/N: " and the stage
+        (test run, identification, each move, the nonlinearity test run, the
+        report); ``done`` of ``total`` counts that stage's samples (1 of 1 for a
+        stage without a sample loop). None: no calls.
 
     Returns
     -------
@@ -1038,8 +1184,20 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
 
     out = prepare_output_dir(out_dir, default_stem="rig-session", force=force)
     notes: list[str] = []
+    kinds = ("pd", "deadbeat", "saturating", "shaped")
+    stages = 4 + len(kinds)  # test run, identification, the moves, nonlinearities, report
+
+    def stage(i: int, name: str):
+        """The stage's ``progress(done, total, what)``; announced at once (0 of 1)."""
+        if progress is None:
+            return None
+        label = f"session {i}/{stages}: "
+        progress(0, 1, label + name)
+        return lambda done, total, what: progress(done, total, label + what)
+
     run = test_run(rig, out / "test-run.csv", force=force, realtime=realtime,
-                   **(test_run_options or {}))
+                   **{"progress": stage(1, "test run"), **(test_run_options or {})})
+    stage(2, "identification")
     # the rigid-body eigenvalue imposed: a short run leaves it a complex pair otherwise; the
     # fit's warnings go into the notes (and the report)
     with warnings.catch_warnings():
@@ -1054,11 +1212,11 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     gain = deadbeat_gain(model.A, model.B)
     moves: dict[str, MoveResult] = {}
     aborted: dict[str, str] = {}
-    for kind in ("pd", "deadbeat", "saturating", "shaped"):
+    for i, kind in enumerate(kinds):
         try:
             moves[kind] = move(rig, model, target=target, controller=kind, duration=duration,
                                log=out / f"move-{kind}.csv", force=force, umax=umax,
-                               realtime=realtime)
+                               realtime=realtime, progress=stage(3 + i, f"{kind} move"))
         except MoveInterrupted:
             raise
         except RigError as exc:
@@ -1069,6 +1227,20 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
             notes.append(str(exc))
     if not moves:
         raise MoveAborted(f"every verification move aborted: {'; '.join(notes)}", moves=aborted)
+    # the nonlinearities, from their own short test run, for the rig controller: after the
+    # verification moves, so that they start where the paper's procedure leaves the rig
+    from ..errors import IdentificationError
+    from ._rig_control import identify_rig
+
+    rig_ident = rig_model_path = None
+    try:
+        rig_ident = identify_rig(rig, out / "rig-model.json", log=out / "rig-test-run.csv",
+                                 umax=umax, force=force, realtime=realtime,
+                                 progress=stage(stages - 1, "nonlinearity test run"))
+        rig_model_path = out / "rig-model.json"
+    except IdentificationError as exc:
+        notes.append(f"the rig's nonlinearities could not be identified ({exc})")
+    stage(stages, "report")
     dt = rig.info().dt
     rep = Report("Rig session", intro=(
         "The paper's operator workflow on this rig: an identification test run, a model by "
@@ -1081,21 +1253,26 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
                for z in ident.eigenvalues])
     rep.figure(_plot_fit(run.path, model), "fit.png",
                caption="Test-run data and the identified model's prediction (Figs. 4-7).")
+    if rig_ident is not None:
+        rep.section("Friction and backlash")
+        rep.text(f"From the dedicated test run (`rig-test-run.csv`, "
+                 f"{rig_ident.linear.samples} samples fitted), in `rig-model.json` for the rig "
+                 "controller (`deadbeat rig move --controller saturating --model "
+                 "rig-model.json`). The saturating move below runs the linear saturating "
+                 "controller: the rig controller does not yet stop closer (docs/rig-control.md).")
+        rep.table(*nonlinearity_table(rig_ident))
     rep.section("Deadbeat gain")
     rep.table(["g1", "g2", "g3", "g4"], [list(np.asarray(gain.G).ravel())])
     rep.section("Verification moves")
-    rep.table(["controller", "settled step", "final error (counts)", "peak command",
-               "limit cycle"],
-              [[k, "-" if v.settled_step is None else v.settled_step,
-                ", ".join(f"{e:+.0f}" for e in v.final_error), v.peak_command,
-                "yes" if v.limit_cycle else "no"] for k, v in moves.items()])
+    rep.table(*verification_table(moves, dt))
     rep.figure(_plot_move(moves, target, dt), "moves.png",
-               caption="Motor position and command of each verification move (Figs. 8-9).")
+               caption="Motor and load positions and the command of each verification move "
+                       "(Figs. 8-9), counts against s.")
     for note in notes:
         rep.text(f"Note: {note}.")
     report = rep.write(out, force=True)
     result = SessionResult(out, run, ident, model_path, period, np.asarray(gain.G), moves, report,
-                           tuple(notes))
+                           tuple(notes), rig_ident, rig_model_path)
     if aborted:
         raise MoveAborted(f"{'; '.join(aborted.values())}; the other moves and the report are in "
                           f"{out}", moves=aborted, result=result)

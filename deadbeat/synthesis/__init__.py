@@ -11,6 +11,12 @@ from ._dual import DualSolution, HorizonSearch, SaturatingDual
 from ._export import CONTROLLERS as EXPORT_CONTROLLERS
 from ._export import MAX_SEQUENCE_STEPS, ExportResult, export_c
 from ._export_check import ExportCheck, check_export, find_c_compiler
+from ._friction import (
+    FRICTION_STATUSES,
+    RIG_NONLINEARITIES_KEY,
+    FrictionBacklashController,
+    RigNonlinearities,
+)
 from ._min_time import DEFAULT_MAX_HORIZON
 from ._minimax import CvxpyMinimaxLP, HighsMinimaxLP
 from ._saturating import (
@@ -106,6 +112,11 @@ __all__ = [
     "admissibility_rows",
     "minimum_norm_gain",
     "robust_terminal_gain",
+    # the rig's terminal controller: friction and backlash
+    "FRICTION_STATUSES",
+    "RIG_NONLINEARITIES_KEY",
+    "FrictionBacklashController",
+    "RigNonlinearities",
     # input shaping
     "SHAPER_KINDS",
     "ShapedMove",
