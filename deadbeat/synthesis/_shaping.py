@@ -32,6 +32,7 @@ import scipy.optimize
 from .. import _linear
 from .._checks import as_limits, as_positive, as_vector, one_of
 from .._linear import MAX_DAMPING
+from .._linear import RIGID_TOL as RIGID_TOL  # the shared constant, as _friction reads it here
 from .._repr import short_repr
 from ..errors import ModelError, SolverError
 
