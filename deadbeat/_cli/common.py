@@ -60,6 +60,7 @@ __all__ = [
     "BadInput",
     "choice",
     "at_most",
+    "renamed_option",
     "MAX_LIST_VALUES",
     "JSON_OPTION",
     "DT_OPTION",
@@ -117,6 +118,26 @@ def _check_finite_options(kwargs: Mapping[str, Any], flags: Mapping[str, str]) -
     for name, value in kwargs.items():
         if isinstance(value, float) and not math.isfinite(value):
             raise BadInput(f"{flags.get(name, name)} must be a finite number, got {value}")
+
+
+def renamed_option(new_value: Any, old_value: Any, new: str, old: str) -> Any:
+    """The value of a renamed option: the new flag's, or the old (hidden) flag's with a note.
+
+    The old flag stays accepted, hidden from ``--help``; a command line that uses it
+    gets one line on stderr naming the new flag (stdout, and so ``--json``, is untouched).
+
+    Raises
+    ------
+    BadInput
+        Both flags given.
+    """
+    if old_value is None:
+        return new_value
+    if new_value is not None:
+        raise BadInput(f"give {new} only ({old} is its old name), not both")
+    err_console.print(f"note: {old} is now {new} (the old name still works)", markup=False,
+                      highlight=False, soft_wrap=True)
+    return old_value
 
 
 def at_most(value: int | float | None, name: str, high: int | float, why: str) -> Any:
@@ -468,6 +489,21 @@ def emit(data: Mapping[str, Any], human: Callable[[Console], None] | None, as_js
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def _as_option(exc: BaseException, flags: Mapping[str, str]) -> str:
+    """The message, with the argument a check named replaced by the option a user typed.
+
+    A library check names its argument (``steps must be at least 1``); where the
+    command has an option of that name, the user reads ``--steps must be at least 1``,
+    so the command line need not check the same option again.
+    """
+    text = str(exc)
+    name = getattr(exc, "argument", None)
+    flag = flags.get(name) if name else None
+    if flag and flag.startswith("--") and text.startswith(f"{name} "):
+        return flag + text[len(name):]
+    return text
+
+
 def cli_errors(fn: F) -> F:
     """Map errors to the contract: one sentence on stderr, exit 2 (bad input) or 1 (failure).
 
@@ -485,7 +521,8 @@ def cli_errors(fn: F) -> F:
         except typer.Exit:
             raise
         except (ValueError, FileExistsError, FileNotFoundError) as exc:
-            err_console.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
+            err_console.print(f"error: {_as_option(exc, flags)}", markup=False,
+                              highlight=False, soft_wrap=True)
             raise typer.Exit(2) from None
         except (RuntimeError, OSError) as exc:
             err_console.print(f"failed: {exc}", markup=False, highlight=False, soft_wrap=True)

@@ -8,6 +8,7 @@ from ._controller import Controller, LinearFeedback, saturate
 from ._counts import CountsController, round_half_away
 from ._deadbeat import DeadbeatGain, Staircase, controllability_staircase, deadbeat_gain
 from ._dual import DualSolution, HorizonSearch, SaturatingDual
+from ._export import CONTROLLERS as EXPORT_CONTROLLERS
 from ._export import MAX_SEQUENCE_STEPS, ExportResult, export_c
 from ._export_check import ExportCheck, check_export, find_c_compiler
 from ._friction import (
@@ -16,6 +17,8 @@ from ._friction import (
     FrictionBacklashController,
     RigNonlinearities,
 )
+from ._min_time import DEFAULT_MAX_HORIZON
+from ._minimax import CvxpyMinimaxLP, HighsMinimaxLP
 from ._saturating import (
     MODES,
     STATUSES,
@@ -62,12 +65,12 @@ __all__ = [
     "Controller",
     "LinearFeedback",
     "saturate",
-    # deadbeat gains (issue 4)
+    # deadbeat gains
     "DeadbeatGain",
     "Staircase",
     "controllability_staircase",
     "deadbeat_gain",
-    # open-loop sequences (issue 4)
+    # open-loop sequences
     "ControlSequence",
     "MinimaxProblem",
     "MinimumTimeSearch",
@@ -77,7 +80,7 @@ __all__ = [
     "min_time_sequence",
     "minimax_sequence",
     "reachability_matrix",
-    # desaturation studies (issue 4)
+    # desaturation studies
     "BangBang",
     "DtSweep",
     "StepsSweep",
@@ -87,7 +90,7 @@ __all__ = [
     "dt_sweep",
     "steps_sweep",
     "switch_on_sweep",
-    # C export (issue 7)
+    # C export
     "CountsController",
     "ExportResult",
     "ExportCheck",
@@ -95,7 +98,11 @@ __all__ = [
     "find_c_compiler",
     "export_c",
     "MAX_SEQUENCE_STEPS",
-    # saturation-aware control (issue 6)
+    "EXPORT_CONTROLLERS",
+    "DEFAULT_MAX_HORIZON",
+    "CvxpyMinimaxLP",
+    "HighsMinimaxLP",
+    # saturation-aware control
     "MODES",
     "STATUSES",
     "SaturatingController",
@@ -105,12 +112,12 @@ __all__ = [
     "admissibility_rows",
     "minimum_norm_gain",
     "robust_terminal_gain",
-    # the rig's terminal controller: friction and backlash (issue 14)
+    # the rig's terminal controller: friction and backlash
     "FRICTION_STATUSES",
     "RIG_NONLINEARITIES_KEY",
     "FrictionBacklashController",
     "RigNonlinearities",
-    # input shaping (issue 6)
+    # input shaping
     "SHAPER_KINDS",
     "ShapedMove",
     "Shaper",

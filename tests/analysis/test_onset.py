@@ -63,8 +63,8 @@ def test_reported_bracket_ends_by_an_independent_simulation(experiment, onset):
 
 def test_bracket_ends_behave_as_reported(experiment, onset):
     m, G = experiment
-    assert saturated_deadbeat(m, G, E0, limit=onset.upper).settled
-    low = saturated_deadbeat(m, G, E0, limit=onset.lower)
+    assert saturated_deadbeat(m, G, E0, umax=onset.upper).settled
+    low = saturated_deadbeat(m, G, E0, umax=onset.lower)
     assert not low.settled and low.limit_cycle
 
 
@@ -103,7 +103,7 @@ def test_no_onset_when_it_never_settles():
     [
         ({"rtol": 0.0}, "rtol must be in"),
         ({"lower": 5.0, "upper": 1.0}, "bracket must satisfy"),
-        ({"levels_per_round": 0}, "levels_per_round must be a positive integer"),
+        ({"levels_per_round": 0}, "levels_per_round must be at least 1"),
         ({"weights": [-1.0]}, "weights must be positive"),
     ],
 )

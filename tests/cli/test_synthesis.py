@@ -111,7 +111,8 @@ def test_sequence_other_methods(method, steps):
         (["--method", "bounded-min-norm", "--steps", "12", "--umax", "1300"],
          "smallest possible peak is 1.106"),
         (["--method", "minimax", "--steps", "13", "--umax", "-5"], "--umax must be positive"),
-        (["--method", "min-time", "--umax", "1,2"], "--umax must give 1 or 1 numbers"),
+        (["--method", "min-time", "--umax", "1,2"],
+         "--umax must be one number or 1 (one per input), got 2"),
     ],
 )
 def test_sequence_bad_input_exits_2(args, message):
@@ -206,3 +207,13 @@ def test_json_stdout_is_one_object_in_a_fresh_process():
     )
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["steps"] == 13
+
+
+def test_max_steps_is_the_hidden_old_name_of_max_horizon():
+    args = ("sequence", "experiment", "--x0=-30,-10,0,0", "--method", "min-time", "--json")
+    new = runner.invoke(app, [*args, "--max-horizon", "40"])
+    old = runner.invoke(app, [*args, "--max-steps", "40"])
+    assert new.exit_code == old.exit_code == 0, old.output
+    assert json.loads(new.stdout)["steps"] == json.loads(old.stdout)["steps"] == 13
+    assert "--max-steps is now --max-horizon" in old.stderr
+    assert "--max-steps" not in runner.invoke(app, ["sequence", "--help"]).output
