@@ -57,7 +57,7 @@ def test_tour_shows_the_limit_cycle_claim_with_its_flags():
     """The README says what `limit-cycle` shows, and the tour runs it with the flags it needs."""
     import json
 
-    cmd = "deadbeat limit-cycle experiment --limit 150000 --x0 -30,-10,0,0"
+    cmd = "deadbeat limit-cycle experiment --umax 150000 --x0 -30,-10,0,0"
     assert cmd in _blocks("A tour")[0]
     proc = subprocess.run([sys.executable, "-m", "deadbeat", *shlex.split(cmd)[1:], "--json"],
                           capture_output=True, text=True, timeout=300,

@@ -639,7 +639,7 @@ def _model_meta(d: _Data, robust: bool, outliers: list[int], samples: int,
     if isinstance(d.meta.get("units"), Mapping):
         meta["units"] = d.meta["units"]
     limit = None if d.umax is not None else _log_input_limit(d.meta)
-    if limit is not None:  # the rig's command limit, so that --limit need not be given again
+    if limit is not None:  # the rig's command limit, so that --umax need not be given again
         meta["dac_limit"] = limit
     return meta
 
