@@ -3,8 +3,9 @@
     Rig (protocol) <- SimRig (in-process) | SerialRig (pyserial: a board, or the
     emulator at socket://127.0.0.1:PORT serving a SimRig)
     SampleLoop: fixed period, timing statistics, safety, every sample logged
-    procedures: test_run (identification data: the paper's run or a designed one),
-    move (verification), session
+    procedures: test_run (identification data: the paper's run or a designed one;
+    _test_run), move (verification; _move, its controllers _move_controllers, its
+    judgement _judge), session (_session); what their runs share: _run
     board firmware: write_board (the C core, its interface and the POSIX host build,
     generated with an exported controller); run_on_board (the controller on the board)
     rig control: nonlinearity_test_run + identify_rig_nonlinearities (= identify_rig):
@@ -15,6 +16,7 @@ from ._demo import DemoResult, demo
 from ._emulator import run_emulator
 from ._excitation import EXCITATIONS, ExcitationDesign, OneWayExcitation, design_excitation
 from ._firmware import BoardFirmware, check_board_target, write_board
+from ._judge import detect_limit_cycle, settling
 from ._loop import (
     LOG_COLUMNS,
     MAX_RUN_SAMPLES,
@@ -23,6 +25,8 @@ from ._loop import (
     TimingStats,
     timing_stats,
 )
+from ._move import MoveResult, move
+from ._move_controllers import CONTROLLERS, oscillation_period, rig_terminal_horizon
 from ._onboard import (
     BOARD_CONTROLLERS,
     OnBoardController,
@@ -31,26 +35,6 @@ from ._onboard import (
     controller_description,
     controller_fingerprint,
     run_on_board,
-)
-from ._procedures import (
-    CONTROLLERS,
-    DEFAULT_UMAX,
-    MoveAborted,
-    MoveInterrupted,
-    MoveResult,
-    SessionResult,
-    TestRunResult,
-    detect_limit_cycle,
-    move,
-    nonlinearity_table,
-    oscillation_period,
-    rig_terminal_horizon,
-    rig_torque_limit,
-    session,
-    settling,
-    test_run,
-    verification_table,
-    wait_for_rest,
 )
 from ._rig import CounterUnwrapper, Rig, RigInfo, check_command
 from ._rig_control import (
@@ -61,8 +45,11 @@ from ._rig_control import (
     linear_bound_steps,
     nonlinearity_test_run,
 )
+from ._run import DEFAULT_UMAX, MoveAborted, MoveInterrupted, rig_torque_limit, wait_for_rest
 from ._serial import SerialRig
+from ._session import SessionResult, nonlinearity_table, session, verification_table
 from ._simrig import DEFAULT_SIMRIG_CONFIG, SimPlant, SimRig, SimRigConfig, load_simrig_config
+from ._test_run import TestRunResult, test_run
 
 __all__ = [
     "BOARD_CONTROLLERS",

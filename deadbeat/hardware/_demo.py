@@ -30,21 +30,12 @@ import numpy as np
 
 from .._files import write_atomic
 from ..errors import DeadbeatError, RigError
-from ._procedures import (
-    CONTROLLERS,
-    MoveAborted,
-    MoveInterrupted,
-    MoveResult,
-    _link_alive,
-    _plot_move,
-    move,
-    nonlinearity_table,
-    oscillation_period,
-    rig_terminal_horizon,
-    test_run,
-    verification_table,
-)
+from ._move import MoveResult, move
+from ._move_controllers import CONTROLLERS, oscillation_period, rig_terminal_horizon
 from ._rig import Rig
+from ._run import MoveAborted, MoveInterrupted
+from ._session import _link_alive, _plot_move, nonlinearity_table, verification_table
+from ._test_run import test_run
 
 __all__ = ["DemoResult", "demo", "DEMO_TARGET", "DEMO_UMAX"]
 

@@ -306,7 +306,7 @@ def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 13
     ['coast', 'hold', 'ramp']
     """
     from ..models import LogWriter
-    from ._procedures import MoveInterrupted, _close_out, _failed, _rig_meta, _stage, wait_for_rest
+    from ._run import MoveInterrupted, _close_out, _failed, _rig_meta, _stage, wait_for_rest
 
     info = rig.info()
     if not umax > 0:

@@ -491,12 +491,12 @@ def test_the_watchdog_asked_for_is_the_one_armed(emulators):
 
 
 def test_a_ctrl_c_outside_a_sample_loop_exits_130_saying_so(monkeypatch):
-    from deadbeat.hardware import _procedures
+    from deadbeat.hardware import _move
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(_procedures, "wait_for_rest", interrupted)
+    monkeypatch.setattr(_move, "wait_for_rest", interrupted)
     r = runner.invoke(app, ["rig", "move", "--target", "3000,1000"])
     assert r.exit_code == 130
     assert r.stderr.startswith("interrupted: interrupted by Ctrl-C (the rig was told to command 0")
@@ -598,14 +598,14 @@ def test_a_client_paused_past_the_watchdog_exits_1_saying_so(emulators, tmp_path
 def _slow_saturating(monkeypatch, seconds=0.02):
     """The saturating controller takes ``seconds`` a step, its move paced on the wall clock:
     too slow for the 5 ms loop, as the OSQP step was on a loaded machine (issue 12)."""
-    from deadbeat.hardware import _procedures
+    from deadbeat.hardware import _session
     from deadbeat.synthesis import (
         CountsController,
         FrictionBacklashController,
         SaturatingController,
     )
 
-    real_step, real_move = CountsController.step, _procedures.move
+    real_step, real_move = CountsController.step, _session.move
 
     def step(self, x):
         # the saturating move runs the rig controller on a rig model (its nonlinearities
@@ -620,7 +620,7 @@ def _slow_saturating(monkeypatch, seconds=0.02):
         return real_move(rig, model, controller=controller, **kw)
 
     monkeypatch.setattr(CountsController, "step", step)
-    monkeypatch.setattr(_procedures, "move", paced_move)
+    monkeypatch.setattr(_session, "move", paced_move)
 
 
 def test_session_exits_1_naming_the_aborted_move_after_its_report(monkeypatch, tmp_path):

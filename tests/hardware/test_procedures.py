@@ -97,7 +97,7 @@ def test_deadbeat_move_is_fast_then_oscillates_without_settling(identified):
 
 def test_saturating_move_settles_without_a_limit_cycle(identified):
     from deadbeat.hardware import rig_terminal_horizon
-    from deadbeat.hardware._procedures import DEFAULT_TOL
+    from deadbeat.hardware._judge import DEFAULT_TOL
 
     with SimRig() as rig:
         sat = move(rig, identified.model, target=FIG8_TARGET, controller="saturating",
@@ -231,16 +231,16 @@ def test_a_spurious_counter_read_spoils_plain_identification_and_robust_skips_it
 
 
 def test_session_reports_a_failed_move_and_carries_on(tmp_path, monkeypatch):
-    from deadbeat.hardware import _procedures
+    from deadbeat.hardware import _session
 
-    real_move = _procedures.move
+    real_move = _session.move
 
     def flaky_move(rig, model, *, controller, **kw):
         if controller == "saturating":
             raise RigError("the saturating move ended early: 5 overruns in a row (test)")
         return real_move(rig, model, controller=controller, **kw)
 
-    monkeypatch.setattr(_procedures, "move", flaky_move)
+    monkeypatch.setattr(_session, "move", flaky_move)
     with SimRig() as rig:
         # the other moves run and the report is written, but the session fails, naming the move
         with pytest.raises(MoveAborted, match=r"^the saturating move ended early: 5 overruns in "

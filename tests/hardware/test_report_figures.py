@@ -8,7 +8,7 @@ import numpy as np
 
 from deadbeat._plotting import figure_problems
 from deadbeat.hardware._demo import _plot_greybox_fit
-from deadbeat.hardware._procedures import _plot_fit
+from deadbeat.hardware._session import _plot_fit
 from deadbeat.models import load_model
 
 

@@ -1,0 +1,363 @@
+"""The verification move: a rig moved to a target under one controller, and judged."""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..errors import RigError
+from ._judge import DEFAULT_RATE_TOL, DEFAULT_SETTLE_TIME, DEFAULT_TOL, detect_limit_cycle, settling
+from ._loop import (
+    LOG_COLUMNS,
+    SampleLoop,
+    TimingStats,
+    _SigintGuard,
+)
+from ._move_controllers import CONTROLLERS, _check_on_board, _controller
+from ._rig import Rig
+from ._run import (
+    DEFAULT_TRAVEL,
+    PAPER_PD_GAINS,
+    RIG_UMAX,
+    MoveInterrupted,
+    _close_out,
+    _failed,
+    _rig_meta,
+    _stage,
+    _travel,
+    wait_for_rest,
+)
+
+if TYPE_CHECKING:
+    from ..models import DiscreteModel
+
+# The models and synthesis layers are imported where they are used, so that the rig
+# drivers and the emulator start without loading them (scipy.signal, sympy, casadi).
+
+__all__ = [
+    "MoveResult",
+    "move",
+]
+
+
+
+@dataclass(frozen=True)
+class MoveResult:
+    """A verification move.
+
+    Attributes
+    ----------
+    controller : str
+    target : (2,) ndarray
+        Aim point, counts (from the counters' zero at the start of the move).
+    settled_step : int or None
+        First sample of the stretch that stayed settled to the end, if any.
+    final_error : (2,) ndarray
+        Position error at the last sample, counts.
+    peak_command : int
+        Largest ``|u|``, DAC counts.
+    limit_cycle : bool
+        A sustained oscillation at the end of the run (never settled).
+    reason : str
+        Why the loop ended (``"stopped"``: settled; ``"done"``: time up; ...).
+    counts : (N+1, 2) ndarray
+    commands : (N, 1) ndarray
+    timing : TimingStats
+    tol : float
+    log : Path or None
+    meta : dict
+        The log's header (the controller's settings).
+    bound_steps : int or None
+        The minimum time of the move on the rig's linear model at the command limit
+        (:func:`~deadbeat.hardware.linear_bound_steps`), samples.
+    bound_source : str
+        ``"rig"`` (the rig's own linear model), ``"model"`` (the design model) or ``"none"``.
+    """
+
+    controller: str
+    target: np.ndarray
+    settled_step: int | None
+    final_error: np.ndarray
+    peak_command: int
+    limit_cycle: bool
+    reason: str
+    counts: np.ndarray
+    commands: np.ndarray
+    timing: TimingStats
+    tol: float
+    log: Path | None = None
+    meta: dict = field(default_factory=dict)
+    bound_steps: int | None = None
+    bound_source: str = "none"
+
+    @property
+    def settle_time(self) -> float | None:
+        """``settled_step`` in s (None: not settled)."""
+        return None if self.settled_step is None else self.settled_step * self.timing.dt
+
+    @property
+    def times_bound(self) -> float | None:
+        """The settle time in multiples of the minimum-time bound (None: either missing)."""
+        if self.settled_step is None or not self.bound_steps:
+            return None
+        return self.settled_step / self.bound_steps
+
+    @property
+    def overshoot(self) -> np.ndarray:
+        """Largest excursion of each position past its target, as a fraction of its move."""
+        out = np.zeros(self.target.size)
+        for i in range(self.target.size):
+            span = self.target[i] - self.counts[0, i]
+            if span != 0:
+                past = (self.counts[:, i] - self.target[i]) * np.sign(span)
+                out[i] = max(0.0, float(past.max())) / abs(span)
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """The numbers ``rig move --json`` prints."""
+        return {
+            "controller": self.controller,
+            "target": self.target.tolist(),
+            "settled_step": self.settled_step,
+            "settled_time": self.settle_time,
+            "settle_time": self.settle_time,
+            "bound_steps": self.bound_steps,
+            "bound_source": self.bound_source,
+            "times_bound": self.times_bound,
+            "final_error": self.final_error.tolist(),
+            "peak_command": self.peak_command,
+            "limit_cycle": self.limit_cycle,
+            "overshoot": self.overshoot.tolist(),
+            "samples": int(self.commands.shape[0]),
+            "reason": self.reason,
+            "tol": self.tol,
+            "on_board": bool(self.meta.get("on_board", False)),
+            "timing": self.timing.as_dict(),
+            "log": None if self.log is None else str(self.log),
+        }
+
+
+def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
+         controller: str = "pd", duration: float = 10.0, log: str | os.PathLike | None = None,
+         force: bool = False, tol: float = DEFAULT_TOL, rate_tol: float = DEFAULT_RATE_TOL,
+         settle_time: float = DEFAULT_SETTLE_TIME, gains: tuple[float, float] = PAPER_PD_GAINS,
+         umax: float = 1300.0, shaper: str = "zv", zero: bool = True,
+         travel: float | Sequence[tuple[float, float]] | None = DEFAULT_TRAVEL,
+         realtime: bool | None = None, stop_when_settled: bool = True,
+         from_rest: bool = True, max_overruns: int = 5, horizon: int | None = None,
+         mode: str = "robust", on_board: bool = False, progress=None) -> MoveResult:
+    """Move to ``target`` under one of :data:`CONTROLLERS` and judge the result.
+
+    Parameters
+    ----------
+    rig : Rig
+    model : DiscreteModel or None
+        The rig's model in counts (4 states ``[motor, load, motor_diff, load_diff]``,
+        DAC input), e.g. identified from a test run; not needed for ``pd``.
+    target : (float, float)
+        Aim point in counts, from the counters' zero (``zero=True``: the start).
+    controller : {"pd", "deadbeat", "saturating", "shaped"}
+        ``pd``: the paper's PD law; ``deadbeat``: ``u = sat(g e)``, the paper's
+        deadbeat feedback (``deadbeat_gain``), limited only by the DAC;
+        ``saturating``: the saturation-aware terminal controller, limited to ``umax``:
+        with the rig's nonlinearities in the model's meta (``deadbeat rig identify``)
+        the rig controller (:class:`~deadbeat.synthesis.FrictionBacklashController`:
+        friction compensation, backlash take-up, tracking of a shaped plan), else
+        the linear :class:`~deadbeat.synthesis.SaturatingController`;
+        ``shaped``: the PD law tracking a target stepped through an input shaper.
+    duration : float, optional
+        Longest run, s (default 10).
+    log : path-like, optional
+        Log every sample there.
+    tol, rate_tol, settle_time : float, optional
+        Settled: position errors within ``tol`` counts, differences within
+        ``rate_tol``, for ``settle_time`` s in a row.
+    gains : (float, float), optional
+        PD gains (``pd`` and ``shaped``).
+    umax : float, optional
+        Command limit of the saturating controller (the rig's torque saturation,
+        1300 DAC counts on the paper's rig); with ``on_board``, the limit the board's
+        controller was exported with (None: the model's recorded limit, as
+        ``export-c``).
+    horizon : int, optional
+        The saturating controller's terminal horizon, samples (default
+        :func:`rig_terminal_horizon`: 1.1 belt periods, gentle enough for the
+        gearhead's backlash and stiction); for the rig controller, its tracking
+        law's horizon (default three quarters of a belt period).
+    mode : {"robust", "time-optimal"}, optional
+        The saturating controller's mode.
+    shaper : {"zv", "zvd", "ei"}, optional
+    zero : bool, optional
+        Zero the counters first (the target is then relative to the start).
+    travel : float or sequence of (low, high), optional
+        Soft travel limit: counts either side of the start, or per-counter bounds;
+        None for none.
+    realtime, max_overruns : optional
+        Passed to :class:`SampleLoop`.
+    stop_when_settled : bool, optional
+        End the run once settled for ``settle_time``.
+    from_rest : bool, optional
+        First hold 0 until the rig is at rest (:func:`wait_for_rest`), so that the
+        move starts from a rest position as the paper's Figs. 8-9 did.
+    on_board : bool, optional
+        Run the board's own controller in its sample interrupt (protocol version 3,
+        :func:`run_on_board`) instead of the host's: ``controller`` (deadbeat or
+        saturating), ``model``, ``umax`` and ``mode`` must be those the board was
+        exported with (their hash is checked against the board's). The samples are
+        logged and the move judged exactly as a host-run move.
+    progress : callable, optional
+        ``progress(done, total, what)``: samples done of at most ``total`` in the
+        stage ``what`` ("pd move: waiting for rest", "pd move"), at most every
+        :data:`~deadbeat.hardware._loop.PROGRESS_INTERVAL` s (None: no calls).
+
+    Returns
+    -------
+    MoveResult
+
+    Raises
+    ------
+    RigError
+        A model that does not fit the rig; on-board, a board that runs no controller
+        or another one than ``model`` and the options say (a stale firmware), or a
+        target that is not whole counts; or the move aborted: "the CONTROLLER
+        move aborted at sample K: " the cause (a rig fault first, or a safety stop:
+        the travel limit, overruns in a row, a trip of the board's watchdog), what
+        commanding 0 did, and the log, which keeps every sample taken. A move that
+        aborts is never judged settled.
+    MoveInterrupted
+        Ctrl-C, once or twice (DAC at 0, the log intact).
+    FileExistsError
+        ``log`` exists and ``force`` is false (checked before the rig moves).
+
+    Examples
+    --------
+    >>> from deadbeat.hardware import SimRig, move
+    >>> with SimRig() as rig:
+    ...     res = move(rig, None, target=[3000, 1000], controller="pd", duration=2.0)
+    >>> bool(res.overshoot[1] > 0), res.peak_command   # the load overshoots
+    (True, 1500)
+    """
+    from ..models import LogWriter
+    from ..synthesis import CountsController
+
+    info = rig.info()
+    dt = info.dt
+    if controller not in CONTROLLERS:
+        raise RigError(f"controller must be one of {', '.join(CONTROLLERS)}, got '{controller}'")
+    target_arr = np.asarray([float(t) for t in target])
+    if target_arr.shape != (len(info.counter_channels),) or not np.all(np.isfinite(target_arr)):
+        raise RigError(f"target needs {len(info.counter_channels)} finite counts, got "
+                       f"{list(target)}")
+    if not duration > 0:
+        raise RigError(f"duration must be positive, got {duration}")
+    if on_board:
+        schedule, ctrl_meta = None, _check_on_board(rig, model, controller, umax, mode,
+                                                    target_arr)
+        counts_ctrl = None
+    else:
+        ctrl, schedule, ctrl_meta = _controller(
+            controller, model, gains=gains, umax=float(RIG_UMAX if umax is None else umax),
+            shaper_kind=shaper, dt=dt, horizon=horizon, mode=mode)
+        counts_ctrl = CountsController(ctrl, aim=target_arr,
+                                       dac_range=(info.dac_min, info.dac_max))
+    steps = max(1, math.ceil(duration / dt - 1e-9))
+    window = max(2, math.ceil(settle_time / dt))
+    meta = {
+        "dt": dt,
+        "inputs": ["dac"],
+        "positions": ["motor", "load"],
+        "target": target_arr.tolist(),
+        "procedure": "move",
+        "controller": controller,
+        **ctrl_meta,
+        "model": None if model is None else {"name": model.meta.get("name"), "A": model.A.tolist(),
+                                             "B": model.B.tolist(), "dt": model.dt},
+        "settle": {"tol": tol, "rate_tol": rate_tol, "time": settle_time},
+        **_rig_meta(rig),
+    }
+    writer = None
+    if log is not None:
+        writer = LogWriter(log, LOG_COLUMNS, meta, force=force)
+        writer.open()
+    what = f"the {controller} move"
+    stage = what
+    # one guard from the wait for rest to the close-out: a Ctrl-C that comes between the
+    # loop's end and the close-out (a second one, say) is counted, never raised mid-shutdown
+    with _SigintGuard() as guard:
+        try:
+            if from_rest:
+                stage = f"the {controller} move's wait for the rig to come to rest"
+                wait_for_rest(rig, realtime=realtime,
+                              progress=_stage(progress, f"{controller} move: waiting for rest"))
+                stage = what
+            if zero:
+                rig.zero()
+            start = rig.read()
+            calm = 0
+
+            def policy(k: int, x: np.ndarray):
+                nonlocal calm
+                if schedule is not None:
+                    s, a = schedule
+                    frac = float(a[s <= k].sum())
+                    counts_ctrl.aim = start + frac * (target_arr - start)
+                u = counts_ctrl.step(x)
+                st = counts_ctrl.state
+                settled = (np.max(np.abs(x - target_arr)) <= tol and st is not None
+                           and np.max(np.abs(st[2:])) <= rate_tol)
+                calm = calm + 1 if settled else 0
+                if stop_when_settled and calm >= window:
+                    return None
+                return u
+
+            if on_board:
+                from ._onboard import run_on_board
+
+                loop = run_on_board(rig, target=target_arr, steps=steps, tol=tol,
+                                    rate_tol=rate_tol,
+                                    settle_samples=window if stop_when_settled else 0,
+                                    travel=_travel(travel, start), log=writer,
+                                    progress=_stage(progress, f"{controller} move on the board"))
+            else:
+                counts_ctrl.reset()
+                loop = SampleLoop(rig, log=writer, realtime=realtime, max_overruns=max_overruns,
+                                  travel_limit=_travel(travel, start)).run(
+                    policy, steps=steps, progress=_stage(progress, f"{controller} move"))
+        except BaseException as exc:
+            fault = _failed(exc, rig, writer, stage, log)
+            if fault is exc:
+                raise
+            raise fault from exc
+        if _close_out(rig, writer, what, log) or guard.hit or loop.reason == "interrupted":
+            raise MoveInterrupted(f"the {controller} move was interrupted by Ctrl-C after "
+                                  f"{loop.samples} samples (DAC at 0"
+                                  + (f"; log: {log})" if log is not None else ")"))
+    tail = "" if log is None else f"; log: {log}"
+    if loop.reason not in ("done", "stopped"):
+        # a stop for safety (travel limit, overruns, a watchdog trip): never judged settled
+        raise RigError(f"{what} aborted at sample {loop.samples}: {loop.message}; DAC at 0{tail}")
+    settled_step = settling(loop.counts, target_arr, tol=tol, rate_tol=rate_tol)
+    if settled_step is not None and loop.counts.shape[0] - settled_step < window and (
+        loop.reason != "stopped"
+    ):
+        settled_step = None  # not settled long enough before the time ran out
+    lc_window = min(len(loop.counts) // 2, max(window, round(1.0 / dt)))
+    limit_cycle = settled_step is None and detect_limit_cycle(loop.counts, target_arr, tol=tol,
+                                                              window=lc_window)
+    peak = int(np.abs(loop.commands).max()) if loop.commands.size else 0
+    from ._rig_control import linear_bound_steps
+
+    bound, source = linear_bound_steps(rig, model, target_arr - start,
+                                       float(RIG_UMAX if umax is None else umax))
+    return MoveResult(controller, target_arr, settled_step,
+                      (loop.counts[-1] - target_arr), peak, limit_cycle, loop.reason,
+                      loop.counts, loop.commands, loop.timing, float(tol),
+                      None if log is None else Path(log), meta, bound, source)
+
+
