@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from .._files import write_atomic
+from .._linear import eigenvalue_period
 from ..errors import DeadbeatError, RigError
 from ._move import MoveResult, move
 from ._move_controllers import CONTROLLERS, oscillation_period, rig_terminal_horizon
@@ -390,7 +391,7 @@ def _identification(report, rig: Rig, out: Path, dt: float, say, lap):
                     f"designed run {list(bb.outliers)}.")
     report.table(["eigenvalue", "|z|", "period (s)"],
                  [[f"{z.real:.4f}{z.imag:+.4f}i", f"{abs(z):.4f}",
-                   "-" if abs(z.imag) < 1e-12 else f"{2 * np.pi / abs(np.angle(z)) * dt:.4f}"]
+                   "-" if abs(z.imag) < 1e-12 else f"{eigenvalue_period(z, dt):.4f}"]
                   for z in model.eigenvalues()], caption="the model's eigenvalues")
     report.figure(_plot_greybox_fit(gb), "fit.png",
                   caption="Designed test run against the grey-box model's free run")

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import RigError
-from ._judge import DEFAULT_RATE_TOL, DEFAULT_SETTLE_TIME, DEFAULT_TOL, detect_limit_cycle, settling
+from ._judge import DEFAULT_RATE_TOL, DEFAULT_SETTLE_TIME, DEFAULT_TOL, judge_move
 from ._loop import (
     LOG_COLUMNS,
     SampleLoop,
@@ -342,14 +342,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     if loop.reason not in ("done", "stopped"):
         # a stop for safety (travel limit, overruns, a watchdog trip): never judged settled
         raise RigError(f"{what} aborted at sample {loop.samples}: {loop.message}; DAC at 0{tail}")
-    settled_step = settling(loop.counts, target_arr, tol=tol, rate_tol=rate_tol)
-    if settled_step is not None and loop.counts.shape[0] - settled_step < window and (
-        loop.reason != "stopped"
-    ):
-        settled_step = None  # not settled long enough before the time ran out
-    lc_window = min(len(loop.counts) // 2, max(window, round(1.0 / dt)))
-    limit_cycle = settled_step is None and detect_limit_cycle(loop.counts, target_arr, tol=tol,
-                                                              window=lc_window)
+    settled_step, limit_cycle = judge_move(loop.counts, target_arr, tol=tol, rate_tol=rate_tol,
+                                           hold=window, reason=loop.reason, dt=dt)
     peak = int(np.abs(loop.commands).max()) if loop.commands.size else 0
     from ._rig_control import linear_bound_steps
 

@@ -44,18 +44,33 @@ TERMINAL_BELT_PERIODS = 1.1
 
 
 def oscillation_period(model: DiscreteModel) -> float:
-    """Period (s) of the discrete model's eigenvalue with the largest angle (the belt mode)."""
-    ev = np.linalg.eigvals(model.A)
-    z = ev[np.argmax(np.abs(np.angle(ev)))]
-    ang = abs(float(np.angle(z)))
-    return math.inf if ang == 0 else 2.0 * math.pi / ang * model.dt
+    """Period (s) of the model's belt mode: its lightly damped mode of the highest frequency.
+
+    :func:`deadbeat._linear.lightly_damped_modes` (a complex pair, not rigid, damping
+    ratio below :data:`deadbeat._linear.MAX_DAMPING`); ``inf`` without one. A real
+    negative eigenvalue or a heavily damped pair is no ringing of the belt.
+
+    Examples
+    --------
+    >>> from deadbeat.models import load_model
+    >>> from deadbeat.hardware import oscillation_period
+    >>> round(oscillation_period(load_model("experiment")), 4)
+    0.1089
+    """
+    from .._linear import lightly_damped_modes
+
+    modes = lightly_damped_modes(model.A, model.dt)
+    if not modes:
+        return math.inf
+    return max(modes, key=lambda md: md.damped_frequency).period
 
 
 def rig_terminal_horizon(model: DiscreteModel) -> int:
     """The saturating controller's terminal horizon for a rig model, samples.
 
-    :data:`TERMINAL_BELT_PERIODS` periods of the model's oscillatory (belt) mode,
-    rounded up; at least the model's order.
+    :data:`TERMINAL_BELT_PERIODS` periods of the model's belt mode
+    (:func:`oscillation_period`), rounded up; at least the model's order; ``4 n``
+    for a model without a lightly damped mode.
     """
     period = oscillation_period(model)
     if not math.isfinite(period):

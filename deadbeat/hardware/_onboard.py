@@ -81,6 +81,8 @@ def board_umax(model: DiscreteModel, umax) -> np.ndarray | None:
     ------
     ModelError
         The model's recorded limit is malformed.
+    ArgumentError
+        ``umax`` is not one positive number or one per input (or ``inf`` for all).
 
     Examples
     --------
@@ -89,10 +91,11 @@ def board_umax(model: DiscreteModel, umax) -> np.ndarray | None:
     >>> board_umax(m, None).tolist(), board_umax(m, 900).tolist(), board_umax(m, float("inf"))
     ([1300.0], [900.0], None)
     """
+    from .._checks import as_limits
+
     if umax is None:
         return model.recorded_limits()
-    arr = np.broadcast_to(np.asarray(umax, dtype=float), (model.m,)).copy()
-    return None if np.all(np.isposinf(arr)) else arr
+    return as_limits(umax, model.m, "umax", infinite="all")
 
 
 def _parameters(model: DiscreteModel, controller: str, umax, mode, dac_range) -> dict:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -17,10 +17,6 @@ from ._loop import (
     with_shutdown,
 )
 from ._rig import Rig
-
-if TYPE_CHECKING:
-    pass
-
 
 # The models and synthesis layers are imported where they are used, so that the rig
 # drivers and the emulator start without loading them (scipy.signal, sympy, casadi).

@@ -8,7 +8,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -19,10 +19,6 @@ from ._loop import (
     SampleLoop,
 )
 from ._rig import Rig
-
-if TYPE_CHECKING:
-    pass
-
 from ._run import (
     DEFAULT_TRAVEL,
     PAPER_PD_GAINS,
