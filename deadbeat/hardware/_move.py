@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .._checks import as_count, as_number, as_positive, as_vector, one_of
 from ..errors import RigError
 from ._judge import DEFAULT_RATE_TOL, DEFAULT_SETTLE_TIME, DEFAULT_TOL, judge_move
 from ._loop import (
@@ -19,7 +20,7 @@ from ._loop import (
     TimingStats,
     _SigintGuard,
 )
-from ._move_controllers import CONTROLLERS, _check_on_board, _controller
+from ._move_controllers import CONTROLLERS, MOVE_MODES, SHAPERS, _check_on_board, _controller
 from ._rig import Rig
 from ._run import (
     DEFAULT_TRAVEL,
@@ -248,14 +249,20 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
 
     info = rig.info()
     dt = info.dt
-    if controller not in CONTROLLERS:
-        raise RigError(f"controller must be one of {', '.join(CONTROLLERS)}, got '{controller}'")
-    target_arr = np.asarray([float(t) for t in target])
-    if target_arr.shape != (len(info.counter_channels),) or not np.all(np.isfinite(target_arr)):
-        raise RigError(f"target needs {len(info.counter_channels)} finite counts, got "
-                       f"{list(target)}")
-    if not duration > 0:
-        raise RigError(f"duration must be positive, got {duration}")
+    one_of(controller, CONTROLLERS, "controller")
+    target_arr = as_vector(target, len(info.counter_channels), "target",
+                           what="counts, one per counter")
+    as_positive(duration, "duration")
+    tol, rate_tol = as_positive(tol, "tol"), as_positive(rate_tol, "rate_tol")
+    as_number(settle_time, "settle_time", low=0.0)
+    if travel is not None and np.isscalar(travel):
+        as_positive(travel, "travel")
+    one_of(mode, MOVE_MODES, "mode")
+    one_of(shaper, SHAPERS, "shaper")
+    if horizon is not None:
+        as_count(horizon, "horizon")
+    if umax is not None and not on_board:
+        as_positive(umax, "umax")
     if on_board:
         schedule, ctrl_meta = None, _check_on_board(rig, model, controller, umax, mode,
                                                     target_arr)

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import RigError
+from ..errors import ArgumentError, RigError
 from ._rig import Rig
 
 if TYPE_CHECKING:
@@ -18,6 +18,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CONTROLLERS",
+    "MOVE_MODES",
+    "SHAPERS",
     "TERMINAL_BELT_PERIODS",
     "rig_terminal_horizon",
     "RIG_NONLINEARITIES_KEY",
@@ -29,6 +31,10 @@ __all__ = [
 RIG_NONLINEARITIES_KEY = "rig_nonlinearities"
 
 CONTROLLERS = ("pd", "deadbeat", "saturating", "shaped")
+#: The saturating controller's modes on a rig.
+MOVE_MODES = ("robust", "time-optimal")
+#: The input shapers of the ``shaped`` controller (:func:`deadbeat.synthesis.input_shaper`).
+SHAPERS = ("zv", "zvd", "ei")
 
 #: The saturating controller's terminal horizon on a rig, in belt periods of the model. The
 #: minimum-norm terminal law over one belt period and a tenth is gentle enough that the
@@ -87,13 +93,14 @@ def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_k
         return LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), None, {"gains": [
             [gains[0], 0.0, gains[1], 0.0]]}
     if model is None:
-        raise RigError(f"the {kind} controller needs a model (identify one from a test run)")
+        raise ArgumentError(f"the {kind} controller needs a model (identify one from a test run)")
     if model.A.shape != (4, 4) or model.B.shape[1] != 1:
-        raise RigError(f"the rig's controllers need a 4-state, 1-input model "
-                       f"[motor, load, motor_diff, load_diff], got {model.A.shape[0]} states and "
-                       f"{model.B.shape[1]} inputs")
+        raise ArgumentError(f"the rig's controllers need a 4-state, 1-input model "
+                            f"[motor, load, motor_diff, load_diff], got {model.A.shape[0]} "
+                            f"states and {model.B.shape[1]} inputs")
     if abs(model.dt - dt) > 1e-9:
-        raise RigError(f"the model's sample time {model.dt:g} s differs from the rig's {dt:g} s")
+        raise ArgumentError(f"the model's sample time {model.dt:g} s differs from the rig's "
+                            f"{dt:g} s")
     if kind == "deadbeat":
         from ..synthesis import deadbeat_gain
 
@@ -133,7 +140,7 @@ def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_k
         return LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), (steps, amps), {
             "gains": [[gains[0], 0.0, gains[1], 0.0]], "shaper": shaper_kind,
             "shaper_times": times.tolist(), "shaper_amplitudes": amps.tolist()}
-    raise RigError(f"controller must be one of {', '.join(CONTROLLERS)}, got '{kind}'")
+    raise ArgumentError(f"controller must be one of {', '.join(CONTROLLERS)}, got '{kind}'")
 
 
 def _check_on_board(rig: Rig, model, controller: str, umax, mode: str, target) -> dict:
@@ -143,13 +150,14 @@ def _check_on_board(rig: Rig, model, controller: str, umax, mode: str, target) -
 
     info = rig.info()
     if controller not in BOARD_CONTROLLERS:
-        raise RigError(f"an on-board move runs the board's own controller, one of "
-                       f"{', '.join(BOARD_CONTROLLERS)}; got '{controller}'")
+        raise ArgumentError(f"an on-board move runs the board's own controller, one of "
+                            f"{', '.join(BOARD_CONTROLLERS)}; got '{controller}'")
     if model is None:
-        raise RigError(f"an on-board {controller} move needs the model the board's controller "
-                       "was exported from (its hash is checked against the board's)")
+        raise ArgumentError(f"an on-board {controller} move needs the model the board's controller "
+                            "was exported from (its hash is checked against the board's)")
     if np.any(target != np.round(target)):
-        raise RigError(f"an on-board move's target must be whole counts, got {target.tolist()}")
+        raise ArgumentError(f"an on-board move's target must be whole counts, got "
+                            f"{target.tolist()}")
     limit = board_umax(model, umax)
     kind_mode = mode if controller == "saturating" else None
     expected = fingerprint(model, controller=controller, umax=limit, mode=kind_mode,

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import RigError
+from ..errors import ArgumentError, RigError
 from ._loop import (
     PROGRESS_INTERVAL,
     LoopResult,
@@ -100,8 +100,8 @@ def board_umax(model: DiscreteModel, umax) -> np.ndarray | None:
 
 def _parameters(model: DiscreteModel, controller: str, umax, mode, dac_range) -> dict:
     if controller not in BOARD_CONTROLLERS:
-        raise RigError(f"an on-board controller is one of {', '.join(BOARD_CONTROLLERS)}, got "
-                       f"'{controller}'")
+        raise ArgumentError(f"an on-board controller is one of {', '.join(BOARD_CONTROLLERS)}, got "
+                            f"'{controller}'")
     limit = None if umax is None else [float(v) for v in np.atleast_1d(umax)]
     return {
         "format": FINGERPRINT_FORMAT,
@@ -187,10 +187,10 @@ def board_controller(model: DiscreteModel, *, controller: str, umax=None,
         return LinearFeedback(deadbeat_gain(model.A, model.B).G, umax=umax)
     if controller == "saturating":
         if umax is None:
-            raise RigError("the saturating controller needs umax")
+            raise ArgumentError("the saturating controller needs umax")
         return SaturatingController(model, umax=umax, mode=mode)
-    raise RigError(f"an on-board controller is one of {', '.join(BOARD_CONTROLLERS)}, got "
-                   f"'{controller}'")
+    raise ArgumentError(f"an on-board controller is one of {', '.join(BOARD_CONTROLLERS)}, got "
+                        f"'{controller}'")
 
 
 class OnBoardController:

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import RigError
+from ..errors import ArgumentError, RigError
 from ._loop import (
     LOG_COLUMNS,
     LoopResult,
@@ -161,15 +161,15 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
 
     info = rig.info()
     if excitation not in EXCITATIONS:
-        raise RigError(f"excitation must be one of {', '.join(EXCITATIONS)}, got "
-                       f"'{excitation}'")
+        raise ArgumentError(f"excitation must be one of {', '.join(EXCITATIONS)}, got "
+                            f"'{excitation}'")
     limit = rig_torque_limit(rig) if umax is None else float(umax)
     if not (math.isfinite(limit) and limit > 0):
-        raise RigError(f"umax must be a positive number of DAC counts, got {umax!r}")
+        raise ArgumentError(f"umax must be a positive number of DAC counts, got {umax!r}")
     one_way = excitation != "override"
     if duration is not None and not one_way:
         if not (math.isfinite(duration) and duration > 0):
-            raise RigError(f"duration must be a positive number of seconds, got {duration}")
+            raise ArgumentError(f"duration must be a positive number of seconds, got {duration}")
         samples = max(2, int(round(duration / info.dt)) + 1)
     design = design_excitation(excitation, dt=info.dt, duration=2.0 if duration is None
                                else duration, umax=limit, travel=float(travel))
@@ -178,17 +178,17 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     else:
         design = dataclasses.replace(design, samples=int(samples))
     if samples < 2:
-        raise RigError(f"a test run needs at least 2 samples, got {samples}")
+        raise ArgumentError(f"a test run needs at least 2 samples, got {samples}")
     if override_steps < 0 or premove_time < 0:
-        raise RigError("override_steps and premove_time must be 0 or more")
+        raise ArgumentError("override_steps and premove_time must be 0 or more")
     for name, v in (("premove", premove), ("override", override)):
         if not info.dac_min <= int(v) <= info.dac_max:
-            raise RigError(f"{name} must lie in {info.dac_min}..{info.dac_max}, got {v}")
+            raise ArgumentError(f"{name} must lie in {info.dac_min}..{info.dac_max}, got {v}")
         if not one_way and abs(int(v)) > limit:
-            raise RigError(f"{name} {v} is beyond the rig's torque limit {limit:g}")
+            raise ArgumentError(f"{name} {v} is beyond the rig's torque limit {limit:g}")
     target = [float(t) for t in target]
     if len(target) != len(info.counter_channels):
-        raise RigError(f"target needs {len(info.counter_channels)} counts, got {len(target)}")
+        raise ArgumentError(f"target needs {len(info.counter_channels)} counts, got {len(target)}")
     lo, hi = max(info.dac_min, -math.floor(limit)), min(info.dac_max, math.floor(limit))
     pd = CountsController(LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), aim=target,
                           dac_range=(lo, hi))

@@ -126,8 +126,12 @@ def test_synthesis_default_horizon_chatters_on_the_rig(identified):
     # why the rig picks a longer terminal horizon: the default law is too stiff for the
     # gearhead's backlash and stiction, and chatters between the limits around the target
     with SimRig() as rig:
+        # 3 s, as the other verification moves: the last second holds 16 periods of the
+        # bang-bang chatter, whose per-period peaks scatter by about 20%, enough for the
+        # shared limit-cycle rule's 2%-per-period trend (a 1.5 s run leaves 12 and reads as
+        # decaying; from 2 s on it is a limit cycle)
         stiff = move(rig, identified.model, target=FIG8_TARGET, controller="saturating",
-                     duration=1.5, horizon=8)
+                     duration=3.0, horizon=8)
     assert stiff.settled_step is None and stiff.limit_cycle
     assert np.abs(stiff.commands[-100:]).max() == 1300
 
@@ -222,8 +226,14 @@ def test_a_spurious_counter_read_spoils_plain_identification_and_robust_skips_it
     glitch, clean = read_log(tmp_path / "glitch.csv"), read_log(tmp_path / "clean.csv")
     diff = np.flatnonzero(np.any(glitch.data[:, 2:4] != clean.data[:, 2:4], axis=1))
     assert diff.tolist() == [11]  # this seed garbles exactly one read
-    plain = oscillation_period(identify(glitch).model)
-    assert abs(plain / PAPER_BELT_PERIOD - 1) > 0.5  # one bad point ruins the plain fit
+    plain_model = identify(glitch).model
+    # one bad point ruins the plain fit: its belt mode (the lightly damped pair) is off by
+    # more than the tolerance the robust fit meets, and it grows a real negative eigenvalue,
+    # a sign flip every sample that no belt has
+    plain = oscillation_period(plain_model)
+    assert abs(plain / PAPER_BELT_PERIOD - 1) > BELT_PERIOD_RTOL
+    ev = np.linalg.eigvals(plain_model.A)
+    assert np.any((np.abs(ev.imag) < 1e-12) & (ev.real < 0))
     robust = identify(glitch, robust=True)
     assert 11 in robust.outliers
     assert oscillation_period(robust.model) == pytest.approx(PAPER_BELT_PERIOD,
