@@ -154,6 +154,31 @@ def _run_samples(seconds: float, dt: float, name: str) -> int:
     return samples
 
 
+#: The procedures' parameters that are options of ``rig test-run`` and ``rig move``: their
+#: ArgumentError names the option.
+TEST_RUN_OPTIONS = {name: "--" + name.replace("_", "-") for name in (
+    "excitation", "samples", "duration", "umax", "travel", "override_steps", "premove_time",
+    "premove", "override", "target", "gains")}
+MOVE_OPTIONS = {name: "--" + name.replace("_", "-") for name in (
+    "controller", "duration", "tol", "travel", "mode", "shaper", "horizon", "umax", "target",
+    "gains")}
+
+
+@contextmanager
+def _options_named(options: dict[str, str]):
+    """A procedure's ArgumentError about one of its parameters, naming the command's option
+    instead (``tol must be ...`` -> ``--tol must be ...``); exit 2 either way."""
+    from ..errors import ArgumentError
+
+    try:
+        yield
+    except ArgumentError as exc:
+        word, sep, rest = str(exc).partition(" ")
+        if sep and word in options:
+            raise ArgumentError(f"{options[word]} {rest}") from exc
+        raise
+
+
 def _parse_target(text: str) -> list[float]:
     v = parse_vector(text, "--target")
     if v is None or v.size != 2:
@@ -313,29 +338,16 @@ def test_run_cmd(
 ) -> None:
     """An identification test run, the paper's or a designed one; the log feeds 'deadbeat
     identify', and the summary says how well the run knows the belt mode."""
-    from ..hardware import EXCITATIONS, test_run
+    from ..hardware import test_run
 
     aim = _parse_target(target)
     pd_gains = _parse_gains(gains)
-    if excitation not in EXCITATIONS:
-        raise BadInput(f"--excitation must be one of {', '.join(EXCITATIONS)}, got "
-                       f"'{excitation}'")
-    if samples < 2:
-        raise BadInput(f"--samples must be at least 2, got {samples}")
+    # the procedure checks its options (ArgumentError, exit 2, before the rig moves); here
+    # only the command line's own bounds
     at_most(samples, "--samples", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
-    if duration is not None and not duration > 0:
-        raise BadInput(f"--duration must be a positive number of seconds, got {duration}")
     if duration is not None:
         _run_samples(duration, dt, "--duration")
-    if umax is not None and not umax > 0:
-        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
-    if not travel > 0:
-        raise BadInput(f"--travel must be a positive number of counts, got {travel}")
-    if override_steps < 0:
-        raise BadInput(f"--override-steps must be 0 or more, got {override_steps}")
     at_most(override_steps, "--override-steps", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
-    if not premove_time >= 0:
-        raise BadInput(f"--premove-time must be 0 or more seconds, got {premove_time}")
     _run_samples(premove_time, dt, "--premove-time")
     at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
     if output.exists() and not force:
@@ -343,7 +355,8 @@ def test_run_cmd(
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
                                   max_overruns=max_overruns, watchdog=watchdog,
                                   top_speed=top_speed)) as rig, \
-            progress("test run", quiet=as_json, auto_refresh=False) as bar:
+            progress("test run", quiet=as_json, auto_refresh=False) as bar, \
+            _options_named(TEST_RUN_OPTIONS):
         run = test_run(rig, output, premove=premove, premove_time=premove_time,
                        override=override, override_steps=override_steps, target=aim,
                        gains=pd_gains,
@@ -497,45 +510,18 @@ def move_cmd(
     safety stop, a trip of the board's watchdog) exits 1 with one sentence: the cause
     first, what the shutdown did, the log.
     """
-    from ..hardware import CONTROLLERS, move
+    from ..hardware import move
 
     aim = _parse_target(target)
     pd_gains = _parse_gains(gains)
-    if controller not in CONTROLLERS:
-        raise BadInput(f"--controller must be one of {', '.join(CONTROLLERS)}, got "
-                       f"'{controller}'")
-    if not duration > 0:
-        raise BadInput(f"--duration must be positive, got {duration}")
+    # the procedure checks its options and the model against the rig (ArgumentError, exit
+    # 2, before the rig moves); here only the command line's own bounds and files
     _run_samples(duration, dt, "--duration")
     at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
-    if not tol > 0:
-        raise BadInput(f"--tol must be a positive number of counts, got {tol}")
-    if not travel > 0:
-        raise BadInput(f"--travel must be a positive number of counts, got {travel}")
-    if mode not in ("robust", "time-optimal"):
-        raise BadInput(f"--mode must be robust or time-optimal, got '{mode}'")
-    if shaper not in ("zv", "zvd", "ei"):
-        raise BadInput(f"--shaper must be zv, zvd or ei, got '{shaper}'")
-    if horizon is not None and horizon < 1:
-        raise BadInput(f"--horizon must be a positive number of samples, got {horizon}")
     at_most(horizon, "--horizon", MAX_SEQUENCE_STEPS, "the longest sequence, samples")
-    if umax is not None and not umax > 0:
-        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
-    if on_board and controller not in ("deadbeat", "saturating"):
-        raise BadInput(f"--on-board runs the board's own controller: --controller deadbeat or "
-                       f"saturating, got '{controller}'")
     if on_board and (port in (None, "", "sim")):
         raise BadInput("--on-board needs a board or the emulator (--port URL)")
-    if controller != "pd" and model is None:
-        raise BadInput(f"--controller {controller} needs --model (identify one from a test "
-                       "run: deadbeat rig test-run, then deadbeat identify)")
     m = resolve_model(model) if model is not None else None
-    if m is not None and controller != "pd":
-        if (m.n, m.m) != (4, 1):
-            raise BadInput(f"--model must have 4 states [motor, load, motor_diff, load_diff] and "
-                           f"1 input (DAC), got {m.n} states and {m.m} inputs")
-        if abs(m.dt - dt) > 1e-9:
-            raise BadInput(f"--model's sample time {m.dt:g} s differs from --dt {dt:g} s")
     for path in (output, csv):
         if path is not None and path.exists() and not force:
             raise FileExistsError(f"{path} exists; pass --force to overwrite it")
@@ -545,7 +531,8 @@ def move_cmd(
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
                                   max_overruns=max_overruns, watchdog=watchdog,
                                   top_speed=top_speed)) as rig, \
-            progress(f"{controller} move", quiet=as_json, auto_refresh=False) as bar:
+            progress(f"{controller} move", quiet=as_json, auto_refresh=False) as bar, \
+            _options_named(MOVE_OPTIONS):
         res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
                    force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
                    horizon=horizon, mode=mode, gains=pd_gains,
@@ -614,16 +601,13 @@ def session_cmd(
     from ..hardware import MoveAborted, session
 
     aim = _parse_target(target)
-    if not duration > 0:
-        raise BadInput(f"--duration must be positive, got {duration}")
     _run_samples(duration, dt, "--duration")
-    if not umax > 0:
-        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
     aborted = None
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout,
                                   retries=retries, watchdog=watchdog,
                                   top_speed=top_speed)) as rig, \
-            progress("session", quiet=as_json, auto_refresh=False) as bar:
+            progress("session", quiet=as_json, auto_refresh=False) as bar, \
+            _options_named({"duration": "--duration", "umax": "--umax", "target": "--target"}):
         try:
             res = session(rig, output, target=aim, duration=duration, umax=umax, force=force,
                           realtime=realtime or None, progress=_reporter(bar))

@@ -223,10 +223,17 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
 
     Raises
     ------
+    ArgumentError
+        A bad option (checked before the rig moves): an unknown ``controller``,
+        ``mode`` or ``shaper``; a ``target`` that is not one finite count per counter
+        (on-board: not whole counts); a ``duration``, ``tol``, ``rate_tol``, ``travel``
+        or ``umax`` that is not positive, a negative ``settle_time``, a ``horizon``
+        below 1; no model for a controller that needs one, or one that does not fit
+        the rig (not 4 states and 1 input, another sample time); on-board, a
+        controller the board cannot run.
     RigError
-        A model that does not fit the rig; on-board, a board that runs no controller
-        or another one than ``model`` and the options say (a stale firmware), or a
-        target that is not whole counts; or the move aborted: "the CONTROLLER
+        On-board, a board that runs no controller or another one than ``model`` and
+        the options say (a stale firmware); or the move aborted: "the CONTROLLER
         move aborted at sample K: " the cause (a rig fault first, or a safety stop:
         the travel limit, overruns in a row, a trip of the board's watchdog), what
         commanding 0 did, and the log, which keeps every sample taken. A move that
@@ -263,6 +270,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         as_count(horizon, "horizon")
     if umax is not None and not on_board:
         as_positive(umax, "umax")
+    gains = tuple(as_vector(gains, 2, "gains",
+                            what="on motor position error and motor difference").tolist())
     if on_board:
         schedule, ctrl_meta = None, _check_on_board(rig, model, controller, umax, mode,
                                                     target_arr)

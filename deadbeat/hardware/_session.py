@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .._checks import as_positive, as_vector
 from ..errors import RigError
 from ._move import MoveResult, move
 from ._move_controllers import oscillation_period
@@ -218,6 +219,9 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
 
     Raises
     ------
+    ArgumentError
+        A ``target``, ``duration`` or ``umax`` that is not one count per counter or a
+        positive number (before the rig moves); a bad entry in ``test_run_options``.
     FileExistsError
         ``out_dir`` is not empty and ``force`` is false.
     MoveAborted
@@ -237,6 +241,10 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (
     from ..models import IdentificationWarning, identify
     from ..synthesis import deadbeat_gain
 
+    # the options first: a bad one is refused before the test run, not after it
+    target = as_vector(target, len(rig.info().counter_channels), "target",
+                       what="counts, one per counter").tolist()
+    duration, umax = as_positive(duration, "duration"), as_positive(umax, "umax")
     out = prepare_output_dir(out_dir, default_stem="rig-session", force=force)
     notes: list[str] = []
     kinds = ("pd", "deadbeat", "saturating", "shaped")

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from .._checks import as_count, as_number, as_positive, as_vector, one_of
 from ..errors import ArgumentError, RigError
 from ._loop import (
     LOG_COLUMNS,
@@ -132,13 +133,16 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
 
     Raises
     ------
+    ArgumentError
+        A bad option: fewer than 2 ``samples``, a negative ``override_steps`` or
+        ``premove_time``, a command outside the DAC range or beyond ``umax``, a
+        ``target`` of the wrong length, an unknown ``excitation``, or a ``duration``,
+        ``umax`` or ``travel`` that is not a positive number (checked before the rig
+        moves).
     RigError
-        Fewer than 2 ``samples``, a negative ``override_steps`` or ``premove_time``,
-        a command outside the DAC range or beyond ``umax``, a ``target`` of the
-        wrong length, an unknown ``excitation`` or a bad ``duration``, ``umax`` or
-        ``travel``; or the run aborted (the rig failed or left the travel limit):
-        "the test run aborted at sample K: " the cause (the rig's fault first),
-        what commanding 0 did, and the log, which keeps every sample taken.
+        The run aborted (the rig failed or left the travel limit): "the test run
+        aborted at sample K: " the cause (the rig's fault first), what commanding 0
+        did, and the log, which keeps every sample taken.
     MoveInterrupted
         Ctrl-C (DAC at 0, the log intact).
     FileExistsError
@@ -160,35 +164,33 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     from ._excitation import EXCITATIONS, OneWayExcitation, design_excitation
 
     info = rig.info()
-    if excitation not in EXCITATIONS:
-        raise ArgumentError(f"excitation must be one of {', '.join(EXCITATIONS)}, got "
-                            f"'{excitation}'")
-    limit = rig_torque_limit(rig) if umax is None else float(umax)
-    if not (math.isfinite(limit) and limit > 0):
-        raise ArgumentError(f"umax must be a positive number of DAC counts, got {umax!r}")
+    one_of(excitation, EXCITATIONS, "excitation")
+    limit = rig_torque_limit(rig) if umax is None else as_positive(umax, "umax")
+    travel = as_positive(travel, "travel")
     one_way = excitation != "override"
-    if duration is not None and not one_way:
-        if not (math.isfinite(duration) and duration > 0):
-            raise ArgumentError(f"duration must be a positive number of seconds, got {duration}")
-        samples = max(2, int(round(duration / info.dt)) + 1)
+    if not one_way:
+        samples = as_count(samples, "samples", minimum=2)
+    override_steps = as_count(override_steps, "override_steps", minimum=0)
+    premove_time = as_number(premove_time, "premove_time", low=0.0)
+    gains = tuple(as_vector(gains, 2, "gains",
+                            what="on motor position error and motor difference").tolist())
+    target = as_vector(target, len(info.counter_channels), "target",
+                       what="counts, one per counter").tolist()
+    if duration is not None:
+        duration = as_positive(duration, "duration")
+        if not one_way:
+            samples = max(2, int(round(duration / info.dt)) + 1)
     design = design_excitation(excitation, dt=info.dt, duration=2.0 if duration is None
-                               else duration, umax=limit, travel=float(travel))
+                               else duration, umax=limit, travel=travel)
     if one_way:
         samples = design.samples
     else:
         design = dataclasses.replace(design, samples=int(samples))
-    if samples < 2:
-        raise ArgumentError(f"a test run needs at least 2 samples, got {samples}")
-    if override_steps < 0 or premove_time < 0:
-        raise ArgumentError("override_steps and premove_time must be 0 or more")
     for name, v in (("premove", premove), ("override", override)):
         if not info.dac_min <= int(v) <= info.dac_max:
             raise ArgumentError(f"{name} must lie in {info.dac_min}..{info.dac_max}, got {v}")
         if not one_way and abs(int(v)) > limit:
             raise ArgumentError(f"{name} {v} is beyond the rig's torque limit {limit:g}")
-    target = [float(t) for t in target]
-    if len(target) != len(info.counter_channels):
-        raise ArgumentError(f"target needs {len(info.counter_channels)} counts, got {len(target)}")
     lo, hi = max(info.dac_min, -math.floor(limit)), min(info.dac_max, math.floor(limit))
     pd = CountsController(LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), aim=target,
                           dac_range=(lo, hi))

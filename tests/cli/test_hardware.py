@@ -65,8 +65,8 @@ def test_move_summary_and_pd_without_model(tmp_path):
     [
         (["--target", "3000"], "--target must be two counts 'motor,load'"),
         (["--target", "1,2", "--controller", "lqr"], "--controller must be one of pd, deadbeat"),
-        (["--target", "1,2", "--controller", "deadbeat"], "--controller deadbeat needs --model"),
-        (["--target", "1,2", "--duration", "-1"], "--duration must be positive"),
+        (["--target", "1,2", "--controller", "deadbeat"], "the deadbeat controller needs a model"),
+        (["--target", "1,2", "--duration", "-1"], "--duration must be a positive number"),
         (["--target", "1,2", "--dt", "0.2"], r"--dt must lie in 0.0005..0.05 s"),
         (["--target", "1,2", "--max-overruns", "0"], "--max-overruns must be at least 1"),
         (["--target", "1,2", "--timeout", "0"], "--timeout must be positive"),
@@ -85,16 +85,24 @@ def test_move_bad_input_exits_2(args, message):
     "args, message",
     [
         (["rig", "test-run", "--samples", "1"], "--samples must be at least 2"),
-        (["rig", "test-run", "--override-steps", "-1"], "--override-steps must be 0 or more"),
-        (["rig", "test-run", "--premove-time", "-1"], "--premove-time must be 0 or more"),
+        (["rig", "test-run", "--override-steps", "-1"], "--override-steps must be at least 0"),
+        (["rig", "test-run", "--premove-time", "-1"], "--premove-time must be in [0, inf]"),
         (["rig", "move", "--target", "1,2", "--tol", "-1"], "--tol must be a positive"),
         (["rig", "move", "--target", "1,2", "--travel", "-1"], "--travel must be a positive"),
-        (["rig", "session", "--duration", "0"], "--duration must be positive"),
+        (["rig", "session", "--duration", "0"], "--duration must be a positive number"),
         (["rig", "session", "--umax", "-5"], "--umax must be a positive"),
-        (["rig", "move", "--target", "1,2", "--controller", "deadbeat", "--model", "belt-drive"],
-         "--model's sample time 0.01471 s differs from --dt 0.005 s"),
+        (["rig", "move", "--target", "1,2", "--umax", "-5"], "--umax must be a positive"),
         (["rig", "move", "--target", "1,2", "--controller", "saturating", "--model",
-          "two-link-belt"], "--model must have 4 states"),
+          "experiment", "--mode", "fast"], "--mode must be one of robust, time-optimal"),
+        (["rig", "test-run", "--travel", "0"], "--travel must be a positive"),
+        (["rig", "test-run", "--target", "9000,3000", "--override", "1500"],
+         "--override 1500 is beyond the rig's torque limit 1300"),
+        (["rig", "session", "--target", "1,2", "--duration", "-1"],
+         "--duration must be a positive number"),
+        (["rig", "move", "--target", "1,2", "--controller", "deadbeat", "--model", "belt-drive"],
+         "the model's sample time 0.01471 s differs from the rig's 0.005 s"),
+        (["rig", "move", "--target", "1,2", "--controller", "saturating", "--model",
+          "two-link-belt"], "the rig's controllers need a 4-state, 1-input model"),
     ],
 )
 def test_rig_bad_numbers_exit_2(tmp_path, args, message):
@@ -172,9 +180,9 @@ def test_saturating_and_shaped_moves(test_log, tmp_path):
     r = run("rig", "move", "--model", str(model), "--controller", "shaped", "--shaper", "zvd",
             "--target", "3000,1000", "--duration", "1", "--json")
     assert r.exit_code == 0, r.output
-    for bad, msg in ((["--mode", "fast"], "--mode must be robust or time-optimal"),
-                     (["--shaper", "xx"], "--shaper must be zv, zvd or ei"),
-                     (["--horizon", "0"], "--horizon must be a positive number")):
+    for bad, msg in ((["--mode", "fast"], "--mode must be one of robust, time-optimal"),
+                     (["--shaper", "xx"], "--shaper must be one of zv, zvd, ei"),
+                     (["--horizon", "0"], "--horizon must be at least 1")):
         r = run("rig", "move", "--model", str(model), "--target", "1,2", *bad)
         assert r.exit_code == 2 and msg in r.stderr
 
