@@ -15,7 +15,9 @@ from pathlib import Path
 
 import typer
 
-from ..hardware import MAX_RUN_SAMPLES
+from ..hardware import MAX_RUN_SAMPLES, MoveSettings, TestRunSettings
+from ..hardware._run import RIG_UMAX
+from ..hardware._session import SESSION_MOVE_DURATION, SESSION_TARGET
 from ..synthesis import MAX_SEQUENCE_STEPS
 from .common import (
     FORCE_OPTION,
@@ -33,6 +35,16 @@ from .common import (
 )
 
 __all__ = ["register", "rig_app", "open_rig"]
+
+#: The procedures' defaults, which the options take.
+_TEST_RUN = TestRunSettings()
+_MOVE = MoveSettings()
+
+
+def _csv(values) -> str:
+    """``(0.5, 3.0)`` -> ``"0.5,3"``: a default vector as the option's text."""
+    return ",".join(f"{v:g}" for v in values)
+
 
 rig_app = typer.Typer(
     name="rig",
@@ -287,7 +299,7 @@ def emulate(
         None, "--umax",
         help="The on-board controller's command limit, DAC counts (default: the model's "
         "recorded limit, as export-c)."),
-    mode: str = typer.Option("robust", "--mode",
+    mode: str = typer.Option(_MOVE.mode, "--mode",
                              help="The on-board saturating controller's mode."),
 ) -> None:
     """Serve the simulated rig over TCP with the rig wire protocol (docs/rig-protocol.md)."""
@@ -306,7 +318,7 @@ def test_run_cmd(
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
     excitation: str = typer.Option(
-        "override", "--excitation",
+        _TEST_RUN.excitation, "--excitation",
         help="override: the paper's run (pre-move, override steps, PD law); prbs or chirp: a "
         "designed one-directional run (a speed loop and a PRBS or sine sweep on it) within "
         "the torque and travel limits."),
@@ -314,19 +326,26 @@ def test_run_cmd(
                                    help="Logged time, s (prbs, chirp: default 2; override: "
                                    "sets --samples)."),
     umax: float = typer.Option(None, "--umax", help="The rig's torque limit, DAC counts: no "
-                               "command beyond it (default: the simulated rig's, else 1300)."),
-    travel: float = typer.Option(86400.0, "--travel",
+                               "command beyond it (default: the simulated rig's, else "
+                               f"{RIG_UMAX:g})."),
+    travel: float = typer.Option(_TEST_RUN.travel, "--travel",
                                  help="Counts either side of the start the counters may move "
                                  "(a designed run's cruise speed is chosen to stay within)."),
-    premove: int = typer.Option(-448, "--premove", help="Command held before logging, DAC."),
-    premove_time: float = typer.Option(10.0, "--premove-time", help="How long, s (0: none)."),
-    override: int = typer.Option(448, "--override", help="Command of the first logged steps."),
-    override_steps: int = typer.Option(6, "--override-steps", help="How many steps."),
-    target: str = typer.Option("9000,3000", "--target", help="PD aim point 'motor,load', counts."),
-    gains: str = typer.Option("0.5,3", "--gains",
+    premove: int = typer.Option(_TEST_RUN.premove, "--premove",
+                                help="Command held before logging, DAC."),
+    premove_time: float = typer.Option(_TEST_RUN.premove_time, "--premove-time",
+                                       help="How long, s (0: none)."),
+    override: int = typer.Option(_TEST_RUN.override, "--override",
+                                 help="Command of the first logged steps."),
+    override_steps: int = typer.Option(_TEST_RUN.override_steps, "--override-steps",
+                                       help="How many steps."),
+    target: str = typer.Option(_csv(_TEST_RUN.target), "--target",
+                               help="PD aim point 'motor,load', counts."),
+    gains: str = typer.Option(_csv(_TEST_RUN.gains), "--gains",
                               help="PD gains on motor position error and motor difference."),
-    samples: int = typer.Option(41, "--samples", help=f"Logged samples with the override "
-                                f"excitation (2 to {MAX_RUN_SAMPLES:,})."),
+    samples: int = typer.Option(_TEST_RUN.samples, "--samples",
+                                help=f"Logged samples with the override excitation (2 to "
+                                f"{MAX_RUN_SAMPLES:,})."),
     realtime: bool = REALTIME_OPTION,
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
@@ -398,7 +417,7 @@ def identify_cmd(
     port: str = PORT_OPTION,
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
-    umax: float = typer.Option(1300.0, "--umax", help="The rig's command limit (torque "
+    umax: float = typer.Option(RIG_UMAX, "--umax", help="The rig's command limit (torque "
                                "saturation), DAC counts: no test command exceeds it."),
     realtime: bool = REALTIME_OPTION,
     max_overruns: int = OVERRUNS_OPTION,
@@ -457,37 +476,38 @@ def move_cmd(
     model: str = typer.Option(None, "--model",
                               help="Model JSON (e.g. from 'deadbeat identify') or built-in "
                               "name; needed for all but --controller pd."),
-    controller: str = typer.Option("pd", "--controller",
+    controller: str = typer.Option(_MOVE.controller, "--controller",
                                    help="pd, deadbeat, saturating or shaped (saturating with a "
                                    "model from 'deadbeat rig identify': the rig controller, "
                                    "friction compensation and backlash take-up)."),
-    duration: float = typer.Option(10.0, "--duration", help="Longest run, s (at most "
+    duration: float = typer.Option(_MOVE.duration, "--duration", help="Longest run, s (at most "
                                    f"{MAX_RUN_SAMPLES:,} samples)."),
     port: str = PORT_OPTION,
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
-    tol: float = typer.Option(25.0, "--tol", help="Settled: position errors within this, counts."),
+    tol: float = typer.Option(_MOVE.tol, "--tol",
+                              help="Settled: position errors within this, counts."),
     umax: float = typer.Option(
         None, "--umax",
-        help="Saturating controller's command limit, DAC counts (default 1300; with "
+        help=f"Saturating controller's command limit, DAC counts (default {RIG_UMAX:g}; with "
         "--on-board: the limit the board was exported with, default the model's recorded one)."),
     on_board: bool = typer.Option(
         False, "--on-board",
         help="Run the board's own controller in its sample interrupt (protocol 3; a board "
         "from 'export-c --board'): --model, --controller, --umax, --mode must be those it was "
         "exported with; the samples stream back, logged and judged as a host-run move."),
-    shaper: str = typer.Option("zv", "--shaper", help="Shaper of --controller shaped: zv, zvd, "
-                               "ei."),
-    gains: str = typer.Option("0.5,3", "--gains",
+    shaper: str = typer.Option(_MOVE.shaper, "--shaper",
+                               help="Shaper of --controller shaped: zv, zvd, ei."),
+    gains: str = typer.Option(_csv(_MOVE.gains), "--gains",
                               help="PD gains (pd, shaped) on motor position error and difference."),
     horizon: int = typer.Option(None, "--horizon",
                                 help="Saturating controller's terminal horizon, samples "
                                 "(default: 1.1 belt periods of the model); with a rig model "
                                 "(deadbeat rig identify) the rig controller's tracking "
                                 "horizon (default 0.75 belt periods)."),
-    mode: str = typer.Option("robust", "--mode",
+    mode: str = typer.Option(_MOVE.mode, "--mode",
                              help="Saturating controller's mode: robust or time-optimal."),
-    travel: float = typer.Option(86400.0, "--travel",
+    travel: float = typer.Option(_MOVE.travel, "--travel",
                                  help="Soft travel limit, counts either side of the start."),
     csv: Path = MOVE_CSV_OPTION,
     trajectory: bool = MOVE_TRAJECTORY_OPTION,
@@ -580,11 +600,12 @@ def session_cmd(
     port: str = PORT_OPTION,
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
-    target: str = typer.Option("3000,1000", "--target",
+    target: str = typer.Option(_csv(SESSION_TARGET), "--target",
                                help="Verification moves' aim 'motor,load', counts."),
-    duration: float = typer.Option(3.0, "--duration", help="Longest verification move, s "
+    duration: float = typer.Option(SESSION_MOVE_DURATION, "--duration",
+                                   help="Longest verification move, s "
                                    f"(at most {MAX_RUN_SAMPLES:,} samples)."),
-    umax: float = typer.Option(1300.0, "--umax", help="The rig's real command limit, DAC."),
+    umax: float = typer.Option(RIG_UMAX, "--umax", help="The rig's real command limit, DAC."),
     realtime: bool = REALTIME_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,

@@ -26,7 +26,7 @@ from ._loop import (
     timing_stats,
 )
 from ._move import MoveResult, move
-from ._move_controllers import CONTROLLERS, oscillation_period, rig_terminal_horizon
+from ._move_controllers import oscillation_period, rig_terminal_horizon
 from ._onboard import (
     BOARD_CONTROLLERS,
     OnBoardController,
@@ -48,6 +48,7 @@ from ._rig_control import (
 from ._run import DEFAULT_UMAX, MoveAborted, MoveInterrupted, rig_torque_limit, wait_for_rest
 from ._serial import SerialRig
 from ._session import SessionResult, nonlinearity_table, session, verification_table
+from ._settings import CONTROLLERS, MOVE_CONTROLLERS, MoveSettings, TestRunSettings
 from ._simrig import DEFAULT_SIMRIG_CONFIG, SimPlant, SimRig, SimRigConfig, load_simrig_config
 from ._test_run import TestRunResult, test_run
 
@@ -71,7 +72,10 @@ __all__ = [
     "rig_torque_limit",
     "DemoResult",
     "demo",
+    "MOVE_CONTROLLERS",
     "CONTROLLERS",
+    "MoveSettings",
+    "TestRunSettings",
     "CounterUnwrapper",
     "MoveAborted",
     "MoveInterrupted",
@@ -88,7 +92,6 @@ __all__ = [
     "wait_for_rest",
     "verification_table",
     "nonlinearity_table",
-    # the rig's nonlinearities and its controller's bound (issue 14)
     "NonlinearityTestRun",
     "RigIdentification",
     "identify_rig",

@@ -32,10 +32,11 @@ from .._files import write_atomic
 from .._linear import eigenvalue_period
 from ..errors import DeadbeatError, RigError
 from ._move import MoveResult, move
-from ._move_controllers import CONTROLLERS, oscillation_period, rig_terminal_horizon
+from ._move_controllers import oscillation_period, rig_terminal_horizon
 from ._rig import Rig
 from ._run import MoveAborted, MoveInterrupted
 from ._session import _link_alive, _plot_move, nonlinearity_table, verification_table
+from ._settings import MOVE_CONTROLLERS
 from ._test_run import test_run
 
 __all__ = ["DemoResult", "demo", "DEMO_TARGET", "DEMO_UMAX"]
@@ -237,7 +238,7 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
         # 4. verification moves
         moves: dict[str, MoveResult] = {}
         aborted: dict[str, str] = {}
-        for kind in CONTROLLERS:
+        for kind in MOVE_CONTROLLERS:
             say(f"{kind} move")
             try:
                 moves[kind] = move(rig, model, target=DEMO_TARGET, controller=kind,

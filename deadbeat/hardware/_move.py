@@ -11,20 +11,18 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .._checks import as_count, as_number, as_positive, as_vector, one_of
+from .._checks import as_vector
 from ..errors import RigError
-from ._judge import DEFAULT_RATE_TOL, DEFAULT_SETTLE_TIME, DEFAULT_TOL, judge_move
+from ._judge import judge_move
 from ._loop import (
     LOG_COLUMNS,
     SampleLoop,
     TimingStats,
     _SigintGuard,
 )
-from ._move_controllers import CONTROLLERS, MOVE_MODES, SHAPERS, _check_on_board, _controller
+from ._move_controllers import _check_on_board, move_controller
 from ._rig import Rig
 from ._run import (
-    DEFAULT_TRAVEL,
-    PAPER_PD_GAINS,
     RIG_UMAX,
     MoveInterrupted,
     _close_out,
@@ -34,6 +32,7 @@ from ._run import (
     _travel,
     wait_for_rest,
 )
+from ._settings import MoveSettings, with_options
 
 if TYPE_CHECKING:
     from ..models import DiscreteModel
@@ -145,15 +144,9 @@ class MoveResult:
 
 
 def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
-         controller: str = "pd", duration: float = 10.0, log: str | os.PathLike | None = None,
-         force: bool = False, tol: float = DEFAULT_TOL, rate_tol: float = DEFAULT_RATE_TOL,
-         settle_time: float = DEFAULT_SETTLE_TIME, gains: tuple[float, float] = PAPER_PD_GAINS,
-         umax: float = 1300.0, shaper: str = "zv", zero: bool = True,
-         travel: float | Sequence[tuple[float, float]] | None = DEFAULT_TRAVEL,
-         realtime: bool | None = None, stop_when_settled: bool = True,
-         from_rest: bool = True, max_overruns: int = 5, horizon: int | None = None,
-         mode: str = "robust", on_board: bool = False, progress=None) -> MoveResult:
-    """Move to ``target`` under one of :data:`CONTROLLERS` and judge the result.
+         settings: MoveSettings | None = None, log: str | os.PathLike | None = None,
+         force: bool = False, progress=None, **options) -> MoveResult:
+    """Move to ``target`` under one of :data:`MOVE_CONTROLLERS` and judge the result.
 
     Parameters
     ----------
@@ -163,59 +156,20 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         DAC input), e.g. identified from a test run; not needed for ``pd``.
     target : (float, float)
         Aim point in counts, from the counters' zero (``zero=True``: the start).
-    controller : {"pd", "deadbeat", "saturating", "shaped"}
-        ``pd``: the paper's PD law; ``deadbeat``: ``u = sat(g e)``, the paper's
-        deadbeat feedback (``deadbeat_gain``), limited only by the DAC;
-        ``saturating``: the saturation-aware terminal controller, limited to ``umax``:
-        with the rig's nonlinearities in the model's meta (``deadbeat rig identify``)
-        the rig controller (:class:`~deadbeat.synthesis.FrictionBacklashController`:
-        friction compensation, backlash take-up, tracking of a shaped plan), else
-        the linear :class:`~deadbeat.synthesis.SaturatingController`;
-        ``shaped``: the PD law tracking a target stepped through an input shaper.
-    duration : float, optional
-        Longest run, s (default 10).
+    settings : MoveSettings, optional
+        The controller, its options, how long, how the move is judged (default:
+        :class:`MoveSettings`, the PD law for 10 s).
     log : path-like, optional
         Log every sample there.
-    tol, rate_tol, settle_time : float, optional
-        Settled: position errors within ``tol`` counts, differences within
-        ``rate_tol``, for ``settle_time`` s in a row.
-    gains : (float, float), optional
-        PD gains (``pd`` and ``shaped``).
-    umax : float, optional
-        Command limit of the saturating controller (the rig's torque saturation,
-        1300 DAC counts on the paper's rig); with ``on_board``, the limit the board's
-        controller was exported with (None: the model's recorded limit, as
-        ``export-c``).
-    horizon : int, optional
-        The saturating controller's terminal horizon, samples (default
-        :func:`rig_terminal_horizon`: 1.1 belt periods, gentle enough for the
-        gearhead's backlash and stiction); for the rig controller, its tracking
-        law's horizon (default three quarters of a belt period).
-    mode : {"robust", "time-optimal"}, optional
-        The saturating controller's mode.
-    shaper : {"zv", "zvd", "ei"}, optional
-    zero : bool, optional
-        Zero the counters first (the target is then relative to the start).
-    travel : float or sequence of (low, high), optional
-        Soft travel limit: counts either side of the start, or per-counter bounds;
-        None for none.
-    realtime, max_overruns : optional
-        Passed to :class:`SampleLoop`.
-    stop_when_settled : bool, optional
-        End the run once settled for ``settle_time``.
-    from_rest : bool, optional
-        First hold 0 until the rig is at rest (:func:`wait_for_rest`), so that the
-        move starts from a rest position as the paper's Figs. 8-9 did.
-    on_board : bool, optional
-        Run the board's own controller in its sample interrupt (protocol version 3,
-        :func:`run_on_board`) instead of the host's: ``controller`` (deadbeat or
-        saturating), ``model``, ``umax`` and ``mode`` must be those the board was
-        exported with (their hash is checked against the board's). The samples are
-        logged and the move judged exactly as a host-run move.
+    force : bool, optional
+        Overwrite ``log``.
     progress : callable, optional
         ``progress(done, total, what)``: samples done of at most ``total`` in the
         stage ``what`` ("pd move: waiting for rest", "pd move"), at most every
         :data:`~deadbeat.hardware._loop.PROGRESS_INTERVAL` s (None: no calls).
+    **options
+        Fields of :class:`MoveSettings` by keyword (``controller="deadbeat"``,
+        ``duration=3.0``), replacing those of ``settings``.
 
     Returns
     -------
@@ -254,32 +208,21 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     from ..models import LogWriter
     from ..synthesis import CountsController
 
+    s = with_options(MoveSettings, settings, options)  # checks its fields
+    controller, duration, tol, rate_tol = s.controller, s.duration, s.tol, s.rate_tol
+    settle_time, umax, travel, on_board = s.settle_time, s.umax, s.travel, s.on_board
+    realtime, max_overruns = s.realtime, s.max_overruns
     info = rig.info()
     dt = info.dt
-    one_of(controller, CONTROLLERS, "controller")
     target_arr = as_vector(target, len(info.counter_channels), "target",
                            what="counts, one per counter")
-    as_positive(duration, "duration")
-    tol, rate_tol = as_positive(tol, "tol"), as_positive(rate_tol, "rate_tol")
-    as_number(settle_time, "settle_time", low=0.0)
-    if travel is not None and np.isscalar(travel):
-        as_positive(travel, "travel")
-    one_of(mode, MOVE_MODES, "mode")
-    one_of(shaper, SHAPERS, "shaper")
-    if horizon is not None:
-        as_count(horizon, "horizon")
-    if umax is not None and not on_board:
-        as_positive(umax, "umax")
-    gains = tuple(as_vector(gains, 2, "gains",
-                            what="on motor position error and motor difference").tolist())
     if on_board:
-        schedule, ctrl_meta = None, _check_on_board(rig, model, controller, umax, mode,
+        schedule, ctrl_meta = None, _check_on_board(rig, model, controller, umax, s.mode,
                                                     target_arr)
         counts_ctrl = None
     else:
-        ctrl, schedule, ctrl_meta = _controller(
-            controller, model, gains=gains, umax=float(RIG_UMAX if umax is None else umax),
-            shaper_kind=shaper, dt=dt, horizon=horizon, mode=mode)
+        law = move_controller(controller, model).build(model, s, dt)
+        ctrl, schedule, ctrl_meta = law.controller, law.schedule, law.meta
         counts_ctrl = CountsController(ctrl, aim=target_arr,
                                        dac_range=(info.dac_min, info.dac_max))
     steps = max(1, math.ceil(duration / dt - 1e-9))
@@ -307,12 +250,12 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     # loop's end and the close-out (a second one, say) is counted, never raised mid-shutdown
     with _SigintGuard() as guard:
         try:
-            if from_rest:
+            if s.from_rest:
                 stage = f"the {controller} move's wait for the rig to come to rest"
                 wait_for_rest(rig, realtime=realtime,
                               progress=_stage(progress, f"{controller} move: waiting for rest"))
                 stage = what
-            if zero:
+            if s.zero:
                 rig.zero()
             start = rig.read()
             calm = 0
@@ -320,15 +263,15 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
             def policy(k: int, x: np.ndarray):
                 nonlocal calm
                 if schedule is not None:
-                    s, a = schedule
-                    frac = float(a[s <= k].sum())
+                    at, amps = schedule
+                    frac = float(amps[at <= k].sum())
                     counts_ctrl.aim = start + frac * (target_arr - start)
                 u = counts_ctrl.step(x)
                 st = counts_ctrl.state
                 settled = (np.max(np.abs(x - target_arr)) <= tol and st is not None
                            and np.max(np.abs(st[2:])) <= rate_tol)
                 calm = calm + 1 if settled else 0
-                if stop_when_settled and calm >= window:
+                if s.stop_when_settled and calm >= window:
                     return None
                 return u
 
@@ -337,7 +280,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
 
                 loop = run_on_board(rig, target=target_arr, steps=steps, tol=tol,
                                     rate_tol=rate_tol,
-                                    settle_samples=window if stop_when_settled else 0,
+                                    settle_samples=window if s.stop_when_settled else 0,
                                     travel=_travel(travel, start), log=writer,
                                     progress=_stage(progress, f"{controller} move on the board"))
             else:

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .._checks import one_of
 from ..errors import ArgumentError, RigError
 from ._rig import Rig
+from ._run import RIG_UMAX
+from ._settings import MOVE_CONTROLLERS
 
 if TYPE_CHECKING:
     from ..models import DiscreteModel
@@ -17,9 +21,14 @@ if TYPE_CHECKING:
 # drivers and the emulator start without loading them (scipy.signal, sympy, casadi).
 
 __all__ = [
-    "CONTROLLERS",
-    "MOVE_MODES",
-    "SHAPERS",
+    "MoveLaw",
+    "PD",
+    "Deadbeat",
+    "Saturating",
+    "FrictionBacklash",
+    "Shaped",
+    "STRATEGIES",
+    "move_controller",
     "TERMINAL_BELT_PERIODS",
     "rig_terminal_horizon",
     "RIG_NONLINEARITIES_KEY",
@@ -30,11 +39,9 @@ __all__ = [
 #: synthesis layer's RIG_NONLINEARITIES_KEY, repeated so that the drivers load no synthesis).
 RIG_NONLINEARITIES_KEY = "rig_nonlinearities"
 
-CONTROLLERS = ("pd", "deadbeat", "saturating", "shaped")
-#: The saturating controller's modes on a rig.
-MOVE_MODES = ("robust", "time-optimal")
-#: The input shapers of the ``shaped`` controller (:func:`deadbeat.synthesis.input_shaper`).
-SHAPERS = ("zv", "zvd", "ei")
+#: A model's sample time may differ from the rig's by this much, s (a model file stores
+#: ``dt`` as text: 0.005 comes back as 0.005 or within a rounding of it, never 1e-9 off).
+MODEL_DT_TOL = 1e-9
 
 #: The saturating controller's terminal horizon on a rig, in belt periods of the model. The
 #: minimum-norm terminal law over one belt period and a tenth is gentle enough that the
@@ -84,63 +91,140 @@ def rig_terminal_horizon(model: DiscreteModel) -> int:
     return max(model.A.shape[0], math.ceil(TERMINAL_BELT_PERIODS * period / model.dt - 1e-9))
 
 
-def _controller(kind: str, model: DiscreteModel | None, *, gains, umax, shaper_kind, dt,
-                horizon=None, mode="robust"):
-    """The error-state controller and, for ``shaped``, the reference schedule."""
-    from ..synthesis import LinearFeedback
+@dataclass(frozen=True)
+class MoveLaw:
+    """What a move runs: the error-state controller, the reference schedule (``shaped``:
+    the shaper's ``(steps, amplitudes)``, else None) and the log's controller metadata."""
 
-    if kind == "pd":
-        return LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), None, {"gains": [
-            [gains[0], 0.0, gains[1], 0.0]]}
+    controller: Any
+    schedule: tuple[np.ndarray, np.ndarray] | None
+    meta: dict
+
+
+def _check_model(name: str, model: DiscreteModel | None, dt: float) -> DiscreteModel:
     if model is None:
-        raise ArgumentError(f"the {kind} controller needs a model (identify one from a test run)")
+        raise ArgumentError(f"the {name} controller needs a model (identify one from a test run)")
     if model.A.shape != (4, 4) or model.B.shape[1] != 1:
         raise ArgumentError(f"the rig's controllers need a 4-state, 1-input model "
                             f"[motor, load, motor_diff, load_diff], got {model.A.shape[0]} "
                             f"states and {model.B.shape[1]} inputs")
-    if abs(model.dt - dt) > 1e-9:
+    if abs(model.dt - dt) > MODEL_DT_TOL:
         raise ArgumentError(f"the model's sample time {model.dt:g} s differs from the rig's "
                             f"{dt:g} s")
-    if kind == "deadbeat":
-        from ..synthesis import deadbeat_gain
+    return model
 
+
+def _pd_row(gains) -> list[list[float]]:
+    return [[float(gains[0]), 0.0, float(gains[1]), 0.0]]
+
+
+class PD:
+    """The paper's PD law on motor position error and motor difference; no model needed."""
+
+    name = "pd"
+
+    def build(self, model, settings, dt: float) -> MoveLaw:
+        from ..synthesis import LinearFeedback
+
+        return MoveLaw(LinearFeedback(_pd_row(settings.gains)), None,
+                       {"gains": _pd_row(settings.gains)})
+
+
+class Deadbeat:
+    """The paper's deadbeat feedback ``u = sat(G e)`` on the model, limited only by the DAC."""
+
+    name = "deadbeat"
+
+    def build(self, model, settings, dt: float) -> MoveLaw:
+        from ..synthesis import LinearFeedback, deadbeat_gain
+
+        model = _check_model(self.name, model, dt)
         g = deadbeat_gain(model.A, model.B)
-        return LinearFeedback(g.G), None, {"gains": np.asarray(g.G).tolist(), "index": g.index}
-    if kind == "saturating" and RIG_NONLINEARITIES_KEY in model.meta:
-        # the rig's nonlinearities are known (deadbeat rig identify): the controller that knows
-        # them; the linear saturating controller below is for a model without them
-        from ..synthesis import FrictionBacklashController
+        return MoveLaw(LinearFeedback(g.G), None,
+                       {"gains": np.asarray(g.G).tolist(), "index": g.index})
 
-        ctrl = FrictionBacklashController(model, umax=umax, feedback_horizon=horizon)
-        nl = ctrl.nonlinearities
-        return ctrl, None, {"umax": umax, "rig_controller": "friction-backlash",
-                            "feedback_horizon": ctrl.feedback_horizon,
-                            "coulomb": list(nl.coulomb), "static": list(nl.static),
-                            "backlash": nl.backlash}
-    if kind == "saturating":
+
+class Saturating:
+    """The linear saturation-aware terminal controller, limited to ``umax``, with the plain
+    minimum-norm terminal law over :func:`rig_terminal_horizon` (on the rig the dominant
+    model error is the gearhead's backlash and stiction, not the belt mode's frequency,
+    and the plain law over TERMINAL_BELT_PERIODS is what settles there)."""
+
+    name = "saturating"
+
+    def build(self, model, settings, dt: float) -> MoveLaw:
         from ..synthesis import SaturatingController
 
-        if horizon is None:
-            horizon = rig_terminal_horizon(model)
-        # The plain minimum-norm terminal law (uncertainty=None): on the rig the dominant
-        # model error is the gearhead's backlash and stiction, not the belt mode's
-        # frequency, and the plain law over TERMINAL_BELT_PERIODS is what settles there.
-        ctrl = SaturatingController(model, umax=umax, mode=mode, terminal_horizon=horizon,
-                                    uncertainty=None)
-        return ctrl, None, {"umax": umax, "rig_controller": "linear", "mode": mode,
-                            "terminal_horizon": horizon,
-                            "terminal_gain": np.asarray(ctrl.terminal_gain).tolist()}
-    if kind == "shaped":
-        from ..synthesis import input_shaper
+        model = _check_model(self.name, model, dt)
+        umax = float(RIG_UMAX if settings.umax is None else settings.umax)
+        horizon = rig_terminal_horizon(model) if settings.horizon is None else settings.horizon
+        ctrl = SaturatingController(model, umax=umax, mode=settings.mode,
+                                    terminal_horizon=horizon, uncertainty=None)
+        return MoveLaw(ctrl, None, {"umax": umax, "rig_controller": "linear",
+                                    "mode": settings.mode, "terminal_horizon": horizon,
+                                    "terminal_gain": np.asarray(ctrl.terminal_gain).tolist()})
 
-        shaper = input_shaper(model, kind=shaper_kind)
+
+class FrictionBacklash:
+    """The rig controller: the model's identified nonlinearities (``deadbeat rig identify``)
+    compensated (friction, backlash take-up) around a shaped plan; ``saturating`` on a
+    model that has them."""
+
+    name = "saturating"
+
+    def build(self, model, settings, dt: float) -> MoveLaw:
+        from ..synthesis import FrictionBacklashController
+
+        model = _check_model(self.name, model, dt)
+        umax = float(RIG_UMAX if settings.umax is None else settings.umax)
+        ctrl = FrictionBacklashController(model, umax=umax, feedback_horizon=settings.horizon)
+        nl = ctrl.nonlinearities
+        return MoveLaw(ctrl, None, {"umax": umax, "rig_controller": "friction-backlash",
+                                    "feedback_horizon": ctrl.feedback_horizon,
+                                    "coulomb": list(nl.coulomb), "static": list(nl.static),
+                                    "backlash": nl.backlash})
+
+
+class Shaped:
+    """The PD law tracking a target stepped through an input shaper of the model's belt mode."""
+
+    name = "shaped"
+
+    def build(self, model, settings, dt: float) -> MoveLaw:
+        from ..synthesis import LinearFeedback, input_shaper
+
+        shaper = input_shaper(_check_model(self.name, model, dt), kind=settings.shaper)
         times = np.asarray(shaper.times, dtype=float)
         amps = np.asarray(shaper.amplitudes, dtype=float)
         steps = np.round(times / dt).astype(int)
-        return LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), (steps, amps), {
-            "gains": [[gains[0], 0.0, gains[1], 0.0]], "shaper": shaper_kind,
-            "shaper_times": times.tolist(), "shaper_amplitudes": amps.tolist()}
-    raise ArgumentError(f"controller must be one of {', '.join(CONTROLLERS)}, got '{kind}'")
+        return MoveLaw(LinearFeedback(_pd_row(settings.gains)), (steps, amps), {
+            "gains": _pd_row(settings.gains), "shaper": settings.shaper,
+            "shaper_times": times.tolist(), "shaper_amplitudes": amps.tolist()})
+
+
+#: Each of :data:`MOVE_CONTROLLERS` and the strategy that builds its law from a model.
+STRATEGIES = {"pd": PD(), "deadbeat": Deadbeat(), "saturating": Saturating(),
+              "shaped": Shaped()}
+
+
+def move_controller(kind: str, model: DiscreteModel | None):
+    """The strategy a move of ``kind`` runs: ``saturating`` on a model with the rig's
+    nonlinearities in its meta is the rig controller (:class:`FrictionBacklash`).
+
+    Examples
+    --------
+    >>> from deadbeat.models import load_model
+    >>> from deadbeat.hardware import MoveSettings
+    >>> from deadbeat.hardware._move_controllers import move_controller
+    >>> m = load_model("experiment")
+    >>> law = move_controller("deadbeat", m).build(m, MoveSettings(), m.dt)
+    >>> law.meta["index"], law.schedule is None
+    (4, True)
+    """
+    one_of(kind, MOVE_CONTROLLERS, "controller")
+    if kind == "saturating" and model is not None and RIG_NONLINEARITIES_KEY in model.meta:
+        return FrictionBacklash()
+    return STRATEGIES[kind]
 
 
 def _check_on_board(rig: Rig, model, controller: str, umax, mode: str, target) -> dict:

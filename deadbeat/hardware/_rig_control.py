@@ -48,6 +48,7 @@ import numpy as np
 from ..errors import IdentificationError, RigError
 from ._loop import LOG_COLUMNS, SampleLoop
 from ._rig import Rig
+from ._run import RIG_UMAX
 
 __all__ = [
     "NonlinearityTestRun",
@@ -627,7 +628,7 @@ def identify_rig_nonlinearities(path: str | os.PathLike, *, name: str = "rig-ide
 
 
 def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | None = None,
-                 umax: float = 1300.0, force: bool = False, realtime: bool | None = None,
+                 umax: float = RIG_UMAX, force: bool = False, realtime: bool | None = None,
                  max_overruns: int = 5, progress=None) -> RigIdentification:
     """Run :func:`nonlinearity_test_run`, identify, and save the model file ``out``.
 

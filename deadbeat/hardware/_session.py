@@ -16,7 +16,7 @@ from ..errors import RigError
 from ._move import MoveResult, move
 from ._move_controllers import oscillation_period
 from ._rig import Rig
-from ._run import MoveAborted, MoveInterrupted
+from ._run import RIG_UMAX, MoveAborted, MoveInterrupted
 from ._test_run import TestRunResult, test_run
 
 if TYPE_CHECKING:
@@ -27,6 +27,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "SessionResult",
+    "SESSION_TARGET",
+    "SESSION_MOVE_DURATION",
     "session",
     "oscillation_period",
     "verification_table",
@@ -182,8 +184,15 @@ def _link_alive(rig: Rig) -> bool:
     return True
 
 
-def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = (3000, 1000),
-            duration: float = 3.0, umax: float = 1300.0, force: bool = False,
+#: The verification moves' aim, counts (the paper's Figs. 8-9: 3000 motor, 1000 load).
+SESSION_TARGET = (3000.0, 1000.0)
+#: The longest verification move of a session, s: the paper's Figs. 8-9 span 1.5 s, and the
+#: slowest controller (PD) settles within about 2 s on the simulated rig.
+SESSION_MOVE_DURATION = 3.0
+
+
+def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = SESSION_TARGET,
+            duration: float = SESSION_MOVE_DURATION, umax: float = RIG_UMAX, force: bool = False,
             realtime: bool | None = None, test_run_options: dict | None = None,
             progress=None) -> SessionResult:
     """Test runs, identification, deadbeat gains, verification moves and a report.

@@ -5,14 +5,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .._checks import as_count, as_number, as_positive, as_vector, one_of
+from .._checks import as_vector
 from ..errors import ArgumentError, RigError
 from ._loop import (
     LOG_COLUMNS,
@@ -21,8 +20,6 @@ from ._loop import (
 )
 from ._rig import Rig
 from ._run import (
-    DEFAULT_TRAVEL,
-    PAPER_PD_GAINS,
     MoveInterrupted,
     _close_out,
     _failed,
@@ -31,6 +28,7 @@ from ._run import (
     rig_torque_limit,
     wait_for_rest,
 )
+from ._settings import TestRunSettings, with_options
 
 # The models and synthesis layers are imported where they are used, so that the rig
 # drivers and the emulator start without loading them (scipy.signal, sympy, casadi).
@@ -71,14 +69,8 @@ class TestRunResult:
     warnings: tuple[str, ...] = ()
 
 
-def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
-             premove_time: float = 10.0, override: int = 448, override_steps: int = 6,
-             gains: tuple[float, float] = PAPER_PD_GAINS,
-             target: Sequence[float] = (9000, 3000), samples: int = 41, force: bool = False,
-             realtime: bool | None = None, max_overruns: int = 5,
-             excitation: str = "override", duration: float | None = None,
-             umax: float | None = None, travel: float = DEFAULT_TRAVEL,
-             assess: bool = True, progress=None) -> TestRunResult:
+def test_run(rig: Rig, path: str | os.PathLike, settings: TestRunSettings | None = None, *,
+             force: bool = False, progress=None, **options) -> TestRunResult:
     """Run an identification test and log it: the paper's, or a designed one.
 
     Parameters
@@ -86,46 +78,17 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     rig : Rig
     path : path-like
         The log file (not overwritten unless ``force``).
-    premove : int, optional
-        ``override``: command held before the logged samples (the paper: -448 for
-        about 10 s), so that the run starts with a velocity; 0 with ``premove_time=0``
-        starts at rest.
-    premove_time : float, optional
-        How long, s.
-    override : int, optional
-        Command of the first ``override_steps`` logged samples (the paper: +448 for 6):
-        without it the PD law drives the input throughout and ``A``, ``B`` cannot be
-        told apart.
-    gains : (float, float), optional
-        PD gains on motor position error and motor difference.
-    target : (float, float), optional
-        The PD law's aim point, counts.
-    samples : int, optional
-        ``override``: logged samples (the paper: 41 at 5 ms).
+    settings : TestRunSettings, optional
+        The excitation, its commands and limits (default: the paper's run).
     force : bool, optional
         Overwrite ``path``.
-    realtime, max_overruns : optional
-        Passed to :class:`SampleLoop`.
-    excitation : {"override", "prbs", "chirp"}, optional
-        The design (:mod:`deadbeat.hardware._excitation`): the paper's override and
-        PD law, or a one-directional PRBS or chirp on a slow speed loop.
-    duration : float, optional
-        Logged time, s: ``prbs`` and ``chirp`` (default 2 s); for ``override`` it
-        sets ``samples``.
-    umax : float, optional
-        The rig's torque limit, DAC counts: no command beyond it (default:
-        :func:`rig_torque_limit`; recorded as the log's ``umax``, where
-        ``identify`` clips).
-    travel : float, optional
-        Counts either side of the start the counters may move (designed runs:
-        the cruise speed is chosen to stay within it, and the run stops if not).
-    assess : bool, optional
-        Identify the log (robust mode) and report the belt mode's period and
-        damping with their standard errors.
     progress : callable, optional
         ``progress(done, total, what)``: samples done of at most ``total`` in the
         stage ``what`` ("test run: pre-move", "test run"), at most every
         :data:`~deadbeat.hardware._loop.PROGRESS_INTERVAL` s (None: no calls).
+    **options
+        Fields of :class:`TestRunSettings` by keyword (``samples=41``), replacing
+        those of ``settings``.
 
     Returns
     -------
@@ -161,23 +124,19 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
     """
     from ..models import LogWriter
     from ..synthesis import CountsController, LinearFeedback
-    from ._excitation import EXCITATIONS, OneWayExcitation, design_excitation
+    from ._excitation import OneWayExcitation, design_excitation
 
+    s = with_options(TestRunSettings, settings, options)  # checks its fields
+    excitation, premove, premove_time, override = (s.excitation, s.premove, s.premove_time,
+                                                   s.override)
+    override_steps, gains, samples, duration = s.override_steps, s.gains, s.samples, s.duration
+    realtime, max_overruns, travel = s.realtime, s.max_overruns, s.travel
     info = rig.info()
-    one_of(excitation, EXCITATIONS, "excitation")
-    limit = rig_torque_limit(rig) if umax is None else as_positive(umax, "umax")
-    travel = as_positive(travel, "travel")
+    limit = rig_torque_limit(rig) if s.umax is None else s.umax
     one_way = excitation != "override"
-    if not one_way:
-        samples = as_count(samples, "samples", minimum=2)
-    override_steps = as_count(override_steps, "override_steps", minimum=0)
-    premove_time = as_number(premove_time, "premove_time", low=0.0)
-    gains = tuple(as_vector(gains, 2, "gains",
-                            what="on motor position error and motor difference").tolist())
-    target = as_vector(target, len(info.counter_channels), "target",
+    target = as_vector(s.target, len(info.counter_channels), "target",
                        what="counts, one per counter").tolist()
     if duration is not None:
-        duration = as_positive(duration, "duration")
         if not one_way:
             samples = max(2, int(round(duration / info.dt)) + 1)
     design = design_excitation(excitation, dt=info.dt, duration=2.0 if duration is None
@@ -267,7 +226,7 @@ def test_run(rig: Rig, path: str | os.PathLike, *, premove: int = -448,
         raise RigError(f"the test run aborted at sample {loop.samples}: {loop.message}; DAC at 0; "
                        f"log: {path}")
     belt, notes = None, ()
-    if assess:
+    if s.assess:
         belt, notes = _assess(Path(path))
     return TestRunResult(Path(path), log.rows, loop, meta, belt, notes)
 

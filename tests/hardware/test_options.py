@@ -87,3 +87,60 @@ def test_argument_errors_are_value_errors_for_the_command_line():
     # the CLI maps ValueError to exit 2 and OSError to exit 1
     assert issubclass(ArgumentError, ValueError) and not issubclass(ArgumentError, OSError)
     assert np.isclose(EXPERIMENT.dt, 0.005)
+
+
+def test_settings_and_the_old_keywords_run_the_same_move():
+    from deadbeat.hardware import MoveSettings
+
+    with SimRig() as rig:
+        by_keyword = move(rig, EXPERIMENT, target=[3000, 1000], controller="deadbeat",
+                          duration=0.5, tol=30.0)
+    with SimRig() as rig:
+        by_settings = move(rig, EXPERIMENT, target=[3000, 1000],
+                           settings=MoveSettings(controller="deadbeat", duration=0.5, tol=30.0))
+    assert np.array_equal(by_keyword.counts, by_settings.counts)
+    assert np.array_equal(by_keyword.commands, by_settings.commands)
+    assert by_settings.tol == 30.0 and by_settings.meta["settle"]["tol"] == 30.0
+    # a keyword replaces the settings' field
+    with SimRig() as rig:
+        mixed = move(rig, EXPERIMENT, target=[3000, 1000], settings=MoveSettings(duration=0.5),
+                     controller="deadbeat", tol=30.0)
+    assert np.array_equal(mixed.commands, by_settings.commands)
+
+
+def test_an_unknown_keyword_is_a_type_error_naming_the_fields():
+    with SimRig() as rig:
+        with pytest.raises(TypeError, match="unexpected keyword argument 'tolerance'"):
+            move(rig, None, target=[3000, 1000], tolerance=5)
+        with pytest.raises(TypeError, match="settings must be a TestRunSettings"):
+            test_run(rig, "never.csv", {"samples": 41})
+
+
+def test_the_settings_defaults_are_the_papers_procedure():
+    from deadbeat.hardware import TestRunSettings
+    from deadbeat.hardware._excitation import EXCITATIONS
+    from deadbeat.hardware._settings import TEST_RUN_EXCITATIONS
+
+    s = TestRunSettings()
+    # EXPERIMENTS, "The Identification Step": -448 held, then +448 for six of 41 samples,
+    # the PD law (0.5 on motor position error, 3 on the motor difference) aimed at 9000/3000
+    assert (s.premove, s.override, s.override_steps, s.samples) == (-448, 448, 6, 41)
+    assert s.gains == (0.5, 3.0) and s.target == (9000.0, 3000.0)
+    assert TEST_RUN_EXCITATIONS == EXCITATIONS
+
+
+def test_the_command_line_takes_its_defaults_from_the_settings():
+    import inspect
+
+    from deadbeat._cli.hardware import move_cmd, test_run_cmd
+    from deadbeat.hardware import MoveSettings, TestRunSettings
+
+    def default(fn, name):
+        return inspect.signature(fn).parameters[name].default.default
+
+    m, t = MoveSettings(), TestRunSettings()
+    assert default(move_cmd, "tol") == m.tol and default(move_cmd, "travel") == m.travel
+    assert default(move_cmd, "duration") == m.duration
+    assert [float(g) for g in default(move_cmd, "gains").split(",")] == list(m.gains)
+    assert default(test_run_cmd, "samples") == t.samples
+    assert [float(v) for v in default(test_run_cmd, "target").split(",")] == list(t.target)
