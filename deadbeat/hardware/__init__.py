@@ -10,6 +10,9 @@
     generated with an exported controller); run_on_board (the controller on the board)
     rig control: nonlinearity_test_run + identify_rig_nonlinearities (= identify_rig):
         Coulomb friction, breakaway, backlash into the model's meta, for the rig controller
+
+The procedures import the models and synthesis layers where they use them, so that the rig
+drivers and the emulator start without loading them (scipy.signal, sympy, casadi).
 """
 
 from ._demo import DemoResult, demo

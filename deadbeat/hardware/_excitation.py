@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import RigError
+from ..errors import ArgumentError, RigError
 
 __all__ = ["EXCITATIONS", "ExcitationDesign", "OneWayExcitation", "design_excitation"]
 
@@ -129,7 +129,7 @@ def design_excitation(kind: str, *, dt: float, duration: float, umax: float,
 
     Raises
     ------
-    RigError
+    ArgumentError
         An unknown kind, or a duration, limit or travel that is not positive.
 
     Examples
@@ -140,10 +140,10 @@ def design_excitation(kind: str, *, dt: float, duration: float, umax: float,
     (401, 167)
     """
     if kind not in EXCITATIONS:
-        raise RigError(f"excitation must be one of {', '.join(EXCITATIONS)}, got '{kind}'")
+        raise ArgumentError(f"excitation must be one of {', '.join(EXCITATIONS)}, got '{kind}'")
     for name, v in (("duration", duration), ("umax", umax), ("travel", travel), ("dt", dt)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise RigError(f"{name} must be a positive number, got {v!r}")
+            raise ArgumentError(f"{name} must be a positive number, got {v!r}")
     samples = max(2, int(round(duration / dt)) + 1)
     if kind == "override":
         return ExcitationDesign(kind, samples, dt, float(umax), float(travel))

@@ -37,14 +37,10 @@ from ._settings import MoveSettings, with_options
 if TYPE_CHECKING:
     from ..models import DiscreteModel
 
-# The models and synthesis layers are imported where they are used, so that the rig
-# drivers and the emulator start without loading them (scipy.signal, sympy, casadi).
-
 __all__ = [
     "MoveResult",
     "move",
 ]
-
 
 
 @dataclass(frozen=True)

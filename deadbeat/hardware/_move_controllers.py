@@ -17,9 +17,6 @@ from ._settings import MOVE_CONTROLLERS
 if TYPE_CHECKING:
     from ..models import DiscreteModel
 
-# The models and synthesis layers are imported where they are used, so that the rig
-# drivers and the emulator start without loading them (scipy.signal, sympy, casadi).
-
 __all__ = [
     "MoveLaw",
     "PD",

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import IdentificationError, RigError
+from ..errors import ArgumentError, IdentificationError, RigError
 from ._loop import LOG_COLUMNS, SampleLoop
 from ._rig import Rig
 from ._run import RIG_UMAX
@@ -288,6 +288,8 @@ def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 13
 
     Raises
     ------
+    ArgumentError
+        ``umax`` is not positive (before the rig moves).
     RigError
         The rig did not move at :data:`RAMP_LIMIT`, or the run aborted ("the
         nonlinearity test run aborted at sample K: " the cause, DAC at 0, the log kept).
@@ -311,7 +313,7 @@ def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 13
 
     info = rig.info()
     if not umax > 0:
-        raise RigError(f"umax must be positive, got {umax}")
+        raise ArgumentError(f"umax must be positive, got {umax}")
     policy = _TestPolicy((info.dac_min, info.dac_max), umax, seed)
     meta = {
         "dt": info.dt,

@@ -18,9 +18,6 @@ from ._loop import (
 )
 from ._rig import Rig
 
-# The models and synthesis layers are imported where they are used, so that the rig
-# drivers and the emulator start without loading them (scipy.signal, sympy, casadi).
-
 __all__ = [
     "MoveAborted",
     "MoveInterrupted",
@@ -33,6 +30,7 @@ __all__ = [
     "REST_TIME",
     "REST_TIMEOUT",
 ]
+
 
 class MoveInterrupted(RigError):
     """A procedure was stopped by Ctrl-C; the DAC is at 0 and the log is intact."""

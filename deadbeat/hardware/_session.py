@@ -22,18 +22,15 @@ from ._test_run import TestRunResult, test_run
 if TYPE_CHECKING:
     from ..models import DiscreteModel
 
-# The models and synthesis layers are imported where they are used, so that the rig
-# drivers and the emulator start without loading them (scipy.signal, sympy, casadi).
-
 __all__ = [
     "SessionResult",
     "SESSION_TARGET",
     "SESSION_MOVE_DURATION",
     "session",
-    "oscillation_period",
     "verification_table",
     "nonlinearity_table",
 ]
+
 
 @dataclass(frozen=True)
 class SessionResult:

@@ -30,13 +30,11 @@ from ._run import (
 )
 from ._settings import TestRunSettings, with_options
 
-# The models and synthesis layers are imported where they are used, so that the rig
-# drivers and the emulator start without loading them (scipy.signal, sympy, casadi).
-
 __all__ = [
     "TestRunResult",
     "test_run",
 ]
+
 
 @dataclass(frozen=True)
 class TestRunResult:

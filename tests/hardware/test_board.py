@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from deadbeat.cli import app
-from deadbeat.errors import RigError
+from deadbeat.errors import ArgumentError, RigError
 from deadbeat.hardware import (
     LOG_COLUMNS,
     SampleLoop,
@@ -155,7 +155,8 @@ def test_the_fingerprint_changes_with_every_exported_parameter():
                                      "mode": "time-optimal"}),
     ]
     assert len({h, *variants}) == len(variants) + 1
-    with pytest.raises(RigError, match="an on-board controller is one of deadbeat, saturating"):
+    with pytest.raises(ArgumentError,
+                       match="an on-board controller is one of deadbeat, saturating"):
         controller_fingerprint(m, controller="pd")
 
 
@@ -419,9 +420,9 @@ def test_a_stale_board_is_refused(boards, tmp_path):
                                r"expects: the board's hash is [0-9a-f]{16} .*re-export") as err:
                 move(rig, m, target=TARGET, controller="deadbeat", on_board=True, **kw)
             assert f"{rig.info().controller_hash:016x}" in str(err.value), why
-        with pytest.raises(RigError, match="an on-board move runs the board's own controller"):
+        with pytest.raises(ArgumentError, match="an on-board move runs the board's own controller"):
             move(rig, model, target=TARGET, controller="pd", on_board=True)
-        with pytest.raises(RigError, match="must be whole counts"):
+        with pytest.raises(ArgumentError, match="must be whole counts"):
             move(rig, model, target=(3000.5, 1000), controller="deadbeat", on_board=True)
         assert rig.status().command == (0,)
     path = other.save(tmp_path / "other.json")

@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from deadbeat.errors import RigError
+from deadbeat.errors import ArgumentError
 from deadbeat.hardware import SimRig, design_excitation, load_simrig_config, test_run
 from deadbeat.models import (
     ContinuousModel,
@@ -52,9 +52,9 @@ def test_the_design_from_the_limits_alone():
     assert d.cruise_speed * (d.samples + d.premove_samples / 2) == pytest.approx(0.85 * 86400)
     assert design_excitation("override", dt=0.005, duration=0.2, umax=1300,
                              travel=1).cruise_speed == 0
-    with pytest.raises(RigError, match="excitation must be one of override, prbs, chirp"):
+    with pytest.raises(ArgumentError, match="excitation must be one of override, prbs, chirp"):
         design_excitation("sweep", dt=0.005, duration=2, umax=1300, travel=1)
-    with pytest.raises(RigError, match="duration must be a positive number"):
+    with pytest.raises(ArgumentError, match="duration must be a positive number"):
         design_excitation("prbs", dt=0.005, duration=-1, umax=1300, travel=1)
 
 
@@ -168,7 +168,7 @@ def test_the_paper_run_keeps_its_commands_within_the_torque_limit(tmp_path):
     assert np.abs(log.column("dac")).max() == 1300  # the PD law saturates at the limit
     assert run.belt_mode is not None and run.warnings  # a short run: warned
     with SimRig() as rig:
-        with pytest.raises(RigError, match="override 1400 is beyond the rig's torque limit"):
+        with pytest.raises(ArgumentError, match="override 1400 is beyond the rig's torque limit"):
             test_run(rig, tmp_path / "q.csv", override=1400)
-        with pytest.raises(RigError, match="excitation must be one of"):
+        with pytest.raises(ArgumentError, match="excitation must be one of"):
             test_run(rig, tmp_path / "r.csv", excitation="steps")

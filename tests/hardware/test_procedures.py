@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from deadbeat.errors import RigError
+from deadbeat.errors import ArgumentError, RigError
 from deadbeat.hardware import MoveAborted, SimRig, move, oscillation_period, session, test_run
 from deadbeat.models import DiscreteModel, identify, read_log
 
@@ -165,18 +165,19 @@ def test_move_bad_input(tmp_path, identified):
     path = tmp_path / "exists.csv"
     path.write_text("keep me")
     with SimRig() as rig:
-        with pytest.raises(RigError, match="controller must be one of pd, deadbeat, saturating, "
-                           "shaped, got 'lqr'"):
+        with pytest.raises(ArgumentError, match="controller must be one of pd, deadbeat, "
+                           "saturating, shaped, got 'lqr'"):
             move(rig, identified.model, target=FIG8_TARGET, controller="lqr")
-        with pytest.raises(RigError, match="the deadbeat controller needs a model"):
+        with pytest.raises(ArgumentError, match="the deadbeat controller needs a model"):
             move(rig, None, target=FIG8_TARGET, controller="deadbeat")
         two = DiscreteModel([[1.0, 0.1], [0.0, 1.0]], [[0.0], [0.1]], 0.005)
-        with pytest.raises(RigError, match="need a 4-state, 1-input model"):
+        with pytest.raises(ArgumentError, match="need a 4-state, 1-input model"):
             move(rig, two, target=FIG8_TARGET, controller="deadbeat")
         slow = DiscreteModel(identified.model.A, identified.model.B, 0.01)
-        with pytest.raises(RigError, match="sample time 0.01 s differs from the rig's 0.005 s"):
+        with pytest.raises(ArgumentError,
+                           match="sample time 0.01 s differs from the rig's 0.005 s"):
             move(rig, slow, target=FIG8_TARGET, controller="deadbeat")
-        with pytest.raises(RigError, match="target needs 2 finite counts"):
+        with pytest.raises(ArgumentError, match="target must have 2 entries"):
             move(rig, None, target=[1.0], controller="pd")
         with pytest.raises(FileExistsError, match="exists"):
             move(rig, None, target=FIG8_TARGET, log=path)
@@ -191,7 +192,7 @@ def test_test_run_refuses_to_overwrite_before_moving(tmp_path):
         with pytest.raises(FileExistsError):
             test_run(rig, path)
         assert rig.plant.time == 0.0
-        with pytest.raises(RigError, match=r"premove must lie in -2048\.\.2047"):
+        with pytest.raises(ArgumentError, match=r"premove must lie in -2048\.\.2047"):
             test_run(rig, tmp_path / "u.csv", premove=-3000)
 
 
