@@ -435,8 +435,6 @@ def identify_cmd(
     """
     from ..hardware import identify_rig
 
-    if not umax > 0:
-        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
     at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
     log_path = output.with_suffix(".test.csv") if log is None else log
     for path in (output, log_path):
@@ -445,7 +443,8 @@ def identify_cmd(
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
                                   max_overruns=max_overruns, watchdog=watchdog,
                                   top_speed=top_speed)) as rig, \
-            progress("nonlinearity test run", quiet=as_json, auto_refresh=False) as bar:
+            progress("nonlinearity test run", quiet=as_json, auto_refresh=False) as bar, \
+            _options_named({"umax": "--umax"}):
         res = identify_rig(rig, output, log=log_path, umax=umax, force=force,
                            realtime=realtime or None, max_overruns=max_overruns,
                            progress=_reporter(bar))

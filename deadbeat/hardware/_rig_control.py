@@ -45,7 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ArgumentError, IdentificationError, RigError
+from .._checks import as_positive
+from ..errors import IdentificationError, RigError
 from ._loop import LOG_COLUMNS, SampleLoop
 from ._rig import Rig
 from ._run import RIG_UMAX
@@ -312,8 +313,7 @@ def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 13
     from ._run import MoveInterrupted, _close_out, _failed, _rig_meta, _stage, wait_for_rest
 
     info = rig.info()
-    if not umax > 0:
-        raise ArgumentError(f"umax must be positive, got {umax}")
+    umax = as_positive(umax, "umax")
     policy = _TestPolicy((info.dac_min, info.dac_max), umax, seed)
     meta = {
         "dt": info.dt,

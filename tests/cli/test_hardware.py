@@ -92,6 +92,7 @@ def test_move_bad_input_exits_2(args, message):
         (["rig", "session", "--duration", "0"], "--duration must be a positive number"),
         (["rig", "session", "--umax", "-5"], "--umax must be a positive"),
         (["rig", "move", "--target", "1,2", "--umax", "-5"], "--umax must be a positive"),
+        (["rig", "identify", "--umax", "-5"], "--umax must be a positive"),
         (["rig", "move", "--target", "1,2", "--controller", "saturating", "--model",
           "experiment", "--mode", "fast"], "--mode must be one of robust, time-optimal"),
         (["rig", "test-run", "--travel", "0"], "--travel must be a positive"),
