@@ -15,7 +15,9 @@ from pathlib import Path
 
 import typer
 
-from ..hardware import MAX_RUN_SAMPLES
+from ..hardware import MAX_RUN_SAMPLES, MoveSettings, TestRunSettings
+from ..hardware._run import RIG_UMAX
+from ..hardware._session import SESSION_MOVE_DURATION, SESSION_TARGET
 from ..synthesis import MAX_SEQUENCE_STEPS
 from .common import (
     FORCE_OPTION,
@@ -33,6 +35,16 @@ from .common import (
 )
 
 __all__ = ["register", "rig_app", "open_rig"]
+
+#: The procedures' defaults, which the options take.
+_TEST_RUN = TestRunSettings()
+_MOVE = MoveSettings()
+
+
+def _csv(values) -> str:
+    """``(0.5, 3.0)`` -> ``"0.5,3"``: a default vector as the option's text."""
+    return ",".join(f"{v:g}" for v in values)
+
 
 rig_app = typer.Typer(
     name="rig",
@@ -154,6 +166,31 @@ def _run_samples(seconds: float, dt: float, name: str) -> int:
     return samples
 
 
+#: The procedures' parameters that are options of ``rig test-run`` and ``rig move``: their
+#: ArgumentError names the option.
+TEST_RUN_OPTIONS = {name: "--" + name.replace("_", "-") for name in (
+    "excitation", "samples", "duration", "umax", "travel", "override_steps", "premove_time",
+    "premove", "override", "target", "gains")}
+MOVE_OPTIONS = {name: "--" + name.replace("_", "-") for name in (
+    "controller", "duration", "tol", "travel", "mode", "shaper", "horizon", "umax", "target",
+    "gains")}
+
+
+@contextmanager
+def _options_named(options: dict[str, str]):
+    """A procedure's ArgumentError about one of its parameters, naming the command's option
+    instead (``tol must be ...`` -> ``--tol must be ...``); exit 2 either way."""
+    from ..errors import ArgumentError
+
+    try:
+        yield
+    except ArgumentError as exc:
+        word, sep, rest = str(exc).partition(" ")
+        if sep and word in options:
+            raise ArgumentError(f"{options[word]} {rest}") from exc
+        raise
+
+
 def _parse_target(text: str) -> list[float]:
     v = parse_vector(text, "--target")
     if v is None or v.size != 2:
@@ -262,7 +299,7 @@ def emulate(
         None, "--umax",
         help="The on-board controller's command limit, DAC counts (default: the model's "
         "recorded limit, as export-c)."),
-    mode: str = typer.Option("robust", "--mode",
+    mode: str = typer.Option(_MOVE.mode, "--mode",
                              help="The on-board saturating controller's mode."),
 ) -> None:
     """Serve the simulated rig over TCP with the rig wire protocol (docs/rig-protocol.md)."""
@@ -281,7 +318,7 @@ def test_run_cmd(
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
     excitation: str = typer.Option(
-        "override", "--excitation",
+        _TEST_RUN.excitation, "--excitation",
         help="override: the paper's run (pre-move, override steps, PD law); prbs or chirp: a "
         "designed one-directional run (a speed loop and a PRBS or sine sweep on it) within "
         "the torque and travel limits."),
@@ -289,19 +326,26 @@ def test_run_cmd(
                                    help="Logged time, s (prbs, chirp: default 2; override: "
                                    "sets --samples)."),
     umax: float = typer.Option(None, "--umax", help="The rig's torque limit, DAC counts: no "
-                               "command beyond it (default: the simulated rig's, else 1300)."),
-    travel: float = typer.Option(86400.0, "--travel",
+                               "command beyond it (default: the simulated rig's, else "
+                               f"{RIG_UMAX:g})."),
+    travel: float = typer.Option(_TEST_RUN.travel, "--travel",
                                  help="Counts either side of the start the counters may move "
                                  "(a designed run's cruise speed is chosen to stay within)."),
-    premove: int = typer.Option(-448, "--premove", help="Command held before logging, DAC."),
-    premove_time: float = typer.Option(10.0, "--premove-time", help="How long, s (0: none)."),
-    override: int = typer.Option(448, "--override", help="Command of the first logged steps."),
-    override_steps: int = typer.Option(6, "--override-steps", help="How many steps."),
-    target: str = typer.Option("9000,3000", "--target", help="PD aim point 'motor,load', counts."),
-    gains: str = typer.Option("0.5,3", "--gains",
+    premove: int = typer.Option(_TEST_RUN.premove, "--premove",
+                                help="Command held before logging, DAC."),
+    premove_time: float = typer.Option(_TEST_RUN.premove_time, "--premove-time",
+                                       help="How long, s (0: none)."),
+    override: int = typer.Option(_TEST_RUN.override, "--override",
+                                 help="Command of the first logged steps."),
+    override_steps: int = typer.Option(_TEST_RUN.override_steps, "--override-steps",
+                                       help="How many steps."),
+    target: str = typer.Option(_csv(_TEST_RUN.target), "--target",
+                               help="PD aim point 'motor,load', counts."),
+    gains: str = typer.Option(_csv(_TEST_RUN.gains), "--gains",
                               help="PD gains on motor position error and motor difference."),
-    samples: int = typer.Option(41, "--samples", help=f"Logged samples with the override "
-                                f"excitation (2 to {MAX_RUN_SAMPLES:,})."),
+    samples: int = typer.Option(_TEST_RUN.samples, "--samples",
+                                help=f"Logged samples with the override excitation (2 to "
+                                f"{MAX_RUN_SAMPLES:,})."),
     realtime: bool = REALTIME_OPTION,
     max_overruns: int = OVERRUNS_OPTION,
     timeout: float = TIMEOUT_OPTION,
@@ -313,29 +357,16 @@ def test_run_cmd(
 ) -> None:
     """An identification test run, the paper's or a designed one; the log feeds 'deadbeat
     identify', and the summary says how well the run knows the belt mode."""
-    from ..hardware import EXCITATIONS, test_run
+    from ..hardware import test_run
 
     aim = _parse_target(target)
     pd_gains = _parse_gains(gains)
-    if excitation not in EXCITATIONS:
-        raise BadInput(f"--excitation must be one of {', '.join(EXCITATIONS)}, got "
-                       f"'{excitation}'")
-    if samples < 2:
-        raise BadInput(f"--samples must be at least 2, got {samples}")
+    # the procedure checks its options (ArgumentError, exit 2, before the rig moves); here
+    # only the command line's own bounds
     at_most(samples, "--samples", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
-    if duration is not None and not duration > 0:
-        raise BadInput(f"--duration must be a positive number of seconds, got {duration}")
     if duration is not None:
         _run_samples(duration, dt, "--duration")
-    if umax is not None and not umax > 0:
-        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
-    if not travel > 0:
-        raise BadInput(f"--travel must be a positive number of counts, got {travel}")
-    if override_steps < 0:
-        raise BadInput(f"--override-steps must be 0 or more, got {override_steps}")
     at_most(override_steps, "--override-steps", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
-    if not premove_time >= 0:
-        raise BadInput(f"--premove-time must be 0 or more seconds, got {premove_time}")
     _run_samples(premove_time, dt, "--premove-time")
     at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
     if output.exists() and not force:
@@ -343,7 +374,8 @@ def test_run_cmd(
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
                                   max_overruns=max_overruns, watchdog=watchdog,
                                   top_speed=top_speed)) as rig, \
-            progress("test run", quiet=as_json, auto_refresh=False) as bar:
+            progress("test run", quiet=as_json, auto_refresh=False) as bar, \
+            _options_named(TEST_RUN_OPTIONS):
         run = test_run(rig, output, premove=premove, premove_time=premove_time,
                        override=override, override_steps=override_steps, target=aim,
                        gains=pd_gains,
@@ -385,7 +417,7 @@ def identify_cmd(
     port: str = PORT_OPTION,
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
-    umax: float = typer.Option(1300.0, "--umax", help="The rig's command limit (torque "
+    umax: float = typer.Option(RIG_UMAX, "--umax", help="The rig's command limit (torque "
                                "saturation), DAC counts: no test command exceeds it."),
     realtime: bool = REALTIME_OPTION,
     max_overruns: int = OVERRUNS_OPTION,
@@ -403,8 +435,6 @@ def identify_cmd(
     """
     from ..hardware import identify_rig
 
-    if not umax > 0:
-        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
     at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
     log_path = output.with_suffix(".test.csv") if log is None else log
     for path in (output, log_path):
@@ -413,7 +443,8 @@ def identify_cmd(
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
                                   max_overruns=max_overruns, watchdog=watchdog,
                                   top_speed=top_speed)) as rig, \
-            progress("nonlinearity test run", quiet=as_json, auto_refresh=False) as bar:
+            progress("nonlinearity test run", quiet=as_json, auto_refresh=False) as bar, \
+            _options_named({"umax": "--umax"}):
         res = identify_rig(rig, output, log=log_path, umax=umax, force=force,
                            realtime=realtime or None, max_overruns=max_overruns,
                            progress=_reporter(bar))
@@ -444,37 +475,38 @@ def move_cmd(
     model: str = typer.Option(None, "--model",
                               help="Model JSON (e.g. from 'deadbeat identify') or built-in "
                               "name; needed for all but --controller pd."),
-    controller: str = typer.Option("pd", "--controller",
+    controller: str = typer.Option(_MOVE.controller, "--controller",
                                    help="pd, deadbeat, saturating or shaped (saturating with a "
                                    "model from 'deadbeat rig identify': the rig controller, "
                                    "friction compensation and backlash take-up)."),
-    duration: float = typer.Option(10.0, "--duration", help="Longest run, s (at most "
+    duration: float = typer.Option(_MOVE.duration, "--duration", help="Longest run, s (at most "
                                    f"{MAX_RUN_SAMPLES:,} samples)."),
     port: str = PORT_OPTION,
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
-    tol: float = typer.Option(25.0, "--tol", help="Settled: position errors within this, counts."),
+    tol: float = typer.Option(_MOVE.tol, "--tol",
+                              help="Settled: position errors within this, counts."),
     umax: float = typer.Option(
         None, "--umax",
-        help="Saturating controller's command limit, DAC counts (default 1300; with "
+        help=f"Saturating controller's command limit, DAC counts (default {RIG_UMAX:g}; with "
         "--on-board: the limit the board was exported with, default the model's recorded one)."),
     on_board: bool = typer.Option(
         False, "--on-board",
         help="Run the board's own controller in its sample interrupt (protocol 3; a board "
         "from 'export-c --board'): --model, --controller, --umax, --mode must be those it was "
         "exported with; the samples stream back, logged and judged as a host-run move."),
-    shaper: str = typer.Option("zv", "--shaper", help="Shaper of --controller shaped: zv, zvd, "
-                               "ei."),
-    gains: str = typer.Option("0.5,3", "--gains",
+    shaper: str = typer.Option(_MOVE.shaper, "--shaper",
+                               help="Shaper of --controller shaped: zv, zvd, ei."),
+    gains: str = typer.Option(_csv(_MOVE.gains), "--gains",
                               help="PD gains (pd, shaped) on motor position error and difference."),
     horizon: int = typer.Option(None, "--horizon",
                                 help="Saturating controller's terminal horizon, samples "
                                 "(default: 1.1 belt periods of the model); with a rig model "
                                 "(deadbeat rig identify) the rig controller's tracking "
                                 "horizon (default 0.75 belt periods)."),
-    mode: str = typer.Option("robust", "--mode",
+    mode: str = typer.Option(_MOVE.mode, "--mode",
                              help="Saturating controller's mode: robust or time-optimal."),
-    travel: float = typer.Option(86400.0, "--travel",
+    travel: float = typer.Option(_MOVE.travel, "--travel",
                                  help="Soft travel limit, counts either side of the start."),
     csv: Path = MOVE_CSV_OPTION,
     trajectory: bool = MOVE_TRAJECTORY_OPTION,
@@ -497,45 +529,18 @@ def move_cmd(
     safety stop, a trip of the board's watchdog) exits 1 with one sentence: the cause
     first, what the shutdown did, the log.
     """
-    from ..hardware import CONTROLLERS, move
+    from ..hardware import move
 
     aim = _parse_target(target)
     pd_gains = _parse_gains(gains)
-    if controller not in CONTROLLERS:
-        raise BadInput(f"--controller must be one of {', '.join(CONTROLLERS)}, got "
-                       f"'{controller}'")
-    if not duration > 0:
-        raise BadInput(f"--duration must be positive, got {duration}")
+    # the procedure checks its options and the model against the rig (ArgumentError, exit
+    # 2, before the rig moves); here only the command line's own bounds and files
     _run_samples(duration, dt, "--duration")
     at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
-    if not tol > 0:
-        raise BadInput(f"--tol must be a positive number of counts, got {tol}")
-    if not travel > 0:
-        raise BadInput(f"--travel must be a positive number of counts, got {travel}")
-    if mode not in ("robust", "time-optimal"):
-        raise BadInput(f"--mode must be robust or time-optimal, got '{mode}'")
-    if shaper not in ("zv", "zvd", "ei"):
-        raise BadInput(f"--shaper must be zv, zvd or ei, got '{shaper}'")
-    if horizon is not None and horizon < 1:
-        raise BadInput(f"--horizon must be a positive number of samples, got {horizon}")
     at_most(horizon, "--horizon", MAX_SEQUENCE_STEPS, "the longest sequence, samples")
-    if umax is not None and not umax > 0:
-        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
-    if on_board and controller not in ("deadbeat", "saturating"):
-        raise BadInput(f"--on-board runs the board's own controller: --controller deadbeat or "
-                       f"saturating, got '{controller}'")
     if on_board and (port in (None, "", "sim")):
         raise BadInput("--on-board needs a board or the emulator (--port URL)")
-    if controller != "pd" and model is None:
-        raise BadInput(f"--controller {controller} needs --model (identify one from a test "
-                       "run: deadbeat rig test-run, then deadbeat identify)")
     m = resolve_model(model) if model is not None else None
-    if m is not None and controller != "pd":
-        if (m.n, m.m) != (4, 1):
-            raise BadInput(f"--model must have 4 states [motor, load, motor_diff, load_diff] and "
-                           f"1 input (DAC), got {m.n} states and {m.m} inputs")
-        if abs(m.dt - dt) > 1e-9:
-            raise BadInput(f"--model's sample time {m.dt:g} s differs from --dt {dt:g} s")
     for path in (output, csv):
         if path is not None and path.exists() and not force:
             raise FileExistsError(f"{path} exists; pass --force to overwrite it")
@@ -545,7 +550,8 @@ def move_cmd(
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
                                   max_overruns=max_overruns, watchdog=watchdog,
                                   top_speed=top_speed)) as rig, \
-            progress(f"{controller} move", quiet=as_json, auto_refresh=False) as bar:
+            progress(f"{controller} move", quiet=as_json, auto_refresh=False) as bar, \
+            _options_named(MOVE_OPTIONS):
         res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
                    force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
                    horizon=horizon, mode=mode, gains=pd_gains,
@@ -593,11 +599,12 @@ def session_cmd(
     port: str = PORT_OPTION,
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
-    target: str = typer.Option("3000,1000", "--target",
+    target: str = typer.Option(_csv(SESSION_TARGET), "--target",
                                help="Verification moves' aim 'motor,load', counts."),
-    duration: float = typer.Option(3.0, "--duration", help="Longest verification move, s "
+    duration: float = typer.Option(SESSION_MOVE_DURATION, "--duration",
+                                   help="Longest verification move, s "
                                    f"(at most {MAX_RUN_SAMPLES:,} samples)."),
-    umax: float = typer.Option(1300.0, "--umax", help="The rig's real command limit, DAC."),
+    umax: float = typer.Option(RIG_UMAX, "--umax", help="The rig's real command limit, DAC."),
     realtime: bool = REALTIME_OPTION,
     timeout: float = TIMEOUT_OPTION,
     retries: int = RETRIES_OPTION,
@@ -614,16 +621,13 @@ def session_cmd(
     from ..hardware import MoveAborted, session
 
     aim = _parse_target(target)
-    if not duration > 0:
-        raise BadInput(f"--duration must be positive, got {duration}")
     _run_samples(duration, dt, "--duration")
-    if not umax > 0:
-        raise BadInput(f"--umax must be a positive number of DAC counts, got {umax}")
     aborted = None
     with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout,
                                   retries=retries, watchdog=watchdog,
                                   top_speed=top_speed)) as rig, \
-            progress("session", quiet=as_json, auto_refresh=False) as bar:
+            progress("session", quiet=as_json, auto_refresh=False) as bar, \
+            _options_named({"duration": "--duration", "umax": "--umax", "target": "--target"}):
         try:
             res = session(rig, output, target=aim, duration=duration, umax=umax, force=force,
                           realtime=realtime or None, progress=_reporter(bar))

@@ -29,22 +29,15 @@ from typing import Any
 import numpy as np
 
 from .._files import write_atomic
+from .._linear import eigenvalue_period
 from ..errors import DeadbeatError, RigError
-from ._procedures import (
-    CONTROLLERS,
-    MoveAborted,
-    MoveInterrupted,
-    MoveResult,
-    _link_alive,
-    _plot_move,
-    move,
-    nonlinearity_table,
-    oscillation_period,
-    rig_terminal_horizon,
-    test_run,
-    verification_table,
-)
+from ._move import MoveResult, move
+from ._move_controllers import oscillation_period, rig_terminal_horizon
 from ._rig import Rig
+from ._run import MoveAborted, MoveInterrupted
+from ._session import _link_alive, _plot_move, nonlinearity_table, verification_table
+from ._settings import MOVE_CONTROLLERS
+from ._test_run import test_run
 
 __all__ = ["DemoResult", "demo", "DEMO_TARGET", "DEMO_UMAX"]
 
@@ -245,7 +238,7 @@ def demo(out_dir: str | os.PathLike | None = None, *, force: bool = False,
         # 4. verification moves
         moves: dict[str, MoveResult] = {}
         aborted: dict[str, str] = {}
-        for kind in CONTROLLERS:
+        for kind in MOVE_CONTROLLERS:
             say(f"{kind} move")
             try:
                 moves[kind] = move(rig, model, target=DEMO_TARGET, controller=kind,
@@ -399,7 +392,7 @@ def _identification(report, rig: Rig, out: Path, dt: float, say, lap):
                     f"designed run {list(bb.outliers)}.")
     report.table(["eigenvalue", "|z|", "period (s)"],
                  [[f"{z.real:.4f}{z.imag:+.4f}i", f"{abs(z):.4f}",
-                   "-" if abs(z.imag) < 1e-12 else f"{2 * np.pi / abs(np.angle(z)) * dt:.4f}"]
+                   "-" if abs(z.imag) < 1e-12 else f"{eigenvalue_period(z, dt):.4f}"]
                   for z in model.eigenvalues()], caption="the model's eigenvalues")
     report.figure(_plot_greybox_fit(gb), "fit.png",
                   caption="Designed test run against the grey-box model's free run")

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import RigError
+from ..errors import ArgumentError, RigError
 from ._loop import (
     PROGRESS_INTERVAL,
     LoopResult,
@@ -81,6 +81,8 @@ def board_umax(model: DiscreteModel, umax) -> np.ndarray | None:
     ------
     ModelError
         The model's recorded limit is malformed.
+    ArgumentError
+        ``umax`` is not one positive number or one per input (or ``inf`` for all).
 
     Examples
     --------
@@ -89,16 +91,17 @@ def board_umax(model: DiscreteModel, umax) -> np.ndarray | None:
     >>> board_umax(m, None).tolist(), board_umax(m, 900).tolist(), board_umax(m, float("inf"))
     ([1300.0], [900.0], None)
     """
+    from .._checks import as_limits
+
     if umax is None:
         return model.recorded_limits()
-    arr = np.broadcast_to(np.asarray(umax, dtype=float), (model.m,)).copy()
-    return None if np.all(np.isposinf(arr)) else arr
+    return as_limits(umax, model.m, "umax", infinite="all")
 
 
 def _parameters(model: DiscreteModel, controller: str, umax, mode, dac_range) -> dict:
     if controller not in BOARD_CONTROLLERS:
-        raise RigError(f"an on-board controller is one of {', '.join(BOARD_CONTROLLERS)}, got "
-                       f"'{controller}'")
+        raise ArgumentError(f"an on-board controller is one of {', '.join(BOARD_CONTROLLERS)}, got "
+                            f"'{controller}'")
     limit = None if umax is None else [float(v) for v in np.atleast_1d(umax)]
     return {
         "format": FINGERPRINT_FORMAT,
@@ -184,10 +187,10 @@ def board_controller(model: DiscreteModel, *, controller: str, umax=None,
         return LinearFeedback(deadbeat_gain(model.A, model.B).G, umax=umax)
     if controller == "saturating":
         if umax is None:
-            raise RigError("the saturating controller needs umax")
+            raise ArgumentError("the saturating controller needs umax")
         return SaturatingController(model, umax=umax, mode=mode)
-    raise RigError(f"an on-board controller is one of {', '.join(BOARD_CONTROLLERS)}, got "
-                   f"'{controller}'")
+    raise ArgumentError(f"an on-board controller is one of {', '.join(BOARD_CONTROLLERS)}, got "
+                        f"'{controller}'")
 
 
 class OnBoardController:

@@ -45,9 +45,11 @@ from typing import Any
 
 import numpy as np
 
+from .._checks import as_positive
 from ..errors import IdentificationError, RigError
 from ._loop import LOG_COLUMNS, SampleLoop
 from ._rig import Rig
+from ._run import RIG_UMAX
 
 __all__ = [
     "NonlinearityTestRun",
@@ -287,6 +289,8 @@ def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 13
 
     Raises
     ------
+    ArgumentError
+        ``umax`` is not positive (before the rig moves).
     RigError
         The rig did not move at :data:`RAMP_LIMIT`, or the run aborted ("the
         nonlinearity test run aborted at sample K: " the cause, DAC at 0, the log kept).
@@ -306,11 +310,10 @@ def nonlinearity_test_run(rig: Rig, path: str | os.PathLike, *, umax: float = 13
     ['coast', 'hold', 'ramp']
     """
     from ..models import LogWriter
-    from ._procedures import MoveInterrupted, _close_out, _failed, _rig_meta, _stage, wait_for_rest
+    from ._run import MoveInterrupted, _close_out, _failed, _rig_meta, _stage, wait_for_rest
 
     info = rig.info()
-    if not umax > 0:
-        raise RigError(f"umax must be positive, got {umax}")
+    umax = as_positive(umax, "umax")
     policy = _TestPolicy((info.dac_min, info.dac_max), umax, seed)
     meta = {
         "dt": info.dt,
@@ -627,7 +630,7 @@ def identify_rig_nonlinearities(path: str | os.PathLike, *, name: str = "rig-ide
 
 
 def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | None = None,
-                 umax: float = 1300.0, force: bool = False, realtime: bool | None = None,
+                 umax: float = RIG_UMAX, force: bool = False, realtime: bool | None = None,
                  max_overruns: int = 5, progress=None) -> RigIdentification:
     """Run :func:`nonlinearity_test_run`, identify, and save the model file ``out``.
 

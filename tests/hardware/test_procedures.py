@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from deadbeat.errors import RigError
+from deadbeat.errors import ArgumentError, RigError
 from deadbeat.hardware import MoveAborted, SimRig, move, oscillation_period, session, test_run
 from deadbeat.models import DiscreteModel, identify, read_log
 
@@ -97,7 +97,7 @@ def test_deadbeat_move_is_fast_then_oscillates_without_settling(identified):
 
 def test_saturating_move_settles_without_a_limit_cycle(identified):
     from deadbeat.hardware import rig_terminal_horizon
-    from deadbeat.hardware._procedures import DEFAULT_TOL
+    from deadbeat.hardware._judge import DEFAULT_TOL
 
     with SimRig() as rig:
         sat = move(rig, identified.model, target=FIG8_TARGET, controller="saturating",
@@ -126,8 +126,12 @@ def test_synthesis_default_horizon_chatters_on_the_rig(identified):
     # why the rig picks a longer terminal horizon: the default law is too stiff for the
     # gearhead's backlash and stiction, and chatters between the limits around the target
     with SimRig() as rig:
+        # 3 s, as the other verification moves: the last second holds 16 periods of the
+        # bang-bang chatter, whose per-period peaks scatter by about 20%, enough for the
+        # shared limit-cycle rule's 2%-per-period trend (a 1.5 s run leaves 12 and reads as
+        # decaying; from 2 s on it is a limit cycle)
         stiff = move(rig, identified.model, target=FIG8_TARGET, controller="saturating",
-                     duration=1.5, horizon=8)
+                     duration=3.0, horizon=8)
     assert stiff.settled_step is None and stiff.limit_cycle
     assert np.abs(stiff.commands[-100:]).max() == 1300
 
@@ -161,18 +165,19 @@ def test_move_bad_input(tmp_path, identified):
     path = tmp_path / "exists.csv"
     path.write_text("keep me")
     with SimRig() as rig:
-        with pytest.raises(RigError, match="controller must be one of pd, deadbeat, saturating, "
-                           "shaped, got 'lqr'"):
+        with pytest.raises(ArgumentError, match="controller must be one of pd, deadbeat, "
+                           "saturating, shaped, got 'lqr'"):
             move(rig, identified.model, target=FIG8_TARGET, controller="lqr")
-        with pytest.raises(RigError, match="the deadbeat controller needs a model"):
+        with pytest.raises(ArgumentError, match="the deadbeat controller needs a model"):
             move(rig, None, target=FIG8_TARGET, controller="deadbeat")
         two = DiscreteModel([[1.0, 0.1], [0.0, 1.0]], [[0.0], [0.1]], 0.005)
-        with pytest.raises(RigError, match="need a 4-state, 1-input model"):
+        with pytest.raises(ArgumentError, match="need a 4-state, 1-input model"):
             move(rig, two, target=FIG8_TARGET, controller="deadbeat")
         slow = DiscreteModel(identified.model.A, identified.model.B, 0.01)
-        with pytest.raises(RigError, match="sample time 0.01 s differs from the rig's 0.005 s"):
+        with pytest.raises(ArgumentError,
+                           match="sample time 0.01 s differs from the rig's 0.005 s"):
             move(rig, slow, target=FIG8_TARGET, controller="deadbeat")
-        with pytest.raises(RigError, match="target needs 2 finite counts"):
+        with pytest.raises(ArgumentError, match="target must have 2 entries"):
             move(rig, None, target=[1.0], controller="pd")
         with pytest.raises(FileExistsError, match="exists"):
             move(rig, None, target=FIG8_TARGET, log=path)
@@ -187,7 +192,7 @@ def test_test_run_refuses_to_overwrite_before_moving(tmp_path):
         with pytest.raises(FileExistsError):
             test_run(rig, path)
         assert rig.plant.time == 0.0
-        with pytest.raises(RigError, match=r"premove must lie in -2048\.\.2047"):
+        with pytest.raises(ArgumentError, match=r"premove must lie in -2048\.\.2047"):
             test_run(rig, tmp_path / "u.csv", premove=-3000)
 
 
@@ -222,8 +227,14 @@ def test_a_spurious_counter_read_spoils_plain_identification_and_robust_skips_it
     glitch, clean = read_log(tmp_path / "glitch.csv"), read_log(tmp_path / "clean.csv")
     diff = np.flatnonzero(np.any(glitch.data[:, 2:4] != clean.data[:, 2:4], axis=1))
     assert diff.tolist() == [11]  # this seed garbles exactly one read
-    plain = oscillation_period(identify(glitch).model)
-    assert abs(plain / PAPER_BELT_PERIOD - 1) > 0.5  # one bad point ruins the plain fit
+    plain_model = identify(glitch).model
+    # one bad point ruins the plain fit: its belt mode (the lightly damped pair) is off by
+    # more than the tolerance the robust fit meets, and it grows a real negative eigenvalue,
+    # a sign flip every sample that no belt has
+    plain = oscillation_period(plain_model)
+    assert abs(plain / PAPER_BELT_PERIOD - 1) > BELT_PERIOD_RTOL
+    ev = np.linalg.eigvals(plain_model.A)
+    assert np.any((np.abs(ev.imag) < 1e-12) & (ev.real < 0))
     robust = identify(glitch, robust=True)
     assert 11 in robust.outliers
     assert oscillation_period(robust.model) == pytest.approx(PAPER_BELT_PERIOD,
@@ -231,16 +242,16 @@ def test_a_spurious_counter_read_spoils_plain_identification_and_robust_skips_it
 
 
 def test_session_reports_a_failed_move_and_carries_on(tmp_path, monkeypatch):
-    from deadbeat.hardware import _procedures
+    from deadbeat.hardware import _session
 
-    real_move = _procedures.move
+    real_move = _session.move
 
     def flaky_move(rig, model, *, controller, **kw):
         if controller == "saturating":
             raise RigError("the saturating move ended early: 5 overruns in a row (test)")
         return real_move(rig, model, controller=controller, **kw)
 
-    monkeypatch.setattr(_procedures, "move", flaky_move)
+    monkeypatch.setattr(_session, "move", flaky_move)
     with SimRig() as rig:
         # the other moves run and the report is written, but the session fails, naming the move
         with pytest.raises(MoveAborted, match=r"^the saturating move ended early: 5 overruns in "
