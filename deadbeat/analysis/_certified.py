@@ -37,7 +37,7 @@ from .._checks import as_number, as_vector, one_of, renamed
 from .._repr import short_repr
 from ..errors import ArgumentError, ModelError, SolverError
 from ..models import DiscreteModel
-from ._saturation import WARN_LIMIT_KEYWORD, _gain, _limit
+from ._saturation import _gain, _limit
 
 #: The SDP solvers tried, in this order (both ship with cvxpy).
 SDP_SOLVERS = ("CLARABEL", "SCS")
@@ -159,7 +159,7 @@ def certified_region(
 
     G = _gain(model, G)
     x = as_vector(x0, model.n, "x0")
-    lim = _limit(renamed(umax, limit, "umax", "limit", warn=WARN_LIMIT_KEYWORD), model.m)
+    lim = _limit(renamed(umax, limit, "umax", "limit"), model.m)
     if lim is None or not np.all(np.isfinite(lim)):
         raise ArgumentError("umax must be finite on every input for a certified region")
     if not np.any(x):

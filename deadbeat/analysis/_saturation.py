@@ -75,9 +75,6 @@ MAX_STEPS = 1_000_000
 MAX_TRAJECTORY_BYTES = 2**30
 #: A command within this fraction of its limit counts as saturated (general controllers).
 SATURATION_RTOL = 1e-9
-#: Whether ``limit=`` (the deprecated name of ``umax=``) warns in :func:`saturated_deadbeat`
-#: and :func:`~deadbeat.analysis.certified_region`: not yet, the rig demo still passes it.
-WARN_LIMIT_KEYWORD = False
 #: Relative difference of two sample times that still counts as the same one.
 DT_RTOL = 1e-9
 #: Steps between two progress reports of a step-by-step run (a call costs ~1 us; a
@@ -337,7 +334,7 @@ def saturated_deadbeat(
     """
     G = _gain(model, G)
     x = as_vector(x0, model.n, "x0")
-    lim = _limit(renamed(umax, limit, "umax", "limit", warn=WARN_LIMIT_KEYWORD), model.m)
+    lim = _limit(renamed(umax, limit, "umax", "limit"), model.m)
     K = _steps(steps)
     t = _tol(tol, x)
     p = _plant(model, plant)

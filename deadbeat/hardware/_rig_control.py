@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -458,7 +459,7 @@ def identify_rig_nonlinearities(path: str | os.PathLike, *, name: str = "rig-ide
     >>> 250 < res.nonlinearities.coulomb[0] < 400, 90 < res.nonlinearities.backlash < 150
     (True, True)
     """
-    from ..models import TestLog, identify, read_log
+    from ..models import IdentificationWarning, TestLog, identify, read_log
     from ..synthesis import RigNonlinearities
 
     path = Path(path)
@@ -528,7 +529,12 @@ def identify_rig_nonlinearities(path: str | os.PathLike, *, name: str = "rig-ide
         # the drive is a rigid body on a belt: a unit eigenvalue (A v = v, positions held)
         # exactly; a fit left free puts it a few 1e-3 off, which a plan of a few hundred
         # samples turns into tens of counts of drift
-        res = identify(fit_log, name=name, unit_eigenvalue=True)
+        # its warnings stay in res.warnings (RigIdentification.linear): the runs are pieces
+        # of one segment by design, each shorter than the belt period, and the jackknife
+        # refits them once per run, so emitted they would repeat the same words dozens of times
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", IdentificationWarning)
+            res = identify(fit_log, name=name, unit_eigenvalue=True)
         B = res.model.B
         g = B[:2, 0] + B[:2, 1]  # the positions' response to a held command
         # friction opposes the count's motion: the effective command is u - level * d * s,

@@ -208,7 +208,8 @@ def test_limit_is_the_deprecated_name_of_umax(experiment):
     run = saturated_deadbeat(m, G, E0, umax=150_000)
     with pytest.warns(DeprecationWarning, match="use SaturationRun.umax"):
         np.testing.assert_array_equal(run.limit, run.umax)
-    old = saturated_deadbeat(m, G, E0, limit=150_000)  # still accepted
+    with pytest.warns(DeprecationWarning, match="umax"):
+        old = saturated_deadbeat(m, G, E0, limit=150_000)  # still accepted, with a warning
     assert old.limit_cycle and old.period_samples == run.period_samples
     with pytest.raises(ModelError, match="give umax= only"):
         saturated_deadbeat(m, G, E0, umax=150_000, limit=150_000)

@@ -137,4 +137,4 @@ def test_rig_session_progress_names_its_stages_on_a_terminal_only(tmp_path):
 
     rc, out, err = session("piped", tty=False)
     assert rc == 0, err
-    assert "/8:" not in err and "\x1b[" not in err
+    assert err == ""  # no bar, and the fits' warnings went to the session's notes

@@ -116,7 +116,7 @@ def test_saturating_move_settles_without_a_limit_cycle(identified):
     from deadbeat.synthesis import min_time_sequence
 
     x0 = [-FIG8_TARGET[0], -FIG8_TARGET[1], 0.0, 0.0]
-    fastest = min_time_sequence(identified.model, x0, umax=1300.0, max_steps=200).steps
+    fastest = min_time_sequence(identified.model, x0, umax=1300.0, max_horizon=200).steps
     in_band = int(np.argmax(np.abs(sat.counts[:, 1] - FIG8_TARGET[1]) <= DEFAULT_TOL))
     assert 0 < in_band <= 2 * fastest
     assert sat.meta["terminal_horizon"] == rig_terminal_horizon(identified.model) == 26

@@ -132,7 +132,7 @@ def test_the_bound_is_the_rigs_own_linear_minimum_time(target):
     s = CFG.encoder_sign * CFG.counts_per_rev / (2 * math.pi)
     x0 = [-target[0] / s, 0.0, -target[1] / s, 0.0]
     assert source == "rig"
-    assert bound == min_time_sequence(dm, x0, umax=1300.0, max_steps=400).steps
+    assert bound == min_time_sequence(dm, x0, umax=1300.0, max_horizon=400).steps
 
 
 def test_the_bound_of_a_model_without_a_rig_config(default_run):
