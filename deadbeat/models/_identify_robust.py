@@ -576,7 +576,14 @@ def _refine(reg: _Regression, gram: _Gram, smap: _SampleMap, theta: np.ndarray,
         if key in memo:
             result = memo[key]
             break
-        theta, cells = _joint(reg, gram, smap, cells, theta, s)
+        try:
+            theta, cells = _joint(reg, gram, smap, cells, theta, s)
+        except np.linalg.LinAlgError:
+            # repairing these samples leaves the regressors rank-deficient: no model is
+            # identifiable with them spurious, so this set is not the answer; the start ends
+            # where it stood before it (nothing repaired, if it was its first set)
+            result = history[-1][1:] if history else (theta, [], s)
+            break
         untouched = ~smap.touched(cells)
         s = _scale(reg, theta, untouched, floor)
         seen = [h[0] for h in history]

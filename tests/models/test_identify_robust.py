@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from deadbeat.models import IdentificationWarning, TestLog, identify, load_model, prbs
@@ -97,6 +97,7 @@ def test_every_glitch_found_by_row_and_the_fit_is_the_clean_one(seed):
 @pytest.mark.filterwarnings("ignore::deadbeat.models.IdentificationWarning")
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31 - 1))
+@example(24223286)  # a start whose repair left the regressors rank-deficient (was LinAlgError)
 def test_clean_runs_give_exactly_the_plain_fit(seed):
     _, clean, _ = glitched_run(seed)
     res = identify(clean, robust=True)
