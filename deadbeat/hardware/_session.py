@@ -303,17 +303,9 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = S
 
     rig_ident = rig_model_path = None
     try:
-        # its fit's warnings go to the notes (and the report), not to the operator's terminal
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", IdentificationWarning)
-            rig_ident = identify_rig(rig, out / "rig-model.json", log=out / "rig-test-run.csv",
-                                     umax=umax, force=force, realtime=realtime,
-                                     progress=stage(stages - 1, "nonlinearity test run"))
-        for w in caught:
-            if issubclass(w.category, IdentificationWarning):
-                notes.append(f"nonlinearity fit: {w.message}")
-            else:
-                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        rig_ident = identify_rig(rig, out / "rig-model.json", log=out / "rig-test-run.csv",
+                                 umax=umax, force=force, realtime=realtime,
+                                 progress=stage(stages - 1, "nonlinearity test run"))
         rig_model_path = out / "rig-model.json"
     except IdentificationError as exc:
         notes.append(f"the rig's nonlinearities could not be identified ({exc})")
