@@ -7,6 +7,7 @@ import shlex
 
 import typer
 
+from ..synthesis import EXPORT_CONTROLLERS, MODES, SEQUENCE_METHODS, ExportSettings
 from .common import (
     DT_OPTION,
     FORCE_OPTION,
@@ -21,9 +22,8 @@ from .common import (
 
 __all__ = ["register"]
 
-_CONTROLLERS = ("deadbeat", "saturating", "sequence", "rig")
-_METHODS = ("deadbeat", "min-norm", "minimax", "min-time")
-_MODES = ("robust", "time-optimal")
+#: export_c's defaults (``deadbeat export-c`` takes its option defaults from them).
+_EXPORT = ExportSettings()
 _PLANTS = ("linear", "nonlinear")
 
 
@@ -80,11 +80,12 @@ def export_c_command(
         help="Initial error x(0) - x_target, comma-separated: the sequence's and the example's.",
     ),
     prefix: str = typer.Option(
-        "deadbeat_controller", "--prefix",
+        _EXPORT.prefix, "--prefix",
         help="C name NAME (NAME_step, NAME.h); sanitized into an identifier.",
     ),
     use_float: bool = typer.Option(
-        False, "--float", help="float instead of double everywhere (no double-precision FPU)."
+        _EXPORT.use_float, "--float",
+        help="float instead of double everywhere (no double-precision FPU).",
     ),
     method: str = typer.Option(
         None, "--method",
@@ -93,7 +94,7 @@ def export_c_command(
     ),
     steps: int = typer.Option(None, "--steps", help="Sequence horizon for min-norm and minimax."),
     mode: str = typer.Option(
-        "robust", "--mode", help="Saturating controller preset: robust or time-optimal."
+        _EXPORT.mode, "--mode", help="Saturating controller preset: robust or time-optimal."
     ),
     rig: bool = typer.Option(
         None, "--rig/--no-rig",
@@ -109,7 +110,8 @@ def export_c_command(
         "hardware-in-the-loop tests).",
     ),
     example_steps: int = typer.Option(
-        None, "--example-steps", help="Samples example_main runs (default 60)."
+        None, "--example-steps",
+        help=f"Samples example_main runs (default {_EXPORT.example_steps}).",
     ),
     board: bool = typer.Option(
         False, "--board",
@@ -124,9 +126,9 @@ def export_c_command(
     """Write the controller as a self-contained folder of C99 (NAME.c, NAME.h, Makefile, ...)."""
     from ..synthesis import export_c
 
-    choice(controller, "--controller", _CONTROLLERS)
-    choice(method, "--method", _METHODS)
-    choice(mode, "--mode", _MODES)
+    choice(controller, "--controller", EXPORT_CONTROLLERS)
+    choice(method, "--method", SEQUENCE_METHODS)
+    choice(mode, "--mode", MODES)
     choice(plant, "--plant", _PLANTS)
     if steps is not None and steps < 1:
         raise BadInput(f"--steps must be a positive integer, got {steps}")

@@ -9,8 +9,9 @@ from ._counts import CountsController, round_half_away
 from ._deadbeat import DeadbeatGain, Staircase, controllability_staircase, deadbeat_gain
 from ._dual import DualSolution, HorizonSearch, SaturatingDual
 from ._export import CONTROLLERS as EXPORT_CONTROLLERS
-from ._export import MAX_SEQUENCE_STEPS, ExportResult, export_c
+from ._export import MAX_SEQUENCE_STEPS, ExportResult, ExportSettings, export_c
 from ._export_check import ExportCheck, check_export, find_c_compiler
+from ._export_settings import SEQUENCE_METHODS
 from ._friction import (
     FRICTION_STATUSES,
     RIG_NONLINEARITIES_KEY,
@@ -93,12 +94,14 @@ __all__ = [
     # C export
     "CountsController",
     "ExportResult",
+    "ExportSettings",
     "ExportCheck",
     "check_export",
     "find_c_compiler",
     "export_c",
     "MAX_SEQUENCE_STEPS",
     "EXPORT_CONTROLLERS",
+    "SEQUENCE_METHODS",
     "DEFAULT_MAX_HORIZON",
     "CvxpyMinimaxLP",
     "HighsMinimaxLP",

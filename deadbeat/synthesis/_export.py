@@ -36,9 +36,11 @@ from . import _export_casadi as cgen
 from . import _export_templates as tpl
 from ._controller import saturate
 from ._export_names import c_comment_text, c_prefix
+from ._export_settings import SEQUENCE_METHODS, ExportSettings, with_export_options
 
 __all__ = [
     "ExportResult",
+    "ExportSettings",
     "export_c",
     "CONTROLLERS",
     "MAX_STATES",
@@ -59,8 +61,6 @@ MAX_INPUTS = 16
 #: and keeps the const table (steps * m numbers) within a small board's flash.
 MAX_SEQUENCE_STEPS = 10_000
 
-_SEQUENCE_METHODS = ("deadbeat", "min-norm", "minimax", "min-time")
-_DEFAULT_EXAMPLE_STEPS = 60
 
 
 @dataclass(frozen=True, eq=False)
@@ -261,9 +261,9 @@ def _sequence_table(model, x0, umax, sequence, method, steps):
             )
     else:
         method = method or ("min-time" if umax is not None else "deadbeat")
-        if method not in _SEQUENCE_METHODS:
+        if method not in SEQUENCE_METHODS:
             raise ExportError(
-                f"method must be one of {', '.join(_SEQUENCE_METHODS)}, got {method!r}"
+                f"method must be one of {', '.join(SEQUENCE_METHODS)}, got {method!r}"
             )
         if method in ("min-norm", "minimax") and steps is None:
             raise ExportError(f"method {method!r} needs steps")
@@ -315,22 +315,8 @@ def export_c(
     *,
     controller: str = "deadbeat",
     out_dir: str | os.PathLike,
-    prefix: str = "deadbeat_controller",
-    umax=None,
-    x0=None,
-    use_float: bool = False,
-    force: bool = False,
-    gain=None,
-    sequence=None,
-    method: str | None = None,
-    steps: int | None = None,
-    rig: bool | None = None,
-    aim=None,
-    dac_range: tuple[int, int] = (-2048, 2047),
-    mechanical=None,
-    example_steps: int | None = None,
-    mode: str = "robust",
-    saturating=None,
+    settings: ExportSettings | None = None,
+    **options,
 ) -> ExportResult:
     """Write a controller as a self-contained folder of C99.
 
@@ -347,46 +333,13 @@ def export_c(
         from the model's ``meta['rig_nonlinearities']``), double precision.
     out_dir : path-like
         The folder (created if needed).
-    prefix : str
-        ``NAME``; sanitized into a C identifier (``ExportResult.prefix``).
-    umax : float or (m,) array_like, optional
-        Command limits; default the model's recorded limits (``meta['umax']`` or
-        ``meta['dac_limit']``), else none. ``math.inf`` asks for no limit (deadbeat,
-        sequence; the rig step still clamps to the DAC range).
-    x0 : (n,) array_like, optional
-        Initial error: the sequence's, and the example's (default ``[1, 0, ...]``).
-    use_float : bool
-        ``float`` instead of ``double`` everywhere (boards without a double FPU).
-    force : bool
-        Overwrite files already in ``out_dir``.
-    gain : (m, n) array_like, optional
-        A feedback gain to export instead of the deadbeat one (paper convention).
-    sequence : ControlSequence, optional
-        A sequence to export (its ``x0`` must be ``x0``); default: computed by ``method``.
-    method : {"deadbeat", "min-norm", "minimax", "min-time"}, optional
-        How the sequence is computed; default ``"min-time"`` with ``umax``, else
-        ``"deadbeat"``. ``steps`` sets N for min-norm and minimax.
-    steps : int, optional
-        Horizon of a min-norm or minimax sequence.
-    rig : bool, optional
-        Write ``NAME_rig_step`` (encoder counts in, DAC counts out). Default: when
-        the model's states are counts (``meta['units']``), positions then their
-        one-sample differences, as in ``experiment``.
-    aim : (n/2,) array_like, optional
-        Default aim point of the rig step in counts (default zeros; settable at run time).
-    dac_range : (int, int)
-        The DAC's integer range (default 12 bits).
-    mechanical : MechanicalModel, optional
-        The nonlinear model for ``NAME_plant_step`` (hardware-in-the-loop);
-        default the linear ``x+ = A x + B u``.
-    example_steps : int, optional
-        Samples the example runs (default 60).
-    mode : {"robust", "time-optimal"}
-        The saturating controller's preset.
-    saturating : SaturatingController or FrictionBacklashController, optional
-        A controller already built (its settings are exported): a
-        :class:`SaturatingController` for ``"saturating"``, a
-        :class:`FrictionBacklashController` for ``"rig"``.
+    settings : ExportSettings, optional
+        Everything else: the C prefix, the limits, the initial error, the precision,
+        the sequence, the rig step, the plant step, the example (default:
+        :class:`ExportSettings`, whose fields document each).
+    **options
+        Fields of :class:`ExportSettings` by keyword (``prefix="arm"``,
+        ``use_float=True``), replacing those of ``settings``.
 
     Returns
     -------
@@ -394,6 +347,9 @@ def export_c(
 
     Raises
     ------
+    ArgumentError
+        A keyword that is not a field of :class:`ExportSettings`, or ``settings``
+        that is not one.
     ExportError
         A name that cannot become a C identifier, a model too large, a non-finite
         gain or limit, a sequence that exceeds ``umax``, a rig step on a model whose
@@ -412,7 +368,16 @@ def export_c(
     ('deadbeat_controller', 4, 1, [1300.0], True)
     >>> sorted(p.name for p in r.files)[:3]
     ['Makefile', 'README.md', 'deadbeat_controller.c']
+    >>> from deadbeat.synthesis import ExportSettings
+    >>> export_c(load_model("experiment"), out_dir=tempfile.mkdtemp(),
+    ...          settings=ExportSettings(prefix="arm"), use_float=True).functions[0]
+    'arm_step'
     """
+    opts = with_export_options(settings, options)
+    prefix, umax, x0, use_float = opts.prefix, opts.umax, opts.x0, opts.use_float
+    gain, sequence, method, steps, rig = (opts.gain, opts.sequence, opts.method, opts.steps,
+                                          opts.rig)
+    mechanical, mode, saturating, aim = opts.mechanical, opts.mode, opts.saturating, opts.target
     if controller not in CONTROLLERS:
         raise ExportError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
     _check_model(model)
@@ -429,14 +394,7 @@ def export_c(
     )
     if controller == "sequence" and x0 is None:
         raise ExportError("the sequence controller needs x0 (the initial error)")
-    if example_steps is None:
-        example_steps = _DEFAULT_EXAMPLE_STEPS
-    if isinstance(example_steps, bool) or not isinstance(example_steps, (int, np.integer)) \
-            or not 0 <= example_steps <= 10**7:
-        raise ExportError(f"example_steps must be a whole number in 0..10^7, got {example_steps!r}")
-    lo, hi = (int(v) for v in dac_range)
-    if not lo < 0 < hi or lo < -(2**31) or hi > 2**31 - 1:
-        raise ExportError(f"dac_range must be two int32 values around 0, got {dac_range}")
+    lo, hi = opts.dac_range
 
     # rig step
     if rig is None:
@@ -527,7 +485,7 @@ def export_c(
         use_float=use_float,
         umax=umax_arr,
         x0=x0_arr,
-        example_steps=int(example_steps),
+        example_steps=opts.example_steps,
         tool_version=__version__,
         casadi_version=casadi.__version__,
         gain=gain_arr,
@@ -564,7 +522,7 @@ def export_c(
         "Makefile": tpl.makefile(spec),
         "README.md": tpl.readme(spec, regenerate=regenerate),
     }
-    _write_all(out, files, force=force)
+    _write_all(out, files, force=opts.force)
 
     functions = [f"{P}_step", f"{P}_reset"]
     if controller == "sequence":
@@ -615,7 +573,7 @@ def _regenerate_command(model, controller, P, prefix, umax, x0, use_float, *, me
         args += ["--steps", str(int(steps))]
     if controller == "saturating":
         args += ["--mode", mode]
-    if P != "deadbeat_controller":
+    if P != ExportSettings.prefix:
         args += ["--prefix", P]
     if use_float:
         args.append("--float")
