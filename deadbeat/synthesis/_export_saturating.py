@@ -19,13 +19,12 @@ from __future__ import annotations
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
-from importlib import resources
-from string import Template
 
 import numpy as np
 
 from ..errors import ExportError
 from ._export_names import c_array, c_number
+from ._export_templates import render
 
 __all__ = [
     "SaturatingParts",
@@ -54,22 +53,6 @@ PIVOT_RTOL_FLOAT = 1e-6
 #: run out of iterations (``two-link-belt``: ~1e9; the single-input library models: ~1e4-1e5,
 #: where the float and double controllers settle on the same step).
 FLOAT_GRAM_CONDITION = 1e6
-
-_HEADER = """
-/* The saturating controller's status after each ${P}_step (${P}_status). */
-#define ${P}_HAS_STATUS 1
-#define ${P}_STATUS_OK 0            /* reset, no step yet */
-#define ${P}_STATUS_MIN_TIME 1      /* receding-horizon minimum-time step */
-#define ${P}_STATUS_TERMINAL 2      /* the linear terminal law, unsaturated on its path */
-#define ${P}_STATUS_INFEASIBLE 3    /* fallback: target beyond ${P}_MAX_HORIZON, best reduction */
-#define ${P}_STATUS_SOLVER_FAILED 4 /* fallback: iteration budget out; shifted plan or the law */
-#define ${P}_MAX_HORIZON $H
-int ${P}_status(void);
-int ${P}_horizon(void);    /* the last minimum-time horizon N (0 in the terminal phase) */
-int ${P}_solves(void);     /* horizons tried in the last step */
-int ${P}_iterations(void); /* Newton iterations in the last step (bounded: see ${P}.c) */
-"""
-
 
 @dataclass(frozen=True)
 class SaturatingParts:
@@ -104,11 +87,6 @@ def _controller(model, umax, mode, controller):
     return controller
 
 
-def _template() -> str:
-    return (resources.files("deadbeat.synthesis") / "templates" / "saturating_step.c.in"
-            ).read_text(encoding="utf-8")
-
-
 def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, mode: str,
                      controller=None) -> SaturatingParts:
     """Generate the saturating controller's C for :func:`export_c`."""
@@ -136,7 +114,8 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
             f"matrix has condition number {gram:.1e} (float resolves about 1e7); the float "
             "controller may take extra steps or run out of iterations near the edge of "
             "reachability; export in double precision", stacklevel=3)
-    body = Template(_template()).substitute(
+    body = render(
+        "saturating_step.c.in",
         P=P,
         REAL=real,
         MODE=ctrl.mode,
@@ -161,56 +140,20 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
         SEEDG=arr(dual.seed_grams),
         ADM=arr(ctrl.admissibility),
     )
-    header = Template(_HEADER).substitute(P=P, H=dual.horizon)
+    header = render("saturating_step.h.in", P=P, H=dual.horizon)
     n, m, H = dual.n, dual.m, dual.horizon
     size = 4 if use_float else 8
     const_bytes = size * (m + n + n * n + H * m * n + H * n + m * n + nadm * n
                           + len(dual.seed_horizons) * n * n) + 4 * len(dual.seed_horizons)
     work_bytes = size * ((H + 1) * n + 5 * H * m + 4 * H * m + 2 * n * n + H * m + 3 * n) \
         + H * m
-    readme = "\n".join([
-        "## The saturating controller",
-        "",
-        f"`{P}_step` is `deadbeat.synthesis.SaturatingController` (mode `{ctrl.mode}`, terminal "
-        f"horizon {ctrl.terminal_horizon}, largest horizon {H}) transcribed: far from the "
-        "endpoint a receding-horizon minimum-time step (the shortest horizon whose bounded "
-        "commands reach the target, and the minimum-norm such sequence); near it the linear "
-        "terminal law, once it stays within umax along its whole predicted path. After each "
-        f"step `{P}_status()` says what it did: `{P}_STATUS_MIN_TIME`, `{P}_STATUS_TERMINAL`, "
-        f"`{P}_STATUS_INFEASIBLE` (target beyond {H} steps: the bounded command that leaves "
-        f"the smallest terminal error) or `{P}_STATUS_SOLVER_FAILED` (the iteration budget "
-        f"ran out: the previous plan shifted, or the saturated terminal law); `{P}_horizon()` "
-        f"is the horizon N of the last minimum-time step. The state of the warm start lives "
-        f"inside the module (`{P}_reset()` before a move).",
-        "",
-        "How a step is solved: the minimum-norm bounded sequence is `v = clip(M_N' mu)` "
-        f"for the {n} multipliers `mu` of its dual, found by semismooth Newton (an "
-        f"{n} x {n} Cholesky solve per iteration, an exact line search); a direction `d` "
-        "with `r_N' d` above the reachable set's support function proves horizon N, and "
-        "every shorter one, unreachable. Each step starts from the previous step's "
-        "multiplier and certificate, which solve the next step's problem exactly when the "
-        "plant is the model: a moving step then costs one residual check and one "
-        "certificate check. The first step after a reset searches the horizon from scratch "
-        "(a few Newton iterations for each of a few horizons).",
-        "",
-        f"Bounded time, no allocation: at most {_dual.STEP_ITERATIONS} + "
-        f"{_dual.NEWTON_ITERATIONS} iterations per step (`{P}_STEP_ITERATIONS` + "
-        f"`{P}_NEWTON_ITERATIONS`), each O(H m n + n^3) operations; `{P}_iterations()` says "
-        "how many the last step took. A horizon that its iteration cap leaves undecided "
-        "counts as unreachable (an unreachable horizon is never used). Static data: "
-        f"{const_bytes} bytes of constant tables (flash) and {work_bytes} bytes of work "
-        "arrays (RAM). No third-party sources: every file compiles warning-free with "
-        "`cc -std=c99 -Wall -Wextra -Werror -pedantic`.",
-    ])
-    if use_float:
-        readme += (
-            "\n\nSingle precision: the terminal condition is resolved to "
-            f"{FEASIBILITY_TOL_FLOAT:g} of the scaled target (double: {_dual.FEASIBILITY_TOL:g}), "
-            "so near the edge of reachability the float controller may take one step more "
-            "than the double one. The reachable sets' Gram matrix here has condition number "
-            f"{gram:.1e}" + (" (fine for single precision)." if gram <= FLOAT_GRAM_CONDITION
-                             else ": too large for single precision; use double.")
-        )
+    readme = render(
+        "saturating_README.md.in", P=P, MODE=ctrl.mode, TERMINAL_HORIZON=ctrl.terminal_horizon,
+        H=H, NX=n, STEP=_dual.STEP_ITERATIONS, NEWTON=_dual.NEWTON_ITERATIONS,
+        CONST_BYTES=const_bytes, WORK_BYTES=work_bytes, FLOAT=use_float,
+        FEAS_FLOAT=f"{FEASIBILITY_TOL_FLOAT:g}", FEAS_DOUBLE=f"{_dual.FEASIBILITY_TOL:g}",
+        GRAM=f"{gram:.1e}", GRAM_OK=gram <= FLOAT_GRAM_CONDITION,
+    ).rstrip("\n")
     details = {
         "solver": "structured dual (semismooth Newton on the n multipliers), no solver sources",
         "mode": ctrl.mode,
