@@ -106,7 +106,7 @@ def capped_step(controller, e0):
 
     dual = controller.dual
     R = dual.targets(np.asarray(e0, dtype=float) / dual.x_scale)
-    H = dual.horizon
+    H = dual.qp_horizon
     saved = _dual.FEASIBILITY_TOL, _dual.CERTIFICATE_RTOL
     _dual.FEASIBILITY_TOL, _dual.CERTIFICATE_RTOL = -1.0, 1e300
     try:

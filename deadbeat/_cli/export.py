@@ -17,6 +17,7 @@ from .common import (
     cli_errors,
     emit,
     parse_vector,
+    renamed_option,
     resolve_model,
 )
 
@@ -101,9 +102,10 @@ def export_c_command(
         help="Write NAME_rig_step (encoder counts in, DAC counts out); default when the "
         "model's states are counts.",
     ),
-    aim: str = typer.Option(
-        None, "--aim", help="Default aim point of the rig step, counts, one per position."
+    target: str = typer.Option(
+        None, "--target", help="Default target of the rig step, counts, one per position."
     ),
+    aim: str = typer.Option(None, "--aim", hidden=True, help="Old name of --target."),
     plant: str = typer.Option(
         "linear", "--plant",
         help="NAME_plant_step: linear (x+ = A x + B u) or nonlinear (the energy model, for "
@@ -138,7 +140,7 @@ def export_c_command(
     e0 = parse_vector(x0, "--x0", m.n)
     if controller == "sequence" and e0 is None:
         raise BadInput("--controller sequence needs --x0 (the initial error the tables are for)")
-    aim_v = parse_vector(aim, "--aim")
+    target_v = parse_vector(renamed_option(target, aim, "--target", "--aim"), "--target")
     mech = _mechanical(model, plant) if plant == "nonlinear" else None
     if board:
         from ..hardware import check_board_target
@@ -154,7 +156,7 @@ def export_c_command(
     r = export_c(
         m, controller=controller, out_dir=out, prefix=prefix, umax=_umax(umax, m.m), x0=e0,
         use_float=use_float, force=force, method=method, steps=steps, mode=mode, rig=rig,
-        aim=aim_v, mechanical=mech, example_steps=example_steps,
+        target=target_v, mechanical=mech, example_steps=example_steps,
     )
     data = {
         "out_dir": r.out_dir,
@@ -171,7 +173,8 @@ def export_c_command(
         "table": r.table,
         "x0": r.x0,
         "rig": r.rig,
-        "aim": r.aim,
+        "target": r.target,
+        "aim": r.target,  # the old name of "target", kept for scripts that read it
         "dac_range": list(r.dac_range),
         "plant": r.plant,
         "build_command": r.build_command,

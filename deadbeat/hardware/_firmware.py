@@ -234,7 +234,7 @@ def write_board(result, model, *, mode: str = "robust", force: bool = False,
                                          mode=kind_mode)
     P = result.prefix
     name = _c_string(f"{P}: {description}")
-    aim = np.zeros(n_pos) if result.aim is None else np.asarray(result.aim, dtype=float)
+    aim = np.zeros(n_pos) if result.target is None else np.asarray(result.target, dtype=float)
     states = list(model.states)
     plant_kind = result.plant
     endpoint = np.zeros(result.nx)

@@ -219,7 +219,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
     else:
         law = move_controller(controller, model).build(model, s, dt)
         ctrl, schedule, ctrl_meta = law.controller, law.schedule, law.meta
-        counts_ctrl = CountsController(ctrl, aim=target_arr,
+        counts_ctrl = CountsController(ctrl, target=target_arr,
                                        dac_range=(info.dac_min, info.dac_max))
     steps = max(1, math.ceil(duration / dt - 1e-9))
     window = max(2, math.ceil(settle_time / dt))
@@ -261,7 +261,7 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
                 if schedule is not None:
                     at, amps = schedule
                     frac = float(amps[at <= k].sum())
-                    counts_ctrl.aim = start + frac * (target_arr - start)
+                    counts_ctrl.target = start + frac * (target_arr - start)
                 u = counts_ctrl.step(x)
                 st = counts_ctrl.state
                 settled = (np.max(np.abs(x - target_arr)) <= tol and st is not None

@@ -240,7 +240,7 @@ class OnBoardController:
         """A fresh counts-in, DAC-out controller aimed at ``target`` (the rig step's reset)."""
         from ..synthesis import CountsController
 
-        ctrl = CountsController(self._controller, aim=[float(t) for t in target],
+        ctrl = CountsController(self._controller, target=[float(t) for t in target],
                                 dac_range=self.dac_range)
         ctrl.reset()
         return ctrl

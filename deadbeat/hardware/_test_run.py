@@ -149,7 +149,7 @@ def test_run(rig: Rig, path: str | os.PathLike, settings: TestRunSettings | None
         if not one_way and abs(int(v)) > limit:
             raise ArgumentError(f"{name} {v} is beyond the rig's torque limit {limit:g}")
     lo, hi = max(info.dac_min, -math.floor(limit)), min(info.dac_max, math.floor(limit))
-    pd = CountsController(LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), aim=target,
+    pd = CountsController(LinearFeedback([[gains[0], 0.0, gains[1], 0.0]]), target=target,
                           dac_range=(lo, hi))
     meta = {
         "dt": info.dt,

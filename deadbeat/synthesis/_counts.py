@@ -3,7 +3,7 @@
 This is the reference that the exported C ``NAME_rig_step`` reproduces sample
 by sample, and what a host-side rig loop can run: the state is rebuilt from
 encoder positions by differencing, as the paper's experiment did (x3, x4 are
-the one-sample differences of x1, x2), the aim point is subtracted, the
+the one-sample differences of x1, x2), the target is subtracted, the
 controller gives the command, which is rounded half away from zero (C99
 ``round``) and clamped to the DAC's integer range and to ``umax``.
 """
@@ -11,11 +11,13 @@ controller gives the command, which is rounded half away from zero (C99
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
 
-from ..errors import ModelError
+from .._checks import renamed
+from ..errors import ArgumentError, ModelError
 from ._controller import Controller
 
 __all__ = ["CountsController", "round_half_away"]
@@ -45,10 +47,12 @@ class CountsController:
     Parameters
     ----------
     controller : Controller
-        Any controller on the error state ``[positions - aim, differences]``
+        Any controller on the error state ``[positions - target, differences]``
         (``LinearFeedback``, ``SaturatingController``, ...).
-    aim : sequence of float
-        Target counts, one per position.
+    target : sequence of float
+        Target counts, one per position (settable: :attr:`target`).
+    aim : sequence of float, optional
+        Deprecated name of ``target``.
     dac_range : (int, int), optional
         The DAC's integer range (default 12 bits, ``(-2048, 2047)``).
 
@@ -57,15 +61,22 @@ class CountsController:
     Per sample, with ``p`` the positions (integers):
 
     1. on the first call after :meth:`reset`, ``p_prev = p`` (the move starts at rest);
-    2. ``x = [p - aim, p - p_prev]`` in double precision (exact for counts below 2**53);
+    2. ``x = [p - target, p - p_prev]`` in double precision (exact for counts below 2**53);
     3. ``u = controller.make_step(x)`` (already limited to ``controller.umax``);
     4. each ``u_j`` is rounded half away from zero and clamped to
        ``[max(dac_min, -floor(umax_j)), min(dac_max, floor(umax_j))]``.
 
+    Raises
+    ------
+    ArgumentError
+        No target, or one under both names.
+    ModelError
+        A target that is not finite, a DAC range without 0.
+
     Examples
     --------
     >>> from deadbeat.synthesis import CountsController, LinearFeedback
-    >>> c = CountsController(LinearFeedback([[-1.0, 0.0, -2.0, 0.0]], umax=1300), aim=[100, 0])
+    >>> c = CountsController(LinearFeedback([[-1.0, 0.0, -2.0, 0.0]], umax=1300), target=[100, 0])
     >>> c.step([0, 0]).tolist(), c.step([10, 0]).tolist()
     ([100], [70])
     """
@@ -74,13 +85,19 @@ class CountsController:
         self,
         controller: Controller,
         *,
-        aim: Sequence[float],
+        target: Sequence[float] | None = None,
         dac_range: tuple[int, int] = (-2048, 2047),
+        aim: Sequence[float] | None = None,
     ) -> None:
         self.controller = controller
-        self.aim = np.asarray(aim, dtype=float).reshape(-1)
-        if not np.all(np.isfinite(self.aim)):
-            raise ModelError(f"aim must be finite counts, got {self.aim.tolist()}")
+        target = renamed(target, aim, "target", "aim")
+        if target is None:
+            exc = ArgumentError("target (the target counts, one per position) is required")
+            exc.argument = "target"
+            raise exc
+        self.target = np.asarray(target, dtype=float).reshape(-1)
+        if not np.all(np.isfinite(self.target)):
+            raise ModelError(f"target must be finite counts, got {self.target.tolist()}")
         lo, hi = (int(v) for v in dac_range)
         if not lo < 0 < hi:
             raise ModelError(f"dac_range must contain 0, got {dac_range}")
@@ -97,9 +114,22 @@ class CountsController:
         self.command: np.ndarray | None = None
 
     @property
+    def aim(self) -> np.ndarray:
+        """Deprecated name of :attr:`target`."""
+        warnings.warn("CountsController.aim is deprecated: use target", DeprecationWarning,
+                      stacklevel=2)
+        return self.target
+
+    @aim.setter
+    def aim(self, value) -> None:
+        warnings.warn("CountsController.aim is deprecated: use target", DeprecationWarning,
+                      stacklevel=2)
+        self.target = value
+
+    @property
     def npos(self) -> int:
         """Number of encoder positions."""
-        return self.aim.size
+        return self.target.size
 
     def reset(self) -> None:
         """Forget the previous counts (the next call assumes rest) and reset the controller."""
@@ -120,7 +150,7 @@ class CountsController:
         p = p.astype(np.int64)
         if self._prev is None:
             self._prev = p.copy()
-        x = np.concatenate([p.astype(float) - self.aim, p.astype(float) - self._prev])
+        x = np.concatenate([p.astype(float) - self.target, p.astype(float) - self._prev])
         self._prev = p.copy()
         self.state = x
         u = np.asarray(self.controller.make_step(x), dtype=float).reshape(-1)

@@ -65,13 +65,15 @@ and OSQP / cvxpy are the independent references the tests compare with.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg.lapack import dpotrf as _potrf
 from scipy.linalg.lapack import dpotrs as _potrs
 
-from ..errors import ModelError
+from .._checks import renamed
+from ..errors import ArgumentError, ModelError
 
 __all__ = [
     "SaturatingDual",
@@ -235,8 +237,10 @@ class SaturatingDual:
     B : (n, m) array_like
     umax : (m,) array_like
         Positive limits.
-    horizon : int
-        The largest horizon ``H``.
+    qp_horizon : int
+        The QP's horizon ``H``: the largest horizon a step tries.
+    horizon : int, optional
+        Deprecated name of ``qp_horizon``.
     x_scale : (n,) array_like, optional
         State scaling; default :func:`state_scale` over ``index`` steps.
     index : int
@@ -244,7 +248,8 @@ class SaturatingDual:
 
     Attributes
     ----------
-    n, m, horizon : int
+    n, m, qp_horizon : int
+        ``qp_horizon`` is ``H`` (``horizon``: its deprecated name).
     umax, x_scale : ndarray
     As, Bs : ndarray
         ``A`` and ``B`` in scaled units.
@@ -263,7 +268,9 @@ class SaturatingDual:
     ------
     ModelError
         ``A`` is not square, ``B`` has another number of rows, ``umax`` is not one
-        positive finite number per input, or ``horizon`` is not a positive whole number.
+        positive finite number per input, or ``qp_horizon`` is not a positive whole
+        number (an :class:`~deadbeat.errors.ArgumentError` when it is missing, or given
+        under both names).
 
     Examples
     --------
@@ -271,14 +278,20 @@ class SaturatingDual:
     >>> from deadbeat.models import load_model
     >>> from deadbeat.synthesis import SaturatingDual
     >>> m = load_model("experiment")
-    >>> dual = SaturatingDual(m.A, m.B, [1300.0], horizon=64, index=4)
+    >>> dual = SaturatingDual(m.A, m.B, [1300.0], qp_horizon=64, index=4)
     >>> R = dual.targets(np.array([-30.0, -10.0, 0.0, 0.0]) / dual.x_scale)
     >>> found = dual.search(R)
     >>> found.horizon, found.proven_minimal
     (13, True)
     """
 
-    def __init__(self, A, B, umax, *, horizon: int, x_scale=None, index: int = 1):
+    def __init__(self, A, B, umax, *, qp_horizon: int | None = None, x_scale=None,
+                 index: int = 1, horizon: int | None = None):
+        horizon = renamed(qp_horizon, horizon, "qp_horizon", "horizon")
+        if horizon is None:
+            exc = ArgumentError("qp_horizon (the largest horizon H) is required")
+            exc.argument = "qp_horizon"
+            raise exc
         A = np.atleast_2d(np.asarray(A, dtype=float))
         B = np.asarray(B, dtype=float)
         B = B.reshape(-1, 1) if B.ndim == 1 else B
@@ -293,10 +306,11 @@ class SaturatingDual:
             raise ModelError(f"umax must be positive and finite, got {umax.tolist()}")
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) \
                 or horizon < 1:
-            raise ModelError(f"horizon must be a positive whole number of steps, got {horizon!r}")
+            raise ModelError(
+                f"qp_horizon must be a positive whole number of steps, got {horizon!r}")
         H = int(horizon)
         xs = state_scale(A, B, umax, index) if x_scale is None else np.asarray(x_scale, float)
-        self.n, self.m, self.horizon = n, m, H
+        self.n, self.m, self.qp_horizon = n, m, H
         self.umax, self.x_scale = umax, xs
         self.As = A * xs[None, :] / xs[:, None]
         self.Bs = B * umax[None, :] / xs[:, None]
@@ -325,6 +339,13 @@ class SaturatingDual:
                     self.seed_horizons, self.seed_grams):
             arr.setflags(write=False)
 
+    @property
+    def horizon(self) -> int:
+        """Deprecated name of :attr:`qp_horizon`."""
+        warnings.warn("SaturatingDual.horizon is deprecated: use qp_horizon", DeprecationWarning,
+                      stacklevel=2)
+        return self.qp_horizon
+
     # ------------------------------------------------------------------ pieces
     def targets(self, w0: np.ndarray) -> np.ndarray:
         """``R[N] = r_N = -As^N w0`` for ``N = 0 .. H`` (``(H + 1, n)``)."""
@@ -341,7 +362,7 @@ class SaturatingDual:
         sigma_N(d))``; feasibility is monotone in ``N`` (the target is held by zero
         command), so every shorter horizon is unreachable too.
         """
-        top = self.horizon if top is None else min(int(top), self.horizon)
+        top = self.qp_horizon if top is None else min(int(top), self.qp_horizon)
         if d is None or top < 1:
             return 0
         a = np.abs(self.rows[: top * self.m] @ d)
@@ -469,7 +490,7 @@ class SaturatingDual:
         budget : int
             Newton iterations at most (each try counts at least one).
         """
-        H = self.horizon
+        H = self.qp_horizon
         start = np.zeros(self.n) if mu is None else np.asarray(mu, dtype=float)
         cert = None
         certified = self.certified(direction, R)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import os
 import shlex
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -95,8 +96,8 @@ class ExportResult:
         The initial error of the example (and of the sequence).
     rig : bool
         Whether ``NAME_rig_step`` (counts in, DAC counts out) is there.
-    aim : (npos,) ndarray or None
-        Default aim point of the rig step, in counts.
+    target : (npos,) ndarray or None
+        Default target of the rig step, in counts (``aim``: its deprecated name).
     dac_range : (int, int)
         The DAC's integer range the rig step clamps to.
     plant : str
@@ -121,11 +122,18 @@ class ExportResult:
     table: np.ndarray | None
     x0: np.ndarray
     rig: bool
-    aim: np.ndarray | None
+    target: np.ndarray | None
     dac_range: tuple[int, int]
     plant: str
     build_command: str
     details: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def aim(self) -> np.ndarray | None:
+        """Deprecated name of :attr:`target`."""
+        warnings.warn("ExportResult.aim is deprecated: use target", DeprecationWarning,
+                      stacklevel=2)
+        return self.target
 
     @property
     def header(self) -> Path:
@@ -377,7 +385,8 @@ def export_c(
     prefix, umax, x0, use_float = opts.prefix, opts.umax, opts.x0, opts.use_float
     gain, sequence, method, steps, rig = (opts.gain, opts.sequence, opts.method, opts.steps,
                                           opts.rig)
-    mechanical, mode, saturating, aim = opts.mechanical, opts.mode, opts.saturating, opts.target
+    mechanical, mode, saturating, target = (opts.mechanical, opts.mode, opts.saturating,
+                                            opts.target)
     if controller not in CONTROLLERS:
         raise ExportError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
     _check_model(model)
@@ -400,7 +409,7 @@ def export_c(
     if rig is None:
         rig = _is_counts_model(model)
     npos = 0
-    aim_arr = None
+    target_arr = None
     if rig:
         if n % 2:
             raise ExportError(
@@ -414,12 +423,12 @@ def export_c(
                 f"differences {dict(model.meta['differences'])}"
             )
         npos = n // 2
-        aim_arr = (
-            np.zeros(npos) if aim is None
-            else _vector(aim, npos, "aim", "target counts, one per encoder position")
+        target_arr = (
+            np.zeros(npos) if target is None
+            else _vector(target, npos, "target", "target counts, one per encoder position")
         )
-    elif aim is not None:
-        raise ExportError("aim is the rig step's target; pass rig=True with it")
+    elif target is not None:
+        raise ExportError("target is the rig step's (counts); pass rig=True with it")
 
     names = dict(
         model_name=c_comment_text(model.name, limit=80),
@@ -493,7 +502,7 @@ def export_c(
         sequence_method=seq_method,
         rig=bool(rig),
         npos=npos,
-        aim=aim_arr,
+        target=target_arr,
         dac_min=lo,
         dac_max=hi,
         plant_kind=plant_kind,
@@ -549,7 +558,7 @@ def export_c(
         table=table,
         x0=x0_arr,
         rig=bool(rig),
-        aim=aim_arr,
+        target=target_arr,
         dac_range=(lo, hi),
         plant=plant_kind,
         build_command=build,

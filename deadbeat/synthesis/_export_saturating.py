@@ -119,7 +119,7 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
         P=P,
         REAL=real,
         MODE=ctrl.mode,
-        H=dual.horizon,
+        H=dual.qp_horizon,
         NADM=nadm,
         NEWTON=_dual.NEWTON_ITERATIONS,
         STEP=_dual.STEP_ITERATIONS,
@@ -140,8 +140,8 @@ def saturating_parts(model, umax: np.ndarray, *, prefix: str, use_float: bool, m
         SEEDG=arr(dual.seed_grams),
         ADM=arr(ctrl.admissibility),
     )
-    header = render("saturating_step.h.in", P=P, H=dual.horizon)
-    n, m, H = dual.n, dual.m, dual.horizon
+    header = render("saturating_step.h.in", P=P, H=dual.qp_horizon)
+    n, m, H = dual.n, dual.m, dual.qp_horizon
     size = 4 if use_float else 8
     const_bytes = size * (m + n + n * n + H * m * n + H * n + m * n + nadm * n
                           + len(dual.seed_horizons) * n * n) + 4 * len(dual.seed_horizons)

@@ -139,8 +139,7 @@ def with_export_options(settings: ExportSettings | None, options: Mapping[str, A
     given = dict(options)
     for old, new in _RENAMED.items():
         if old in given:
-            given[new] = renamed(given.get(new), given.pop(old), new, old, stacklevel=4,
-                                 warn=False)
+            given[new] = renamed(given.get(new), given.pop(old), new, old, stacklevel=4)
     names = {f.name for f in dataclasses.fields(ExportSettings)}
     unknown = sorted(set(given) - names)
     if unknown:

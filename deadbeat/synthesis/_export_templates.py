@@ -96,7 +96,7 @@ class CSpec:
     # rig
     rig: bool = False
     npos: int = 0
-    aim: np.ndarray | None = None
+    target: np.ndarray | None = None  # the rig step's default (NAME_aim in the C)
     dac_min: int = -2048
     dac_max: int = 2047
     # plant step
@@ -155,7 +155,7 @@ def header(spec: CSpec) -> str:
         STEPS=len(spec.table) if sequence else None,
         X0=_numbers(spec.x0), METHOD=spec.sequence_method,
         NPOS=spec.npos, DACMIN=spec.dac_min, DACMAX=spec.dac_max,
-        AIM=_numbers(spec.aim) if rig else None,
+        AIM=_numbers(spec.target) if rig else None,
     )
 
 
@@ -191,7 +191,7 @@ def source(spec: CSpec, casadi_code=None, *, law_sizes=None, body: str = "") -> 
     if spec.rig:
         lo, hi = dac_limits(spec)
         values.update(
-            AIM=c_array(spec.aim, use_float=spec.use_float),
+            AIM=c_array(spec.target, use_float=spec.use_float),
             ROUND="roundf" if spec.use_float else "round",
             LO=", ".join(str(v) for v in lo),
             HI=", ".join(str(v) for v in hi),
@@ -259,5 +259,5 @@ def readme(spec: CSpec, *, regenerate: str) -> str:
     if spec.rig:
         lo, hi = dac_limits(spec)
         values.update(LO=", ".join(map(str, lo)), HI=", ".join(map(str, hi)),
-                      AIM=_numbers(spec.aim))
+                      AIM=_numbers(spec.target))
     return render("README.md.in", **values)

@@ -265,7 +265,7 @@ def _structured_min_steps(model, e: np.ndarray, search: MinimumTimeSearch) -> in
     horizon = min(STRUCTURED_FIRST_HORIZON, top)
     mu = direction = None
     while True:
-        dual = SaturatingDual(model.A, model.B, search.umax, horizon=horizon, index=model.n)
+        dual = SaturatingDual(model.A, model.B, search.umax, qp_horizon=horizon, index=model.n)
         if not (np.all(np.isfinite(dual.rows)) and np.all(np.isfinite(dual.powers))):
             return None
         R = dual.targets(e / dual.x_scale)

@@ -483,7 +483,7 @@ class SaturatingController:
         if max_horizon is None:
             max_horizon = max(MIN_MAX_HORIZON, 4 * self.terminal_horizon)
         self.max_horizon = _horizon(max_horizon, "max_horizon", self.index)
-        self.dual = SaturatingDual(A, B, self.umax, horizon=self.max_horizon, index=self.index)
+        self.dual = SaturatingDual(A, B, self.umax, qp_horizon=self.max_horizon, index=self.index)
         xs = self.dual.x_scale
         Ks = self.terminal_gain * xs[None, :] / self.umax[:, None]
         Acl = (A + B @ self.terminal_gain) * xs[None, :] / xs[:, None]

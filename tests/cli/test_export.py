@@ -129,3 +129,20 @@ def test_a_prefix_in_casadis_namespace_is_bad_input(tmp_path):
     res = run("export-c", "experiment", "-o", str(tmp_path / "x"), "--prefix", "casadi_real")
     assert res.exit_code == 2 and "casadi's namespace" in res.stderr
     assert res.stderr.count("\n") == 1 and not (tmp_path / "x").exists()
+
+
+def test_old_aim_flag_still_works_hidden_and_names_target(tmp_path):
+    new = run("export-c", "experiment", "-o", str(tmp_path / "n"), "--target", "3000,1000",
+              "--json")
+    old = run("export-c", "experiment", "-o", str(tmp_path / "o"), "--aim", "3000,1000",
+              "--json")
+    assert new.exit_code == old.exit_code == 0, old.output
+    assert "--aim is now --target" in old.stderr and "--aim" not in new.stderr
+    assert json.loads(old.stdout)["target"] == json.loads(new.stdout)["target"] == [3000, 1000]
+    assert ((tmp_path / "o" / "deadbeat_controller.c").read_text()
+            == (tmp_path / "n" / "deadbeat_controller.c").read_text())
+    both = run("export-c", "experiment", "-o", str(tmp_path / "b"), "--aim", "1,2",
+               "--target", "1,2")
+    assert both.exit_code == 2 and "give --target only" in both.stderr
+    helptext = run("export-c", "--help").stdout
+    assert "--target" in helptext and "--aim" not in helptext

@@ -115,7 +115,7 @@ def replay(log_path: Path, model_path: Path) -> tuple[np.ndarray, np.ndarray]:
     log = read_log(log_path)
     meta = log.meta
     rig = meta["rig"]
-    counts_ctrl = CountsController(_controller_for(meta, model_path), aim=meta["target"],
+    counts_ctrl = CountsController(_controller_for(meta, model_path), target=meta["target"],
                                    dac_range=(rig["dac_min"], rig["dac_max"]))
     counts = log.select(["motor", "load"]).astype(np.int64)[:-1]  # the last row: the stop
     runs = []

@@ -103,7 +103,8 @@ def test_export_board_writes_the_firmware_and_it_compiles_strictly(tmp_path):
 def test_export_board_with_float_and_a_prefix_compiles(tmp_path):
     out = tmp_path / "fw"
     r = runner.invoke(app, ["export-c", "experiment", "--controller", "deadbeat", "--board",
-                            "--float", "--prefix", "arm_1", "--aim", "3000,1000", "-o", str(out)])
+                            "--float", "--prefix", "arm_1", "--target", "3000,1000", "-o",
+                            str(out)])
     assert r.exit_code == 0, r.output
     run = subprocess.run(["make", "-C", str(out), "board-host", "board-check"],
                          capture_output=True, text=True, timeout=300)
@@ -337,7 +338,7 @@ def boards(request):
 def _python_closed_loop(url, model, *, target, steps, window, tol=25.0, rate_tol=2.0):
     """The exported controller's Python counterpart run by the host, sample by sample."""
     ctrl = CountsController(board_controller(model, controller="deadbeat", umax=[1300.0]),
-                            aim=target)
+                            target=target)
     calm = 0
 
     def policy(k, x):

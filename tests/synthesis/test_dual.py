@@ -185,8 +185,8 @@ def test_every_horizon_decision_is_proven(setups, name, seed, magnitude):
     R = dual.targets(e / dual.x_scale)
     found = dual.search(R)
     if found.horizon is None:
-        assert found.lower > dual.horizon
-        assert not lp_reachable(model, c.umax, e, dual.horizon)
+        assert found.lower > dual.qp_horizon
+        assert not lp_reachable(model, c.umax, e, dual.qp_horizon)
         return
     assert found.proven_minimal
     assert lp_reachable(model, c.umax, e, found.horizon)
@@ -369,10 +369,30 @@ def test_bad_arguments_are_model_errors():
 
     A, B = np.eye(2), np.ones((2, 1))
     with pytest.raises(ModelError, match="A must be 3x3"):
-        SaturatingDual(A, np.ones((3, 1)), [1.0], horizon=4)
+        SaturatingDual(A, np.ones((3, 1)), [1.0], qp_horizon=4)
     with pytest.raises(ModelError, match="umax must be positive and finite"):
-        SaturatingDual(A, B, [0.0], horizon=4)
+        SaturatingDual(A, B, [0.0], qp_horizon=4)
     with pytest.raises(ModelError, match="umax must be one number or 1"):
-        SaturatingDual(A, B, [1.0, 2.0], horizon=4)
+        SaturatingDual(A, B, [1.0, 2.0], qp_horizon=4)
     with pytest.raises(ModelError, match="horizon must be a positive whole number"):
-        SaturatingDual(A, B, 1.0, horizon=0)
+        SaturatingDual(A, B, 1.0, qp_horizon=0)
+
+
+def test_the_old_horizon_keyword_warns_and_builds_the_same_problem():
+    from deadbeat.errors import ArgumentError
+
+    m = load_model("experiment")
+    new = SaturatingDual(m.A, m.B, [1300.0], qp_horizon=24, index=4)
+    with pytest.warns(DeprecationWarning, match="horizon= is deprecated: use qp_horizon="):
+        old = SaturatingDual(m.A, m.B, [1300.0], horizon=24, index=4)
+    assert old.qp_horizon == new.qp_horizon == 24
+    np.testing.assert_array_equal(old.rows, new.rows)
+    np.testing.assert_array_equal(old.pivot_floor, new.pivot_floor)
+    R = new.targets(np.array([-30.0, -10.0, 0.0, 0.0]) / new.x_scale)
+    assert old.search(R).horizon == new.search(R).horizon
+    with pytest.warns(DeprecationWarning, match="use qp_horizon"):
+        assert new.horizon == 24
+    with pytest.raises(ArgumentError, match="give qp_horizon= only"):
+        SaturatingDual(m.A, m.B, [1300.0], qp_horizon=24, horizon=12)
+    with pytest.raises(ArgumentError, match="qp_horizon .* is required"):
+        SaturatingDual(m.A, m.B, [1300.0])

@@ -325,7 +325,7 @@ def test_rig_step_reproduces_python_rig_controller_on_a_logged_run(experiment, t
     else:  # bang-bang on the asymmetric DAC range
         assert {-2048, 2047} <= set(logged.tolist())
     r = export_c(experiment, gain=G, umax=np.inf, out_dir=tmp_path / "out", use_float=use_float)
-    assert r.rig and r.umax is None and r.aim.tolist() == [0.0, 0.0]
+    assert r.rig and r.umax is None and r.target.tolist() == [0.0, 0.0]
     assert np.array_equal(r.gain, G)
     if law == "deadbeat":
         np.testing.assert_array_equal(G, deadbeat_gain(experiment.A, experiment.B).G)
@@ -339,7 +339,7 @@ def test_rig_step_reproduces_python_rig_controller_on_a_logged_run(experiment, t
         np.testing.assert_array_equal(dac, logged)  # sample by sample, exactly
     else:
         # single precision moves G x by at most its rounding bound: a DAC count or two
-        ref = CountsController(LinearFeedback(G), aim=[3000, 1000])
+        ref = CountsController(LinearFeedback(G), target=[3000, 1000])
         states = np.array([(ref.step(c), ref.state)[1] for c in counts[:-1]])
         slack = dot_bound(G, states, F32)[:, 0]
         assert np.all(np.abs(dac - logged) <= np.ceil(slack))
@@ -375,7 +375,7 @@ def test_rig_step_rounds_half_away_and_clamps(experiment, tmp_path, cc):
     r = export_c(model, gain=G, out_dir=tmp_path / "out", umax=2000.7)
     exe = build_harness(r, cc, tmp_path)
     counts = [[5, 0], [-5, 0], [1, 0], [-1, 0], [7000, 0], [-7000, 0], [3999, 0], [4003, 0]]
-    ref = CountsController(LinearFeedback(G, umax=2000.7), aim=[0, 0])
+    ref = CountsController(LinearFeedback(G, umax=2000.7), target=[0, 0])
     want = [int(ref.step(c)[0]) for c in counts]
     out = drive(exe, ["Q"] + [f"R {a} {b}" for a, b in counts])[1:]
     got = [int(o[1]) for o in out]

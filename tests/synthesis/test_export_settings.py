@@ -105,3 +105,33 @@ def test_the_command_line_takes_its_defaults_from_the_settings():
     base = ExportSettings()
     for name in ("prefix", "use_float", "mode"):
         assert defaults[name] == getattr(base, name), name
+
+
+def test_the_old_aim_keyword_warns_and_exports_the_same_target(experiment, tmp_path):
+    new = export_c(experiment, out_dir=tmp_path / "n", target=[3000.0, 1000.0])
+    with pytest.warns(DeprecationWarning, match="aim= is deprecated: use target="):
+        old = export_c(experiment, out_dir=tmp_path / "o", aim=[3000.0, 1000.0])
+    assert _folder(old) == _folder(new)
+    assert new.target.tolist() == [3000.0, 1000.0]
+    with pytest.warns(DeprecationWarning, match="ExportResult.aim is deprecated"):
+        assert old.aim.tolist() == new.target.tolist()
+    with pytest.raises(ArgumentError, match="give target= only"):
+        export_c(experiment, out_dir=tmp_path / "b", target=[1.0, 2.0], aim=[3.0, 4.0])
+
+
+def test_the_old_aim_keyword_of_counts_controller_warns_and_steps_the_same():
+    import numpy as np
+
+    from deadbeat.synthesis import CountsController, LinearFeedback
+
+    law = LinearFeedback([[-0.5, 0.0, -3.0, 0.0]], umax=1300)
+    new = CountsController(law, target=[3000, 1000])
+    with pytest.warns(DeprecationWarning, match="aim= is deprecated: use target="):
+        old = CountsController(law, aim=[3000, 1000])
+    counts = [[0, 0], [40, 10], [130, 45], [260, 99]]
+    np.testing.assert_array_equal([old.step(c) for c in counts], [new.step(c) for c in counts])
+    with pytest.warns(DeprecationWarning, match="CountsController.aim is deprecated"):
+        old.aim = [10.0, 0.0]
+    np.testing.assert_array_equal(old.target, [10.0, 0.0])
+    with pytest.raises(ArgumentError, match="target .* is required"):
+        CountsController(law)
