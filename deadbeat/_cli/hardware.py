@@ -7,10 +7,14 @@ is a pyserial URL: ``socket://127.0.0.1:PORT`` reaches ``deadbeat rig emulate``,
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import inspect
 import math
 import signal
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import typer
@@ -98,6 +102,92 @@ MOVE_TRAJECTORY_OPTION = typer.Option(
     False, "--trajectory", help="With --json: include the move's trajectory (counts and "
     "commands per sample, as --csv)."
 )
+
+
+#: Every rig command's options of the link to the rig, by parameter: its type and option.
+#: ``port``, ``config`` and ``dt`` stand where the command's ``link`` parameter is; the
+#: loop's options just before ``--force``, so that every command lists them alike.
+_LINK_OPTIONS = {
+    "port": (str, PORT_OPTION),
+    "config": (Path, CONFIG_OPTION),
+    "dt": (float, RIG_DT_OPTION),
+}
+_LOOP_OPTIONS = {
+    "realtime": (bool, REALTIME_OPTION),
+    "max_overruns": (int, OVERRUNS_OPTION),
+    "timeout": (float, TIMEOUT_OPTION),
+    "retries": (int, RETRIES_OPTION),
+    "watchdog": (float, WATCHDOG_OPTION),
+    "top_speed": (float, TOP_SPEED_OPTION),
+}
+
+
+@dataclass(frozen=True)
+class RigLink:
+    """The options every rig command shares: which rig, and how its link and loop run."""
+
+    port: str | None
+    config: Path | None
+    dt: float
+    realtime: bool
+    timeout: float
+    retries: int
+    watchdog: float | None
+    top_speed: float | None
+    max_overruns: int = OVERRUNS_OPTION.default
+
+    def opened(self) -> contextlib.AbstractContextManager:
+        """The rig, open for one procedure (:func:`_on_rig`: Ctrl-C exits 130)."""
+        return _on_rig(lambda: open_rig(
+            self.port, config=self.config, dt=self.dt, timeout=self.timeout,
+            retries=self.retries, max_overruns=self.max_overruns, watchdog=self.watchdog,
+            top_speed=self.top_speed))
+
+
+@dataclass(frozen=True)
+class _LinkOptionsHere:
+    """The default of a command's ``link: RigLink`` parameter: the rig options stand there."""
+
+    overruns: bool = True  # whether the command has --max-overruns
+
+
+#: ``link: RigLink = RIG_LINK``: the command takes the rig options; ``RIG_LINK_NO_OVERRUNS``
+#: without ``--max-overruns`` (a session sets its runs' own).
+RIG_LINK = _LinkOptionsHere()
+RIG_LINK_NO_OVERRUNS = _LinkOptionsHere(overruns=False)
+
+
+def with_rig_link(fn: Callable) -> Callable:
+    """A rig command whose ``link`` parameter stands for the rig options and receives them.
+
+    typer sees the options themselves (``--port``, ``--config``, ``--dt`` where ``link`` is,
+    ``--realtime`` ... ``--top-speed`` just before ``--force``); the command gets one
+    :class:`RigLink`.
+    """
+    sig = inspect.signature(fn, eval_str=True)
+    marker = sig.parameters["link"].default
+    loop = {k: v for k, v in _LOOP_OPTIONS.items() if marker.overruns or k != "max_overruns"}
+
+    def expanded(group):
+        return [inspect.Parameter(name, inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                                  default=option, annotation=kind)
+                for name, (kind, option) in group.items()]
+
+    params = []
+    for name, param in sig.parameters.items():
+        if name == "force":
+            params += expanded(loop)
+        params += expanded(_LINK_OPTIONS) if name == "link" else [param]
+    names = [*_LINK_OPTIONS, *loop]
+
+    @functools.wraps(fn)
+    def command(**kwargs):
+        link = RigLink(**{name: kwargs.pop(name) for name in names})
+        return fn(link=link, **kwargs)
+
+    command.__signature__ = sig.replace(parameters=params)
+    command.__annotations__ = {p.name: p.annotation for p in params}
+    return command
 
 
 def _reporter(bar):
@@ -312,11 +402,10 @@ def emulate(
 
 @rig_app.command("test-run")
 @cli_errors
+@with_rig_link
 def test_run_cmd(
     output: Path = typer.Option(..., "-o", "--output", help="The log file to write (CSV)."),
-    port: str = PORT_OPTION,
-    config: Path = CONFIG_OPTION,
-    dt: float = RIG_DT_OPTION,
+    link: RigLink = RIG_LINK,
     excitation: str = typer.Option(
         _TEST_RUN.excitation, "--excitation",
         help="override: the paper's run (pre-move, override steps, PD law); prbs or chirp: a "
@@ -346,12 +435,6 @@ def test_run_cmd(
     samples: int = typer.Option(_TEST_RUN.samples, "--samples",
                                 help=f"Logged samples with the override excitation (2 to "
                                 f"{MAX_RUN_SAMPLES:,})."),
-    realtime: bool = REALTIME_OPTION,
-    max_overruns: int = OVERRUNS_OPTION,
-    timeout: float = TIMEOUT_OPTION,
-    retries: int = RETRIES_OPTION,
-    watchdog: float = WATCHDOG_OPTION,
-    top_speed: float = TOP_SPEED_OPTION,
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -365,22 +448,20 @@ def test_run_cmd(
     # only the command line's own bounds
     at_most(samples, "--samples", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
     if duration is not None:
-        _run_samples(duration, dt, "--duration")
+        _run_samples(duration, link.dt, "--duration")
     at_most(override_steps, "--override-steps", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
-    _run_samples(premove_time, dt, "--premove-time")
-    at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
+    _run_samples(premove_time, link.dt, "--premove-time")
+    at_most(link.max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
     if output.exists() and not force:
         raise FileExistsError(f"{output} exists; pass --force to overwrite it")
-    with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
-                                  max_overruns=max_overruns, watchdog=watchdog,
-                                  top_speed=top_speed)) as rig, \
+    with link.opened() as rig, \
             progress("test run", quiet=as_json, auto_refresh=False) as bar, \
             _options_named(TEST_RUN_OPTIONS):
         run = test_run(rig, output, premove=premove, premove_time=premove_time,
                        override=override, override_steps=override_steps, target=aim,
                        gains=pd_gains,
-                       samples=samples, force=force, realtime=realtime or None,
-                       max_overruns=max_overruns, excitation=excitation,
+                       samples=samples, force=force, realtime=link.realtime or None,
+                       max_overruns=link.max_overruns, excitation=excitation,
                        duration=duration, umax=umax, travel=travel, progress=_reporter(bar))
     belt = run.belt_mode
     data = {"log": str(run.path), "rows": run.rows, "dt": run.meta["dt"],
@@ -409,22 +490,15 @@ def test_run_cmd(
 
 @rig_app.command("identify")
 @cli_errors
+@with_rig_link
 def identify_cmd(
     output: Path = typer.Option(..., "-o", "--output",
                                 help="The model JSON to write (with its friction and backlash)."),
     log: Path = typer.Option(None, "--log", help="The test run's log (default: OUTPUT with "
                              ".test.csv)."),
-    port: str = PORT_OPTION,
-    config: Path = CONFIG_OPTION,
-    dt: float = RIG_DT_OPTION,
+    link: RigLink = RIG_LINK,
     umax: float = typer.Option(RIG_UMAX, "--umax", help="The rig's command limit (torque "
                                "saturation), DAC counts: no test command exceeds it."),
-    realtime: bool = REALTIME_OPTION,
-    max_overruns: int = OVERRUNS_OPTION,
-    timeout: float = TIMEOUT_OPTION,
-    retries: int = RETRIES_OPTION,
-    watchdog: float = WATCHDOG_OPTION,
-    top_speed: float = TOP_SPEED_OPTION,
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -435,18 +509,16 @@ def identify_cmd(
     """
     from ..hardware import identify_rig
 
-    at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
+    at_most(link.max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
     log_path = output.with_suffix(".test.csv") if log is None else log
     for path in (output, log_path):
         if path.exists() and not force:
             raise FileExistsError(f"{path} exists; pass --force to overwrite it")
-    with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
-                                  max_overruns=max_overruns, watchdog=watchdog,
-                                  top_speed=top_speed)) as rig, \
+    with link.opened() as rig, \
             progress("nonlinearity test run", quiet=as_json, auto_refresh=False) as bar, \
             _options_named({"umax": "--umax"}):
         res = identify_rig(rig, output, log=log_path, umax=umax, force=force,
-                           realtime=realtime or None, max_overruns=max_overruns,
+                           realtime=link.realtime or None, max_overruns=link.max_overruns,
                            progress=_reporter(bar))
     data = {"model": str(output), "log": str(log_path), **res.summary()}
 
@@ -468,6 +540,7 @@ def identify_cmd(
 
 @rig_app.command("move")
 @cli_errors
+@with_rig_link
 def move_cmd(
     target: str = typer.Option(..., "--target", help="Aim point 'motor,load' in counts from "
                                "the start (counters zeroed first)."),
@@ -481,9 +554,7 @@ def move_cmd(
                                    "friction compensation and backlash take-up)."),
     duration: float = typer.Option(_MOVE.duration, "--duration", help="Longest run, s (at most "
                                    f"{MAX_RUN_SAMPLES:,} samples)."),
-    port: str = PORT_OPTION,
-    config: Path = CONFIG_OPTION,
-    dt: float = RIG_DT_OPTION,
+    link: RigLink = RIG_LINK,
     tol: float = typer.Option(_MOVE.tol, "--tol",
                               help="Settled: position errors within this, counts."),
     umax: float = typer.Option(
@@ -510,12 +581,6 @@ def move_cmd(
                                  help="Soft travel limit, counts either side of the start."),
     csv: Path = MOVE_CSV_OPTION,
     trajectory: bool = MOVE_TRAJECTORY_OPTION,
-    realtime: bool = REALTIME_OPTION,
-    max_overruns: int = OVERRUNS_OPTION,
-    timeout: float = TIMEOUT_OPTION,
-    retries: int = RETRIES_OPTION,
-    watchdog: float = WATCHDOG_OPTION,
-    top_speed: float = TOP_SPEED_OPTION,
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -535,10 +600,10 @@ def move_cmd(
     pd_gains = _parse_gains(gains)
     # the procedure checks its options and the model against the rig (ArgumentError, exit
     # 2, before the rig moves); here only the command line's own bounds and files
-    _run_samples(duration, dt, "--duration")
-    at_most(max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
+    _run_samples(duration, link.dt, "--duration")
+    at_most(link.max_overruns, "--max-overruns", MAX_RUN_SAMPLES, "MAX_RUN_SAMPLES")
     at_most(horizon, "--horizon", MAX_SEQUENCE_STEPS, "the longest sequence, samples")
-    if on_board and (port in (None, "", "sim")):
+    if on_board and (link.port in (None, "", "sim")):
         raise BadInput("--on-board needs a board or the emulator (--port URL)")
     m = resolve_model(model) if model is not None else None
     for path in (output, csv):
@@ -547,16 +612,14 @@ def move_cmd(
     if csv is not None and output is not None and csv.resolve() == output.resolve():
         raise BadInput(f"--csv and --output name the same file {csv}; give two files (the "
                        "log has the loop's timing, the CSV the trajectory)")
-    with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout, retries=retries,
-                                  max_overruns=max_overruns, watchdog=watchdog,
-                                  top_speed=top_speed)) as rig, \
+    with link.opened() as rig, \
             progress(f"{controller} move", quiet=as_json, auto_refresh=False) as bar, \
             _options_named(MOVE_OPTIONS):
         res = move(rig, m, target=aim, controller=controller, duration=duration, log=output,
                    force=force, tol=tol, umax=umax, shaper=shaper, travel=travel,
                    horizon=horizon, mode=mode, gains=pd_gains,
-                   realtime=realtime or None, max_overruns=max_overruns, on_board=on_board,
-                   progress=_reporter(bar))
+                   realtime=link.realtime or None, max_overruns=link.max_overruns,
+                   on_board=on_board, progress=_reporter(bar))
     data = res.summary()
     if trajectory:
         data["trajectory"] = trajectory_json(res.counts, res.commands, res.timing.dt)
@@ -571,7 +634,7 @@ def move_cmd(
 
     def human(con):
         if res.settled_step is not None:
-            how = f"settled at step {res.settled_step} ({res.settled_step * dt:.3f} s)"
+            how = f"settled at step {res.settled_step} ({res.settled_step * link.dt:.3f} s)"
         elif res.limit_cycle:
             how = "did not settle: sustained oscillation (limit cycle)"
         else:
@@ -594,22 +657,16 @@ def move_cmd(
 
 @rig_app.command("session")
 @cli_errors
+@with_rig_link
 def session_cmd(
     output: Path = typer.Option(..., "-o", "--output", help="Folder for logs, model, report."),
-    port: str = PORT_OPTION,
-    config: Path = CONFIG_OPTION,
-    dt: float = RIG_DT_OPTION,
+    link: RigLink = RIG_LINK_NO_OVERRUNS,
     target: str = typer.Option(_csv(SESSION_TARGET), "--target",
                                help="Verification moves' aim 'motor,load', counts."),
     duration: float = typer.Option(SESSION_MOVE_DURATION, "--duration",
                                    help="Longest verification move, s "
                                    f"(at most {MAX_RUN_SAMPLES:,} samples)."),
     umax: float = typer.Option(RIG_UMAX, "--umax", help="The rig's real command limit, DAC."),
-    realtime: bool = REALTIME_OPTION,
-    timeout: float = TIMEOUT_OPTION,
-    retries: int = RETRIES_OPTION,
-    watchdog: float = WATCHDOG_OPTION,
-    top_speed: float = TOP_SPEED_OPTION,
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
@@ -621,16 +678,14 @@ def session_cmd(
     from ..hardware import MoveAborted, session
 
     aim = _parse_target(target)
-    _run_samples(duration, dt, "--duration")
+    _run_samples(duration, link.dt, "--duration")
     aborted = None
-    with _on_rig(lambda: open_rig(port, config=config, dt=dt, timeout=timeout,
-                                  retries=retries, watchdog=watchdog,
-                                  top_speed=top_speed)) as rig, \
+    with link.opened() as rig, \
             progress("session", quiet=as_json, auto_refresh=False) as bar, \
             _options_named({"duration": "--duration", "umax": "--umax", "target": "--target"}):
         try:
             res = session(rig, output, target=aim, duration=duration, umax=umax, force=force,
-                          realtime=realtime or None, progress=_reporter(bar))
+                          realtime=link.realtime or None, progress=_reporter(bar))
         except MoveAborted as exc:
             if exc.result is None:
                 raise
