@@ -7,6 +7,7 @@ import shlex
 
 import typer
 
+from ..synthesis import EXPORT_CONTROLLERS, MODES, SEQUENCE_METHODS, ExportSettings
 from .common import (
     DT_OPTION,
     FORCE_OPTION,
@@ -16,14 +17,14 @@ from .common import (
     cli_errors,
     emit,
     parse_vector,
+    renamed_option,
     resolve_model,
 )
 
 __all__ = ["register"]
 
-_CONTROLLERS = ("deadbeat", "saturating", "sequence", "rig")
-_METHODS = ("deadbeat", "min-norm", "minimax", "min-time")
-_MODES = ("robust", "time-optimal")
+#: export_c's defaults (``deadbeat export-c`` takes its option defaults from them).
+_EXPORT = ExportSettings()
 _PLANTS = ("linear", "nonlinear")
 
 
@@ -80,11 +81,12 @@ def export_c_command(
         help="Initial error x(0) - x_target, comma-separated: the sequence's and the example's.",
     ),
     prefix: str = typer.Option(
-        "deadbeat_controller", "--prefix",
+        _EXPORT.prefix, "--prefix",
         help="C name NAME (NAME_step, NAME.h); sanitized into an identifier.",
     ),
     use_float: bool = typer.Option(
-        False, "--float", help="float instead of double everywhere (no double-precision FPU)."
+        _EXPORT.use_float, "--float",
+        help="float instead of double everywhere (no double-precision FPU).",
     ),
     method: str = typer.Option(
         None, "--method",
@@ -93,23 +95,25 @@ def export_c_command(
     ),
     steps: int = typer.Option(None, "--steps", help="Sequence horizon for min-norm and minimax."),
     mode: str = typer.Option(
-        "robust", "--mode", help="Saturating controller preset: robust or time-optimal."
+        _EXPORT.mode, "--mode", help="Saturating controller preset: robust or time-optimal."
     ),
     rig: bool = typer.Option(
         None, "--rig/--no-rig",
         help="Write NAME_rig_step (encoder counts in, DAC counts out); default when the "
         "model's states are counts.",
     ),
-    aim: str = typer.Option(
-        None, "--aim", help="Default aim point of the rig step, counts, one per position."
+    target: str = typer.Option(
+        None, "--target", help="Default target of the rig step, counts, one per position."
     ),
+    aim: str = typer.Option(None, "--aim", hidden=True, help="Old name of --target."),
     plant: str = typer.Option(
         "linear", "--plant",
         help="NAME_plant_step: linear (x+ = A x + B u) or nonlinear (the energy model, for "
         "hardware-in-the-loop tests).",
     ),
     example_steps: int = typer.Option(
-        None, "--example-steps", help="Samples example_main runs (default 60)."
+        None, "--example-steps",
+        help=f"Samples example_main runs (default {_EXPORT.example_steps}).",
     ),
     board: bool = typer.Option(
         False, "--board",
@@ -124,9 +128,9 @@ def export_c_command(
     """Write the controller as a self-contained folder of C99 (NAME.c, NAME.h, Makefile, ...)."""
     from ..synthesis import export_c
 
-    choice(controller, "--controller", _CONTROLLERS)
-    choice(method, "--method", _METHODS)
-    choice(mode, "--mode", _MODES)
+    choice(controller, "--controller", EXPORT_CONTROLLERS)
+    choice(method, "--method", SEQUENCE_METHODS)
+    choice(mode, "--mode", MODES)
     choice(plant, "--plant", _PLANTS)
     if steps is not None and steps < 1:
         raise BadInput(f"--steps must be a positive integer, got {steps}")
@@ -136,7 +140,7 @@ def export_c_command(
     e0 = parse_vector(x0, "--x0", m.n)
     if controller == "sequence" and e0 is None:
         raise BadInput("--controller sequence needs --x0 (the initial error the tables are for)")
-    aim_v = parse_vector(aim, "--aim")
+    target_v = parse_vector(renamed_option(target, aim, "--target", "--aim"), "--target")
     mech = _mechanical(model, plant) if plant == "nonlinear" else None
     if board:
         from ..hardware import check_board_target
@@ -152,7 +156,7 @@ def export_c_command(
     r = export_c(
         m, controller=controller, out_dir=out, prefix=prefix, umax=_umax(umax, m.m), x0=e0,
         use_float=use_float, force=force, method=method, steps=steps, mode=mode, rig=rig,
-        aim=aim_v, mechanical=mech, example_steps=example_steps,
+        target=target_v, mechanical=mech, example_steps=example_steps,
     )
     data = {
         "out_dir": r.out_dir,
@@ -169,7 +173,8 @@ def export_c_command(
         "table": r.table,
         "x0": r.x0,
         "rig": r.rig,
-        "aim": r.aim,
+        "target": r.target,
+        "aim": r.target,  # the old name of "target", kept for scripts that read it
         "dac_range": list(r.dac_range),
         "plant": r.plant,
         "build_command": r.build_command,
