@@ -723,7 +723,7 @@ def linear_bound_steps(rig: Rig, model, displacement: Sequence[float], umax: flo
         return 0, source
     H = 64
     while H <= MAX_BOUND_STEPS:
-        dual = SaturatingDual(A, B, [float(umax)], horizon=H, index=A.shape[0])
+        dual = SaturatingDual(A, B, [float(umax)], qp_horizon=H, index=A.shape[0])
         found = dual.search(dual.targets(x0 / dual.x_scale), budget=10 * H)
         if found.horizon is not None:
             return int(found.horizon), source
