@@ -12,13 +12,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from importlib import resources
-from string import Template
 
 import numpy as np
 
 from ..errors import ExportError
 from ._export_names import c_array, c_number
+from ._export_templates import render
 
 __all__ = ["RigControllerParts", "rig_controller_parts", "RIG_STATUS_CODES"]
 
@@ -26,20 +25,6 @@ __all__ = ["RigControllerParts", "rig_controller_parts", "RIG_STATUS_CODES"]
 RIG_STATUS_CODES = {"ok": 0, "drive": 1, "transit": 2, "brake": 3, "settle": 4, "hold": 5,
                     "solver-failed": 6}
 
-_HEADER = """
-/* The rig controller's status after each ${P}_step (${P}_status). */
-#define ${P}_HAS_STATUS 1
-#define ${P}_STATUS_OK 0            /* reset, no step yet */
-#define ${P}_STATUS_DRIVE 1         /* tracking the plan, motor side on the driving flank */
-#define ${P}_STATUS_TRANSIT 2       /* the motor side crosses the backlash gap (feedback off) */
-#define ${P}_STATUS_BRAKE 3         /* tracking on the braking flank (the feedback never pushes) */
-#define ${P}_STATUS_SETTLE 4        /* the plan has ended; tracking until at rest */
-#define ${P}_STATUS_HOLD 5          /* at rest: the command is held at 0 */
-#define ${P}_STATUS_SOLVER_FAILED 6 /* the error was not finite: command 0 */
-int ${P}_status(void);
-int ${P}_plan_steps(void); /* the plan's horizon of the current move (0: none yet) */
-int ${P}_reversal(void);   /* the sample of the predicted mesh reversal (-1: none) */
-"""
 
 
 @dataclass(frozen=True)
@@ -50,11 +35,6 @@ class RigControllerParts:
     header: str
     readme: str
     details: Mapping[str, object]
-
-
-def _template() -> str:
-    return (resources.files("deadbeat.synthesis") / "templates" / "friction_step.c.in"
-            ).read_text(encoding="utf-8")
 
 
 def _controller(model, umax, controller):
@@ -97,7 +77,7 @@ def rig_controller_parts(model, umax, *, prefix: str, use_float: bool, controlle
     L = ctrl.motor_free.shape[0]
     if L != H + D + 2:
         raise ExportError("internal: the motor-row tables do not have HMAX + DZ + 2 rows")
-    body = Template(_template()).substitute(
+    body = render("friction_step.c.in",
         P=P,
         REAL="float" if use_float else "double",
         N1=ctrl.n + 1,
@@ -142,7 +122,7 @@ def rig_controller_parts(model, umax, *, prefix: str, use_float: bool, controlle
         SHAPER=arr(ctrl.shaper),
         GAIN=arr(ctrl.gain),
     )
-    header = Template(_HEADER).substitute(P=P)
+    header = render("friction_step.h.in", P=P)
     size = 4 if use_float else 8
     n1, r = ctrl.n + 1, ctrl.Ar.shape[0]
     rj = r + 1
