@@ -51,8 +51,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
+from .. import _linear
 from ..errors import ModelError
 from ._controller import saturate
 from ._dual import PIVOT_RTOL, _floored_cholesky_solve
@@ -289,25 +289,16 @@ def _belt_period_steps(A: np.ndarray) -> float:
 def _rigid_split(A: np.ndarray, dt: float):
     """The model without its lightly damped modes: ``(A_r, T_r, E_r)``, ``x_r = T_r x``.
 
-    ``E_r`` embeds a rigid-part state back (``T_r E_r = I``). The split is the ordered
-    real Schur form of :func:`~deadbeat.synthesis.rigid_body_part`.
+    ``E_r`` embeds a rigid-part state back (``T_r E_r = I``). The split is
+    :func:`~deadbeat.synthesis.rigid_body_part`'s (the shared ordered Schur + Sylvester
+    split, :func:`deadbeat._linear.modal_split`, with the shaper's choice of modes).
     """
-    from ._shaping import MAX_DAMPING, RIGID_TOL
+    from ._shaping import MAX_DAMPING, _is_shaped
 
-    def flexible(re, im):
-        lam = complex(re, im)
-        if abs(lam.imag) < RIGID_TOL or abs(lam - 1) < RIGID_TOL or lam == 0:
-            return False
-        s = np.log(lam) / dt
-        return -s.real / abs(s) < MAX_DAMPING
-
-    T, Z, r = scipy.linalg.schur(A, output="real", sort=lambda re, im: not flexible(re, im))
-    if r == A.shape[0]:
+    split = _linear.modal_split(A, lambda lam: _is_shaped(lam, dt, MAX_DAMPING))
+    if split.r == A.shape[0]:
         raise ModelError("the model has no lightly damped (belt) mode to split off")
-    X = scipy.linalg.solve_sylvester(T[:r, :r], -T[r:, r:], -T[:r, r:])
-    Tr = np.hstack([np.eye(r), -X]) @ Z.T
-    Er = Z[:, :r]
-    return T[:r, :r], Tr, Er
+    return split.kept, split.to_kept, split.left[:, :split.r]
 
 
 class FrictionBacklashController:
