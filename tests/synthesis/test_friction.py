@@ -354,6 +354,6 @@ def test_the_rig_controller_is_double_precision_only(rig_model, tmp_path):
 
 
 def test_counts_controller_runs_it_from_raw_counts(rig_model):
-    c = CountsController(FrictionBacklashController(rig_model, umax=1300), aim=[3000, 1000])
+    c = CountsController(FrictionBacklashController(rig_model, umax=1300), target=[3000, 1000])
     c.reset()
     assert abs(int(c.step([0, 0])[0])) <= 1300
