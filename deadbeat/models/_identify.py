@@ -152,6 +152,8 @@ class IdentificationResult:
         That limit (from the log's ``umax`` or the argument), or None.
     duplicates : tuple of int
         Rows that repeat the row before exactly while the plant moved.
+    late : tuple of int
+        Rows the log marks late (its ``late`` column): left out, their runs split there.
     offset : (n,) ndarray or None
         With ``offset``: the fitted constant term ``c`` of every equation.
     fit : (n,) ndarray
@@ -197,6 +199,7 @@ class IdentificationResult:
     clipped: int = 0
     umax: np.ndarray | None = None
     duplicates: tuple[int, ...] = ()
+    late: tuple[int, ...] = ()
     offset: np.ndarray | None = None
     _data: _Data | None = field(default=None, repr=False)
     _repairs: tuple = field(default=(), repr=False)
@@ -283,6 +286,7 @@ class IdentificationResult:
             "umax": None if self.umax is None else self.umax.tolist(),
             "clipped_inputs": self.clipped,
             "duplicated_rows": list(self.duplicates),
+            "late_rows": list(self.late),
             "offset": None if self.offset is None else self.offset.tolist(),
             "target": self.target,
             "coordinates": "error" if self.target is not None else "absolute",
@@ -515,6 +519,12 @@ def identify(
                                rigid_body=d.npos > 0 or v_used is not None,
                                imposed_one=v_used is not None)
     notes += excitation_warnings(d.inputs, rse, excitation)
+    if d.late:
+        notes.append(
+            f"data row(s) {_row_list(d.late)} were sampled late (the log's 'late' column: the "
+            "host missed the rig's tick, so the command before was held longer than one "
+            "period): left out, their runs split there"
+        )
     if d.duplicates:
         notes.append(
             f"data row(s) {_row_list(d.duplicates)} repeat the row before them exactly (every "
@@ -562,6 +572,7 @@ def identify(
         clipped=d.clipped,
         umax=d.umax,
         duplicates=d.duplicates,
+        late=d.late,
         offset=c_fit,
         _data=fitted_data if fitted_data is not None or not cells else d,
         _repairs=tuple(cells),

@@ -47,6 +47,7 @@ class _Data:
     umax: np.ndarray | None = None  # the actuator limit the inputs were clipped at
     clipped: int = 0  # input samples clipped
     duplicates: tuple[int, ...] = ()  # rows that repeat the row before while moving
+    late: tuple[int, ...] = ()  # rows sampled late (left out, their runs split there)
 
 
 def _names_arg(value: Any, what: str) -> list[str] | None:
@@ -86,6 +87,44 @@ def _split_runs(log: TestLog, run_column: str | None) -> list[np.ndarray]:
             )
         seen[value] = int(s)
     return [np.arange(s, e) for s, e in zip(starts, ends, strict=True)]
+
+
+#: The log column a rig's sample loop sets where a sample was taken after the board's tick
+#: (the host was busy): the previous command was held for more than one period.
+LATE_COLUMN = "late"
+
+
+def _late_rows(log: TestLog) -> np.ndarray:
+    """Data rows the log marks late (none if it has no ``late`` column)."""
+    if LATE_COLUMN not in log.columns:
+        return np.zeros(0, dtype=int)
+    flags = log.column(LATE_COLUMN)
+    bad = np.flatnonzero(~np.isin(flags, (0.0, 1.0)))
+    if bad.size:
+        raise IdentificationError(
+            f"{log.source or 'log'}: column '{LATE_COLUMN}' must be 0 or 1 (a rig's sample "
+            f"loop writes it), got {float(flags[bad[0]])!r} in data row(s) {_row_list(bad)}")
+    return np.flatnonzero(flags == 1.0)
+
+
+def _split_at(blocks: list[np.ndarray], late: np.ndarray) -> list[np.ndarray]:
+    """The runs with every late row left out and each run split there.
+
+    A late row ``k`` held the command ``u(k-1)`` for more than one period and
+    ``u(k)`` for less: neither transition into it nor out of it is the model's
+    (and with differenced positions the state after it spans the late interval:
+    that run starts one row later, as every run's first row does).
+    """
+    late_set = set(int(r) for r in late)
+    out = []
+    for rows in blocks:
+        cut = [i for i, r in enumerate(rows) if int(r) in late_set]
+        start = 0
+        for i in cut + [len(rows)]:
+            if i > start:
+                out.append(rows[start:i])
+            start = i + 1
+    return out
 
 
 def _row_list(rows: Sequence[int] | np.ndarray, limit: int = 12) -> str:
@@ -149,12 +188,16 @@ def _prepare(
         Xall = log.select(xcols)
         Uall = log.select(inputs_n)
         row_blocks = _split_runs(log, run_column)
+        late_rows = _late_rows(log)
+        if late_rows.size:
+            row_blocks = _split_at(row_blocks, late_rows)
         blocks = [(Xall[r], Uall[r], r) for r in row_blocks]
         if dt is None:
             dt = meta.get("dt")
     else:
         source = "data"
         meta = {}
+        late_rows = np.zeros(0, dtype=int)
         if run_column is not None:
             raise IdentificationError("run_column applies to a log; give arrays as a list of "
                                       "(X, U) runs instead")
@@ -282,7 +325,7 @@ def _prepare(
             continue
         runs.append(_make_run(X, U, rows, npos, tvec))
     return _Data(tuple(runs), state_names, tuple(inputs_n), npos, dt, tvec, source, meta,
-                 limits, clipped, tuple(duplicates))
+                 limits, clipped, tuple(duplicates), tuple(int(r) for r in late_rows))
 
 
 def _make_run(raw: np.ndarray, Uraw: np.ndarray, raw_rows: np.ndarray, npos: int,

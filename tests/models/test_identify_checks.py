@@ -235,3 +235,53 @@ def test_the_standard_errors_of_a_mode_are_its_spread():
         se_d.append(m.damping_se)
     assert np.std(periods) == pytest.approx(np.mean(se_p), rel=0.2)
     assert np.std(dampings) == pytest.approx(np.mean(se_d), rel=0.2)
+
+
+# ------------------------------------------------------------------------------ late samples
+def _late_run(late_at, U, x0=(0.0, 0.0, 20.0, 6.7)):
+    """Positions of DIFFERENCED under ``U``, where each sample in ``late_at`` was taken one
+    period late by a host-paced loop: the command before it acted for two periods, and the
+    loop, catching up with its schedule, took the next sample at once (the sample loop's
+    ``late`` case), so that no model explains the transitions around it."""
+    x = np.asarray(x0, dtype=float)
+    P = [x[:2].copy()]
+    for k in range(U.size - 1):
+        if k not in late_at:  # a late sample's command acts for no time before the next
+            x = DIFFERENCED.A @ x + DIFFERENCED.B[:, 0] * U[k]
+            if k + 1 in late_at:
+                x = DIFFERENCED.A @ x + DIFFERENCED.B[:, 0] * U[k]  # held a period longer
+        P.append(x[:2].copy())
+    return np.array(P)
+
+
+def test_late_samples_are_left_out_and_their_runs_split():
+    U = prbs(81, amplitude=448.0, seed=5).values[:, 0]
+    late_at = {20, 45}
+    P = _late_run(late_at, U)
+    n = P.shape[0]
+    late = np.zeros(n)
+    for r in late_at:
+        late[r] = 1.0
+    rows = np.c_[P, U[:n], late]
+    flagged = TestLog(["motor", "load", "dac", "late"], rows, META, source="busy.csv")
+    with pytest.warns(IdentificationWarning, match=r"busy.csv: data row\(s\) 20, 45 were "
+                      r"sampled late .* left out, their runs split there"):
+        res = identify(flagged)
+    assert res.late == (20, 45)
+    assert res.summary()["late_rows"] == [20, 45]
+    # every transition left is the model's: the fit is exact
+    np.testing.assert_allclose(res.model.A, DIFFERENCED.A, atol=1e-8)
+    np.testing.assert_allclose(res.model.B, DIFFERENCED.B, atol=1e-10)
+    # the same log read without its late column: the held commands bias the fit
+    blind = quiet_identify(TestLog(["motor", "load", "dac"], rows[:, :3], META))
+    assert blind.late == ()
+    assert np.abs(blind.model.B - DIFFERENCED.B).max() > 1e-3 * np.abs(DIFFERENCED.B).max()
+
+
+def test_a_late_column_that_is_not_a_flag_is_refused():
+    U = prbs(41, amplitude=448.0, seed=3).values[:, 0]
+    rows = np.c_[run_of(EXPERIMENT, U), np.r_[U, 0], np.zeros(42)]
+    rows[7, 3] = 2.0
+    with pytest.raises(IdentificationError, match=r"bad.csv: column 'late' must be 0 or 1 .* "
+                       r"got 2.0 in data row\(s\) 7"):
+        identify(TestLog(["motor", "load", "dac", "late"], rows, META, source="bad.csv"))
