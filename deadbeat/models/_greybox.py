@@ -226,8 +226,19 @@ def _parameter_expressions(mech: MechanicalModel, free: Sequence[str]):
         table.update(choice.get("parameters", {}))
     symbols = {n: sympy.Symbol(n, real=True) for n in free}
     exprs: dict[str, Any] = {}
+    plain: dict[str, Any] = {}  # each parameter as its own symbol: which ones a value uses
     for name, value in table.items():
+        used = parse_expression(_number_text(value), plain, path=str(source),
+                                field=f"parameters.{name}").free_symbols
+        plain[name] = sympy.Symbol(name, real=True)
         if name in symbols:
+            if used:
+                # freed, it would stop following the parameters it is written in, and the
+                # fit's parameters would no longer satisfy the file's own equation
+                raise IdentificationError(
+                    f"{source}: parameter {name} is derived ({name} = {value}): free the "
+                    f"parameter(s) it is written in ({', '.join(sorted(map(str, used)))}) "
+                    "instead")
             exprs[name] = symbols[name]
             continue
         exprs[name] = parse_expression(_number_text(value), exprs, path=str(source),
@@ -458,7 +469,8 @@ def identify_greybox(
         The energy-model file (``docs/model-format.md``), e.g. ``"rig-joint"``.
     free : sequence of str or comma-separated str
         The parameters to fit; the others keep the file's values, and those
-        derived from a free one follow it.
+        derived from a free one follow it. A derived parameter (one written in
+        others) cannot be freed itself.
     scale : mapping of str to float, optional
         Per log column, the factor to the file's unit: ``file = scale * log``
         (for a file in radians and newton-metres fed a log in counts; the sign
@@ -486,7 +498,8 @@ def identify_greybox(
     Raises
     ------
     IdentificationError
-        A free parameter that is not in the file, a log column that is not a
+        A free parameter that is not in the file or is derived from others,
+        a log column that is not a
         coordinate or input of the file (or an input of the file the log does
         not have), a parameter the log cannot determine (a rank-deficient
         Jacobian; the parameters involved are named), a bad scale; and

@@ -242,7 +242,7 @@ def test_grey_box_from_the_command_line(rig_log, tmp_path):
 
 @pytest.mark.parametrize("args, code, text", [
     (["--model", "rig-joint", "--free", "k,zeta"], 2, "no parameter named zeta to free"),
-    (["--model", "rig-joint", "--free", "k,c,J1,J2,b1,b2,kt"], 2,
+    (["--model", "rig-joint", "--free", "k,c,Jm,J2,b1,b2,kt"], 2,
      "cannot determine parameter(s)"),
     (["--model", "rig-joint"], 2, "--model and --free go together"),
     (["--free", "k"], 2, "--model and --free go together"),

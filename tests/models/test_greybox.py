@@ -173,13 +173,26 @@ def test_a_free_parameter_that_is_not_in_the_file():
         fit((P, U), free="k,k")
 
 
+def test_a_derived_parameter_cannot_be_freed():
+    """J1 = Jm + Jp: freed, J1 would leave the file's own equation (the fit's parameters
+    would no longer add up); the error names what to free instead. Freeing Jm moves J1."""
+    P, U = simulated(BASE, np.random.default_rng(7))
+    with pytest.raises(IdentificationError, match=r"rig_joint.toml: parameter J1 is derived "
+                       r"\(J1 = Jm \+ Jp\): free the parameter\(s\) it is written in \(Jm, Jp\)"):
+        fit((P, U), free="k,J1")
+    res = fit((P, U), free="k,Jm")
+    assert res.parameters["J1"] == pytest.approx(res.parameters["Jm"] + BASE.parameters["Jp"],
+                                                 rel=1e-12)
+    assert res.parameters["Jp"] == BASE.parameters["Jp"]
+
+
 def test_a_parameter_the_log_cannot_determine_is_named():
     """Inertias, stiffness, damping and the torque constant all free: one common scale of
     them leaves the motion unchanged; the Jacobian is rank deficient."""
     P, U = simulated(BASE, np.random.default_rng(8))
     with pytest.raises(IdentificationError, match=r"cannot determine parameter\(s\) .*kt.* "
                        r"separately \(rank-deficient Jacobian"):
-        fit((P, U), free=("k", "c", "J1", "J2", "b1", "b2", "kt"))
+        fit((P, U), free=("k", "c", "Jm", "J2", "b1", "b2", "kt"))
     # the pulley radii with the belt's stiffness and damping: only k r^2 and c r^2 matter
     with pytest.raises(IdentificationError, match=r"cannot determine parameter\(s\) .*r3"):
         fit((P, U), free="k,c,r3,r4")
