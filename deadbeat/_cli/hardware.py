@@ -411,9 +411,11 @@ def test_run_cmd(
 @cli_errors
 def identify_cmd(
     output: Path = typer.Option(..., "-o", "--output",
-                                help="The model JSON to write (with its friction and backlash)."),
-    log: Path = typer.Option(None, "--log", help="The test run's log (default: OUTPUT with "
-                             ".test.csv)."),
+                                help="The model JSON to write (with its friction, backlash "
+                                "and drive)."),
+    log: Path = typer.Option(None, "--log", help="The nonlinearity test run's log (default: "
+                             "OUTPUT with .test.csv; the drive's test run logs to OUTPUT with "
+                             ".drive.csv)."),
     port: str = PORT_OPTION,
     config: Path = CONFIG_OPTION,
     dt: float = RIG_DT_OPTION,
@@ -428,10 +430,15 @@ def identify_cmd(
     force: bool = FORCE_OPTION,
     as_json: bool = JSON_OPTION,
 ) -> None:
-    """The rig's linear model, Coulomb friction, breakaway and backlash from a short test run.
+    """The rig's linear model, friction, backlash and drive parameters from two short test runs.
 
-    The model file feeds 'deadbeat rig move --controller saturating', which then runs the
-    rig controller (friction compensation, backlash take-up). About 7 s of rig time.
+    A designed one-directional run (0.4 s of pre-move, 2 s logged, about one revolution of
+    travel) gives the drive's physical parameters (inertias, belt, viscous friction: a
+    grey-box fit of rig-joint, in the model's meta 'rig_drive'); the nonlinearity run (about
+    8 s) the linear model, the Coulomb friction, the breakaway and the backlash. About 12 s
+    of rig time and a few seconds of fitting. The model file feeds 'deadbeat rig move
+    --controller saturating', which then runs the rig controller (friction compensation,
+    backlash take-up).
     """
     from ..hardware import identify_rig
 

@@ -8,8 +8,9 @@
     judgement _judge), session (_session); what their runs share: _run
     board firmware: write_board (the C core, its interface and the POSIX host build,
     generated with an exported controller); run_on_board (the controller on the board)
-    rig control: nonlinearity_test_run + identify_rig_nonlinearities (= identify_rig):
-        Coulomb friction, breakaway, backlash into the model's meta, for the rig controller
+    rig control: nonlinearity_test_run + identify_rig_nonlinearities, a designed run +
+        identify_rig_drive (= identify_rig): Coulomb friction, breakaway, backlash and the
+        drive's physical parameters into the model's meta, for the rig controller
 
 The procedures import the models and synthesis layers where they use them, so that the rig
 drivers and the emulator start without loading them (scipy.signal, sympy, casadi).
@@ -41,9 +42,13 @@ from ._onboard import (
 )
 from ._rig import CounterUnwrapper, Rig, RigInfo, check_command
 from ._rig_control import (
+    DRIVE_FREE,
+    DRIVE_MODEL,
+    RIG_DRIVE_KEY,
     NonlinearityTestRun,
     RigIdentification,
     identify_rig,
+    identify_rig_drive,
     identify_rig_nonlinearities,
     linear_bound_steps,
     nonlinearity_test_run,
@@ -98,6 +103,10 @@ __all__ = [
     "NonlinearityTestRun",
     "RigIdentification",
     "identify_rig",
+    "identify_rig_drive",
+    "RIG_DRIVE_KEY",
+    "DRIVE_FREE",
+    "DRIVE_MODEL",
     "identify_rig_nonlinearities",
     "linear_bound_steps",
     "nonlinearity_test_run",

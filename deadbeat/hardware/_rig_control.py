@@ -31,11 +31,21 @@ runs a short test (about 4 s at 5 ms) built so that each is measured directly:
 the model's ``meta['rig_nonlinearities']``
 (:class:`~deadbeat.synthesis.RigNonlinearities`), with standard errors, for the
 rig's controller (:class:`~deadbeat.synthesis.FrictionBacklashController`).
-:func:`identify_rig` does both on a rig and saves the model.
+
+The controller also needs the drive's physical parameters (the motor side's and
+the pulley's inertias, the belt, the viscous friction), which the pieces of the
+sine segment (each shorter than a belt period) fit poorly. They come from a
+designed one-directional test run (:func:`~deadbeat.hardware.test_run`,
+``excitation="prbs"``: the mesh stays loaded on one flank and the Coulomb
+friction is a constant input offset) and a grey-box fit of the library energy
+model ``rig-joint`` to it (:func:`identify_rig_drive`, the free parameters
+:data:`DRIVE_FREE`), written as ``meta[RIG_DRIVE_KEY]``.
+:func:`identify_rig` does all of it on a rig and saves the model.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import warnings
@@ -58,7 +68,11 @@ __all__ = [
     "nonlinearity_test_run",
     "identify_rig_nonlinearities",
     "identify_rig",
+    "identify_rig_drive",
     "linear_bound_steps",
+    "RIG_DRIVE_KEY",
+    "DRIVE_FREE",
+    "DRIVE_MODEL",
     "HOLD_SPEED",
     "MAX_BOUND_STEPS",
 ]
@@ -112,6 +126,24 @@ FIT_MIN_COMMAND = 250.0
 FIT_GUARD = 3
 #: A run of fitted samples shorter than this is dropped (one equation needs three samples).
 FIT_MIN_RUN = 4
+
+#: The model file's ``meta`` key of the drive's physical parameters (:func:`identify_rig`).
+RIG_DRIVE_KEY = "rig_drive"
+#: The energy model of the drive (library ``rig_joint.toml``) ...
+DRIVE_MODEL = "rig-joint"
+#: ... and the parameters fitted to the designed run. The torque constant stays the data
+#: sheet's: with it free, one common scale of it, the inertias, the belt and the viscous
+#: friction leaves the motion unchanged (only ``kt / J1`` is identifiable). The pulley's
+#: share ``Jp`` of ``J1 = Jm + Jp`` stays the drawing's: with the mesh loaded the two move
+#: as one, so the run holds only their sum.
+DRIVE_FREE = ("Jm", "J2", "k", "c", "b1", "b2")
+#: The drive's designed test run: logged seconds (the default of the designed runs, whose
+#: belt period issue 18 measured within 0.5% on several rig configurations).
+DRIVE_DURATION = 2.0
+#: What the parameters of ``meta[RIG_DRIVE_KEY]`` are in.
+DRIVE_UNITS = ("SI: Jm, Jp, J1, J2 kg m^2; k N/m; c N s/m; b1, b2 N m s/rad; kt N m per DAC "
+               "count (at the gearhead output); r3, r4 m; counts_per_rev counts per "
+               "revolution; encoder_sign +-1 (the way a positive command turns the counters)")
 
 
 @dataclass(frozen=True)
@@ -396,6 +428,10 @@ class RigIdentification:
         The linear fit's own (symmetric) Coulomb estimate, for comparison.
     flights : tuple of float
         Each coast's pulley travel to the impact (the backlash estimates), counts.
+    drive : GreyBoxResult or None
+        The grey-box fit of the drive (:func:`identify_rig_drive`; its entry
+        ``model.meta[RIG_DRIVE_KEY]``), None when only the nonlinearities were fitted
+        (:func:`identify_rig_nonlinearities`).
     """
 
     model: Any
@@ -403,6 +439,7 @@ class RigIdentification:
     linear: Any
     regression_coulomb: float
     flights: tuple[float, ...]
+    drive: Any = None
 
     def summary(self) -> dict[str, Any]:
         nl = self.nonlinearities
@@ -415,6 +452,8 @@ class RigIdentification:
             "flights": list(self.flights),
             "eigenvalues": [[float(z.real), float(z.imag)] for z in self.linear.eigenvalues],
             "residual_rms": np.asarray(self.linear.residual_rms).tolist(),
+            **({} if self.drive is None
+               else {"drive": self.model.meta.get(RIG_DRIVE_KEY)}),
         }
 
 
@@ -635,41 +674,225 @@ def identify_rig_nonlinearities(path: str | os.PathLike, *, name: str = "rig-ide
     return RigIdentification(model, nl, linear, abs(regression), tuple(flights))
 
 
+def _drive_log(path: Path):
+    """The drive's log, read and checked before the fit: a designed one-directional run
+    (its metadata's ``offset``), motor and dac columns, no late sample."""
+    from ..models import read_log
+
+    log = read_log(path)
+    missing = [c for c in ("motor", "dac") if c not in log.columns]
+    if missing:
+        raise IdentificationError(f"{path}: no column(s) {', '.join(missing)}: not a test-run "
+                                  "log of the rig")
+    if log.meta.get("offset") is not True:
+        excitation = log.meta.get("excitation")
+        kind = excitation.get("kind") if isinstance(excitation, dict) else None
+        what = f"excitation {kind!r}" if kind else f"procedure {log.meta.get('procedure')!r}"
+        raise IdentificationError(
+            f"{path}: not a designed one-directional test run ({what}; its metadata has no "
+            "'offset: true'): the drive's fit needs the gear mesh loaded on one flank and "
+            "the Coulomb friction one constant; record it with deadbeat rig test-run "
+            "--excitation prbs")
+    if "late" in log.columns:
+        # measured on the simulated rig: one late sample (the previous command held one
+        # period longer) in a 2 s designed run moves the fitted inertias and belt by ~8%
+        # and the viscous friction by 25-55%; one in 100 stops the fit converging
+        late = np.flatnonzero(log.column("late").astype(bool))
+        if late.size:
+            raise IdentificationError(
+                f"{path}: {late.size} sample(s) were late (the first at row {late[0]}): the "
+                "host missed the board's tick and held a command longer than one period, "
+                "which an output-error fit carries into every later sample; run the test "
+                "again on a host that keeps the period")
+    return log
+
+
+def _check_one_way(path: Path, log, spurious) -> None:
+    """What the drive's model assumes, on the samples the fit kept: the motor count moves
+    the same way on every sample and every used command has one sign (the mesh stays
+    loaded on one flank, the Coulomb friction is one constant). The robust fit's spurious
+    reads (``(row, column)``) are left out: a garbled motor read, and the commands of
+    its row and the next (a loop's speed is the difference of the last two reads)."""
+    motor = log.column("motor").astype(float)
+    dac = log.column("dac").astype(float)
+    rows = np.arange(motor.size)
+    bad_motor = {r for r, col in spurious if col == "motor"}
+    kept = np.array([r for r in rows if r not in bad_motor], dtype=int)
+    steps = np.diff(motor[kept])
+    way = float(np.sign(np.sum(steps)))
+    wrong = np.flatnonzero(np.sign(steps) != way) if way else np.arange(steps.size)
+    if wrong.size:
+        raise IdentificationError(
+            f"{path}: the motor count stops or reverses at row {kept[wrong[0] + 1]} "
+            f"({wrong.size} sample(s)): the drive's fit needs a one-directional run (the "
+            "gear mesh loaded on one flank, the Coulomb friction one constant): record it "
+            "with deadbeat rig test-run --excitation prbs")
+    garbled = {q for r, _ in spurious for q in (r, r + 1)}
+    used = np.array([r for r in rows[:-1] if r not in garbled], dtype=int)  # the last
+    side = float(np.sign(np.sum(dac[used])))                                # row's is unused
+    wrong = np.flatnonzero(np.sign(dac[used]) != side) if side else np.arange(used.size)
+    if wrong.size:
+        raise IdentificationError(
+            f"{path}: the command is zero or changes sign at row {used[wrong[0]]} "
+            f"({wrong.size} sample(s)): the gear mesh may leave its flank (the backlash "
+            "opens), which the drive's model does not hold; record a designed run "
+            "(deadbeat rig test-run --excitation prbs)")
+
+
+def identify_rig_drive(path: str | os.PathLike):
+    """The drive's physical parameters from a designed one-directional test run.
+
+    A grey-box fit (:func:`~deadbeat.models.identify_greybox`, robust, a constant
+    input offset for the Coulomb friction) of the library energy model
+    :data:`DRIVE_MODEL` with :data:`DRIVE_FREE` free: the motor side's inertia
+    ``Jm`` (so ``J1 = Jm + Jp`` with the pulley's ``Jp`` from the drawing), the
+    load's ``J2``, the belt's ``k`` and ``c``, the viscous ``b1`` and ``b2``; the
+    torque constant ``kt``, the radii and the encoders stay the file's.
+
+    Parameters
+    ----------
+    path : path-like
+        The log of :func:`~deadbeat.hardware.test_run` with ``excitation="prbs"``
+        (or ``"chirp"``): the motor count moves one way on every sample and the
+        command keeps one sign.
+
+    Returns
+    -------
+    GreyBoxResult
+        Its ``warnings`` hold the fit's :class:`~deadbeat.models.IdentificationWarning`
+        sentences (not emitted).
+
+    Raises
+    ------
+    IdentificationError
+        The log cannot be read, is not a designed one-directional run (its
+        metadata's ``offset`` is not true; or, the robust fit's spurious reads left
+        out, the motor count stops or reverses or the command is zero or changes
+        sign: the row named), has late samples, or the fit does not converge or
+        gives a parameter that is not positive; the message names the log.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from deadbeat.hardware import SimRig, identify_rig_drive, test_run
+    >>> path = os.path.join(tempfile.mkdtemp(), "drive.csv")
+    >>> with SimRig() as rig:
+    ...     _ = test_run(rig, path, excitation="prbs", assess=False)
+    >>> fit = identify_rig_drive(path)
+    >>> round(fit.parameters["J1"], 4), round(fit.parameters["k"], -2)
+    (0.0055, 35300.0)
+    """
+    from ..errors import SolverError
+    from ..models import IdentificationWarning, identify, identify_greybox
+
+    path = Path(path)
+    log = _drive_log(path)
+    with warnings.catch_warnings():
+        # the grey box's warnings stay in its result's; the black box's are its own
+        warnings.simplefilter("ignore", IdentificationWarning)
+        # the robust black box first (a fraction of the grey box's time): its spurious reads
+        # are left out of the check, and a run that breaks the model's assumptions is named
+        # before an output-error fit spends its iterations on it
+        try:
+            spurious = identify(log, robust=True, offset=True).spurious
+            _check_one_way(path, log, {(int(s.row), s.column) for s in spurious})
+            gb = identify_greybox(log, DRIVE_MODEL, free=DRIVE_FREE, robust=True, offset=True,
+                                  name="rig-drive")
+        except SolverError as exc:
+            raise IdentificationError(str(exc)) from exc
+    bad = [f"{n} = {v:.4g}" for n, v in zip(gb.free, gb.estimates, strict=True)
+           if not (math.isfinite(v) and v > 0)]
+    if bad:
+        raise IdentificationError(
+            f"{path}: the drive's fit gives {', '.join(bad)}, not a physical value "
+            "(positive): the run does not hold what the energy model assumes; run it again")
+    return gb
+
+
+def _drive_meta(gb, path: Path) -> dict[str, Any]:
+    """``meta[RIG_DRIVE_KEY]`` of a drive fit."""
+    se = {n: float(s) for n, s in zip(gb.free, gb.standard_errors, strict=True)}
+    if "Jm" in se and "Jp" not in se:
+        se["J1"] = se["Jm"]  # J1 = Jm + Jp, Jp the drawing's
+    return {
+        "model": DRIVE_MODEL,
+        "parameters": {n: float(v) for n, v in gb.parameters.items()},
+        "free": list(gb.free),
+        "standard_errors": se,
+        "source": str(path),
+        "units": DRIVE_UNITS,
+    }
+
+
 def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | None = None,
-                 umax: float = RIG_UMAX, force: bool = False, realtime: bool | None = None,
-                 max_overruns: int = 5, progress=None) -> RigIdentification:
-    """Run :func:`nonlinearity_test_run`, identify, and save the model file ``out``.
+                 drive_log: str | os.PathLike | None = None, umax: float = RIG_UMAX,
+                 force: bool = False, realtime: bool | None = None, max_overruns: int = 5,
+                 progress=None) -> RigIdentification:
+    """Run the drive's and the nonlinearities' test runs, identify, and save the model ``out``.
+
+    First a designed one-directional test run for the drive's physical parameters
+    (:func:`~deadbeat.hardware.test_run` with ``excitation="prbs"``:
+    0.4 s of pre-move and :data:`DRIVE_DURATION` s logged, at most one
+    revolution of travel; fitted by :func:`identify_rig_drive`), then
+    :func:`nonlinearity_test_run` (about 8 s at 5 ms, fitted by
+    :func:`identify_rig_nonlinearities`): about 12 s of rig time with the waits for
+    rest, and a few seconds of fitting.
 
     Parameters
     ----------
     rig : Rig
     out : path-like
-        The model JSON (with ``meta['rig_nonlinearities']``), not overwritten unless ``force``.
+        The model JSON (the nonlinearity run's linear model, with
+        ``meta['rig_nonlinearities']`` and ``meta[RIG_DRIVE_KEY]``), not overwritten
+        unless ``force``.
     log : path-like, optional
-        The test run's log (default: ``out`` with ``.test.csv``).
+        The nonlinearity test run's log (default: ``out`` with ``.test.csv``).
+    drive_log : path-like, optional
+        The drive's test run's log (default: ``out`` with ``.drive.csv``).
     umax, force, realtime, max_overruns, progress : optional
-        As in :func:`nonlinearity_test_run`.
+        As in :func:`nonlinearity_test_run` (the drive's run's progress stages are
+        those of :func:`~deadbeat.hardware.test_run`).
 
     Returns
     -------
     RigIdentification
+        With ``drive``, the drive's fit.
 
     Raises
     ------
+    ArgumentError
+        ``out``, ``log`` and ``drive_log`` are not three different files (before
+        the rig moves).
     FileExistsError
-        ``out`` or the log exists and ``force`` is false (before the rig moves).
+        ``out`` or either log exists and ``force`` is false (before the rig moves).
     RigError, IdentificationError
-        As in :func:`nonlinearity_test_run` and :func:`identify_rig_nonlinearities`.
+        As in :func:`~deadbeat.hardware.test_run`, :func:`nonlinearity_test_run`,
+        :func:`identify_rig_drive` and :func:`identify_rig_nonlinearities`.
     """
+    from ..errors import ArgumentError
+    from ._test_run import test_run
+
     out = Path(out)
     log = out.with_suffix(".test.csv") if log is None else Path(log)
-    if out.exists() and not force:
-        raise FileExistsError(f"{out} exists; pass force=True (--force) to overwrite it")
+    drive_log = out.with_suffix(".drive.csv") if drive_log is None else Path(drive_log)
+    paths = (out, log, drive_log)
+    if len({os.path.abspath(q) for q in paths}) < len(paths):
+        raise ArgumentError(f"the model ({out}), the nonlinearity log ({log}) and the drive's "
+                            f"log ({drive_log}) must be three different files")
+    for q in paths:
+        if q.exists() and not force:
+            raise FileExistsError(f"{q} exists; pass force=True (--force) to overwrite it")
+    test_run(rig, drive_log, excitation="prbs", duration=DRIVE_DURATION, umax=umax,
+             force=force, assess=False, realtime=realtime, max_overruns=max_overruns,
+             progress=progress)
     nonlinearity_test_run(rig, log, umax=umax, force=force, realtime=realtime,
                           max_overruns=max_overruns, progress=progress)
     res = identify_rig_nonlinearities(log)
-    res.model.save(out, force=force)
-    return res
+    drive = identify_rig_drive(drive_log)
+    model = res.model.replace(meta={**res.model.meta,
+                                    RIG_DRIVE_KEY: _drive_meta(drive, drive_log)})
+    model.save(out, force=force)
+    return dataclasses.replace(res, model=model, drive=drive)
 
 
 #: The minimum-time bound is searched up to this many samples (10 s at 5 ms); a move that
