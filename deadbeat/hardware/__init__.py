@@ -44,6 +44,7 @@ from ._rig import CounterUnwrapper, Rig, RigInfo, check_command
 from ._rig_control import (
     DRIVE_FREE,
     DRIVE_MODEL,
+    PULLEY_MAX_RSE,
     RIG_DRIVE_KEY,
     NonlinearityTestRun,
     RigIdentification,
@@ -107,6 +108,7 @@ __all__ = [
     "RIG_DRIVE_KEY",
     "DRIVE_FREE",
     "DRIVE_MODEL",
+    "PULLEY_MAX_RSE",
     "identify_rig_nonlinearities",
     "linear_bound_steps",
     "nonlinearity_test_run",

@@ -75,6 +75,7 @@ __all__ = [
     "DRIVE_MODEL",
     "HOLD_SPEED",
     "MAX_BOUND_STEPS",
+    "PULLEY_MAX_RSE",
 ]
 
 #: Breakaway ramps rise by this many DAC counts per sample: the breakaway level is known to
@@ -432,6 +433,11 @@ class RigIdentification:
         The grey-box fit of the drive (:func:`identify_rig_drive`; its entry
         ``model.meta[RIG_DRIVE_KEY]``), None when only the nonlinearities were fitted
         (:func:`identify_rig_nonlinearities`).
+    pulley_inertia : (float, float, int) or None
+        The pulley's inertia from its flights across the gap (kg m^2), its standard
+        error and the number of flights (:func:`identify_rig`, with the drive), also
+        when it was not written (a relative standard error above
+        :data:`PULLEY_MAX_RSE`); None when it could not be fitted.
     """
 
     model: Any
@@ -440,6 +446,7 @@ class RigIdentification:
     regression_coulomb: float
     flights: tuple[float, ...]
     drive: Any = None
+    pulley_inertia: tuple[float, float, int] | None = None
 
     def summary(self) -> dict[str, Any]:
         nl = self.nonlinearities
@@ -454,6 +461,11 @@ class RigIdentification:
             "residual_rms": np.asarray(self.linear.residual_rms).tolist(),
             **({} if self.drive is None
                else {"drive": self.model.meta.get(RIG_DRIVE_KEY)}),
+            **({} if self.pulley_inertia is None else {"pulley_inertia": {
+                "value": self.pulley_inertia[0], "se": self.pulley_inertia[1],
+                "flights": self.pulley_inertia[2],
+                "written": "pulley_inertia" in self.model.meta.get(
+                    "rig_nonlinearities", {})}}),
         }
 
 
@@ -824,6 +836,130 @@ def _drive_meta(gb, path: Path) -> dict[str, Any]:
     }
 
 
+#: The pulley's flights (the coasts) fitted for its inertia: the cut's own sample period is
+#: left out (the compressed mesh springs back and the motor side stops within it: 2 ms at
+#: HOLD_SPEED on the paper's rig) ...
+FLIGHT_SKIP = 1
+#: ... and a flight ends this many counts before the far flank (the coast's largest travel,
+#: at most the backlash estimate): the mesh's deflection under the hold torque (about 3
+#: counts on the paper's rig) and the count's quantization make the flank-to-flank travel
+#: differ by a few counts from coast to coast; a sample that near may be after the impact.
+FLIGHT_MARGIN = 5.0
+#: A flight fitted has at least this many samples (two positions each; four unknowns of its
+#: initial state).
+FLIGHT_MIN_SAMPLES = 4
+#: The pulley's inertia is written only when the flights determine it to this relative
+#: standard error: three of them within 15% (what a plan on the drive's inertias needs).
+#: Otherwise (short flights across a narrow backlash, few clean coasts) the drawing's value
+#: stays the only one.
+PULLEY_MAX_RSE = 0.05
+
+
+def _flight_windows(p: np.ndarray, segments, backlash: float) -> list[np.ndarray]:
+    """Each coast's free flight: the pulley and load positions (counts) from the moment the
+    pulley left the stuck motor side's driving flank until just before the far flank."""
+    v = np.zeros(p.shape[0])
+    v[1:] = np.diff(p[:, 0])
+    windows = []
+    for s in segments:
+        if s["kind"] != "coast" or s.get("end") is None:
+            continue
+        d, a, b = s["direction"], s["start"], s["end"]
+        before = d * v[a - 1: a + 1]
+        if before.size < 2 or np.min(before) < MIN_CUT_SPEED:
+            continue  # not moving at the cut: the mesh may not have been loaded
+        travel = d * (p[a: b + 1, 0] - p[a, 0])
+        post = np.diff(travel)
+        if post.size <= FLIGHT_SKIP:
+            continue
+        far = float(travel.max())  # the far flank (the mesh compressed by the impact)
+        if far < backlash - FLIGHT_MARGIN:
+            continue  # it did not reach the far flank: not a flight across the gap
+        limit = min(far, backlash) - FLIGHT_MARGIN
+        # the belt, stretched at the cut, may hold the pulley against the stopped motor side
+        # for a few samples: the flight starts after the last sample at rest before the
+        # fastest one (plus one: the release lies somewhere in the sample that moved)
+        top = FLIGHT_SKIP + int(np.argmax(post[FLIGHT_SKIP:]))
+        rest = [i for i in range(FLIGHT_SKIP, top) if post[i] <= STOPPED_SPEED]
+        start = rest[-1] + 2 if rest else FLIGHT_SKIP
+        end = start
+        while (end < travel.size and travel[end] < limit
+               and (end == start or post[end - 1] > STOPPED_SPEED)):
+            end += 1
+        if end - start >= FLIGHT_MIN_SAMPLES:
+            windows.append(p[a + start: a + end])
+    return windows
+
+
+def _flight_matrix(Jp: float, q: dict[str, float]) -> np.ndarray:
+    """``d/dt [pulley, pulley_dot, load, load_dot]`` of the free flight: the pulley (no motor
+    side, no viscous friction of its own: ``b1`` is the motor side's) and the load on the
+    belt; the same in counts as in radians (one scale for both encoders)."""
+    k, c, r3, r4, J2, b2 = (q[n] for n in ("k", "c", "r3", "r4", "J2", "b2"))
+    return np.array([
+        [0.0, 1.0, 0.0, 0.0],
+        [-k * r3 * r3 / Jp, -c * r3 * r3 / Jp, k * r3 * r4 / Jp, c * r3 * r4 / Jp],
+        [0.0, 0.0, 0.0, 1.0],
+        [k * r3 * r4 / J2, c * r3 * r4 / J2, -k * r4 * r4 / J2, -(c * r4 * r4 + b2) / J2],
+    ])
+
+
+def _pulley_inertia(p: np.ndarray, segments, backlash: float, drive: dict[str, float],
+                    dt: float) -> tuple[float, float, int] | None:
+    """The pulley's inertia from its flights across the gap, with its standard error.
+
+    While the motor side is stuck and the pulley crosses the gap, pulley and load are a free
+    two-mass belt system; with the belt and the load from the drive's fit, output-error
+    least squares of every flight (each its own initial state) over ``log Jp`` gives the
+    pulley's inertia. None: no usable flight, or a fit that fails or leaves the range
+    ``0 < Jp < J1``."""
+    import scipy.linalg
+    import scipy.optimize
+
+    windows = _flight_windows(p, segments, backlash)
+    if not windows:
+        return None
+
+    def residuals(z):
+        Ad = scipy.linalg.expm(_flight_matrix(math.exp(z[0]), drive) * dt)
+        out = []
+        for i, P in enumerate(windows):
+            x = np.empty((P.shape[0], 4))
+            x[0] = z[1 + 4 * i: 5 + 4 * i]
+            for t in range(1, P.shape[0]):
+                x[t] = Ad @ x[t - 1]
+            out.append((x[:, [0, 2]] - P).ravel())
+        return np.concatenate(out)
+
+    z0 = [math.log(drive["Jp"])]
+    for P in windows:
+        vel = (P[1] - P[0]) / dt
+        z0 += [P[0, 0], vel[0], P[0, 1], vel[1]]
+    try:
+        sol = scipy.optimize.least_squares(residuals, np.array(z0), x_scale="jac")
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    n, m = sol.jac.shape
+    if not sol.success or n <= m:
+        return None
+    s2 = float(sol.fun @ sol.fun) / (n - m)
+    cov = s2 * np.linalg.pinv(sol.jac.T @ sol.jac)
+    Jp = math.exp(sol.x[0])
+    se = Jp * math.sqrt(max(cov[0, 0], 0.0))  # d Jp = Jp d log Jp
+    if not (0.0 < Jp < drive["J1"] and math.isfinite(se)):
+        return None
+    return Jp, se, len(windows)
+
+
+def _pulley_from_log(path: Path, backlash: float, drive: dict[str, float]):
+    """:func:`_pulley_inertia` of a nonlinearity test run's log."""
+    from ..models import read_log
+
+    log = read_log(path)
+    p = log.select(["motor", "load"]).astype(float)
+    return _pulley_inertia(p, _read_segments(path), backlash, drive, float(log.meta["dt"]))
+
+
 def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | None = None,
                  drive_log: str | os.PathLike | None = None, umax: float = RIG_UMAX,
                  force: bool = False, realtime: bool | None = None, max_overruns: int = 5,
@@ -837,6 +973,15 @@ def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | N
     :func:`nonlinearity_test_run` (about 8 s at 5 ms, fitted by
     :func:`identify_rig_nonlinearities`): about 12 s of rig time with the waits for
     rest, and a few seconds of fitting.
+
+    The pulley's inertia is then measured too: in the nonlinearity run's coasts
+    the motor side is stuck and the pulley crosses the gap on the belt alone, a
+    free two-mass system whose fast mode (``omega^2 = k r3^2 / Jp + k r4^2 / J2``)
+    gives ``Jp`` with the belt and the load from the drive's fit (output-error
+    least squares of every flight). Written as
+    ``meta['rig_nonlinearities']['pulley_inertia']`` (kg m^2, its standard error
+    under ``'uncertainty'``) when its relative standard error is at most
+    :data:`PULLEY_MAX_RSE`; ``meta[RIG_DRIVE_KEY]`` keeps the drawing's ``Jp``.
 
     Parameters
     ----------
@@ -856,7 +1001,7 @@ def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | N
     Returns
     -------
     RigIdentification
-        With ``drive``, the drive's fit.
+        With ``drive``, the drive's fit, and ``pulley_inertia``.
 
     Raises
     ------
@@ -889,10 +1034,17 @@ def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | N
                           max_overruns=max_overruns, progress=progress)
     res = identify_rig_nonlinearities(log)
     drive = identify_rig_drive(drive_log)
-    model = res.model.replace(meta={**res.model.meta,
-                                    RIG_DRIVE_KEY: _drive_meta(drive, drive_log)})
+    meta = {**res.model.meta, RIG_DRIVE_KEY: _drive_meta(drive, drive_log)}
+    pulley = _pulley_from_log(log, res.nonlinearities.backlash, drive.parameters)
+    if pulley is not None and pulley[1] <= PULLEY_MAX_RSE * pulley[0]:
+        entry = dict(meta["rig_nonlinearities"])
+        entry["pulley_inertia"] = pulley[0]
+        entry["uncertainty"] = {**entry.get("uncertainty", {}), "pulley_inertia": pulley[1]}
+        entry["units"] = {**entry.get("units", {}), "pulley_inertia": "kg m^2"}
+        meta["rig_nonlinearities"] = entry
+    model = res.model.replace(meta=meta)
     model.save(out, force=force)
-    return dataclasses.replace(res, model=model, drive=drive)
+    return dataclasses.replace(res, model=model, drive=drive, pulley_inertia=pulley)
 
 
 #: The minimum-time bound is searched up to this many samples (10 s at 5 ms); a move that

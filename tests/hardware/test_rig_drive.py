@@ -17,6 +17,7 @@ import pytest
 from deadbeat.errors import ArgumentError, IdentificationError
 from deadbeat.hardware import (
     DRIVE_FREE,
+    PULLEY_MAX_RSE,
     RIG_DRIVE_KEY,
     SimRig,
     identify_rig,
@@ -79,10 +80,14 @@ def test_the_model_file_holds_the_drive_beside_the_nonlinearities(identified):
     assert drive["source"] == str(out.with_suffix(".drive.csv"))
     assert read_log(drive["source"]).meta["offset"] is True  # the designed one-way run
     assert "kg m^2" in drive["units"] and "N/m" in drive["units"]
-    # the nonlinearities are those of their own log, unchanged by the drive's entry
+    # the nonlinearities are those of their own log, their keys unchanged; the pulley's
+    # inertia (measured with the drive's belt and load) is added beside them
     alone = identify_rig_nonlinearities(out.with_suffix(".test.csv"))
-    assert meta["rig_nonlinearities"] == json.loads(json.dumps(
-        alone.model.meta["rig_nonlinearities"]))
+    entry = json.loads(json.dumps(meta["rig_nonlinearities"]))
+    entry.pop("pulley_inertia", None)
+    entry["uncertainty"].pop("pulley_inertia", None)
+    entry["units"].pop("pulley_inertia", None)
+    assert entry == json.loads(json.dumps(alone.model.meta["rig_nonlinearities"]))
     assert res.drive is not None and res.summary()["drive"] == drive
 
 
@@ -109,6 +114,48 @@ def test_other_rigs_drives_are_measured_as_they_are(tmp_path, name, changes):
     fit = identify_rig_drive(run.path)
     se = dict(zip(fit.free, fit.standard_errors, strict=True))
     assert_near_truth(fit.parameters, se, cfg)
+
+
+# ---------------------------------------------------------------- the pulley's inertia
+#: What the rig controller's plan needs of the pulley's inertia (issue 14): within 15%.
+PULLEY_RTOL = 0.15
+
+
+def assert_pulley(res, out, cfg):
+    """Written only when the flights determine it (relative SE within PULLEY_MAX_RSE), and
+    then within three standard errors and 15% of the rig's; else the drawing's stays alone."""
+    entry = json.loads(out.read_text())["meta"]["rig_nonlinearities"]
+    true = cfg.motor_pulley_inertia
+    if "pulley_inertia" not in entry:
+        assert res.pulley_inertia is None or res.pulley_inertia[1] > PULLEY_MAX_RSE * \
+            res.pulley_inertia[0]
+        return False
+    value, se = entry["pulley_inertia"], entry["uncertainty"]["pulley_inertia"]
+    assert res.pulley_inertia[:2] == (value, se) and entry["units"]["pulley_inertia"] == "kg m^2"
+    assert 0 < se <= PULLEY_MAX_RSE * value
+    assert abs(value - true) <= 3 * se and abs(value - true) <= PULLEY_RTOL * true
+    return True
+
+
+def test_the_pulleys_inertia_is_measured_on_the_default_rig(identified):
+    out, res = identified
+    assert assert_pulley(res, out, CFG)  # written: five clean flights on this rig
+    drive = json.loads(out.read_text())["meta"][RIG_DRIVE_KEY]
+    assert drive["parameters"]["Jp"] == FILE.parameters["Jp"]  # the drive keeps the drawing's
+
+
+@pytest.mark.parametrize("name, changes", [
+    ("lighter pulley", {"motor_pulley_inertia": 0.7e-3}),
+    ("heavier pulley", {"motor_pulley_inertia": 1.5e-3}),
+    ("backlash 0.25 deg", {"backlash_deg": 0.25}),
+])
+def test_the_pulleys_inertia_is_the_rigs_not_the_drawings(tmp_path, name, changes):
+    cfg = replace(CFG, **changes)
+    with SimRig(cfg) as rig:
+        res = identify_rig(rig, tmp_path / "rig.json")
+    written = assert_pulley(res, tmp_path / "rig.json", cfg)
+    if cfg.motor_pulley_inertia != CFG.motor_pulley_inertia:
+        assert written  # 30-50% from the drawing: measured, not assumed
 
 
 # ---------------------------------------------------------------- bad input
