@@ -435,8 +435,9 @@ def identify_cmd(
     A designed one-directional run (0.4 s of pre-move, 2 s logged, about one revolution of
     travel) gives the drive's physical parameters (inertias, belt, viscous friction: a
     grey-box fit of rig-joint, in the model's meta 'rig_drive'); the nonlinearity run (about
-    8 s) the linear model, the Coulomb friction, the breakaway and the backlash. About 12 s
-    of rig time and a few seconds of fitting. The model file feeds 'deadbeat rig move
+    8 s) the linear model, the Coulomb friction, the breakaway, the backlash and (from the
+    pulley's flights across the backlash) the pulley's inertia. About 12 s of rig time and
+    a few seconds of fitting. The model file feeds 'deadbeat rig move
     --controller saturating', which then runs the rig controller (friction compensation,
     backlash take-up).
     """

@@ -39,7 +39,10 @@ designed one-directional test run (:func:`~deadbeat.hardware.test_run`,
 ``excitation="prbs"``: the mesh stays loaded on one flank and the Coulomb
 friction is a constant input offset) and a grey-box fit of the library energy
 model ``rig-joint`` to it (:func:`identify_rig_drive`, the free parameters
-:data:`DRIVE_FREE`), written as ``meta[RIG_DRIVE_KEY]``.
+:data:`DRIVE_FREE`), written as ``meta[RIG_DRIVE_KEY]``. With the belt and the
+load known, the coasts' flights (pulley and load a free two-mass system while the
+motor side is stuck) give the pulley's own inertia, which the drive's run cannot
+separate from the motor side's (``meta['rig_nonlinearities']['pulley_inertia']``).
 :func:`identify_rig` does all of it on a rig and saves the model.
 """
 
