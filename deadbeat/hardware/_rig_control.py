@@ -964,9 +964,9 @@ def _pulley_from_log(path: Path, backlash: float, drive: dict[str, float]):
 
 
 def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | None = None,
-                 drive_log: str | os.PathLike | None = None, umax: float = RIG_UMAX,
-                 force: bool = False, realtime: bool | None = None, max_overruns: int = 5,
-                 progress=None) -> RigIdentification:
+                 drive_log: str | os.PathLike | None = None, drive=None,
+                 umax: float = RIG_UMAX, force: bool = False, realtime: bool | None = None,
+                 max_overruns: int = 5, progress=None) -> RigIdentification:
     """Run the drive's and the nonlinearities' test runs, identify, and save the model ``out``.
 
     First a designed one-directional test run for the drive's physical parameters
@@ -997,6 +997,11 @@ def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | N
         The nonlinearity test run's log (default: ``out`` with ``.test.csv``).
     drive_log : path-like, optional
         The drive's test run's log (default: ``out`` with ``.drive.csv``).
+    drive : GreyBoxResult, optional
+        The drive's fit of an earlier designed run (:func:`identify_rig_drive` of its
+        log, e.g. the identification run of a session): the drive's test run is then
+        skipped and ``drive_log`` unused; ``meta[RIG_DRIVE_KEY]['source']`` is that
+        fit's log.
     umax, force, realtime, max_overruns, progress : optional
         As in :func:`nonlinearity_test_run` (the drive's run's progress stages are
         those of :func:`~deadbeat.hardware.test_run`).
@@ -1009,8 +1014,8 @@ def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | N
     Raises
     ------
     ArgumentError
-        ``out``, ``log`` and ``drive_log`` are not three different files (before
-        the rig moves).
+        ``out``, ``log`` and ``drive_log`` are not three different files, or
+        ``drive`` is not a fit of :func:`identify_rig_drive` (before the rig moves).
     FileExistsError
         ``out`` or either log exists and ``force`` is false (before the rig moves).
     RigError, IdentificationError
@@ -1023,20 +1028,28 @@ def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | N
     out = Path(out)
     log = out.with_suffix(".test.csv") if log is None else Path(log)
     drive_log = out.with_suffix(".drive.csv") if drive_log is None else Path(drive_log)
-    paths = (out, log, drive_log)
+    if drive is not None:
+        if tuple(getattr(drive, "free", ())) != DRIVE_FREE or "Jp" not in getattr(
+                drive, "parameters", {}):
+            raise ArgumentError(f"drive must be a fit of identify_rig_drive (free "
+                                f"{', '.join(DRIVE_FREE)}), got {type(drive).__name__}")
+        drive_log = Path(drive.source)
+    paths = (out, log) if drive is not None else (out, log, drive_log)
     if len({os.path.abspath(q) for q in paths}) < len(paths):
         raise ArgumentError(f"the model ({out}), the nonlinearity log ({log}) and the drive's "
                             f"log ({drive_log}) must be three different files")
     for q in paths:
         if q.exists() and not force:
             raise FileExistsError(f"{q} exists; pass force=True (--force) to overwrite it")
-    test_run(rig, drive_log, excitation="prbs", duration=DRIVE_DURATION, umax=umax,
-             force=force, assess=False, realtime=realtime, max_overruns=max_overruns,
-             progress=progress)
+    if drive is None:
+        test_run(rig, drive_log, excitation="prbs", duration=DRIVE_DURATION, umax=umax,
+                 force=force, assess=False, realtime=realtime, max_overruns=max_overruns,
+                 progress=progress)
     nonlinearity_test_run(rig, log, umax=umax, force=force, realtime=realtime,
                           max_overruns=max_overruns, progress=progress)
     res = identify_rig_nonlinearities(log)
-    drive = identify_rig_drive(drive_log)
+    if drive is None:
+        drive = identify_rig_drive(drive_log)
     meta = {**res.model.meta, RIG_DRIVE_KEY: _drive_meta(drive, drive_log)}
     pulley = _pulley_from_log(log, res.nonlinearities.backlash, drive.parameters)
     if pulley is not None and pulley[1] <= PULLEY_MAX_RSE * pulley[0]:

@@ -240,3 +240,18 @@ def test_identify_rig_checks_every_file_before_the_rig_moves(tmp_path):
         assert rig.command.tolist() == [0]
     assert out.with_suffix(".drive.csv").read_text() == "kept\n"  # nothing overwritten
     assert not out.exists() and not out.with_suffix(".test.csv").exists()
+
+
+def test_identify_rig_reuses_an_earlier_drive_fit(identified, tmp_path):
+    """A session's designed identification run serves as the drive's: no second run."""
+    out, _ = identified
+    earlier = identify_rig_drive(out.with_suffix(".drive.csv"))
+    with SimRig() as rig:
+        res = identify_rig(rig, tmp_path / "again.json", drive=earlier)
+        with pytest.raises(ArgumentError, match="drive must be a fit of identify_rig_drive"):
+            identify_rig(rig, tmp_path / "other.json", drive=res.linear)
+    assert not (tmp_path / "again.drive.csv").exists()
+    drive = json.loads((tmp_path / "again.json").read_text())["meta"][RIG_DRIVE_KEY]
+    assert drive["source"] == str(out.with_suffix(".drive.csv"))
+    assert drive["parameters"] == {n: float(v) for n, v in earlier.parameters.items()}
+    assert res.drive is earlier and not (tmp_path / "other.json").exists()
