@@ -31,11 +31,24 @@ runs a short test (about 4 s at 5 ms) built so that each is measured directly:
 the model's ``meta['rig_nonlinearities']``
 (:class:`~deadbeat.synthesis.RigNonlinearities`), with standard errors, for the
 rig's controller (:class:`~deadbeat.synthesis.FrictionBacklashController`).
-:func:`identify_rig` does both on a rig and saves the model.
+
+The controller also needs the drive's physical parameters (the motor side's and
+the pulley's inertias, the belt, the viscous friction), which the pieces of the
+sine segment (each shorter than a belt period) fit poorly. They come from a
+designed one-directional test run (:func:`~deadbeat.hardware.test_run`,
+``excitation="prbs"``: the mesh stays loaded on one flank and the Coulomb
+friction is a constant input offset) and a grey-box fit of the library energy
+model ``rig-joint`` to it (:func:`identify_rig_drive`, the free parameters
+:data:`DRIVE_FREE`), written as ``meta[RIG_DRIVE_KEY]``. With the belt and the
+load known, the coasts' flights (pulley and load a free two-mass system while the
+motor side is stuck) give the pulley's own inertia, which the drive's run cannot
+separate from the motor side's (``meta['rig_nonlinearities']['pulley_inertia']``).
+:func:`identify_rig` does all of it on a rig and saves the model.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import warnings
@@ -58,9 +71,14 @@ __all__ = [
     "nonlinearity_test_run",
     "identify_rig_nonlinearities",
     "identify_rig",
+    "identify_rig_drive",
     "linear_bound_steps",
+    "RIG_DRIVE_KEY",
+    "DRIVE_FREE",
+    "DRIVE_MODEL",
     "HOLD_SPEED",
     "MAX_BOUND_STEPS",
+    "PULLEY_MAX_RSE",
 ]
 
 #: Breakaway ramps rise by this many DAC counts per sample: the breakaway level is known to
@@ -112,6 +130,24 @@ FIT_MIN_COMMAND = 250.0
 FIT_GUARD = 3
 #: A run of fitted samples shorter than this is dropped (one equation needs three samples).
 FIT_MIN_RUN = 4
+
+#: The model file's ``meta`` key of the drive's physical parameters (:func:`identify_rig`).
+RIG_DRIVE_KEY = "rig_drive"
+#: The energy model of the drive (library ``rig_joint.toml``) ...
+DRIVE_MODEL = "rig-joint"
+#: ... and the parameters fitted to the designed run. The torque constant stays the data
+#: sheet's: with it free, one common scale of it, the inertias, the belt and the viscous
+#: friction leaves the motion unchanged (only ``kt / J1`` is identifiable). The pulley's
+#: share ``Jp`` of ``J1 = Jm + Jp`` stays the drawing's: with the mesh loaded the two move
+#: as one, so the run holds only their sum.
+DRIVE_FREE = ("Jm", "J2", "k", "c", "b1", "b2")
+#: The drive's designed test run: logged seconds (the default of the designed runs, whose
+#: belt period issue 18 measured within 0.5% on several rig configurations).
+DRIVE_DURATION = 2.0
+#: What the parameters of ``meta[RIG_DRIVE_KEY]`` are in.
+DRIVE_UNITS = ("SI: Jm, Jp, J1, J2 kg m^2; k N/m; c N s/m; b1, b2 N m s/rad; kt N m per DAC "
+               "count (at the gearhead output); r3, r4 m; counts_per_rev counts per "
+               "revolution; encoder_sign +-1 (the way a positive command turns the counters)")
 
 
 @dataclass(frozen=True)
@@ -396,6 +432,15 @@ class RigIdentification:
         The linear fit's own (symmetric) Coulomb estimate, for comparison.
     flights : tuple of float
         Each coast's pulley travel to the impact (the backlash estimates), counts.
+    drive : GreyBoxResult or None
+        The grey-box fit of the drive (:func:`identify_rig_drive`; its entry
+        ``model.meta[RIG_DRIVE_KEY]``), None when only the nonlinearities were fitted
+        (:func:`identify_rig_nonlinearities`).
+    pulley_inertia : (float, float, int) or None
+        The pulley's inertia from its flights across the gap (kg m^2), its standard
+        error and the number of flights (:func:`identify_rig`, with the drive), also
+        when it was not written (a relative standard error above
+        :data:`PULLEY_MAX_RSE`); None when it could not be fitted.
     """
 
     model: Any
@@ -403,6 +448,8 @@ class RigIdentification:
     linear: Any
     regression_coulomb: float
     flights: tuple[float, ...]
+    drive: Any = None
+    pulley_inertia: tuple[float, float, int] | None = None
 
     def summary(self) -> dict[str, Any]:
         nl = self.nonlinearities
@@ -415,6 +462,13 @@ class RigIdentification:
             "flights": list(self.flights),
             "eigenvalues": [[float(z.real), float(z.imag)] for z in self.linear.eigenvalues],
             "residual_rms": np.asarray(self.linear.residual_rms).tolist(),
+            **({} if self.drive is None
+               else {"drive": self.model.meta.get(RIG_DRIVE_KEY)}),
+            **({} if self.pulley_inertia is None else {"pulley_inertia": {
+                "value": self.pulley_inertia[0], "se": self.pulley_inertia[1],
+                "flights": self.pulley_inertia[2],
+                "written": "pulley_inertia" in self.model.meta.get(
+                    "rig_nonlinearities", {})}}),
         }
 
 
@@ -635,41 +689,378 @@ def identify_rig_nonlinearities(path: str | os.PathLike, *, name: str = "rig-ide
     return RigIdentification(model, nl, linear, abs(regression), tuple(flights))
 
 
+def _drive_log(path: Path):
+    """The drive's log, read and checked before the fit: a designed one-directional run
+    (its metadata's ``offset``), motor and dac columns, no late sample."""
+    from ..models import read_log
+
+    log = read_log(path)
+    missing = [c for c in ("motor", "dac") if c not in log.columns]
+    if missing:
+        raise IdentificationError(f"{path}: no column(s) {', '.join(missing)}: not a test-run "
+                                  "log of the rig")
+    if log.meta.get("offset") is not True:
+        excitation = log.meta.get("excitation")
+        kind = excitation.get("kind") if isinstance(excitation, dict) else None
+        what = f"excitation {kind!r}" if kind else f"procedure {log.meta.get('procedure')!r}"
+        raise IdentificationError(
+            f"{path}: not a designed one-directional test run ({what}; its metadata has no "
+            "'offset: true'): the drive's fit needs the gear mesh loaded on one flank and "
+            "the Coulomb friction one constant; record it with deadbeat rig test-run "
+            "--excitation prbs")
+    if "late" in log.columns:
+        # measured on the simulated rig: one late sample (the previous command held one
+        # period longer) in a 2 s designed run moves the fitted inertias and belt by ~8%
+        # and the viscous friction by 25-55%; one in 100 stops the fit converging
+        late = np.flatnonzero(log.column("late").astype(bool))
+        if late.size:
+            raise IdentificationError(
+                f"{path}: {late.size} sample(s) were late (the first at row {late[0]}): the "
+                "host missed the board's tick and held a command longer than one period, "
+                "which an output-error fit carries into every later sample; run the test "
+                "again on a host that keeps the period")
+    return log
+
+
+def _check_one_way(path: Path, log, spurious) -> None:
+    """What the drive's model assumes, on the samples the fit kept: the motor count moves
+    the same way on every sample and every used command has one sign (the mesh stays
+    loaded on one flank, the Coulomb friction is one constant). The robust fit's spurious
+    reads (``(row, column)``) are left out: a garbled motor read, and the commands of
+    its row and the next (a loop's speed is the difference of the last two reads)."""
+    motor = log.column("motor").astype(float)
+    dac = log.column("dac").astype(float)
+    rows = np.arange(motor.size)
+    bad_motor = {r for r, col in spurious if col == "motor"}
+    kept = np.array([r for r in rows if r not in bad_motor], dtype=int)
+    steps = np.diff(motor[kept])
+    way = float(np.sign(np.sum(steps)))
+    wrong = np.flatnonzero(np.sign(steps) != way) if way else np.arange(steps.size)
+    if wrong.size:
+        raise IdentificationError(
+            f"{path}: the motor count stops or reverses at row {kept[wrong[0] + 1]} "
+            f"({wrong.size} sample(s)): the drive's fit needs a one-directional run (the "
+            "gear mesh loaded on one flank, the Coulomb friction one constant): record it "
+            "with deadbeat rig test-run --excitation prbs")
+    garbled = {q for r, _ in spurious for q in (r, r + 1)}
+    used = np.array([r for r in rows[:-1] if r not in garbled], dtype=int)  # the last
+    side = float(np.sign(np.sum(dac[used])))                                # row's is unused
+    wrong = np.flatnonzero(np.sign(dac[used]) != side) if side else np.arange(used.size)
+    if wrong.size:
+        raise IdentificationError(
+            f"{path}: the command is zero or changes sign at row {used[wrong[0]]} "
+            f"({wrong.size} sample(s)): the gear mesh may leave its flank (the backlash "
+            "opens), which the drive's model does not hold; record a designed run "
+            "(deadbeat rig test-run --excitation prbs)")
+
+
+def identify_rig_drive(path: str | os.PathLike):
+    """The drive's physical parameters from a designed one-directional test run.
+
+    A grey-box fit (:func:`~deadbeat.models.identify_greybox`, robust, a constant
+    input offset for the Coulomb friction) of the library energy model
+    :data:`DRIVE_MODEL` with :data:`DRIVE_FREE` free: the motor side's inertia
+    ``Jm`` (so ``J1 = Jm + Jp`` with the pulley's ``Jp`` from the drawing), the
+    load's ``J2``, the belt's ``k`` and ``c``, the viscous ``b1`` and ``b2``; the
+    torque constant ``kt``, the radii and the encoders stay the file's.
+
+    Parameters
+    ----------
+    path : path-like
+        The log of :func:`~deadbeat.hardware.test_run` with ``excitation="prbs"``
+        (or ``"chirp"``): the motor count moves one way on every sample and the
+        command keeps one sign.
+
+    Returns
+    -------
+    GreyBoxResult
+        Its ``warnings`` hold the fit's :class:`~deadbeat.models.IdentificationWarning`
+        sentences (not emitted).
+
+    Raises
+    ------
+    IdentificationError
+        The log cannot be read, is not a designed one-directional run (its
+        metadata's ``offset`` is not true; or, the robust fit's spurious reads left
+        out, the motor count stops or reverses or the command is zero or changes
+        sign: the row named), has late samples, or the fit does not converge or
+        gives a parameter that is not positive; the message names the log.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from deadbeat.hardware import SimRig, identify_rig_drive, test_run
+    >>> path = os.path.join(tempfile.mkdtemp(), "drive.csv")
+    >>> with SimRig() as rig:
+    ...     _ = test_run(rig, path, excitation="prbs", assess=False)
+    >>> fit = identify_rig_drive(path)
+    >>> round(fit.parameters["J1"], 4), round(fit.parameters["k"], -2)
+    (0.0055, 35300.0)
+    """
+    from ..errors import SolverError
+    from ..models import IdentificationWarning, identify, identify_greybox
+
+    path = Path(path)
+    log = _drive_log(path)
+    with warnings.catch_warnings():
+        # the grey box's warnings stay in its result's; the black box's are its own
+        warnings.simplefilter("ignore", IdentificationWarning)
+        # the robust black box first (a fraction of the grey box's time): its spurious reads
+        # are left out of the check, and a run that breaks the model's assumptions is named
+        # before an output-error fit spends its iterations on it
+        try:
+            spurious = identify(log, robust=True, offset=True).spurious
+            _check_one_way(path, log, {(int(s.row), s.column) for s in spurious})
+            gb = identify_greybox(log, DRIVE_MODEL, free=DRIVE_FREE, robust=True, offset=True,
+                                  name="rig-drive")
+        except SolverError as exc:
+            raise IdentificationError(str(exc)) from exc
+    bad = [f"{n} = {v:.4g}" for n, v in zip(gb.free, gb.estimates, strict=True)
+           if not (math.isfinite(v) and v > 0)]
+    if bad:
+        raise IdentificationError(
+            f"{path}: the drive's fit gives {', '.join(bad)}, not a physical value "
+            "(positive): the run does not hold what the energy model assumes; run it again")
+    return gb
+
+
+def _drive_meta(gb, path: Path) -> dict[str, Any]:
+    """``meta[RIG_DRIVE_KEY]`` of a drive fit."""
+    se = {n: float(s) for n, s in zip(gb.free, gb.standard_errors, strict=True)}
+    if "Jm" in se and "Jp" not in se:
+        se["J1"] = se["Jm"]  # J1 = Jm + Jp, Jp the drawing's
+    return {
+        "model": DRIVE_MODEL,
+        "parameters": {n: float(v) for n, v in gb.parameters.items()},
+        "free": list(gb.free),
+        "standard_errors": se,
+        "source": str(path),
+        "units": DRIVE_UNITS,
+    }
+
+
+#: The pulley's flights (the coasts) fitted for its inertia: the cut's own sample period is
+#: left out (the compressed mesh springs back and the motor side stops within it: 2 ms at
+#: HOLD_SPEED on the paper's rig) ...
+FLIGHT_SKIP = 1
+#: ... and a flight ends this many counts before the far flank (the coast's largest travel,
+#: at most the backlash estimate): the mesh's deflection under the hold torque (about 3
+#: counts on the paper's rig) and the count's quantization make the flank-to-flank travel
+#: differ by a few counts from coast to coast; a sample that near may be after the impact.
+FLIGHT_MARGIN = 5.0
+#: A flight fitted has at least this many samples (two positions each; four unknowns of its
+#: initial state).
+FLIGHT_MIN_SAMPLES = 4
+#: The pulley's inertia is written only when the flights determine it to this relative
+#: standard error: three of them within 15% (what a plan on the drive's inertias needs).
+#: Otherwise (short flights across a narrow backlash, few clean coasts) the drawing's value
+#: stays the only one.
+PULLEY_MAX_RSE = 0.05
+
+
+def _flight_windows(p: np.ndarray, segments, backlash: float) -> list[np.ndarray]:
+    """Each coast's free flight: the pulley and load positions (counts) from the moment the
+    pulley left the stuck motor side's driving flank until just before the far flank."""
+    v = np.zeros(p.shape[0])
+    v[1:] = np.diff(p[:, 0])
+    windows = []
+    for s in segments:
+        if s["kind"] != "coast" or s.get("end") is None:
+            continue
+        d, a, b = s["direction"], s["start"], s["end"]
+        before = d * v[a - 1: a + 1]
+        if before.size < 2 or np.min(before) < MIN_CUT_SPEED:
+            continue  # not moving at the cut: the mesh may not have been loaded
+        travel = d * (p[a: b + 1, 0] - p[a, 0])
+        post = np.diff(travel)
+        if post.size <= FLIGHT_SKIP:
+            continue
+        far = float(travel.max())  # the far flank (the mesh compressed by the impact)
+        if far < backlash - FLIGHT_MARGIN:
+            continue  # it did not reach the far flank: not a flight across the gap
+        limit = min(far, backlash) - FLIGHT_MARGIN
+        # the belt, stretched at the cut, may hold the pulley against the stopped motor side
+        # for a few samples: the flight starts after the last sample at rest before the
+        # fastest one (plus one: the release lies somewhere in the sample that moved)
+        top = FLIGHT_SKIP + int(np.argmax(post[FLIGHT_SKIP:]))
+        rest = [i for i in range(FLIGHT_SKIP, top) if post[i] <= STOPPED_SPEED]
+        start = rest[-1] + 2 if rest else FLIGHT_SKIP
+        end = start
+        while (end < travel.size and travel[end] < limit
+               and (end == start or post[end - 1] > STOPPED_SPEED)):
+            end += 1
+        if end - start >= FLIGHT_MIN_SAMPLES:
+            windows.append(p[a + start: a + end])
+    return windows
+
+
+def _flight_matrix(Jp: float, q: dict[str, float]) -> np.ndarray:
+    """``d/dt [pulley, pulley_dot, load, load_dot]`` of the free flight: the pulley (no motor
+    side, no viscous friction of its own: ``b1`` is the motor side's) and the load on the
+    belt; the same in counts as in radians (one scale for both encoders)."""
+    k, c, r3, r4, J2, b2 = (q[n] for n in ("k", "c", "r3", "r4", "J2", "b2"))
+    return np.array([
+        [0.0, 1.0, 0.0, 0.0],
+        [-k * r3 * r3 / Jp, -c * r3 * r3 / Jp, k * r3 * r4 / Jp, c * r3 * r4 / Jp],
+        [0.0, 0.0, 0.0, 1.0],
+        [k * r3 * r4 / J2, c * r3 * r4 / J2, -k * r4 * r4 / J2, -(c * r4 * r4 + b2) / J2],
+    ])
+
+
+def _pulley_inertia(p: np.ndarray, segments, backlash: float, drive: dict[str, float],
+                    dt: float) -> tuple[float, float, int] | None:
+    """The pulley's inertia from its flights across the gap, with its standard error.
+
+    While the motor side is stuck and the pulley crosses the gap, pulley and load are a free
+    two-mass belt system; with the belt and the load from the drive's fit, output-error
+    least squares of every flight (each its own initial state) over ``log Jp`` gives the
+    pulley's inertia. None: no usable flight, or a fit that fails or leaves the range
+    ``0 < Jp < J1``."""
+    import scipy.linalg
+    import scipy.optimize
+
+    windows = _flight_windows(p, segments, backlash)
+    if not windows:
+        return None
+
+    def residuals(z):
+        Ad = scipy.linalg.expm(_flight_matrix(math.exp(z[0]), drive) * dt)
+        out = []
+        for i, P in enumerate(windows):
+            x = np.empty((P.shape[0], 4))
+            x[0] = z[1 + 4 * i: 5 + 4 * i]
+            for t in range(1, P.shape[0]):
+                x[t] = Ad @ x[t - 1]
+            out.append((x[:, [0, 2]] - P).ravel())
+        return np.concatenate(out)
+
+    z0 = [math.log(drive["Jp"])]
+    for P in windows:
+        vel = (P[1] - P[0]) / dt
+        z0 += [P[0, 0], vel[0], P[0, 1], vel[1]]
+    try:
+        sol = scipy.optimize.least_squares(residuals, np.array(z0), x_scale="jac")
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    n, m = sol.jac.shape
+    if not sol.success or n <= m:
+        return None
+    s2 = float(sol.fun @ sol.fun) / (n - m)
+    cov = s2 * np.linalg.pinv(sol.jac.T @ sol.jac)
+    Jp = math.exp(sol.x[0])
+    se = Jp * math.sqrt(max(cov[0, 0], 0.0))  # d Jp = Jp d log Jp
+    if not (0.0 < Jp < drive["J1"] and math.isfinite(se)):
+        return None
+    return Jp, se, len(windows)
+
+
+def _pulley_from_log(path: Path, backlash: float, drive: dict[str, float]):
+    """:func:`_pulley_inertia` of a nonlinearity test run's log."""
+    from ..models import read_log
+
+    log = read_log(path)
+    p = log.select(["motor", "load"]).astype(float)
+    return _pulley_inertia(p, _read_segments(path), backlash, drive, float(log.meta["dt"]))
+
+
 def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | None = None,
+                 drive_log: str | os.PathLike | None = None, drive=None,
                  umax: float = RIG_UMAX, force: bool = False, realtime: bool | None = None,
                  max_overruns: int = 5, progress=None) -> RigIdentification:
-    """Run :func:`nonlinearity_test_run`, identify, and save the model file ``out``.
+    """Run the drive's and the nonlinearities' test runs, identify, and save the model ``out``.
+
+    First a designed one-directional test run for the drive's physical parameters
+    (:func:`~deadbeat.hardware.test_run` with ``excitation="prbs"``:
+    0.4 s of pre-move and :data:`DRIVE_DURATION` s logged, at most one
+    revolution of travel; fitted by :func:`identify_rig_drive`), then
+    :func:`nonlinearity_test_run` (about 8 s at 5 ms, fitted by
+    :func:`identify_rig_nonlinearities`): about 12 s of rig time with the waits for
+    rest, and a few seconds of fitting.
+
+    The pulley's inertia is then measured too: in the nonlinearity run's coasts
+    the motor side is stuck and the pulley crosses the gap on the belt alone, a
+    free two-mass system whose fast mode (``omega^2 = k r3^2 / Jp + k r4^2 / J2``)
+    gives ``Jp`` with the belt and the load from the drive's fit (output-error
+    least squares of every flight). Written as
+    ``meta['rig_nonlinearities']['pulley_inertia']`` (kg m^2, its standard error
+    under ``'uncertainty'``) when its relative standard error is at most
+    :data:`PULLEY_MAX_RSE`; ``meta[RIG_DRIVE_KEY]`` keeps the drawing's ``Jp``.
 
     Parameters
     ----------
     rig : Rig
     out : path-like
-        The model JSON (with ``meta['rig_nonlinearities']``), not overwritten unless ``force``.
+        The model JSON (the nonlinearity run's linear model, with
+        ``meta['rig_nonlinearities']`` and ``meta[RIG_DRIVE_KEY]``), not overwritten
+        unless ``force``.
     log : path-like, optional
-        The test run's log (default: ``out`` with ``.test.csv``).
+        The nonlinearity test run's log (default: ``out`` with ``.test.csv``).
+    drive_log : path-like, optional
+        The drive's test run's log (default: ``out`` with ``.drive.csv``).
+    drive : GreyBoxResult, optional
+        The drive's fit of an earlier designed run (:func:`identify_rig_drive` of its
+        log, e.g. the identification run of a session): the drive's test run is then
+        skipped and ``drive_log`` unused; ``meta[RIG_DRIVE_KEY]['source']`` is that
+        fit's log.
     umax, force, realtime, max_overruns, progress : optional
-        As in :func:`nonlinearity_test_run`.
+        As in :func:`nonlinearity_test_run` (the drive's run's progress stages are
+        those of :func:`~deadbeat.hardware.test_run`).
 
     Returns
     -------
     RigIdentification
+        With ``drive``, the drive's fit, and ``pulley_inertia``.
 
     Raises
     ------
+    ArgumentError
+        ``out``, ``log`` and ``drive_log`` are not three different files, or
+        ``drive`` is not a fit of :func:`identify_rig_drive` (before the rig moves).
     FileExistsError
-        ``out`` or the log exists and ``force`` is false (before the rig moves).
+        ``out`` or either log exists and ``force`` is false (before the rig moves).
     RigError, IdentificationError
-        As in :func:`nonlinearity_test_run` and :func:`identify_rig_nonlinearities`.
+        As in :func:`~deadbeat.hardware.test_run`, :func:`nonlinearity_test_run`,
+        :func:`identify_rig_drive` and :func:`identify_rig_nonlinearities`.
     """
+    from ..errors import ArgumentError
+    from ._test_run import test_run
+
     out = Path(out)
     log = out.with_suffix(".test.csv") if log is None else Path(log)
-    if out.exists() and not force:
-        raise FileExistsError(f"{out} exists; pass force=True (--force) to overwrite it")
+    drive_log = out.with_suffix(".drive.csv") if drive_log is None else Path(drive_log)
+    if drive is not None:
+        if tuple(getattr(drive, "free", ())) != DRIVE_FREE or "Jp" not in getattr(
+                drive, "parameters", {}):
+            raise ArgumentError(f"drive must be a fit of identify_rig_drive (free "
+                                f"{', '.join(DRIVE_FREE)}), got {type(drive).__name__}")
+        drive_log = Path(drive.source)
+    paths = (out, log) if drive is not None else (out, log, drive_log)
+    if len({os.path.abspath(q) for q in paths}) < len(paths):
+        raise ArgumentError(f"the model ({out}), the nonlinearity log ({log}) and the drive's "
+                            f"log ({drive_log}) must be three different files")
+    for q in paths:
+        if q.exists() and not force:
+            raise FileExistsError(f"{q} exists; pass force=True (--force) to overwrite it")
+    if drive is None:
+        test_run(rig, drive_log, excitation="prbs", duration=DRIVE_DURATION, umax=umax,
+                 force=force, assess=False, realtime=realtime, max_overruns=max_overruns,
+                 progress=progress)
     nonlinearity_test_run(rig, log, umax=umax, force=force, realtime=realtime,
                           max_overruns=max_overruns, progress=progress)
     res = identify_rig_nonlinearities(log)
-    res.model.save(out, force=force)
-    return res
+    if drive is None:
+        drive = identify_rig_drive(drive_log)
+    meta = {**res.model.meta, RIG_DRIVE_KEY: _drive_meta(drive, drive_log)}
+    pulley = _pulley_from_log(log, res.nonlinearities.backlash, drive.parameters)
+    if pulley is not None and pulley[1] <= PULLEY_MAX_RSE * pulley[0]:
+        entry = dict(meta["rig_nonlinearities"])
+        entry["pulley_inertia"] = pulley[0]
+        entry["uncertainty"] = {**entry.get("uncertainty", {}), "pulley_inertia": pulley[1]}
+        entry["units"] = {**entry.get("units", {}), "pulley_inertia": "kg m^2"}
+        meta["rig_nonlinearities"] = entry
+    model = res.model.replace(meta=meta)
+    model.save(out, force=force)
+    return dataclasses.replace(res, model=model, drive=drive, pulley_inertia=pulley)
 
 
 #: The minimum-time bound is searched up to this many samples (10 s at 5 ms); a move that
