@@ -208,6 +208,7 @@ class Run:
         self.plant.th_m = 0.5 * math.radians(cfg.backlash_deg)  # on the driving flank
         self.S = cfg.counts_per_rev / (2 * math.pi)
         self.rows = []
+        self.coulomb = math.nan  # the Coulomb level the execution used last
 
     def counts(self):
         p = self.plant
@@ -255,6 +256,7 @@ class MomentumFriction:
 
 def open_loop(cfg, d, u, coulomb):
     run = Run(cfg)
+    run.coulomb = coulomb
     for k in range(len(u) + AFTER):
         run.step(u[k] + coulomb if k < len(u) else 0.0)
     return run
@@ -315,6 +317,7 @@ def closed_loop(cfg, d, N, kr, m, u, x0, rest, *, oracle: bool):
                        terminal_soft=N - k < END_SAMPLES)
         if new is not None:
             u[k:] = new
+        run.coulomb = coulomb
         c = run.step(u[k] + coulomb if k < N else 0.0)
         cs.append(c)
         u_prev = c - coulomb
@@ -356,7 +359,8 @@ def main() -> int:
         ("backlash 0.25 deg", replace(base, backlash_deg=0.25)),
         ("backlash 1.0 deg", replace(base, backlash_deg=1.0)),
     ]
-    print(f"{'rig':18} {'execution':18} {'settled':>8} {'pulley':>8} {'load':>8}")
+    print(f"{'rig':18} {'execution':18} {'settled':>8} {'pulley':>8} {'load':>8} "
+          f"{'coulomb':>8}")
     for name, cfg in configs:
         rows = [("lumped plan", open_loop(cfg, d, u_lumped, d.coulomb)),
                 ("hybrid plan", open_loop(cfg, d, u, d.coulomb)),
@@ -364,7 +368,8 @@ def main() -> int:
                 ("hybrid + encoders", closed_loop(cfg, d, N, kr, m, u, x0, rest, oracle=False))]
         for label, run in rows:
             settled, ep, el = run.verdict(target)
-            print(f"{name:18} {label:18} {str(settled):>8} {ep:8.1f} {el:8.1f}", flush=True)
+            print(f"{name:18} {label:18} {str(settled):>8} {ep:8.1f} {el:8.1f} "
+                  f"{run.coulomb:8.1f}", flush=True)
     print(f"total {time.perf_counter() - t0:.0f} s")
     return 0
 
