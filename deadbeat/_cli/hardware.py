@@ -540,6 +540,16 @@ def identify_cmd(
         con.print(f"  breakaway at most {nl.static[0]:.0f} / {nl.static[1]:.0f} DAC counts")
         con.print(f"  backlash {nl.backlash:.1f} +- {se['backlash']:.1f} counts "
                   f"({len(res.flights)} coasts)")
+        if res.drive is not None:
+            p = res.drive.parameters
+            con.print(f"  drive: J1 {p['J1']:.4g}, J2 {p['J2']:.4g} kg m^2, belt {p['k']:.4g} N/m"
+                      f" (grey box of {res.drive.source})")
+        if res.pulley_inertia is not None:
+            con.print(f"  pulley inertia {res.pulley_inertia[0]:.3g} +- "
+                      f"{res.pulley_inertia[1]:.2g} kg m^2 ({res.pulley_inertia[2]} flights)")
+        if res.drive_error is not None:
+            con.print(f"  the drive's physics could not be identified: {res.drive_error}",
+                      markup=False, highlight=False, soft_wrap=True)
         con.print(f"next: deadbeat rig move --controller saturating --model {output} "
                   "--target 3000,1000")
 

@@ -441,6 +441,9 @@ class RigIdentification:
         error and the number of flights (:func:`identify_rig`, with the drive), also
         when it was not written (a relative standard error above
         :data:`PULLEY_MAX_RSE`); None when it could not be fitted.
+    drive_error : str or None
+        Why the drive's fit was refused (:func:`identify_rig`), if it was: the model
+        file then has the nonlinearities but no ``meta[RIG_DRIVE_KEY]``.
     """
 
     model: Any
@@ -450,6 +453,7 @@ class RigIdentification:
     flights: tuple[float, ...]
     drive: Any = None
     pulley_inertia: tuple[float, float, int] | None = None
+    drive_error: str | None = None
 
     def summary(self) -> dict[str, Any]:
         nl = self.nonlinearities
@@ -464,6 +468,7 @@ class RigIdentification:
             "residual_rms": np.asarray(self.linear.residual_rms).tolist(),
             **({} if self.drive is None
                else {"drive": self.model.meta.get(RIG_DRIVE_KEY)}),
+            **({} if self.drive_error is None else {"drive_error": self.drive_error}),
             **({} if self.pulley_inertia is None else {"pulley_inertia": {
                 "value": self.pulley_inertia[0], "se": self.pulley_inertia[1],
                 "flights": self.pulley_inertia[2],
@@ -1009,7 +1014,9 @@ def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | N
     Returns
     -------
     RigIdentification
-        With ``drive``, the drive's fit, and ``pulley_inertia``.
+        With ``drive``, the drive's fit, and ``pulley_inertia``; when the drive's fit
+        is refused (:func:`identify_rig_drive`'s IdentificationError), the model file
+        is written without ``meta[RIG_DRIVE_KEY]`` and ``drive_error`` says why.
 
     Raises
     ------
@@ -1019,8 +1026,8 @@ def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | N
     FileExistsError
         ``out`` or either log exists and ``force`` is false (before the rig moves).
     RigError, IdentificationError
-        As in :func:`~deadbeat.hardware.test_run`, :func:`nonlinearity_test_run`,
-        :func:`identify_rig_drive` and :func:`identify_rig_nonlinearities`.
+        As in :func:`~deadbeat.hardware.test_run`, :func:`nonlinearity_test_run` and
+        :func:`identify_rig_nonlinearities`.
     """
     from ..errors import ArgumentError
     from ._test_run import test_run
@@ -1049,7 +1056,14 @@ def identify_rig(rig: Rig, out: str | os.PathLike, *, log: str | os.PathLike | N
                           max_overruns=max_overruns, progress=progress)
     res = identify_rig_nonlinearities(log)
     if drive is None:
-        drive = identify_rig_drive(drive_log)
+        try:
+            drive = identify_rig_drive(drive_log)
+        except IdentificationError as exc:
+            # The nonlinearities stand on their own run; the drive's physics is for the
+            # controllers that need it. Measured: on a loaded host the wall-clock drive run
+            # can come out with a non-physical fit (b1 < 0) while the nonlinearity run is fine.
+            res.model.save(out, force=force)
+            return dataclasses.replace(res, drive_error=str(exc))
     meta = {**res.model.meta, RIG_DRIVE_KEY: _drive_meta(drive, drive_log)}
     pulley = _pulley_from_log(log, res.nonlinearities.backlash, drive.parameters)
     if pulley is not None and pulley[1] <= PULLEY_MAX_RSE * pulley[0]:

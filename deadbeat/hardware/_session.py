@@ -307,6 +307,9 @@ def session(rig: Rig, out_dir: str | os.PathLike, *, target: Sequence[float] = S
                                  umax=umax, force=force, realtime=realtime,
                                  progress=stage(stages - 1, "nonlinearity test run"))
         rig_model_path = out / "rig-model.json"
+        if rig_ident.drive_error is not None:
+            notes.append(f"the drive's physics could not be identified ({rig_ident.drive_error}"
+                         "); rig-model.json has the nonlinearities only")
     except IdentificationError as exc:
         notes.append(f"the rig's nonlinearities could not be identified ({exc})")
     stage(stages, "report")

@@ -255,3 +255,23 @@ def test_identify_rig_reuses_an_earlier_drive_fit(identified, tmp_path):
     assert drive["source"] == str(out.with_suffix(".drive.csv"))
     assert drive["parameters"] == {n: float(v) for n, v in earlier.parameters.items()}
     assert res.drive is earlier and not (tmp_path / "other.json").exists()
+
+
+def test_a_refused_drive_fit_leaves_the_nonlinearities_standing(tmp_path, monkeypatch):
+    """Measured on a loaded host: the wall-clock drive run came out with b1 < 0 (refused)
+    while the nonlinearity run was fine; the rig model must keep what was identified."""
+    from deadbeat.hardware import _rig_control
+
+    def refused(path):
+        raise IdentificationError(f"{path}: the fit gives b1 = -0.0344, not a physical value")
+
+    monkeypatch.setattr(_rig_control, "identify_rig_drive", refused)
+    out = tmp_path / "rig.json"
+    with SimRig() as rig:
+        res = identify_rig(rig, out)
+    assert res.drive is None and res.pulley_inertia is None
+    assert "b1 = -0.0344" in res.drive_error and "rig.drive.csv" in res.drive_error
+    assert res.summary()["drive_error"] == res.drive_error
+    meta = json.loads(out.read_text())["meta"]
+    assert RIG_DRIVE_KEY not in meta
+    assert meta["rig_nonlinearities"]["backlash"] == pytest.approx(res.nonlinearities.backlash)
