@@ -209,9 +209,14 @@ def _move(emulator, model_path: Path, log: Path) -> dict:
             str(MACHINE_OVERRUNS), "--watchdog", str(WATCHDOG), "-o", str(log), "--force")
         if code == 0:
             return data
-        # only the watchdog can stop it: the host was silent for a second; it must have been
-        # the machine (the partial log shows no slow controller step)
-        assert "watchdog" in err, err
+        # Only the machine may stop it, and the partial log must show that it did (no slow
+        # controller step): the watchdog (the host silent for a second), or the soft travel
+        # limit after late samples (a late sample holds a full command for more than a
+        # period, and the move then overshoots its plan); a travel-limit abort in a run
+        # without a late sample is the controller's and fails here.
+        machine = "watchdog" in err or ("soft travel limit" in err
+                                        and late_samples(log).size > 0)
+        assert machine, err
         assert controller_caused(log, model_path) == [], err
     raise AssertionError(f"the move was stopped {ATTEMPTS} times by the machine: {err}")
 
