@@ -105,6 +105,9 @@ def coast_endpoint(d: study.Drive, x: np.ndarray, scale: float) -> float:
 
 
 def release_state(d: study.Drive, scale: float) -> np.ndarray:
+    """The plan's terminal state: the pulley ``tau w`` short of the target at ``W_RELEASE``
+    (so that its coast ends on it: ``E`` on the target), the load with it, the belt relaxed,
+    the motor side on the braking flank."""
     rho = d.r4 / d.r3
     tau = (d.J2 + rho**2 * d.Jp) / d.b2
     w = W_RELEASE / scale / d.dt
