@@ -342,6 +342,22 @@ _WRAPPERS = ["sin({e})", "-({e})", "({e})**2", "(1 + {e})", "2*({e})", "sqrt(2 +
              "({e} + " + " + ".join(f"{i}*x" for i in range(1, 200)) + ")"]
 
 
+def _effective_exponent(wrappers) -> float:
+    """The largest effective exponent of x that the wrappers build, by the documented rule
+    (exponents of nested powers multiply, a square root halves, a function call or a sum
+    starts none: ``sin(x**4)**2`` is 2, ``((x)**2)**2`` is 4)."""
+    power = largest = 1.0
+    for w in wrappers:
+        if "**2" in w:
+            power = 2.0 * max(1.0, power)
+            largest = max(largest, power)
+        if w.startswith("sqrt"):
+            power = 0.5 * max(1.0, power)
+        elif w.startswith("sin"):
+            power = 1.0
+    return largest
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.sampled_from(_WRAPPERS), min_size=1, max_size=80))
 def test_nesting_is_limited_by_depth_not_by_terms(wrappers):
@@ -351,8 +367,13 @@ def test_nesting_is_limited_by_depth_not_by_terms(wrappers):
         text = w.format(e=text)
     depth = len(wrappers)
     if depth <= MAX_NESTING - 10:
-        got = parse_expression(text, {"x": x})
-        assert got.has(x)
+        if _effective_exponent(wrappers) > MAX_EXPONENT:  # a depth the nesting allows, but
+            # seven squares in a row are x**128: the exponent cap refuses it, by name
+            with pytest.raises(ModelFileError, match=rf"exponent .*at most {MAX_EXPONENT}"):
+                parse_expression(text, {"x": x})
+        else:
+            got = parse_expression(text, {"x": x})
+            assert got.has(x)
     elif depth > MAX_NESTING + 5:
         with pytest.raises(ModelFileError, match="nested too deeply"):
             parse_expression(text, {"x": x}, path="n.toml", field="energy.kinetic")
