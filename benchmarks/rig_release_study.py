@@ -53,7 +53,6 @@ import warnings
 from dataclasses import replace
 from pathlib import Path
 
-import cvxpy as cp
 import numpy as np
 import rig_stop_study as study
 import scipy.linalg
@@ -71,6 +70,8 @@ W_RELEASE = 0.8
 #: full torque), so that a model error there moves E by little.
 TAIL = 6
 TAIL_TORQUE = 0.012
+#: ... as the study's plan takes it (its last command free: the kick follows).
+RELEASE_END = {"end_samples": TAIL, "end_torque": TAIL_TORQUE, "end_command": None}
 #: The re-plans stop where the tail begins: a re-plan over a horizon that short drives the tail
 #: hard against a model error (on the belt -10 % rig the pulley turned back and the motor side
 #: left the flank), the plan's own tail does not.
@@ -97,11 +98,16 @@ def drive_of(result, dt: float) -> study.Drive:
                        p["r3"], p["r4"], float(nl.coulomb[0]), half_gap, dt)
 
 
-def coast_endpoint(d: study.Drive, x: np.ndarray, scale: float) -> float:
-    """Where the pulley's free coast ends (pulley counts), from ``[th_m, w_m, th_p, w_p, th_l,
-    w_l]``."""
+def endpoint_row(d: study.Drive, scale: float) -> np.ndarray:
+    """Where the pulley's free coast ends (pulley counts) is this row times the state
+    ``[th_m, w_m, th_p, w_p, th_l, w_l]``."""
     rho = d.r4 / d.r3
-    return rho * (x[4] + (d.J2 * x[5] + rho * d.Jp * x[3]) / d.b2) * scale
+    return rho * scale * np.array([0.0, 0.0, 0.0, rho * d.Jp / d.b2, 1.0, d.J2 / d.b2])
+
+
+def coast_endpoint(d: study.Drive, x: np.ndarray, scale: float) -> float:
+    """Where the pulley's free coast ends (pulley counts)."""
+    return float(endpoint_row(d, scale) @ x)
 
 
 def release_state(d: study.Drive, scale: float) -> np.ndarray:
@@ -115,70 +121,10 @@ def release_state(d: study.Drive, scale: float) -> np.ndarray:
     return np.array([th - d.half_gap, w, th, w, th / rho, w / rho])
 
 
-def plan(d, N, kr, m, x0, xT, *, u_start=0.0, soft=False):
-    """The hybrid plan to the release state (effective commands ``u - coulomb``), or None.
-
-    ``soft``: the inequalities become penalties (the re-plans from a measured state, which a
-    model error can put where no plan meets them all); the release state stays an equality.
-    """
-    u = cp.Variable(N)
-    ph = study.phases(N, kr, m)
-    xs = [x0]
-    for k in range(N):
-        xs.append(d.A[ph[k]] @ xs[-1] + d.B[ph[k]] * u[k])
-    hard = [cp.abs(u + d.coulomb) <= 1300]
-    ineq = []  # expressions that must be <= 0
-    for k in range(N):
-        x, xn = xs[k], xs[k + 1]
-        if ph[k] == "contact":
-            tg = d.mesh_torque(x, u[k])
-            if k < kr:
-                ineq.append((study.TORQUE_MARGIN if k > 0 else 0.0) - tg)
-            elif k < N - TAIL:
-                ineq.append(tg + study.TORQUE_MARGIN)
-            else:
-                ineq += [tg, -tg - TAIL_TORQUE]  # the gentle tail
-            if k > kr + m:
-                ineq.append(xn[3] - x[3])  # braking: the pulley never speeds up
-        elif k == kr and kr > 0:
-            ineq.append(d.mesh_torque(x, u[k]) + study.TORQUE_MARGIN)  # a crisp separation
-        if ph[k] == "free":
-            ineq += [xn[0] - xn[2] - d.half_gap, -d.half_gap - (xn[0] - xn[2])]
-        ineq += [-xn[1], -xn[3]]
-    eq = []
-    if m and kr + m <= N:
-        xl = xs[kr + m]
-        eq += [xl[0] - xl[2] + d.half_gap, xl[1] - xl[3]]  # the soft landing
-    xN = xs[N]
-    eq += [xN[i] - xT[i] for i in (2, 3, 4, 5)]
-    penalty = 0
-    if soft:
-        slack = cp.Variable(len(ineq), nonneg=True)
-        hard += [g <= slack[i] for i, g in enumerate(ineq)]
-        penalty = study.SOFT_WEIGHT * cp.sum(slack)
-    else:
-        hard += [g <= 0 for g in ineq]
-    hard += [e == 0 for e in eq]
-    smooth = cp.sum_squares(cp.diff(cp.hstack([np.array([u_start]), u]), min(3, N)))
-    prob = cp.Problem(cp.Minimize(penalty + smooth), hard)
-    try:
-        prob.solve(solver=cp.CLARABEL)
-    except cp.SolverError:
-        return None
-    return u.value if prob.status in ("optimal", "optimal_inaccurate") else None
-
-
-def search(d, N, x0, xT):
-    """The smoothest feasible reversal sample and crossing length."""
-    best = None
-    for kr in range(N // 5, 3 * N // 4):
-        for m in (3, 4, 5, 6, 8):
-            u = plan(d, N, kr, m, x0, xT)
-            if u is not None:
-                cost = float(np.sum(np.diff(np.r_[0.0, u], 3) ** 2))
-                if best is None or cost < best[0]:
-                    best = (cost, kr, m, u)
-    return None if best is None else best[1:]
+def plan(d, N, kr, m, x0, xT, **options):
+    """The study's hybrid plan to the release state ``xT``: its last ``TAIL`` samples gentle
+    (mesh torque in ``[-TAIL_TORQUE, 0]``), its last command free (the kick follows)."""
+    return study.plan(d, N, kr, m, x0, xT, **RELEASE_END, **options)
 
 
 def kick(d: study.Drive, x: np.ndarray, endpoint: float) -> float:
@@ -316,16 +262,17 @@ def execute(cfg, d, kr, m, u, x0, xT, *, state: str, coulomb_se: float):
     rho = d.r4 / d.r3
     u = np.array(u, dtype=float)
     est = Estimator(d, x0, scale, coulomb_se)
-    mom = MomentumFilter(d, scale, coulomb_se)
-    mom.start(*x0[[0, 2, 4]])
+    mom = MomentumFilter(d, scale, coulomb_se) if state == "momentum" else None
+    if mom is not None:
+        mom.start(*x0[[0, 2, 4]])
     u_prev, endpoint, release = 0.0, (math.nan, math.nan), None
-    endpoint_row = rho * scale * np.array([0.0, 0.0, 0.0, rho * d.Jp / d.b2, 1.0, d.J2 / d.b2])
+    row = endpoint_row(d, scale)
     for k in range(HORIZON + AFTER):
         true = run.state()
         if k <= HORIZON and state != "oracle":
             y = run.counts()
             est.correct(y)
-            if state == "momentum":
+            if mom is not None:
                 if est.mode != "free":
                     mom.correct(y, 1.0 if est.mode == "drive" else -1.0)
                 q, mm = mom.x[0], mom.x[1]
@@ -361,8 +308,8 @@ def execute(cfg, d, kr, m, u, x0, xT, *, state: str, coulomb_se: float):
                 # the last braking sample: the command that puts E on the target at its end
                 # (E is linear in the state), then the kick
                 ahead = d.A["contact"] @ zz
-                if endpoint_row @ (ahead + d.B["contact"] * uk) <= TARGET[0]:
-                    uk = (TARGET[0] - endpoint_row @ ahead) / (endpoint_row @ d.B["contact"])
+                if row @ (ahead + d.B["contact"] * uk) <= TARGET[0]:
+                    uk = (TARGET[0] - row @ ahead) / (row @ d.B["contact"])
                     uk = min(max(uk, -1300 - level), 1300 - level)
                     release = "now"
             # the Coulomb level: the identified one, corrected by the estimator's bias
@@ -370,6 +317,7 @@ def execute(cfg, d, kr, m, u, x0, xT, *, state: str, coulomb_se: float):
             u_prev = c - d.coulomb
             if state != "oracle":
                 est.predict(u_prev)
+            if mom is not None:
                 mom.predict(c)
     h = np.array(run.rows)
     counts = h[:, :2] - 0.5
@@ -420,7 +368,8 @@ def main(argv: list[str]) -> int:
     scale = base.counts_per_rev / (2 * math.pi)
     d0 = drives["default"]
     x0 = np.array([d0.half_gap, 0, 0, 0, 0, 0.0])
-    found = (*schedule, None) if schedule else search(d0, HORIZON, x0, release_state(d0, scale))
+    found = (*schedule, None) if schedule else study.search(
+        d0, HORIZON, x0, release_state(d0, scale), **RELEASE_END)
     if found is None:
         print(f"no release plan of {HORIZON} samples")
         return 1

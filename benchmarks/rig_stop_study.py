@@ -133,8 +133,14 @@ def phases(N, kr, m):
 
 
 def plan(d, N, kr, m, x0, rest, *, umax=1300.0, coulomb=None, u_start=0.0, soft=False,
-         terminal_soft=False):
-    """The hybrid plan's effective commands (``u - coulomb``), or None if infeasible."""
+         terminal_soft=False, end_samples=END_SAMPLES, end_torque=None, end_command=0.0):
+    """The hybrid plan's effective commands (``u - coulomb``), or None if infeasible.
+
+    The plan ends in the state ``rest`` (pulley and load; at rest here, moving in
+    ``rig_release_study.py``); over its last ``end_samples`` the braking flank's mesh torque
+    only has to be at most 0 (and at least ``-end_torque`` N m, if given); the jerk is taken
+    to a final command ``end_command`` (None: the plan's last command is free).
+    """
     coulomb = d.coulomb if coulomb is None else coulomb
     u = cp.Variable(N)
     ph = phases(N, kr, m)
@@ -149,8 +155,12 @@ def plan(d, N, kr, m, x0, rest, *, umax=1300.0, coulomb=None, u_start=0.0, soft=
             tg = d.mesh_torque(x, u[k])
             if k < kr:
                 inequalities.append((TORQUE_MARGIN if k > 0 else 0.0) - tg)
+            elif k < N - end_samples:
+                inequalities.append(tg + TORQUE_MARGIN)
             else:
-                inequalities.append(tg + (TORQUE_MARGIN if k < N - END_SAMPLES else 0.0))
+                inequalities.append(tg)
+                if end_torque is not None:
+                    inequalities.append(-tg - end_torque)
             if k > kr + m:
                 inequalities.append(xs[k + 1][3] - xs[k][3])  # braking: never speeding up
         elif k == kr and kr > 0:
@@ -163,7 +173,7 @@ def plan(d, N, kr, m, x0, rest, *, umax=1300.0, coulomb=None, u_start=0.0, soft=
         xl = xs[kr + m]
         equalities += [xl[0] - xl[2] + d.half_gap, xl[1] - xl[3]]
     xN = xs[N]
-    terminal = [xN[2] - rest[2], xN[3], xN[4] - rest[4], xN[5]]
+    terminal = [xN[i] - rest[i] for i in (2, 3, 4, 5)]
     penalty = 0
     if soft:
         slack = cp.Variable(len(inequalities), nonneg=True)
@@ -178,7 +188,9 @@ def plan(d, N, kr, m, x0, rest, *, umax=1300.0, coulomb=None, u_start=0.0, soft=
         penalty = penalty + 1e6 * cp.sum_squares(cp.multiply(scale, cp.hstack(terminal)))
     else:
         hard += [t == 0 for t in terminal]
-    smooth = cp.sum_squares(cp.diff(cp.hstack([np.array([u_start]), u, np.zeros(1)]), 3))
+    commands = cp.hstack([np.array([u_start]), u]
+                         + ([] if end_command is None else [np.array([end_command])]))
+    smooth = cp.sum_squares(cp.diff(commands, min(3, commands.shape[0] - 1)))
     prob = cp.Problem(cp.Minimize(penalty + smooth), hard)
     try:
         prob.solve(solver=cp.CLARABEL)
@@ -187,14 +199,16 @@ def plan(d, N, kr, m, x0, rest, *, umax=1300.0, coulomb=None, u_start=0.0, soft=
     return u.value if prob.status in ("optimal", "optimal_inaccurate") else None
 
 
-def search(d, N, x0, rest):
-    """The smoothest feasible reversal sample and crossing length for horizon N."""
+def search(d, N, x0, rest, **options):
+    """The smoothest feasible reversal sample and crossing length for horizon N (``options``:
+    :func:`plan`'s)."""
+    end = options.get("end_command", 0.0)
     best = None
     for kr in range(N // 5, 3 * N // 4):
         for m in (3, 4, 5, 6, 8):
-            u = plan(d, N, kr, m, x0, rest)
+            u = plan(d, N, kr, m, x0, rest, **options)
             if u is not None:
-                cost = float(np.sum(np.diff(np.r_[0.0, u, 0.0], 3) ** 2))
+                cost = float(np.sum(np.diff(np.r_[0.0, u, [] if end is None else [end]], 3) ** 2))
                 if best is None or cost < best[0]:
                     best = (cost, kr, m, u)
     return None if best is None else best[1:]
