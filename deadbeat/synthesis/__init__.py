@@ -20,6 +20,8 @@ from ._friction import (
 )
 from ._min_time import DEFAULT_MAX_HORIZON
 from ._minimax import CvxpyMinimaxLP, HighsMinimaxLP
+from ._release import RIG_DRIVE_KEY, CoastFilter, ReleaseController, ReleasePlan
+from ._release_plan import HybridDrive
 from ._saturating import (
     MODES,
     STATUSES,
@@ -120,6 +122,12 @@ __all__ = [
     "RIG_NONLINEARITIES_KEY",
     "FrictionBacklashController",
     "RigNonlinearities",
+    # the rig's move that stops dead: a plan to a release into a free coast
+    "RIG_DRIVE_KEY",
+    "ReleaseController",
+    "ReleasePlan",
+    "CoastFilter",
+    "HybridDrive",
     # input shaping
     "SHAPER_KINDS",
     "ShapedMove",
