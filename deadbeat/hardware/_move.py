@@ -267,7 +267,10 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
                 settled = (np.max(np.abs(x - target_arr)) <= tol and st is not None
                            and np.max(np.abs(st[2:])) <= rate_tol)
                 calm = calm + 1 if settled else 0
-                if s.stop_when_settled and calm >= window:
+                # a controller still moving the rig where the judge cannot see it (a coast
+                # to its end, slower than the rate tolerance) keeps the loop going
+                if s.stop_when_settled and calm >= window and not getattr(ctrl, "coasting",
+                                                                           False):
                     return None
                 return u
 
@@ -281,6 +284,14 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
                                     progress=_stage(progress, f"{controller} move on the board"))
             else:
                 counts_ctrl.reset()
+                prepare = getattr(ctrl, "prepare", None)
+                if prepare is not None:
+                    # a controller that plans the move from its start does it here, before
+                    # the sample loop's clock starts (the rig is at rest, DAC at 0)
+                    stage = f"the {controller} move's plan"
+                    prepare(np.r_[start - target_arr, 0.0, 0.0])
+                    meta["plan"] = ctrl.plan_summary()
+                    stage = what
                 loop = SampleLoop(rig, log=writer, realtime=realtime, max_overruns=max_overruns,
                                   travel_limit=_travel(travel, start)).run(
                     policy, steps=steps, progress=_stage(progress, f"{controller} move"))

@@ -23,6 +23,7 @@ __all__ = [
     "Deadbeat",
     "Saturating",
     "FrictionBacklash",
+    "Release",
     "Shaped",
     "STRATEGIES",
     "move_controller",
@@ -35,6 +36,9 @@ __all__ = [
 #: A model's meta key that makes ``move(controller="saturating")`` the rig controller (the
 #: synthesis layer's RIG_NONLINEARITIES_KEY, repeated so that the drivers load no synthesis).
 RIG_NONLINEARITIES_KEY = "rig_nonlinearities"
+#: ... and the one of the drive's physical parameters (``identify_rig``), which makes it the
+#: release controller.
+RIG_DRIVE_KEY = "rig_drive"
 
 #: A model's sample time may differ from the rig's by this much, s (a model file stores
 #: ``dt`` as text: 0.005 comes back as 0.005 or within a rounding of it, never 1e-9 off).
@@ -182,6 +186,27 @@ class FrictionBacklash:
                                     "backlash": nl.backlash})
 
 
+class Release:
+    """The rig controller that stops dead (``ReleaseController``): a plan of the identified
+    drive to a release into a free coast; ``saturating`` on a model with the rig's
+    nonlinearities and drive (``deadbeat rig identify``). A move it has no plan for runs the
+    friction-backlash controller."""
+
+    name = "saturating"
+
+    def build(self, model, settings, dt: float) -> MoveLaw:
+        from ..synthesis import ReleaseController
+
+        model = _check_model(self.name, model, dt)
+        umax = float(RIG_UMAX if settings.umax is None else settings.umax)
+        ctrl = ReleaseController(model, umax=umax, horizon=settings.horizon)
+        nl = ctrl.nonlinearities
+        return MoveLaw(ctrl, None, {"umax": umax, "rig_controller": "release",
+                                    "horizon": settings.horizon,
+                                    "coulomb": list(nl.coulomb), "static": list(nl.static),
+                                    "backlash": nl.backlash})
+
+
 class Shaped:
     """The PD law tracking a target stepped through an input shaper of the model's belt mode."""
 
@@ -206,7 +231,8 @@ STRATEGIES = {"pd": PD(), "deadbeat": Deadbeat(), "saturating": Saturating(),
 
 def move_controller(kind: str, model: DiscreteModel | None):
     """The strategy a move of ``kind`` runs: ``saturating`` on a model with the rig's
-    nonlinearities in its meta is the rig controller (:class:`FrictionBacklash`).
+    nonlinearities in its meta is the rig controller: :class:`Release` with the drive's
+    parameters too (``meta['rig_drive']``), else :class:`FrictionBacklash`.
 
     Examples
     --------
@@ -220,7 +246,7 @@ def move_controller(kind: str, model: DiscreteModel | None):
     """
     one_of(kind, MOVE_CONTROLLERS, "controller")
     if kind == "saturating" and model is not None and RIG_NONLINEARITIES_KEY in model.meta:
-        return FrictionBacklash()
+        return Release() if RIG_DRIVE_KEY in model.meta else FrictionBacklash()
     return STRATEGIES[kind]
 
 

@@ -13,7 +13,8 @@ within its share: then the machine, not the controller, made it late.
 
 Both saturation-aware controllers are covered: the linear one (a model identified from
 the paper's test run) and the rig controller (a model from ``deadbeat rig identify``, with
-the rig's friction and backlash), which ``rig session`` runs for its saturating move.
+the rig's friction, backlash and drive: the release controller, whose plan is made before
+the loop and whose braking samples each solve a re-plan).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from deadbeat.models import load_model, read_log
 from deadbeat.synthesis import (
     CountsController,
     FrictionBacklashController,
+    ReleaseController,
     SaturatingController,
 )
 
@@ -96,6 +98,10 @@ def deadbeat(*args: str) -> tuple[int, dict | None, str]:
 def _controller_for(log_meta: dict, model_path: Path):
     """The move's saturating controller, rebuilt from its log and the model it ran."""
     model = load_model(str(model_path))
+    if log_meta.get("rig_controller") == "release":
+        ctrl = ReleaseController(model, umax=log_meta["umax"], horizon=log_meta["horizon"])
+        assert list(ctrl.nonlinearities.coulomb) == log_meta["coulomb"]
+        return ctrl
     if log_meta.get("rig_controller") == "friction-backlash":
         ctrl = FrictionBacklashController(model, umax=log_meta["umax"],
                                           feedback_horizon=log_meta["feedback_horizon"])
@@ -121,6 +127,9 @@ def replay(log_path: Path, model_path: Path) -> tuple[np.ndarray, np.ndarray]:
     runs = []
     for _ in range(REPLAYS):
         counts_ctrl.reset()
+        prepare = getattr(counts_ctrl.controller, "prepare", None)
+        if prepare is not None:  # as the move does, before its loop's clock starts
+            prepare(np.r_[counts[0] - np.asarray(meta["target"]), 0.0, 0.0])
         dac, spent = [], []
         for row in counts:
             t0 = time.perf_counter()
@@ -233,7 +242,7 @@ def test_rig_move_saturating_keeps_the_5ms_loop(wall_clock_emulator, paper_model
     assert math.isfinite(data["bound_steps"]) and data["bound_source"] == "model"
     assert controller_caused(log, model_path) == []
     meta = read_log(log).meta
-    assert meta["rig_controller"] == ("friction-backlash" if which == "rig" else "linear")
+    assert meta["rig_controller"] == ("release" if which == "rig" else "linear")
 
 
 #: What a session's one-sentence failure names, and the log it points to.

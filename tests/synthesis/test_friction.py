@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 from string import Template
 
@@ -325,8 +326,12 @@ def test_c_rig_step_reproduces_a_move_logged_on_the_simulated_rig(rig_model, tmp
     from deadbeat.hardware import SimRig, move
 
     path = tmp_path / "move.csv"
+    # the nonlinearities without the drive's parameters: the saturating move runs this
+    # controller (with them, the release controller, which has no C export yet)
+    fb_model = replace(rig_model, meta={k: v for k, v in rig_model.meta.items()
+                                        if k != "rig_drive"})
     with SimRig(seed=3) as rig:
-        res = move(rig, rig_model, target=[3000, 1000], controller="saturating", duration=1.5,
+        res = move(rig, fb_model, target=[3000, 1000], controller="saturating", duration=1.5,
                    log=path, stop_when_settled=False)
     assert res.meta["rig_controller"] == "friction-backlash"
     log = read_log(path)
