@@ -512,8 +512,9 @@ def identify_cmd(
     8 s) the linear model, the Coulomb friction, the breakaway, the backlash and (from the
     pulley's flights across the backlash) the pulley's inertia. About 12 s of rig time and
     a few seconds of fitting. The model file feeds 'deadbeat rig move
-    --controller saturating', which then runs the rig controller (friction compensation,
-    backlash take-up).
+    --controller saturating', which then runs the release controller (a plan of the
+    identified drive to a release into a free coast; a model with the nonlinearities only:
+    the friction-backlash controller).
     """
     from ..hardware import identify_rig
 
@@ -568,8 +569,9 @@ def move_cmd(
                               "name; needed for all but --controller pd."),
     controller: str = typer.Option(_MOVE.controller, "--controller",
                                    help="pd, deadbeat, saturating or shaped (saturating with a "
-                                   "model from 'deadbeat rig identify': the rig controller, "
-                                   "friction compensation and backlash take-up)."),
+                                   "model from 'deadbeat rig identify': the release controller, "
+                                   "which plans the move before it starts and ends it in a "
+                                   "free coast)."),
     duration: float = typer.Option(_MOVE.duration, "--duration", help="Longest run, s (at most "
                                    f"{MAX_RUN_SAMPLES:,} samples)."),
     link: RigLink = RIG_LINK,
@@ -591,8 +593,9 @@ def move_cmd(
     horizon: int = typer.Option(None, "--horizon",
                                 help="Saturating controller's terminal horizon, samples "
                                 "(default: 1.1 belt periods of the model); with a rig model "
-                                "(deadbeat rig identify) the rig controller's tracking "
-                                "horizon (default 0.75 belt periods)."),
+                                "(deadbeat rig identify) the release plan's length (default: "
+                                "a tenth over the shortest), or the friction-backlash "
+                                "controller's tracking horizon (default 0.75 belt periods)."),
     mode: str = typer.Option(_MOVE.mode, "--mode",
                              help="Saturating controller's mode: robust or time-optimal."),
     travel: float = typer.Option(_MOVE.travel, "--travel",
