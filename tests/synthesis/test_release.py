@@ -70,8 +70,13 @@ def test_the_coast_endpoint_is_frozen_in_the_free_coast_and_is_where_it_ends(d, 
     for _ in range(50):
         x = A @ x
         assert d.endpoint_row @ x == pytest.approx(e0, abs=1e-9 * scale)
-    x = np.linalg.matrix_power(A, 2**22) @ x  # hours: the belt's ringing and the drag's
-    # decay both over; at rest, where E said (pulley angle: rho times the load's)
+    # on until the belt's ringing and the drag's decay are both over (5 s per product)
+    chunk = np.linalg.matrix_power(A, 1024)
+    for _ in range(10_000):
+        x = chunk @ x
+        if abs(x[3]) + abs(x[5]) <= 1e-10 * scale:  # the coast left: tau times this
+            break
+    # at rest, where E said (pulley angle: rho times the load's)
     assert x[2] == pytest.approx(e0, abs=1e-6 * scale)
     assert d.rho * x[4] == pytest.approx(e0, abs=1e-6 * scale)
 
