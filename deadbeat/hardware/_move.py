@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .._checks import as_vector
-from ..errors import RigError
+from ..errors import ArgumentError, RigError
 from ._judge import judge_move
 from ._loop import (
     LOG_COLUMNS,
@@ -180,7 +180,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
         or ``umax`` that is not positive, a negative ``settle_time``, a ``horizon``
         below 1; no model for a controller that needs one, or one that does not fit
         the rig (not 4 states and 1 input, another sample time); on-board, a
-        controller the board cannot run.
+        controller the board cannot run; for the release controller's plan, a target
+        the rig cannot hold at rest (after the wait for rest, before any command).
     RigError
         On-board, a board that runs no controller or another one than ``model`` and
         the options say (a stale firmware); or the move aborted: "the CONTROLLER
@@ -297,8 +298,8 @@ def move(rig: Rig, model: DiscreteModel | None, *, target: Sequence[float],
                     policy, steps=steps, progress=_stage(progress, f"{controller} move"))
         except BaseException as exc:
             fault = _failed(exc, rig, writer, stage, log)
-            if fault is exc:
-                raise
+            if fault is exc or isinstance(exc, ArgumentError):
+                raise  # (a plan's refusal of the target: before the rig moved, DAC at 0)
             raise fault from exc
         if _close_out(rig, writer, what, log) or guard.hit or loop.reason == "interrupted":
             raise MoveInterrupted(f"the {controller} move was interrupted by Ctrl-C after "

@@ -363,6 +363,10 @@ class ReleaseController:
                              "(+-1)")
         self.where = where
         self.horizon = horizon
+        # the drive's parameters checked now, not at the move's start
+        nl = self.nonlinearities
+        HybridDrive.from_meta(p, coulomb=nl.coulomb[0], backlash_counts=nl.backlash,
+                              dt=model.dt, where=where)
         self.reset()
 
     @property
@@ -430,8 +434,8 @@ class ReleaseController:
             raise ArgumentError(
                 f"the target's load count is {self.load_offset:+.1f} counts from where the "
                 f"pulley's target leaves the load with the belt relaxed (pulley / {rho:g}); "
-                "the rig cannot hold it at rest: aim the load at "
-                f"{e[1] - self.load_offset:+.0f} counts from its start")
+                "the rig cannot hold it at rest: aim the load "
+                f"{-e[0] / rho:+.0f} counts from its start")
         level = nl.level(self.direction)
         se = nl.uncertainty.get("coulomb", [0.0, 0.0])
         try:

@@ -212,15 +212,23 @@ def test_models_without_the_drive_are_refused_by_name(rig_model):
         ReleaseController(replace(rig_model, meta=meta))
     bad = dict(rig_model.meta["rig_drive"])
     bad["parameters"] = {**bad["parameters"], "k": "stiff"}
-    ctrl = ReleaseController(replace(rig_model, meta={**rig_model.meta, "rig_drive": bad}))
     with pytest.raises(ModelError, match="must be numbers"):
-        ctrl.prepare([-3000.0, -1000.0, 0.0, 0.0])
+        ReleaseController(replace(rig_model, meta={**rig_model.meta, "rig_drive": bad}))
+    bad["parameters"] = {**bad["parameters"], "k": -1.0}
+    with pytest.raises(ModelError, match="positive parameters"):
+        ReleaseController(replace(rig_model, meta={**rig_model.meta, "rig_drive": bad}))
 
 
 def test_a_target_the_rig_cannot_hold_at_rest_is_refused_before_it_moves(rig_model):
     ctrl = ReleaseController(rig_model)
     with pytest.raises(ArgumentError, match="cannot hold it at rest"):
         ctrl.prepare([-3000.0, -900.0, 0.0, 0.0])
+    from deadbeat.hardware import SimRig, move
+
+    with SimRig() as rig:
+        with pytest.raises(ArgumentError, match="cannot hold it at rest"):
+            move(rig, rig_model, target=[3000, 900], controller="saturating", duration=1.0)
+        assert rig.read().tolist() == [0, 0] and rig.command.tolist() == [0]
 
 
 def run_move(model, target, *, start="mid", **options):
