@@ -99,9 +99,7 @@ def speed(model) -> None:
     warnings.filterwarnings("ignore", module="cvxpy")
     ctrl = ReleaseController(model, umax=1300)
     plan = ctrl.prepare(np.array([-3000.0, -1000.0, 0.0, 0.0]))
-    d = ctrl.drive
-    ref = study.Drive(d.J1, d.Jp, d.J2, d.k, d.c, d.b1, d.b2, d.kt, d.r3, d.r4, d.coulomb,
-                      d.half_gap, d.dt)
+    d = ref = ctrl.drive  # the study's Drive is the library's HybridDrive
     opts = {"end_samples": rl.TAIL, "end_torque": rl.TAIL_TORQUE, "end_command": None}
     N, kr, m = plan.steps, plan.reversal, plan.crossing
     umax = 1300.0 - rl.PLAN_RESERVE

@@ -50,15 +50,17 @@ import sys
 import tempfile
 import time
 import warnings
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import rig_release_moves
 import rig_stop_study as study
 import scipy.linalg
 
 from deadbeat.hardware import SimRig, load_simrig_config, settling
 from deadbeat.hardware._rig_control import RIG_DRIVE_KEY, identify_rig
+from deadbeat.synthesis import CoastFilter
+from deadbeat.synthesis._release import BIAS_WALK  # the filters' bias random walk
 
 #: The move (pulley / load counts) and its plan's length in samples (the linear bound: 28).
 TARGET = (3000.0, 1000.0)
@@ -78,31 +80,22 @@ RELEASE_END = {"end_samples": TAIL, "end_torque": TAIL_TORQUE, "end_command": No
 REPLAN_STOP = TAIL
 #: Samples run after the plan (the coast, and the judge's 0.25 s hold).
 AFTER = 120
-#: The estimator: relative uncertainty of the belt force, a torque noise floor (N m), and the
-#: speed spread added at the landing (counts per sample: an impact the model does not know).
-BELT_REL = 0.12
-TORQUE_NOISE = 2e-3
-LANDING_SPREAD = 50.0
-#: ... and the random walk of the motor-side torque bias, N m per sample.
-BIAS_WALK = 1e-4
 #: The executions compared.
 EXECUTIONS = ("oracle", "encoders", "momentum")
 
 
 def drive_of(result, dt: float) -> study.Drive:
     """The plan's model: what ``identify_rig`` wrote (never the simulator's configuration)."""
-    p = result.model.meta[RIG_DRIVE_KEY]["parameters"]
     nl = result.nonlinearities
-    half_gap = 0.5 * nl.backlash * p["rad"]
-    return study.Drive(p["J1"], p["Jp"], p["J2"], p["k"], p["c"], p["b1"], p["b2"], p["kt"],
-                       p["r3"], p["r4"], float(nl.coulomb[0]), half_gap, dt)
+    return study.Drive.from_meta(result.model.meta[RIG_DRIVE_KEY]["parameters"],
+                                 coulomb=float(nl.coulomb[0]), backlash_counts=nl.backlash,
+                                 dt=dt)
 
 
 def endpoint_row(d: study.Drive, scale: float) -> np.ndarray:
     """Where the pulley's free coast ends (pulley counts) is this row times the state
-    ``[th_m, w_m, th_p, w_p, th_l, w_l]``."""
-    rho = d.r4 / d.r3
-    return rho * scale * np.array([0.0, 0.0, 0.0, rho * d.Jp / d.b2, 1.0, d.J2 / d.b2])
+    ``[th_m, w_m, th_p, w_p, th_l, w_l]`` (the library's row, in counts)."""
+    return scale * d.endpoint_row
 
 
 def coast_endpoint(d: study.Drive, x: np.ndarray, scale: float) -> float:
@@ -143,69 +136,17 @@ def kick(d: study.Drive, x: np.ndarray, endpoint: float) -> float:
     return (a1 * d.Jm + fc) / d.kt
 
 
-class Estimator:
-    """Pulley, load and a motor-side torque bias from the two encoders (contact or free model).
-
-    State ``[th_p, w_p, th_l, w_l, bias]``: the bias (N m, a random walk from the Coulomb
-    level's standard error) is what the belt-free momentum balance sees and the model does
-    not, a Coulomb level off by its uncertainty; the belt force's error drives pulley and load
-    apart (it leaves their momentum alone), in proportion to the force.
-    """
+class Estimator(CoastFilter):
+    """The library's filter of pulley, load and a motor-side torque bias
+    (:class:`~deadbeat.synthesis.CoastFilter`, rad) on the encoders' counts, started from the
+    study's known state."""
 
     def __init__(self, d: study.Drive, x0: np.ndarray, scale: float, coulomb_se: float):
-        self.d, self.x = d, np.r_[np.asarray(x0[2:], float), 0.0]
-        self.m = np.array(x0[:2], float)
-        self.P = np.diag([1e-12, 1e-12, 1e-12, 1e-12, (coulomb_se * d.kt) ** 2])
-        self.C = np.zeros((2, 5))
-        self.C[0, 0] = self.C[1, 2] = scale
-        self.R = np.eye(2) / 12.0  # the encoders' quantization
-        self.scale = scale
-        self.mode = "drive"
+        super().__init__(d, x0, 1.0 / scale, coulomb_se, speed_var=1e-12)
+        self.P[:4, :4] = np.eye(4) * 1e-12
 
-    def correct(self, y):
-        d, P, C = self.d, self.P, self.C
-        K = P @ C.T @ np.linalg.inv(C @ P @ C.T + self.R)
-        self.x = self.x + K @ (y - C @ self.x)
-        self.P = (np.eye(5) - K @ C) @ P
-        if self.mode == "free" and self.m[0] - self.x[0] <= -d.half_gap:
-            self.mode = "brake"
-            self.x[1] = (d.Jm * self.m[1] + d.Jp * self.x[1]) / d.J1  # momentum shared
-            spread = LANDING_SPREAD / self.scale / d.dt
-            self.P[:4, :4] += np.diag([(spread * d.dt) ** 2, spread**2, 0.0, (0.1 * spread) ** 2])
-        if self.mode != "free":
-            side = d.half_gap if self.mode == "drive" else -d.half_gap
-            self.m = np.array([self.x[0] + side, self.x[1]])
-
-    def predict(self, u):
-        d = self.d
-        if self.mode == "drive" and d.mesh_torque(self.state(), u) < 0:
-            self.mode = "free"
-        x = self.x
-        f = d.k * (d.r3 * x[0] - d.r4 * x[2]) + d.c * (d.r3 * x[1] - d.r4 * x[3])
-        A = np.eye(5)
-        if self.mode == "free":
-            A[:4, :4] = d.A["free"][2:, 2:]
-            self.m = d.A["free"][:2, :2] @ self.m + d.B["free"][:2] * (u + x[4] / d.kt)
-            self.x = A @ x
-            J = d.Jp
-        else:
-            A[:4, :4] = d.A["contact"][2:, 2:]
-            A[:4, 4] = d.B["contact"][2:] / d.kt
-            self.x = A @ x
-            self.x[:4] += d.B["contact"][2:] * u
-            J = d.J1
-        rho = d.r4 / d.r3
-        G = np.array([0.5 * d.dt**2 / J, d.dt / J, -0.5 * d.dt**2 * rho / d.J2,
-                      -d.dt * rho / d.J2, 0.0]) * (BELT_REL * abs(d.r3 * f) + TORQUE_NOISE)
-        self.P = A @ self.P @ A.T + np.outer(G, G) + np.diag([0, 0, 0, 0, BIAS_WALK**2])
-
-    @property
-    def bias(self) -> float:
-        """The Coulomb level's correction, DAC counts (add to the model's)."""
-        return -self.x[4] / self.d.kt
-
-    def state(self):
-        return np.r_[self.m, self.x[:4]]
+    def correct(self, y) -> None:
+        super().correct(np.asarray(y, dtype=float) * self.rad)
 
 
 class MomentumFilter:
@@ -286,7 +227,7 @@ def execute(cfg, d, kr, m, u, x0, xT, *, state: str, coulomb_se: float):
                     est.x[3] += delta / rho
                     est.m[1] = est.x[1]
                 est.x[4] = -(mom.coulomb - d.coulomb) * d.kt
-        z = true if state == "oracle" else est.state()
+        z = true if state == "oracle" else est.state
         braking = kr + m + 2 <= k < HORIZON
         zz = z.copy()
         zz[0], zz[1] = zz[2] - d.half_gap, zz[3]  # on the braking flank
@@ -341,17 +282,7 @@ def main(argv: list[str]) -> int:
         schedule, argv = (int(argv[1]), int(argv[2])), argv[3:]
     t0 = time.perf_counter()
     base = load_simrig_config()
-    configs = [
-        ("default", base, None),
-        ("friction -30%", replace(base, kinetic_friction_counts=224, static_friction_counts=245),
-         None),
-        ("friction +30%", replace(base, kinetic_friction_counts=416, static_friction_counts=455),
-         None),
-        ("belt +10%", replace(base, belt_stiffness=base.belt_stiffness * 1.1), "default"),
-        ("belt -10%", replace(base, belt_stiffness=base.belt_stiffness * 0.9), "default"),
-        ("backlash 0.25 deg", replace(base, backlash_deg=0.25), None),
-        ("backlash 1.0 deg", replace(base, backlash_deg=1.0), None),
-    ]
+    configs = rig_release_moves.configs()
     if argv:
         wanted = {n for n, _, _ in configs if any(n.startswith(a) for a in argv)}
         configs = [c for c in configs if c[0] in wanted or c[0] == "default"]

@@ -46,14 +46,14 @@ import math
 import sys
 import time
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import cvxpy as cp
 import numpy as np
-import scipy.linalg
 
 from deadbeat.hardware import load_simrig_config
 from deadbeat.hardware._simrig import SimPlant
+from deadbeat.synthesis import HybridDrive
 
 #: Mesh-torque margins of the plan, N m (3 % of the full 1300-count torque): contact must be
 #: definite on the driving flank, at the separation and on the braking flank ...
@@ -70,49 +70,10 @@ SOFT_WEIGHT = 1e7
 SPEED_NOISE = 4e-3
 
 
-@dataclass
-class Drive:
-    """The drive's hybrid model (rigid mesh in contact, free motor side in the gap)."""
-
-    J1: float
-    Jp: float
-    J2: float
-    k: float
-    c: float
-    b1: float
-    b2: float
-    kt: float
-    r3: float
-    r4: float
-    coulomb: float
-    half_gap: float
-    dt: float
-
-    def __post_init__(self):
-        self.Jm = self.J1 - self.Jp
-        self.belt = np.array([0, 0, self.k * self.r3, self.c * self.r3,
-                              -self.k * self.r4, -self.c * self.r4])
-        load = (self.r4 * self.belt - np.array([0, 0, 0, 0, 0, self.b2])) / self.J2
-        contact = np.zeros((6, 6))
-        contact[0, 1] = contact[2, 3] = contact[4, 5] = 1
-        row = -self.r3 * self.belt / self.J1
-        row[3] -= self.b1 / self.J1
-        contact[1] = contact[3] = row
-        contact[5] = load
-        free = np.zeros((6, 6))
-        free[0, 1] = free[2, 3] = free[4, 5] = 1
-        free[1, 1] = -self.b1 / self.Jm
-        free[3] = -self.r3 * self.belt / self.Jp
-        free[5] = load
-        gains = {"contact": self.kt / self.J1, "free": self.kt / self.Jm}
-        self.A, self.B = {}, {}
-        for name, Ac in (("contact", contact), ("free", free)):
-            Bc = np.zeros(6)
-            Bc[1] = gains[name]
-            if name == "contact":
-                Bc[3] = gains[name]
-            M = scipy.linalg.expm(np.block([[Ac, Bc[:, None]], [np.zeros((1, 7))]]) * self.dt)
-            self.A[name], self.B[name] = M[:6, :6], M[:6, 6]
+class Drive(HybridDrive):
+    """The drive's hybrid model (rigid mesh in contact, free motor side in the gap): the
+    library's :class:`~deadbeat.synthesis.HybridDrive`, built here from a simulator's
+    configuration (the study's oracle model)."""
 
     @classmethod
     def of(cls, cfg):
@@ -121,11 +82,6 @@ class Drive:
                    cfg.motor_viscous, cfg.load_viscous, cfg.torque_per_count, cfg.motor_radius,
                    cfg.load_radius, cfg.kinetic_friction_counts,
                    0.5 * math.radians(cfg.backlash_deg), cfg.dt)
-
-    def mesh_torque(self, x, u):
-        """Torque the rigid mesh passes to the pulley under the effective command ``u``."""
-        f = self.belt @ x
-        return self.Jp * (self.kt * u - self.b1 * x[3] - self.r3 * f) / self.J1 + self.r3 * f
 
 
 def phases(N, kr, m):

@@ -11,6 +11,7 @@ import numpy as np
 from .._checks import one_of
 from ..errors import ArgumentError, RigError
 from ._rig import Rig
+from ._rig_control import RIG_DRIVE_KEY  # with the drive's parameters: the release
 from ._run import RIG_UMAX
 from ._settings import MOVE_CONTROLLERS
 
@@ -36,9 +37,6 @@ __all__ = [
 #: A model's meta key that makes ``move(controller="saturating")`` the rig controller (the
 #: synthesis layer's RIG_NONLINEARITIES_KEY, repeated so that the drivers load no synthesis).
 RIG_NONLINEARITIES_KEY = "rig_nonlinearities"
-#: ... and the one of the drive's physical parameters (``identify_rig``), which makes it the
-#: release controller.
-RIG_DRIVE_KEY = "rig_drive"
 
 #: A model's sample time may differ from the rig's by this much, s (a model file stores
 #: ``dt`` as text: 0.005 comes back as 0.005 or within a rounding of it, never 1e-9 off).
@@ -166,24 +164,34 @@ class Saturating:
                                     "terminal_gain": np.asarray(ctrl.terminal_gain).tolist()})
 
 
+def _rig_law(kind: str, model, settings, dt: float) -> MoveLaw:
+    """A rig controller's law (``kind`` ``friction-backlash`` or ``release``) and its log's
+    metadata: the limit, the identified nonlinearities and the controller's horizon option."""
+    from ..synthesis import FrictionBacklashController, ReleaseController
+
+    model = _check_model("saturating", model, dt)
+    umax = float(RIG_UMAX if settings.umax is None else settings.umax)
+    if kind == "release":
+        ctrl, horizon = ReleaseController(model, umax=umax, horizon=settings.horizon), {
+            "horizon": settings.horizon}
+    else:
+        ctrl = FrictionBacklashController(model, umax=umax, feedback_horizon=settings.horizon)
+        horizon = {"feedback_horizon": ctrl.feedback_horizon}
+    nl = ctrl.nonlinearities
+    return MoveLaw(ctrl, None, {"umax": umax, "rig_controller": kind, **horizon,
+                                "coulomb": list(nl.coulomb), "static": list(nl.static),
+                                "backlash": nl.backlash})
+
+
 class FrictionBacklash:
     """The rig controller: the model's identified nonlinearities (``deadbeat rig identify``)
     compensated (friction, backlash take-up) around a shaped plan; ``saturating`` on a
-    model that has them."""
+    model that has them but not the drive's parameters."""
 
     name = "saturating"
 
     def build(self, model, settings, dt: float) -> MoveLaw:
-        from ..synthesis import FrictionBacklashController
-
-        model = _check_model(self.name, model, dt)
-        umax = float(RIG_UMAX if settings.umax is None else settings.umax)
-        ctrl = FrictionBacklashController(model, umax=umax, feedback_horizon=settings.horizon)
-        nl = ctrl.nonlinearities
-        return MoveLaw(ctrl, None, {"umax": umax, "rig_controller": "friction-backlash",
-                                    "feedback_horizon": ctrl.feedback_horizon,
-                                    "coulomb": list(nl.coulomb), "static": list(nl.static),
-                                    "backlash": nl.backlash})
+        return _rig_law("friction-backlash", model, settings, dt)
 
 
 class Release:
@@ -195,16 +203,7 @@ class Release:
     name = "saturating"
 
     def build(self, model, settings, dt: float) -> MoveLaw:
-        from ..synthesis import ReleaseController
-
-        model = _check_model(self.name, model, dt)
-        umax = float(RIG_UMAX if settings.umax is None else settings.umax)
-        ctrl = ReleaseController(model, umax=umax, horizon=settings.horizon)
-        nl = ctrl.nonlinearities
-        return MoveLaw(ctrl, None, {"umax": umax, "rig_controller": "release",
-                                    "horizon": settings.horizon,
-                                    "coulomb": list(nl.coulomb), "static": list(nl.static),
-                                    "backlash": nl.backlash})
+        return _rig_law("release", model, settings, dt)
 
 
 class Shaped:

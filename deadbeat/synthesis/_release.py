@@ -40,12 +40,13 @@ mesh reversal) falls back to :class:`~deadbeat.synthesis.FrictionBacklashControl
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ModelError
+from ..errors import ArgumentError, ModelError
 from ._counts import round_half_away
 from ._friction import RigNonlinearities
 from ._release_plan import HybridDrive, PlanProblem, Replan, search_plan, solve_plan
@@ -350,7 +351,6 @@ class ReleaseController:
             raise ModelError(f"{where} has no meta['{RIG_DRIVE_KEY}'] (the drive's physical "
                              "parameters): identify the rig with 'deadbeat rig identify'")
         p = entry["parameters"]
-        self.parameters = dict(p)
         try:
             self.rad = float(p["rad"])
             self.encoder_sign = float(p.get("encoder_sign", 1.0))
@@ -361,12 +361,13 @@ class ReleaseController:
             raise ModelError(f"{where}: meta['{RIG_DRIVE_KEY}']['parameters'] has rad "
                              f"{self.rad!r} (positive) and encoder_sign {self.encoder_sign!r} "
                              "(+-1)")
-        self.where = where
         self.horizon = horizon
-        # the drive's parameters checked now, not at the move's start
+        # the drive, checked now rather than at the move's start (a move copies it with the
+        # Coulomb level of its direction)
         nl = self.nonlinearities
-        HybridDrive.from_meta(p, coulomb=nl.coulomb[0], backlash_counts=nl.backlash,
-                              dt=model.dt, where=where)
+        self._drive = HybridDrive.from_meta(p, coulomb=nl.coulomb[0],
+                                            backlash_counts=nl.backlash, dt=model.dt,
+                                            where=where)
         self.reset()
 
     @property
@@ -426,11 +427,9 @@ class ReleaseController:
             return None
         nl = self.nonlinearities
         self.direction = 1.0 if e[0] < 0 else -1.0  # of the counts
-        rho = float(self.parameters["r4"]) / float(self.parameters["r3"])
+        rho = self._drive.rho
         self.load_offset = e[1] - e[0] / rho
         if abs(self.load_offset) > LOAD_CONSISTENCY:
-            from ..errors import ArgumentError
-
             raise ArgumentError(
                 f"the target's load count is {self.load_offset:+.1f} counts from where the "
                 f"pulley's target leaves the load with the belt relaxed (pulley / {rho:g}); "
@@ -442,8 +441,8 @@ class ReleaseController:
             self.coulomb_se = float(se[0] if self.direction > 0 else se[1])
         except (TypeError, IndexError, ValueError):
             self.coulomb_se = 0.0
-        d = HybridDrive.from_meta(self.parameters, coulomb=level, backlash_counts=nl.backlash,
-                                  dt=self.model.dt, where=self.where)
+        d = copy.copy(self._drive)
+        d.coulomb = level
         self.drive = d
         self.plan = plan = plan_release(d, abs(e[0]) * self.rad, umax=float(self.umax[0]),
                                         count=self.rad, horizon=self.horizon)

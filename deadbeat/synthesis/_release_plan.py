@@ -136,9 +136,10 @@ class HybridDrive:
         except ModelError as exc:
             raise ModelError(f"{where}: {exc}") from None
 
-    def mesh_torque(self, x: np.ndarray, u: float) -> float:
-        """Torque the rigid mesh passes to the pulley under the effective command ``u``."""
-        return float(self.torque_row @ x + self.torque_gain * u)
+    def mesh_torque(self, x, u):
+        """Torque the rigid mesh passes to the pulley under the effective command ``u``
+        (numbers, or expressions of a modelling layer such as cvxpy's)."""
+        return self.torque_row @ x + self.torque_gain * u
 
     def release_state(self, speed: float) -> np.ndarray:
         """The plan's end relative to the target (pulley at 0): the pulley ``tau w`` short of

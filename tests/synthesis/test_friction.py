@@ -46,17 +46,6 @@ def experiment():
     return load_model("experiment")
 
 
-@pytest.fixture(scope="module")
-def rig_model(tmp_path_factory):
-    """A model identified on the simulated rig by the dedicated test run."""
-    from deadbeat.hardware import SimRig, identify_rig
-
-    path = tmp_path_factory.mktemp("rig") / "rig.json"
-    with SimRig() as rig:
-        identify_rig(rig, path)
-    return load_model(str(path))
-
-
 # ----------------------------------------------------------------------------- settings
 def test_nonlinearities_round_trip_through_the_model_file(tmp_path, experiment):
     nl = RigNonlinearities((310.0, 305.0), (390.0, 395.0), 121.5, [0.1, 0.0, 0.1, 0.0],

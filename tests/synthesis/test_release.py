@@ -25,18 +25,6 @@ from deadbeat.synthesis import _release_plan as rp
 
 
 @pytest.fixture(scope="module")
-def rig_model(tmp_path_factory):
-    """A model identified on the simulated rig (``identify_rig``: drive and nonlinearities)."""
-    from deadbeat.hardware import SimRig, identify_rig
-    from deadbeat.models import load_model
-
-    path = tmp_path_factory.mktemp("rig") / "rig.json"
-    with SimRig() as rig:
-        identify_rig(rig, path)
-    return load_model(str(path))
-
-
-@pytest.fixture(scope="module")
 def drive(rig_model):
     nl = ReleaseController(rig_model).nonlinearities
     return HybridDrive.from_meta(rig_model.meta["rig_drive"]["parameters"],
